@@ -1,0 +1,308 @@
+"""
+The HardwareInterface: one device, over serial or MQTT, feeding one sink.
+
+It keeps the seed's public surface (``open_device``, ``start_read``, ``mqtt_connect``, ...) and
+adds transport-neutral ``connect/start/stop/close`` for the lifecycle node, which holds no
+transport details. Every complete message goes through :func:`parse_reading`; good readings reach
+the sink with their receive time, bad ones are counted by kind and dropped. No ROS here: the logger
+is anything with ``debug/info/warning/error`` methods.
+"""
+
+from collections import Counter
+from dataclasses import dataclass, field
+import threading
+import time
+from typing import Callable, Dict, Optional, Union
+
+from .errors import TransportError
+from .framer import DEFAULT_MAX_LINE_BYTES, LineFramer
+from .imu_parser import ImuReading, parse_reading, ParseError
+from .mqtt_link import MqttLink, MqttSettings
+from .serial_link import SerialLink
+
+__all__ = ['HardwareInterface', 'InterfaceConfig', 'MqttSettings', 'TransportError']
+
+ReadingSink = Callable[[ImuReading, int], None]
+LinkSink = Callable[[bool, str], None]
+TRANSPORTS = ('serial', 'mqtt')
+
+
+@dataclass
+class InterfaceConfig:
+    """Everything the interface needs to know; the node fills it from parameters."""
+
+    transport: str = 'serial'
+    serial_port: str = '/dev/ttyUSB0'
+    baud_rate: int = 115200
+    reconnect_min: float = 0.1
+    reconnect_max: float = 2.0
+    max_line_bytes: int = DEFAULT_MAX_LINE_BYTES
+    mqtt: MqttSettings = field(default_factory=MqttSettings)
+
+    @property
+    def address(self) -> str:
+        """Return the device or broker, for log lines and diagnostics."""
+        return self.serial_port if self.transport == 'serial' else self.mqtt.address
+
+
+@dataclass
+class Counters:
+    """What came in and what happened to it."""
+
+    received: int = 0
+    parsed: int = 0
+    oversize: int = 0
+    parse_errors: Counter = field(default_factory=Counter)
+    last_stamp_ns: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """Return the messages that were not usable."""
+        return sum(self.parse_errors.values()) + self.oversize
+
+
+class _Throttle:
+    """Let one line through per ``period`` seconds per key; count the ones held back."""
+
+    def __init__(self, period: float = 5.0) -> None:
+        self.period = period
+        self._last: Dict[str, float] = {}
+
+    def ready(self, key: str) -> bool:
+        now = time.monotonic()
+        if now - self._last.get(key, -1e9) >= self.period:
+            self._last[key] = now
+            return True
+        return False
+
+
+class HardwareInterface:
+    """A device behind serial or MQTT; calls ``sink(reading, stamp_ns)`` per good message."""
+
+    def __init__(self, config: InterfaceConfig, sink: ReadingSink, logger,
+                 on_link: Optional[LinkSink] = None) -> None:
+        if config.transport not in TRANSPORTS:
+            raise TransportError(f'unknown transport {config.transport!r}; '
+                                 f'use one of {", ".join(TRANSPORTS)}')
+        self.config = config
+        self.counters = Counters()
+        self.framer = LineFramer(config.max_line_bytes)
+        self.link_up = False
+        self.link_detail = 'not opened'
+        self._sink = sink
+        self._log = logger
+        self._on_link_cb = on_link
+        self._throttle = _Throttle()
+        self._gate = threading.Lock()     # a publish in progress finishes before stop() returns
+        self._dispatching = False
+        self._serial: Optional[SerialLink] = None
+        self._mqtt: Optional[MqttLink] = None
+
+    # -- transport-neutral surface used by the lifecycle node ---------------------------------
+    @property
+    def transport(self) -> str:
+        """Return ``serial`` or ``mqtt``."""
+        return self.config.transport
+
+    def connect(self) -> None:
+        """
+        Open the device or connect to the broker (configure).
+
+        :raises TransportError: with a reason a human can act on; nothing is left open.
+        """
+        if self.transport == 'serial':
+            if not self.open_device(self.config.serial_port, self.config.baud_rate):
+                raise TransportError(self.link_detail)
+        else:
+            self.mqtt_configure()
+            self.mqtt_connect()
+
+    def start(self) -> None:
+        """Start delivering readings to the sink (activate)."""
+        if self.transport == 'serial':
+            self.start_read()
+        else:
+            self.mqtt_reader()
+
+    def stop(self) -> None:
+        """Stop delivering readings; when this returns no sink call is running or will run."""
+        with self._gate:
+            self._dispatching = False
+        if self._serial is not None:
+            self._serial.stop()
+        if self._mqtt is not None:
+            self._mqtt.unsubscribe()
+
+    def close(self) -> None:
+        """Release the device or the broker connection (cleanup, shutdown); safe in any state."""
+        self.stop()
+        self.close_device()
+        self.close_mqtt_conn()
+
+    def send(self, text: str) -> None:
+        """
+        Send a command line to the device: serial write, or publish on ``topic`` + ``/cmd``.
+
+        :raises TransportError: when the link is down.
+        """
+        data = text.encode() + (b'' if text.endswith('\n') else b'\n')
+        if self.transport == 'serial':
+            self.write(data)
+        elif self._mqtt is not None:
+            self._mqtt.publish(self.config.mqtt.topic + '/cmd', data.rstrip(b'\n'),
+                               qos=self.config.mqtt.qos)
+        else:
+            raise TransportError('MQTT is not connected')
+
+    # -- the seed's serial surface --------------------------------------------------------------
+    def open_device(self, path: str, baud: int) -> bool:
+        """
+        Open the serial device; on failure log nothing, keep the reason in ``link_detail``.
+
+        :return: True when the device is open.
+        """
+        if self._serial is None or self._serial.port != path or self._serial.baud_rate != baud:
+            self.close_device()
+            self._serial = SerialLink(path, baud, self.framer, self._on_line, self._on_link,
+                                      self._log, self.config.reconnect_min,
+                                      self.config.reconnect_max)
+        try:
+            self._serial.open_port()
+        except TransportError as exc:
+            self._serial = None
+            self.link_detail = str(exc)
+            return False
+        return True
+
+    def is_device_open(self) -> bool:
+        """Return whether the serial device is open."""
+        return self._serial is not None and self._serial.is_open()
+
+    def close_device(self) -> None:
+        """Stop reading and close the serial device."""
+        link, self._serial = self._serial, None
+        if link is not None:
+            link.close()
+            self._closed(f'serial port {link.port} closed')
+
+    def write(self, data: Union[bytes, str]) -> int:
+        """
+        Write to the serial device.
+
+        :raises TransportError: when it is not open.
+        """
+        if self._serial is None:
+            raise TransportError(f'serial port {self.config.serial_port} is not open')
+        return self._serial.write(data.encode() if isinstance(data, str) else data)
+
+    def start_read(self) -> None:
+        """Start the serial reader thread."""
+        if self._serial is None:
+            raise TransportError(f'serial port {self.config.serial_port} is not open')
+        self._dispatching = True
+        self._serial.start()
+
+    def stop_read(self) -> None:
+        """Stop the serial reader thread at once (the blocking read is cancelled)."""
+        self.stop()
+
+    # -- the seed's MQTT surface -------------------------------------------------------------
+    def mqtt_configure(self) -> None:
+        """Create the MQTT client from ``config.mqtt``."""
+        self.close_mqtt_conn()
+        self._mqtt = MqttLink(self.config.mqtt, self._on_payload, self._on_link, self._log)
+        self._mqtt.configure()
+
+    def mqtt_connect(self) -> None:
+        """
+        Connect to the broker and wait for it to accept us.
+
+        :raises TransportError: unreachable, refused or timed out (client dropped).
+        """
+        if self._mqtt is None:
+            self.mqtt_configure()
+        try:
+            self._mqtt.connect()
+        except TransportError:
+            self._mqtt = None
+            raise
+
+    def mqtt_reader(self) -> None:
+        """Subscribe (now and after each reconnect) and dispatch payloads to the sink."""
+        if self._mqtt is None:
+            raise TransportError('MQTT is not configured')
+        self._dispatching = True
+        self._mqtt.subscribe()
+
+    def close_mqtt_conn(self) -> None:
+        """Disconnect from the broker and drop the client."""
+        link, self._mqtt = self._mqtt, None
+        if link is not None:
+            link.close()
+            self._closed(f'disconnected from MQTT broker {link.settings.address}')
+
+    @property
+    def client_id(self) -> Optional[str]:
+        """Return the MQTT client id in use, if any."""
+        return self._mqtt.client_id if self._mqtt is not None else None
+
+    # -- the per-message path ------------------------------------------------------------------
+    def parse_data(self, text: Union[bytes, str]) -> Optional[ImuReading]:
+        """
+        Parse one message; count and drop it when it is not usable.
+
+        :return: the reading, or None when the message was dropped.
+        """
+        try:
+            return parse_reading(text)
+        except ParseError as exc:
+            self.counters.parse_errors[exc.kind] += 1
+            if self._throttle.ready(exc.kind):
+                self._log.warning(f'dropped a bad message ({exc.kind}: {exc.detail[:120]}); '
+                                  f'{self.counters.parse_errors[exc.kind]} so far')
+            return None
+
+    def publish_imu_data(self, reading: ImuReading, stamp_ns: int) -> None:
+        """Hand a reading to the sink, unless reading has been stopped."""
+        with self._gate:
+            if self._dispatching:
+                self._sink(reading, stamp_ns)
+
+    def _on_line(self, data: bytes, stamp_ns: int) -> None:
+        counters = self.counters
+        counters.received += 1
+        counters.last_stamp_ns = stamp_ns
+        reading = self.parse_data(data)
+        if reading is not None:
+            counters.parsed += 1
+            self.publish_imu_data(reading, stamp_ns)
+
+    def _on_payload(self, data: bytes, stamp_ns: int) -> None:
+        if len(data) > self.config.max_line_bytes:
+            self.counters.received += 1
+            self.counters.oversize += 1
+            if self._throttle.ready('oversize'):
+                self._log.warning(f'dropped an MQTT payload of {len(data)} bytes '
+                                  f'(max_line_bytes is {self.config.max_line_bytes})')
+            return
+        self._on_line(data, stamp_ns)
+
+    def _closed(self, detail: str) -> None:
+        # A deliberate close is news, not a warning.
+        was_up, self.link_up, self.link_detail = self.link_up, False, detail
+        if was_up:
+            self._log.info(detail)
+        if self._on_link_cb is not None:
+            self._on_link_cb(False, detail)
+
+    def _on_link(self, up: bool, detail: str) -> None:
+        changed = up != self.link_up
+        self.link_up = up
+        self.link_detail = detail
+        # rclpy's logger ties one severity to each call site: keep these two lines apart.
+        if changed and up:
+            self._log.info(detail)
+        elif changed:
+            self._log.warning(detail)
+        if self._on_link_cb is not None:
+            self._on_link_cb(up, detail)

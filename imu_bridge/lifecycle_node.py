@@ -1,0 +1,236 @@
+"""
+The ``hardware_interface`` lifecycle node: parameters, transitions and publishers.
+
+==========  =================================  ====================================
+transition  serial                             mqtt
+==========  =================================  ====================================
+configure   open the device                    connect, wait for the broker's CONNACK
+activate    start the reader thread            subscribe and dispatch
+deactivate  stop the reader (cancelled read)   unsubscribe, keep the connection
+cleanup     close the device                   disconnect
+shutdown    release whatever is open           release whatever is open
+==========  =================================  ====================================
+
+The node knows no transport details: it hands an :class:`InterfaceConfig` to the
+:class:`HardwareInterface` and calls ``connect/start/stop/close``. Every transition catches what it
+raises, logs one line and returns FAILURE (rclpy would otherwise swallow the exception and return
+ERROR without a word).
+"""
+
+import signal
+import sys
+import threading
+from typing import List, Optional
+
+from rcl_interfaces.msg import SetParametersResult
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle.publisher import LifecyclePublisher
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import Imu
+
+from .errors import TransportError
+from .hardware_interface import HardwareInterface, InterfaceConfig, MqttSettings
+from .imu_parser import ImuReading
+from .messages import ImuMessageBuilder
+from .parameters import declare_all, SPECS
+
+NODE_NAME = 'hardware_interface'
+SUCCESS = TransitionCallbackReturn.SUCCESS
+FAILURE = TransitionCallbackReturn.FAILURE
+
+
+class ImuBridgeNode(LifecycleNode):
+    """Publish ``sensor_msgs/Imu`` on ``imu_data`` from an ESP32 over serial or MQTT."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
+        self._hw: Optional[HardwareInterface] = None
+        self._imu_pub: Optional[LifecyclePublisher] = None
+        self._imu: Optional[ImuMessageBuilder] = None
+        self._state = 'unconfigured'
+        self.published = 0
+        super().__init__(node_name, **kwargs)
+        self._refused = declare_all(self)
+        for reason in self._refused.values():
+            self.get_logger().error(f'{reason}; configure will fail until it is fixed')
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _on_set_parameters(self, params: List[Parameter]) -> SetParametersResult:
+        for param in params:
+            spec = SPECS.get(param.name)
+            if spec is None:
+                continue
+            if self._state != 'unconfigured':
+                return SetParametersResult(
+                    successful=False,
+                    reason=f'{param.name} is read at configure; run cleanup first '
+                           f'(the node is {self._state})')
+            reason = spec.check(param.value)
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+        for param in params:
+            self._refused.pop(param.name, None)
+        return SetParametersResult(successful=True)
+
+    def _param(self, name: str):
+        return self.get_parameter(name).value
+
+    def _interface_config(self) -> InterfaceConfig:
+        p = self._param
+        password = p('mqtt.password')
+        if not password and p('mqtt.password_file'):
+            try:
+                with open(p('mqtt.password_file'), encoding='utf-8') as stream:
+                    password = stream.readline().rstrip('\r\n')
+            except OSError as exc:
+                raise TransportError(f'cannot read mqtt.password_file '
+                                     f'{p("mqtt.password_file")}: {exc.strerror}') from None
+        mqtt = MqttSettings(
+            host=p('mqtt.host'), port=p('mqtt.port'), topic=p('mqtt.topic'), qos=p('mqtt.qos'),
+            keepalive=p('mqtt.keepalive'), clean_session=p('mqtt.clean_session'),
+            client_id=p('mqtt.client_id'), username=p('mqtt.username'), password=password,
+            tls_enabled=p('mqtt.tls.enabled'), tls_ca_file=p('mqtt.tls.ca_file'),
+            tls_cert_file=p('mqtt.tls.cert_file'), tls_key_file=p('mqtt.tls.key_file'),
+            tls_insecure=p('mqtt.tls.insecure'), connect_timeout=p('mqtt.connect_timeout_s'),
+            backoff_min=p('mqtt.reconnect_min_s'), backoff_max=p('mqtt.reconnect_max_s'))
+        return InterfaceConfig(
+            transport=p('transport'), serial_port=p('serial.port'),
+            baud_rate=p('serial.baud_rate'), reconnect_min=p('serial.reconnect_min_s'),
+            reconnect_max=p('serial.reconnect_max_s'), max_line_bytes=p('max_line_bytes'),
+            mqtt=mqtt)
+
+    # -- transitions --------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Read parameters, create the publisher and open the device or broker connection."""
+        try:
+            if self._refused:
+                raise TransportError('; '.join(self._refused.values()))
+            config = self._interface_config()
+            self._imu = ImuMessageBuilder(self._param('frame_id'))
+            self._imu_pub = self.create_lifecycle_publisher(
+                Imu, 'imu_data', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+            self._hw = HardwareInterface(config, self._on_reading, self.get_logger())
+            self._hw.connect()
+        except Exception as exc:    # noqa: B902 -- report every failure, leave nothing open
+            self.get_logger().error(f'configure failed: {exc}')
+            self.release()
+            return FAILURE
+        self._state = 'inactive'
+        self.get_logger().info(f'configured: {config.transport} {config.address}')
+        return SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Start reading and enable the publishers."""
+        try:
+            self._hw.start()
+        except Exception as exc:    # noqa: B902
+            self.get_logger().error(f'activate failed: {exc}')
+            self._hw.stop()
+            return FAILURE
+        self._state = 'active'
+        self.get_logger().info(f'active: publishing {self._imu_pub.topic_name}')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop reading; no message is published once this returns."""
+        try:
+            self._hw.stop()
+        except Exception as exc:    # noqa: B902
+            self.get_logger().error(f'deactivate failed: {exc}')
+            return FAILURE
+        self._state = 'inactive'
+        self.get_logger().info(f'inactive ({self.published} messages published so far)')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Close the device or broker connection and destroy the publishers."""
+        self.release()
+        self._state = 'unconfigured'
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything, from whichever state."""
+        self.release()
+        self._state = 'finalized'
+        return super().on_shutdown(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything and go back to unconfigured."""
+        self.get_logger().error(f'error while {state.label}: releasing the device')
+        self.release()
+        self._state = 'unconfigured'
+        return SUCCESS
+
+    def release(self) -> None:
+        """Stop and close whatever is open, and destroy the publishers; safe in any state."""
+        hw, self._hw = self._hw, None
+        if hw is not None:
+            try:
+                hw.close()
+            except Exception as exc:    # noqa: B902 -- releasing must go on
+                self.get_logger().error(f'closing the device failed: {exc}')
+        pub, self._imu_pub = self._imu_pub, None
+        if pub is not None:
+            self.destroy_lifecycle_publisher(pub)
+
+    def destroy_node(self) -> None:
+        """Release the device, then destroy the node."""
+        self.release()
+        super().destroy_node()
+
+    # -- the per-message path (reader thread) ------------------------------------------------
+    def _on_reading(self, reading: ImuReading, stamp_ns: int) -> None:
+        self._imu_pub.publish(self._imu.fill(reading, stamp_ns))
+        self.published += 1
+
+    @property
+    def hardware(self) -> Optional[HardwareInterface]:
+        """Return the hardware interface while configured (for tests and diagnostics)."""
+        return self._hw
+
+
+def main(args=None) -> int:
+    """
+    Run the node until SIGINT or SIGTERM, then release the device and exit 0.
+
+    rclpy's own signal handlers are off: SIGTERM has been seen to leave a process stuck in
+    ``rcl_wait``. Instead both signals are blocked in every thread (DDS's included, which inherit
+    the mask) and the main thread takes them with ``sigtimedwait``, while the executor spins on a
+    thread of its own; a signal then stops the spin, and the device is released before exit.
+    """
+    signals = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = ImuBridgeNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    stop = threading.Event()
+
+    def spin() -> None:
+        try:
+            while not stop.is_set():
+                executor.spin_once(timeout_sec=1.0)
+        except ExternalShutdownException:
+            pass
+
+    spinner = threading.Thread(target=spin, name='imu-executor')
+    spinner.start()
+    while spinner.is_alive():
+        if signal.sigtimedwait(signals, 1.0) is not None:
+            break
+    stop.set()
+    executor.wake()
+    spinner.join()
+    node.get_logger().info('stopping: releasing the device')
+    node.destroy_node()
+    executor.shutdown()
+    rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

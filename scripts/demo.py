@@ -1,0 +1,112 @@
+"""
+Demo: a simulated ESP32 on a pty, the bridge brought to active, live IMU data on screen.
+
+Run by ``make demo`` (``make demo SECONDS=10`` stops by itself). Everything it starts it ends.
+"""
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+from lifecycle_msgs.srv import ChangeState
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Imu
+
+
+def call(node, executor, name, label, timeout=20.0):
+    client = node.create_client(ChangeState, f'/hardware_interface/{name}')
+    if not client.wait_for_service(timeout_sec=timeout):
+        raise SystemExit('demo: the bridge did not come up')
+    request = ChangeState.Request()
+    request.transition.label = label
+    future = client.call_async(request)
+    executor.spin_until_future_complete(future, timeout_sec=timeout)
+    node.destroy_client(client)
+    if not (future.done() and future.result().success):
+        raise SystemExit(f'demo: {label} failed (see the bridge log above)')
+    print(f'demo: ros2 lifecycle set /hardware_interface {label}  -> ok', flush=True)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--seconds', type=float, default=0.0)
+    parser.add_argument('--rate', type=float, default=100.0)
+    args = parser.parse_args()
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    tmp = tempfile.mkdtemp(prefix='imu-demo-')
+    link = os.path.join(tmp, 'ttyESP32')
+    py = sys.executable
+    children = []
+    try:
+        sim = subprocess.Popen([py, '-m', 'imu_bridge.simulator', '--link', link,
+                                '--rate', str(args.rate)], stdout=subprocess.PIPE, text=True,
+                               start_new_session=True)
+        children.append(sim)
+        print(f'demo: simulated ESP32 at {sim.stdout.readline().strip()} ({args.rate:g} Hz)')
+        bridge = subprocess.Popen([py, '-m', 'imu_bridge.lifecycle_node', '--ros-args',
+                                   '-p', f'serial.port:={link}'], start_new_session=True)
+        children.append(bridge)
+        rclpy.init()
+        node = rclpy.create_node('imu_demo_monitor')
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        call(node, executor, 'change_state', 'configure')
+        call(node, executor, 'change_state', 'activate')
+        stamps = []
+        last = [None]
+
+        def on_imu(msg):
+            stamps.append(time.monotonic())
+            last[0] = msg
+        node.create_subscription(Imu, 'imu_data', on_imu, qos_profile_sensor_data)
+        started = time.monotonic()
+        tty = sys.stdout.isatty()
+        next_print = started + 1.0
+        while not stop.is_set() and (not args.seconds or time.monotonic() - started
+                                     < args.seconds):
+            executor.spin_once(timeout_sec=0.05)
+            now = time.monotonic()
+            if now < next_print:
+                continue
+            next_print = now + (0.25 if tty else 1.0)
+            recent = [t for t in stamps if t > now - 1.0]
+            del stamps[:len(stamps) - len(recent)]
+            msg = last[0]
+            if msg is None:
+                line = 'waiting for /imu_data ...'
+            else:
+                a, g = msg.linear_acceleration, msg.angular_velocity
+                line = (f'/imu_data {len(recent):4d} Hz  accel [{a.x:+7.3f} {a.y:+7.3f} '
+                        f'{a.z:+7.3f}] m/s^2  gyro [{g.x:+6.3f} {g.y:+6.3f} {g.z:+6.3f}] rad/s  '
+                        f'frame {msg.header.frame_id}')
+            print(('\r' + line) if tty else line, end='' if tty else '\n', flush=True)
+        print('\ndemo: stopping' if tty else 'demo: stopping')
+        node.destroy_node()
+        rclpy.try_shutdown()
+    finally:
+        for child in reversed(children):          # the bridge first, then its device
+            if child.poll() is None:
+                child.send_signal(signal.SIGINT)
+            try:
+                child.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        try:
+            os.rmdir(tmp)
+        except OSError:
+            pass
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

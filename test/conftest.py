@@ -1,0 +1,71 @@
+"""Fixtures: each test gets its own ROS domain, pty device and broker, and ends them all."""
+
+import os
+
+from harness import Mosquitto, RosHarness
+from imu_bridge.lifecycle_node import ImuBridgeNode
+from imu_bridge.simulator import PtyDevice
+import pytest
+from rclpy.parameter import Parameter
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark every test that uses a broker, so ``-m mqtt`` reruns them under paho-mqtt 1.6."""
+    for item in items:
+        if 'broker' in getattr(item, 'fixturenames', ()):
+            item.add_marker(pytest.mark.mqtt)
+
+
+def pytest_configure(config):
+    config.addinivalue_line('markers', 'mqtt: needs a mosquitto broker')
+    config.addinivalue_line('markers', 'slow: long-running (soak, many rounds)')
+
+
+@pytest.fixture
+def ros():
+    harness = RosHarness()
+    yield harness
+    harness.close()
+
+
+@pytest.fixture
+def device(tmp_path):
+    dev = PtyDevice(str(tmp_path / 'ttyIMU'))
+    yield dev
+    dev.close()
+
+
+@pytest.fixture
+def broker(tmp_path):
+    mosquitto = Mosquitto(tmp_path).start()
+    yield mosquitto
+    mosquitto.stop()
+
+
+@pytest.fixture
+def make_bridge(ros):
+    """Create bridge nodes in the test's context, spun by its executor; destroyed at the end."""
+    made = []
+
+    def make(name: str = 'hardware_interface', namespace: str = '', **params):
+        overrides = [Parameter(key.replace('__', '.'), value=value)
+                     for key, value in params.items()]
+        node = ImuBridgeNode(name, namespace=namespace, context=ros.context,
+                             parameter_overrides=overrides)
+        made.append(node)
+        ros.add_node(node)
+        return node
+
+    yield make
+    for node in made:
+        node.release()
+
+
+@pytest.fixture(autouse=True)
+def _paho_version_matches():
+    """When the run asks for a paho-mqtt major version, make sure that is what was imported."""
+    want = os.environ.get('IMU_BRIDGE_PAHO_MAJOR')
+    if want:
+        from imu_bridge.mqtt_link import PAHO_MAJOR
+        assert str(PAHO_MAJOR) == want, f'expected paho-mqtt {want}.x, imported {PAHO_MAJOR}.x'
+    yield

@@ -1,0 +1,270 @@
+"""
+Test helpers: a ROS context per test, a mosquitto per test, the bridge as a process.
+
+Everything a helper starts it also ends; every wait polls a condition with a deadline instead of
+sleeping a fixed time.
+"""
+
+import os
+from pathlib import Path
+import random
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+from typing import Callable, List, Optional
+
+from lifecycle_msgs.srv import ChangeState, GetState
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile
+
+REPO = Path(__file__).resolve().parents[1]
+SEED_LINE = (b'{"accel":{"x":0.037,"y":-1.164,"z":9.775},'
+             b'"gyro":{"x":-0.024,"y":-0.014,"z":-0.001},"Temp":41.01}')
+
+
+def wait_until(predicate: Callable[[], object], timeout: float = 5.0,
+               interval: float = 0.005) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` passes; return its last truth."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() > deadline:
+            return bool(predicate())
+        time.sleep(interval)
+
+
+def free_port() -> int:
+    """Return a TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as sock:
+        sock.bind(('127.0.0.1', 0))
+        return sock.getsockname()[1]
+
+
+def reading_line(i: int) -> bytes:
+    """Return a valid device line whose accel.x is ``i`` (a sequence number)."""
+    return (b'{"accel":{"x":%d,"y":0.5,"z":9.8},"gyro":{"x":0.1,"y":0.2,"z":0.3},"Temp":30}'
+            % i)
+
+
+class Collector:
+    """A real subscription that keeps what it receives."""
+
+    def __init__(self) -> None:
+        self.messages: List = []
+        self._lock = threading.Lock()
+
+    def __call__(self, msg) -> None:
+        with self._lock:
+            self.messages.append(msg)
+
+    def __len__(self) -> int:
+        return len(self.messages)
+
+    def clear(self) -> None:
+        with self._lock:
+            self.messages.clear()
+
+    def wait_count(self, count: int, timeout: float = 5.0) -> bool:
+        return wait_until(lambda: len(self.messages) >= count, timeout)
+
+    def values(self) -> List[float]:
+        """Return linear_acceleration.x of every Imu received (the tests' sequence numbers)."""
+        return [m.linear_acceleration.x for m in self.messages]
+
+
+class RosHarness:
+    """A context on a random domain, an executor on a thread, and a client node."""
+
+    def __init__(self) -> None:
+        self.domain_id = random.randint(1, 100)
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=self.domain_id)
+        self.client = rclpy.create_node(f'test_client_{os.getpid()}', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.client)
+        self._nodes = [self.client]
+        self._thread = threading.Thread(target=self._spin, name='test-executor', daemon=True)
+        self._running = True
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while self._running and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.1)
+
+    def add_node(self, node) -> None:
+        """Spin ``node`` too (created with ``context=harness.context``)."""
+        self._nodes.append(node)
+        self.executor.add_node(node)
+        self.executor.wake()
+
+    @property
+    def env(self) -> dict:
+        """Return an environment for child processes on this harness's domain."""
+        env = dict(os.environ)
+        env['ROS_DOMAIN_ID'] = str(self.domain_id)
+        env['PYTHONUNBUFFERED'] = '1'
+        return env
+
+    def subscribe(self, msg_type, topic: str, qos=None) -> Collector:
+        collector = Collector()
+        self.client.create_subscription(msg_type, topic, collector,
+                                        qos if qos is not None else QoSProfile(depth=1000))
+        return collector
+
+    def _call(self, srv_type, name: str, request, timeout: float):
+        client = self.client.create_client(srv_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f'service {name} did not appear')
+            future = client.call_async(request)
+            done = threading.Event()
+            future.add_done_callback(lambda _: done.set())
+            if not done.wait(timeout):
+                raise TimeoutError(f'service {name} did not answer')
+            return future.result()
+        finally:
+            self.client.destroy_client(client)
+
+    def change_state(self, node: str, label: str, timeout: float = 15.0) -> bool:
+        """Ask ``/<node>/change_state`` for a transition, as ``ros2 lifecycle set`` does."""
+        request = ChangeState.Request()
+        request.transition.label = label
+        return self._call(ChangeState, f'{node}/change_state', request, timeout).success
+
+    def get_state(self, node: str, timeout: float = 15.0) -> str:
+        """Return the label of ``/<node>``'s current lifecycle state."""
+        return self._call(GetState, f'{node}/get_state', GetState.Request(),
+                          timeout).current_state.label
+
+    def close(self) -> None:
+        self._running = False
+        self.executor.wake()
+        self._thread.join(timeout=5)
+        for node in self._nodes:
+            self.executor.remove_node(node)
+            node.destroy_node()
+        self.executor.shutdown()
+        rclpy.try_shutdown(context=self.context)
+
+
+def probe_until_received(send: Callable[[], None], collector: Collector,
+                         timeout: float = 10.0) -> bool:
+    """Send probes until one arrives: DDS discovery takes a moment after a subscription."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        send()
+        if wait_until(lambda: len(collector) > 0, 0.2):
+            return True
+    return False
+
+
+class Mosquitto:
+    """A mosquitto broker of the test's own, on a free loopback port."""
+
+    def __init__(self, directory: Path, port: Optional[int] = None, extra: str = '') -> None:
+        self.directory = directory
+        self.port = port or free_port()
+        self.extra = extra
+        self.log_path = directory / f'mosquitto-{self.port}.log'
+        self.proc: Optional[subprocess.Popen] = None
+
+    @property
+    def config(self) -> str:
+        return (f'listener {self.port} 127.0.0.1\n'
+                'allow_anonymous true\n'
+                'persistence false\n'
+                'log_dest stderr\n'
+                'log_type all\n'
+                'connection_messages true\n'
+                f'{self.extra}')
+
+    def start(self, timeout: float = 10.0) -> 'Mosquitto':
+        conf = self.directory / f'mosquitto-{self.port}.conf'
+        conf.write_text(self.config)
+        binary = 'mosquitto' if _which('mosquitto') else '/usr/sbin/mosquitto'
+        with open(self.log_path, 'ab') as log:       # stderr: unbuffered, line by line
+            self.proc = subprocess.Popen([binary, '-c', str(conf)],
+                                         stdout=subprocess.DEVNULL, stderr=log)
+        if not wait_until(self._listening, timeout):
+            self.stop()
+            raise RuntimeError(f'mosquitto did not listen on {self.port}: {self.log()[-500:]}')
+        return self
+
+    def _listening(self) -> bool:
+        if self.proc.poll() is not None:
+            raise RuntimeError(f'mosquitto exited: {self.log()[-500:]}')
+        with socket.socket() as sock:
+            return sock.connect_ex(('127.0.0.1', self.port)) == 0
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        self.proc = None
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(errors='replace')
+        except FileNotFoundError:
+            return ''
+
+    def wait_log(self, pattern: str, timeout: float = 5.0) -> bool:
+        regex = re.compile(pattern)
+        return wait_until(lambda: regex.search(self.log()), timeout, 0.02)
+
+
+def _which(name: str) -> Optional[str]:
+    for directory in os.environ.get('PATH', '').split(os.pathsep):
+        candidate = os.path.join(directory, name)
+        if os.access(candidate, os.X_OK):
+            return candidate
+    return None
+
+
+class MqttPublisher:
+    """Another MQTT client, as the ESP32 would be."""
+
+    def __init__(self, port: int, topic: str = 'esp32/imu', qos: int = 1) -> None:
+        import paho.mqtt.client as mqtt
+        try:
+            from paho.mqtt.enums import CallbackAPIVersion
+            self.client = mqtt.Client(CallbackAPIVersion.VERSION2,
+                                      client_id=f'test-esp32-{random.randrange(1 << 30)}')
+        except ImportError:
+            self.client = mqtt.Client(client_id=f'test-esp32-{random.randrange(1 << 30)}')
+        self.topic = topic
+        self.qos = qos
+        self.client.connect('127.0.0.1', port, keepalive=20)
+        self.client.loop_start()
+
+    def send(self, payload: bytes, wait: bool = True) -> None:
+        info = self.client.publish(self.topic, payload, qos=self.qos)
+        if wait and self.qos:
+            info.wait_for_publish(timeout=5)
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+
+
+def open_fds() -> List[str]:
+    """Return what this process's file descriptors point to."""
+    out = []
+    for fd in os.listdir('/proc/self/fd'):
+        try:
+            out.append(os.readlink(f'/proc/self/fd/{fd}'))
+        except OSError:
+            pass
+    return out
+
+
+def bridge_command(*ros_args: str, executable: Optional[str] = None) -> List[str]:
+    """Return the command line that runs the bridge node with ``--ros-args`` ``ros_args``."""
+    head = [executable] if executable else [sys.executable, '-m', 'imu_bridge.lifecycle_node']
+    return head + ['--ros-args', *ros_args]

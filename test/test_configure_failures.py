@@ -1,0 +1,88 @@
+"""Configure fails cleanly: FAILURE, back to unconfigured, one clear line, nothing left open."""
+
+import socket
+import threading
+import time
+
+from harness import free_port, open_fds
+import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+
+
+NODE = 'hardware_interface'
+
+
+def error_lines(text: str):
+    return [line for line in text.splitlines() if line.startswith('[ERROR]')]
+
+
+def test_missing_serial_port(ros, make_bridge, capfd, tmp_path):
+    port = str(tmp_path / 'ttyUSB9')
+    make_bridge(serial__port=port)
+    fds = len(open_fds())
+    assert not ros.change_state(NODE, 'configure')
+    assert ros.get_state(NODE) == 'unconfigured'
+    errors = error_lines(capfd.readouterr().err)
+    assert len(errors) == 1, errors
+    assert port in errors[0] and 'no such device' in errors[0]
+    assert len(open_fds()) == fds
+
+
+@pytest.mark.mqtt
+def test_no_broker_listening(ros, make_bridge, capfd):
+    port = free_port()
+    make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=port)
+    threads = threading.active_count()
+    started = time.monotonic()
+    assert not ros.change_state(NODE, 'configure')
+    assert time.monotonic() - started < 5.0
+    assert ros.get_state(NODE) == 'unconfigured'
+    errors = error_lines(capfd.readouterr().err)
+    assert len(errors) == 1, errors
+    assert f'tcp://127.0.0.1:{port}' in errors[0] and 'refused' in errors[0].lower()
+    assert threading.active_count() == threads, 'a paho thread was left behind'
+
+
+@pytest.mark.mqtt
+def test_broker_that_never_answers_times_out(ros, make_bridge, capfd):
+    with socket.socket() as silent:                 # accepts TCP, never sends CONNACK
+        silent.bind(('127.0.0.1', 0))
+        silent.listen(4)
+        port = silent.getsockname()[1]
+        make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=port,
+                    mqtt__connect_timeout_s=1.0)
+        threads = threading.active_count()
+        started = time.monotonic()
+        assert not ros.change_state(NODE, 'configure')
+        assert time.monotonic() - started < 4.0
+    errors = error_lines(capfd.readouterr().err)
+    assert len(errors) == 1, errors
+    assert 'did not accept the connection within 1 s' in errors[0]
+    assert threading.active_count() == threads
+    assert ros.get_state(NODE) == 'unconfigured'
+
+
+def test_unknown_transport_in_startup_parameters(ros, make_bridge, capfd):
+    make_bridge(transport='carrier-pigeon')
+    assert not ros.change_state(NODE, 'configure')
+    errors = [e for e in error_lines(capfd.readouterr().err) if 'configure failed' in e]
+    assert len(errors) == 1
+    assert 'transport must be one of serial, mqtt' in errors[0]
+    assert 'carrier-pigeon' in errors[0]
+
+
+def set_parameter(ros, name, value):
+    request = SetParameters.Request()
+    request.parameters = [ParameterMsg(
+        name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))]
+    return ros._call(SetParameters, f'{NODE}/set_parameters', request, 10).results[0]
+
+
+def test_unknown_transport_at_runtime_is_refused_with_a_reason(ros, make_bridge):
+    node = make_bridge()
+    result = set_parameter(ros, 'transport', 'usb-stick')
+    assert not result.successful
+    assert 'transport must be one of serial, mqtt' in result.reason
+    assert node.get_parameter('transport').value == 'serial'
+    assert set_parameter(ros, 'transport', 'mqtt').successful

@@ -1,0 +1,63 @@
+"""The shared parser: the seed's JSON in, a validated reading or a counted ParseError out."""
+
+from harness import SEED_LINE
+from imu_bridge.imu_parser import ImuReading, parse_reading, ParseError
+import pytest
+
+
+def test_seed_message():
+    assert parse_reading(SEED_LINE) == ImuReading((0.037, -1.164, 9.775),
+                                                  (-0.024, -0.014, -0.001), 41.01)
+
+
+@pytest.mark.parametrize('text, expected', [
+    (b'{}', ImuReading((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
+    (b'{"accel":{"x":1}}', ImuReading((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
+    (b'{"gyro":{"z":-2},"Temp":20}', ImuReading((0.0, 0.0, 0.0), (0.0, 0.0, -2.0), 20.0)),
+    ('{"accel":{"x":1,"y":2,"z":3}}', ImuReading((1.0, 2.0, 3.0), (0.0, 0.0, 0.0), None)),
+    (b' {"accel":{"x":1e-3}} \r\n', ImuReading((0.001, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
+    (b'{"accel":{"x":1},"extra":[1,2,{"deep":null}]}',
+     ImuReading((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
+    (b'{"accel":null,"gyro":{"x":null}}', ImuReading((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
+])
+def test_valid(text, expected):
+    reading = parse_reading(text)
+    assert reading == expected
+    assert all(type(v) is float for v in reading.accel + reading.gyro)
+
+
+@pytest.mark.parametrize('text, kind', [
+    (b'', 'empty'),
+    (b'   \r\n', 'empty'),
+    (b'not json', 'not_json'),
+    (b'{"accel":', 'not_json'),
+    (b'[1, 2, 3]', 'not_object'),
+    (b'"a string"', 'not_object'),
+    (b'42', 'not_object'),
+    (b'null', 'not_object'),
+    (b'{"accel":{"x":"1.0"}}', 'wrong_type'),
+    (b'{"accel":{"x":true}}', 'wrong_type'),
+    (b'{"accel":{"x":false}}', 'wrong_type'),
+    (b'{"accel":{"x":[1]}}', 'wrong_type'),
+    (b'{"accel":[1,2,3]}', 'wrong_type'),
+    (b'{"accel":5}', 'wrong_type'),
+    (b'{"gyro":"fast"}', 'wrong_type'),
+    (b'{"Temp":"hot"}', 'wrong_type'),
+    (b'{"Temp":true}', 'wrong_type'),
+    (b'{"accel":{"x":NaN}}', 'not_finite'),
+    (b'{"accel":{"x":Infinity}}', 'not_finite'),
+    (b'{"accel":{"x":-Infinity}}', 'not_finite'),
+    (b'{"accel":{"x":1e400}}', 'not_finite'),
+    (b'{"accel":{"x":-1e400}}', 'not_finite'),
+    (b'{"accel":{"x":1' + b'0' * 400 + b'}}', 'not_finite'),
+    (b'{"Temp":NaN}', 'not_finite'),
+    (b'{"a":"\xff"}', 'encoding'),
+    (b'\xc3\x28', 'encoding'),
+    (b'[' * 100_000, 'too_deep'),
+    (b'{"a":' + b'{"b":' * 50_000 + b'1' + b'}' * 50_001, 'too_deep'),
+    (b'{"accel":{"x":\x001}}', 'not_json'),
+])
+def test_refused(text, kind):
+    with pytest.raises(ParseError) as info:
+        parse_reading(text)
+    assert info.value.kind == kind

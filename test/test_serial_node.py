@@ -1,0 +1,86 @@
+"""The bridge over a real pty, driven through its lifecycle services, read by a subscriber."""
+
+import os
+
+from harness import open_fds, probe_until_received, reading_line, SEED_LINE, wait_until
+import pytest
+from sensor_msgs.msg import Imu
+
+
+NODE = 'hardware_interface'
+
+
+@pytest.fixture
+def active(ros, device, make_bridge):
+    """Return a bridge on the pty, configured and activated through its change_state service."""
+    node = make_bridge(serial__port=device.link)
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.get_state(NODE) == 'unconfigured'
+    assert ros.change_state(NODE, 'configure')
+    assert ros.change_state(NODE, 'activate')
+    assert ros.get_state(NODE) == 'active'
+    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
+    assert wait_until(lambda: node.published == len(sub), 2)
+    sub.clear()
+    return node, sub
+
+
+def test_seed_message_arrives_with_exact_values(active, device):
+    node, sub = active
+    device.write(SEED_LINE + b'\n')
+    assert sub.wait_count(1)
+    msg = sub.messages[0]
+    assert msg.header.frame_id == 'imu_link'
+    assert (msg.linear_acceleration.x, msg.linear_acceleration.y,
+            msg.linear_acceleration.z) == (0.037, -1.164, 9.775)
+    assert (msg.angular_velocity.x, msg.angular_velocity.y,
+            msg.angular_velocity.z) == (-0.024, -0.014, -0.001)
+    assert msg.header.stamp.sec > 1_600_000_000        # receive time, not zero
+
+
+def test_split_at_every_byte_position(active, device):
+    node, sub = active
+    line = SEED_LINE + b'\n'
+    for cut in range(1, len(line)):
+        device.write(line[:cut])
+        # Let the bridge read the first part on its own, so the cut really crosses two reads.
+        assert wait_until(lambda: node.hardware.framer.buffered >= cut, 2)
+        device.write(line[cut:])
+        assert sub.wait_count(cut), f'message cut at byte {cut} did not arrive'
+    assert len(sub) == len(line) - 1
+    assert all(m.linear_acceleration.z == 9.775 and m.angular_velocity.x == -0.024
+               for m in sub.messages)
+
+
+def test_two_messages_in_one_write_garbage_and_late_brace(active, device):
+    node, sub = active
+    device.write(reading_line(1) + b'\n' + reading_line(2) + b'\n')
+    assert sub.wait_count(2)
+    device.write(b'\x00\x13garbage: noise ]] ' + reading_line(3) + b'\n')
+    assert sub.wait_count(3)
+    device.write(reading_line(4)[:-1])           # the line still lacks its '}'
+    assert wait_until(lambda: node.hardware.framer.buffered > 0, 2)
+    device.write(b'}\n')
+    assert sub.wait_count(4)
+    assert sub.values() == [1.0, 2.0, 3.0, 4.0]
+    assert all(m.header.frame_id == 'imu_link' for m in sub.messages)
+
+
+def test_nothing_arrives_while_inactive_and_pty_released_on_cleanup(ros, active, device):
+    node, sub = active
+    assert ros.change_state(NODE, 'deactivate')
+    assert ros.get_state(NODE) == 'inactive'
+    published = node.published
+    for i in range(20):
+        device.write(reading_line(i) + b'\n')
+    assert not wait_until(lambda: len(sub) > 0, 1.0)
+    assert node.published == published
+    assert ros.change_state(NODE, 'activate')
+    device.write(reading_line(99) + b'\n')
+    assert wait_until(lambda: 99.0 in sub.values(), 5)
+    assert ros.change_state(NODE, 'deactivate')
+    assert ros.change_state(NODE, 'cleanup')
+    assert ros.get_state(NODE) == 'unconfigured'
+    ours = os.readlink(f'/proc/self/fd/{device._slave}')
+    held = [target for target in open_fds() if target == ours]
+    assert held == [ours], 'the bridge still holds the pty open after cleanup'
