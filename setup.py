@@ -19,7 +19,7 @@ setup(
     maintainer_email='imu-bridge@example.com',
     description='ESP32 IMU (serial or MQTT JSON) to sensor_msgs/Imu, as a lifecycle node.',
     license='Apache-2.0',
-    tests_require=['pytest'],
+    extras_require={'test': ['pytest']},
     entry_points={
         'console_scripts': [
             'lifecycle_node = imu_bridge.lifecycle_node:main',

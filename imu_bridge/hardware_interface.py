@@ -38,6 +38,7 @@ class InterfaceConfig:
     reconnect_max: float = 2.0
     max_line_bytes: int = DEFAULT_MAX_LINE_BYTES
     mqtt: MqttSettings = field(default_factory=MqttSettings)
+    command_topic: str = 'esp32/imu/cmd'        # MQTT topic for send()
 
     @property
     def address(self) -> str:
@@ -141,18 +142,29 @@ class HardwareInterface:
 
     def send(self, text: str) -> None:
         """
-        Send a command line to the device: serial write, or publish on ``topic`` + ``/cmd``.
+        Send a command to the device: a line on serial, a message on ``command_topic`` on MQTT.
 
         :raises TransportError: when the link is down.
         """
-        data = text.encode() + (b'' if text.endswith('\n') else b'\n')
+        line = text.rstrip('\r\n')
         if self.transport == 'serial':
-            self.write(data)
+            self.write(line.encode() + b'\n')
         elif self._mqtt is not None:
-            self._mqtt.publish(self.config.mqtt.topic + '/cmd', data.rstrip(b'\n'),
+            self._mqtt.publish(self.config.command_topic, line.encode(),
                                qos=self.config.mqtt.qos)
         else:
             raise TransportError('MQTT is not connected')
+
+    @property
+    def reconnects(self) -> int:
+        """Return how often the link came back by itself since configure."""
+        link = self._serial if self._serial is not None else self._mqtt
+        return link.reconnects if link is not None else 0
+
+    @property
+    def dropped(self) -> int:
+        """Return the messages dropped: unparsable, oversize, or overflowing the framer."""
+        return self.counters.dropped + self.framer.overflows
 
     # -- the seed's serial surface --------------------------------------------------------------
     def open_device(self, path: str, baud: int) -> bool:

@@ -20,8 +20,10 @@ ERROR without a word).
 import signal
 import sys
 import threading
+import time
 from typing import List, Optional
 
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -30,17 +32,21 @@ from rclpy.lifecycle.publisher import LifecyclePublisher
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import Imu, Temperature
+from std_msgs.msg import String
 
+from .diagnostics import Health, status
 from .errors import TransportError
 from .hardware_interface import HardwareInterface, InterfaceConfig, MqttSettings
 from .imu_parser import ImuReading
-from .messages import ImuMessageBuilder
+from .messages import covariance, ImuMessageBuilder, TemperatureMessageBuilder
 from .parameters import declare_all, SPECS
 
 NODE_NAME = 'hardware_interface'
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
+RELIABILITY = {'reliable': ReliabilityPolicy.RELIABLE,
+               'best_effort': ReliabilityPolicy.BEST_EFFORT}
 
 
 class ImuBridgeNode(LifecycleNode):
@@ -49,8 +55,15 @@ class ImuBridgeNode(LifecycleNode):
     def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
         self._hw: Optional[HardwareInterface] = None
         self._imu_pub: Optional[LifecyclePublisher] = None
+        self._temp_pub: Optional[LifecyclePublisher] = None
         self._imu: Optional[ImuMessageBuilder] = None
+        self._temp: Optional[TemperatureMessageBuilder] = None
+        self._diag_pub = None
+        self._diag_timer = None
+        self._command_sub = None
         self._state = 'unconfigured'
+        self._rate_window = (0.0, 0)         # (monotonic time, published) of the last tick
+        self._rate_hz = 0.0
         self.published = 0
         super().__init__(node_name, **kwargs)
         self._refused = declare_all(self)
@@ -101,20 +114,41 @@ class ImuBridgeNode(LifecycleNode):
             transport=p('transport'), serial_port=p('serial.port'),
             baud_rate=p('serial.baud_rate'), reconnect_min=p('serial.reconnect_min_s'),
             reconnect_max=p('serial.reconnect_max_s'), max_line_bytes=p('max_line_bytes'),
-            mqtt=mqtt)
+            mqtt=mqtt, command_topic=p('mqtt.command_topic'))
+
+    def _message_builders(self) -> None:
+        p = self._param
+        try:
+            accel_cov = covariance(p('linear_acceleration_covariance'),
+                                   p('linear_acceleration_stddev'))
+            gyro_cov = covariance(p('angular_velocity_covariance'), p('angular_velocity_stddev'))
+        except ValueError as exc:
+            raise TransportError(f'covariance parameters: {exc}') from None
+        frame = p('frame_id')
+        self._imu = ImuMessageBuilder(frame, p('accel_units'), p('gyro_units'), p('axes'),
+                                      accel_cov, gyro_cov)
+        self._temp = TemperatureMessageBuilder(frame) if p('publish_temperature') else None
 
     # -- transitions --------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Read parameters, create the publisher and open the device or broker connection."""
+        """Read parameters, create the publishers and open the device or broker connection."""
         try:
             if self._refused:
                 raise TransportError('; '.join(self._refused.values()))
             config = self._interface_config()
-            self._imu = ImuMessageBuilder(self._param('frame_id'))
-            self._imu_pub = self.create_lifecycle_publisher(
-                Imu, 'imu_data', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+            self._message_builders()
+            qos = QoSProfile(depth=self._param('qos.depth'),
+                             reliability=RELIABILITY[self._param('qos.reliability')])
+            self._imu_pub = self.create_lifecycle_publisher(Imu, 'imu_data', qos)
+            if self._temp is not None:
+                self._temp_pub = self.create_lifecycle_publisher(
+                    Temperature, self._param('temperature_topic'), qos)
             self._hw = HardwareInterface(config, self._on_reading, self.get_logger())
             self._hw.connect()
+            self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+            self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+            self._command_sub = self.create_subscription(
+                String, self._param('command_topic'), self._on_command, 10)
         except Exception as exc:    # noqa: B902 -- report every failure, leave nothing open
             self.get_logger().error(f'configure failed: {exc}')
             self.release()
@@ -132,6 +166,7 @@ class ImuBridgeNode(LifecycleNode):
             self._hw.stop()
             return FAILURE
         self._state = 'active'
+        self._rate_window = (time.monotonic(), self.published)
         self.get_logger().info(f'active: publishing {self._imu_pub.topic_name}')
         return super().on_activate(state)
 
@@ -173,9 +208,15 @@ class ImuBridgeNode(LifecycleNode):
                 hw.close()
             except Exception as exc:    # noqa: B902 -- releasing must go on
                 self.get_logger().error(f'closing the device failed: {exc}')
-        pub, self._imu_pub = self._imu_pub, None
-        if pub is not None:
-            self.destroy_lifecycle_publisher(pub)
+        for name, destroy in (('_imu_pub', self.destroy_lifecycle_publisher),
+                              ('_temp_pub', self.destroy_lifecycle_publisher),
+                              ('_diag_pub', self.destroy_publisher),
+                              ('_diag_timer', self.destroy_timer),
+                              ('_command_sub', self.destroy_subscription)):
+            entity = getattr(self, name)
+            if entity is not None:
+                setattr(self, name, None)
+                destroy(entity)
 
     def destroy_node(self) -> None:
         """Release the device, then destroy the node."""
@@ -185,7 +226,55 @@ class ImuBridgeNode(LifecycleNode):
     # -- the per-message path (reader thread) ------------------------------------------------
     def _on_reading(self, reading: ImuReading, stamp_ns: int) -> None:
         self._imu_pub.publish(self._imu.fill(reading, stamp_ns))
+        if self._temp is not None and reading.temperature is not None:
+            self._temp_pub.publish(self._temp.fill(reading.temperature, stamp_ns))
         self.published += 1
+
+    # -- commands and diagnostics (executor thread) -------------------------------------------
+    def _on_command(self, msg: String) -> None:
+        hw = self._hw
+        try:
+            if hw is None:
+                raise TransportError('not configured')
+            hw.send(msg.data)
+        except TransportError as exc:
+            self.get_logger().warning(f'command not sent: {exc}', throttle_duration_sec=5.0)
+
+    def health(self) -> Optional[Health]:
+        """Return the bridge's health now, or None while unconfigured."""
+        hw = self._hw
+        if hw is None:
+            return None
+        now = time.monotonic()
+        then, count = self._rate_window
+        if self._state == 'active' and now - then >= 0.5:
+            self._rate_hz = (self.published - count) / (now - then)
+            self._rate_window = (now, self.published)
+        elif self._state != 'active':
+            self._rate_hz = 0.0
+        last = hw.counters.last_stamp_ns
+        return Health(
+            transport=hw.transport, address=hw.config.address, state=self._state,
+            connected=hw.link_up, link_detail=hw.link_detail, received=hw.counters.received,
+            published=self.published, dropped=hw.dropped,
+            bytes_discarded=hw.framer.bytes_discarded, reconnects=hw.reconnects,
+            rate_hz=self._rate_hz,
+            age_s=(time.time_ns() - last) / 1e9 if last else float('inf'),
+            parse_errors=dict(hw.counters.parse_errors))
+
+    def _publish_diagnostics(self) -> None:
+        health = self.health()
+        if health is None or self._diag_pub is None:
+            return
+        p = self._param
+        hardware_id = p('diagnostics.hardware_id') or f'{health.transport}:{health.address}'
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status(health, f'{self.get_name()}: IMU link', hardware_id,
+                               p('diagnostics.stale_timeout_s'),
+                               p('diagnostics.expected_rate_hz'),
+                               p('diagnostics.rate_tolerance'))]
+        self._diag_pub.publish(array)
 
     @property
     def hardware(self) -> Optional[HardwareInterface]:
@@ -208,6 +297,9 @@ def main(args=None) -> int:
     node = ImuBridgeNode()
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    if node.get_parameter('autostart').value:
+        if node.trigger_configure() == SUCCESS:
+            node.trigger_activate()
     stop = threading.Event()
 
     def spin() -> None:

@@ -1,36 +1,125 @@
 """
-Build ``sensor_msgs/Imu`` from readings: one prebuilt message, refilled per reading.
+Build ``sensor_msgs/Imu`` and ``sensor_msgs/Temperature`` from readings (REP-145, REP-103).
 
-The ESP32 sends no orientation, so ``orientation_covariance[0]`` is -1 (REP-145). Building a
-message (header, three vectors, three covariance arrays) costs more than filling one, so each
-builder owns a message and refills it; callers publish it before the next fill (publish copies).
+The ESP32 sends no orientation, so ``orientation_covariance[0]`` is -1. The device's units and
+mounting are undone here, once per message: each output axis is one input axis times a sign and
+a unit scale, so the published vectors are SI (m/s^2, rad/s) in the frame ``frame_id`` names.
+
+Building a message (header, three vectors, three covariance arrays) costs more than filling one, so
+each builder owns one message and refills it; the caller publishes it before the next fill
+(publishing copies it).
 """
 
-from sensor_msgs.msg import Imu
+import math
+from typing import List, Sequence, Tuple
+
+from sensor_msgs.msg import Imu, Temperature
 
 from .imu_parser import ImuReading
+
+STANDARD_GRAVITY = 9.80665                  # m/s^2 per g
+ACCEL_SCALE = {'m/s^2': 1.0, 'g': STANDARD_GRAVITY}
+GYRO_SCALE = {'rad/s': 1.0, 'deg/s': math.pi / 180.0}
+AxisMap = Tuple[Tuple[int, float], Tuple[int, float], Tuple[int, float]]
+
+
+def parse_axes(axes: Sequence[str]) -> AxisMap:
+    """
+    Turn e.g. ``['x', '-y', '-z']`` into ``((0, 1.0), (1, -1.0), (2, -1.0))``.
+
+    Output axis i is the device axis named at position i, with its sign.
+
+    :raises ValueError: unless it names each of x, y, z once, each optionally signed.
+    """
+    if len(axes) != 3:
+        raise ValueError(f'axes needs 3 entries, got {len(axes)}')
+    out = []
+    for entry in axes:
+        text = entry.strip().lower()
+        sign = -1.0 if text.startswith('-') else 1.0
+        name = text.lstrip('+-')
+        if name not in ('x', 'y', 'z') or len(text) - len(name) > 1:
+            raise ValueError(f'axes entry {entry!r} is not one of x, y, z, -x, -y, -z')
+        out.append(('xyz'.index(name), sign))
+    if sorted(index for index, _ in out) != [0, 1, 2]:
+        raise ValueError(f'axes {list(axes)} must name each of x, y, z exactly once')
+    return tuple(out)
+
+
+def covariance(matrix: Sequence[float], stddev: Sequence[float]) -> List[float]:
+    """
+    Return the row-major 3x3 covariance from 9 values or from 3 standard deviations.
+
+    All zeros means "unknown" (REP-145). Standard deviations, when any is non-zero, give the
+    diagonal (their squares) and may not be combined with a non-zero matrix.
+
+    :raises ValueError: for a wrong length, a negative variance or both forms at once.
+    """
+    if len(matrix) != 9:
+        raise ValueError(f'a covariance needs 9 values (row-major 3x3), got {len(matrix)}')
+    if len(stddev) != 3:
+        raise ValueError(f'standard deviations need 3 values (x, y, z), got {len(stddev)}')
+    if any(not math.isfinite(v) for v in list(matrix) + list(stddev)):
+        raise ValueError('covariance values must be finite')
+    if any(v < 0 for v in stddev) or any(matrix[i] < 0 for i in (0, 4, 8)):
+        raise ValueError('variances and standard deviations must not be negative')
+    if any(stddev):
+        if any(matrix):
+            raise ValueError('give either the covariance matrix or the standard deviations')
+        return [stddev[0] ** 2, 0.0, 0.0, 0.0, stddev[1] ** 2, 0.0, 0.0, 0.0, stddev[2] ** 2]
+    return [float(v) for v in matrix]
 
 
 class ImuMessageBuilder:
     """Fill one ``Imu`` message from readings."""
 
-    def __init__(self, frame_id: str) -> None:
+    def __init__(self, frame_id: str, accel_units: str = 'm/s^2', gyro_units: str = 'rad/s',
+                 axes: Sequence[str] = ('x', 'y', 'z'),
+                 accel_covariance: Sequence[float] = (0.0,) * 9,
+                 gyro_covariance: Sequence[float] = (0.0,) * 9) -> None:
         msg = Imu()
         msg.header.frame_id = frame_id
         msg.orientation_covariance[0] = -1.0     # no orientation estimate
+        msg.linear_acceleration_covariance = list(accel_covariance)
+        msg.angular_velocity_covariance = list(gyro_covariance)
         self.msg = msg
         self._stamp = msg.header.stamp
         self._accel = msg.linear_acceleration
         self._gyro = msg.angular_velocity
+        mapping = parse_axes(axes)
+        a, g = ACCEL_SCALE[accel_units], GYRO_SCALE[gyro_units]
+        self._accel_map = tuple((i, s * a) for i, s in mapping)
+        self._gyro_map = tuple((i, s * g) for i, s in mapping)
 
     def fill(self, reading: ImuReading, stamp_ns: int) -> Imu:
         """
-        Put ``reading`` and its receive time into the message.
+        Put ``reading`` (device units and axes) and its receive time into the message.
 
         :return: the (shared) message, ready to publish.
         """
         self._stamp.sec, self._stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-        accel, gyro = self._accel, self._gyro
-        accel.x, accel.y, accel.z = reading.accel
-        gyro.x, gyro.y, gyro.z = reading.gyro
+        (ax, sx), (ay, sy), (az, sz) = self._accel_map
+        v = reading.accel
+        out = self._accel
+        out.x, out.y, out.z = v[ax] * sx, v[ay] * sy, v[az] * sz
+        (ax, sx), (ay, sy), (az, sz) = self._gyro_map
+        v = reading.gyro
+        out = self._gyro
+        out.x, out.y, out.z = v[ax] * sx, v[ay] * sy, v[az] * sz
+        return self.msg
+
+
+class TemperatureMessageBuilder:
+    """Fill one ``Temperature`` message (degrees Celsius) from readings that carry ``Temp``."""
+
+    def __init__(self, frame_id: str) -> None:
+        self.msg = Temperature()
+        self.msg.header.frame_id = frame_id
+        self.msg.variance = 0.0                  # unknown
+        self._stamp = self.msg.header.stamp
+
+    def fill(self, celsius: float, stamp_ns: int) -> Temperature:
+        """Put the temperature and its receive time into the message; return it."""
+        self._stamp.sec, self._stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        self.msg.temperature = celsius
         return self.msg

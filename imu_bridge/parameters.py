@@ -7,10 +7,12 @@ checked against this one by a test.
 """
 
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
+from .messages import ACCEL_SCALE, covariance, GYRO_SCALE, parse_axes
 
 CONFIGURE_NOTE = 'read at configure; changes are refused unless the node is unconfigured'
 
@@ -26,6 +28,7 @@ class Spec:
     float_range: Optional[Tuple[float, float]] = None
     choices: Tuple[str, ...] = ()
     secret: bool = False
+    validate: Optional[Callable[[Any], None]] = None     # raises ValueError with the reason
 
     def descriptor(self) -> ParameterDescriptor:
         """Return the ROS descriptor for this parameter."""
@@ -53,12 +56,59 @@ class Spec:
         if self.float_range and not self.float_range[0] <= value <= self.float_range[1]:
             return f'{self.name} must be in [{self.float_range[0]:g}, ' \
                    f'{self.float_range[1]:g}], not {value}'
+        if self.validate is not None:
+            try:
+                self.validate(value)
+            except ValueError as exc:
+                return f'{self.name}: {exc}'
         return None
+
+
+def _covariance9(values) -> None:
+    covariance(values, [0.0, 0.0, 0.0])
+
+
+def _stddev3(values) -> None:
+    covariance([0.0] * 9, values)
 
 
 PARAMETERS: List[Spec] = [
     Spec('transport', 'serial', 'Where the IMU data comes from.', choices=('serial', 'mqtt')),
     Spec('frame_id', 'imu_link', 'header.frame_id of the published messages.'),
+    Spec('autostart', False, 'Configure and activate at start-up (the node stays manageable '
+         'with ros2 lifecycle set afterwards).'),
+    Spec('accel_units', 'm/s^2', 'Unit of the accel values the device sends; published in m/s^2.',
+         choices=tuple(ACCEL_SCALE)),
+    Spec('gyro_units', 'rad/s', 'Unit of the gyro values the device sends; published in rad/s.',
+         choices=tuple(GYRO_SCALE)),
+    Spec('axes', ['x', 'y', 'z'], 'Device axis for each published x, y, z, with a sign, for a '
+         'rotated mounting (e.g. [x, -y, -z] for upside down); applied to accel and gyro.',
+         validate=parse_axes),
+    Spec('linear_acceleration_covariance', [0.0] * 9, 'Row-major 3x3 covariance of '
+         'linear_acceleration in (m/s^2)^2; all zeros means unknown.', validate=_covariance9),
+    Spec('linear_acceleration_stddev', [0.0] * 3, 'Standard deviations of x, y, z in m/s^2; '
+         'when set, the covariance diagonal is their squares.', validate=_stddev3),
+    Spec('angular_velocity_covariance', [0.0] * 9, 'Row-major 3x3 covariance of '
+         'angular_velocity in (rad/s)^2; all zeros means unknown.', validate=_covariance9),
+    Spec('angular_velocity_stddev', [0.0] * 3, 'Standard deviations of x, y, z in rad/s; '
+         'when set, the covariance diagonal is their squares.', validate=_stddev3),
+    Spec('publish_temperature', True, 'Publish the Temp field as sensor_msgs/Temperature.'),
+    Spec('temperature_topic', 'temperature', 'Topic of the sensor_msgs/Temperature messages.'),
+    Spec('qos.reliability', 'reliable', 'Reliability of the imu_data and temperature '
+         'publishers (best_effort matches the sensor-data profile).',
+         choices=('reliable', 'best_effort')),
+    Spec('qos.depth', 10, 'History depth of the imu_data and temperature publishers.',
+         int_range=(1, 10000)),
+    Spec('command_topic', 'imu_command', 'std_msgs/String topic whose text is sent to the device '
+         '(a line on serial, a message on mqtt.command_topic).'),
+    Spec('diagnostics.hardware_id', '', 'hardware_id in /diagnostics; empty: the transport and '
+         'device or broker address.'),
+    Spec('diagnostics.stale_timeout_s', 1.0, 'WARN on /diagnostics when no message came for '
+         'this long while active, in seconds.', float_range=(0.01, 3600.0)),
+    Spec('diagnostics.expected_rate_hz', 0.0, 'Rate the device should send at; 0 disables the '
+         'rate check.', float_range=(0.0, 100000.0)),
+    Spec('diagnostics.rate_tolerance', 0.2, 'WARN when the measured rate is below '
+         'expected_rate_hz * (1 - rate_tolerance).', float_range=(0.0, 1.0)),
     Spec('max_line_bytes', 65536, 'Longest message accepted; longer lines or payloads are '
          'dropped and counted, which bounds memory.', int_range=(64, 16 * 1024 * 1024)),
     Spec('serial.port', '/dev/ttyUSB0', 'Serial device path (a stable /dev/serial/by-id/... '
@@ -71,6 +121,8 @@ PARAMETERS: List[Spec] = [
     Spec('mqtt.host', 'localhost', 'MQTT broker host name or address.'),
     Spec('mqtt.port', 1883, 'MQTT broker port.', int_range=(1, 65535)),
     Spec('mqtt.topic', 'esp32/imu', 'Topic the device publishes its JSON on.'),
+    Spec('mqtt.command_topic', 'esp32/imu/cmd', 'Topic that commands from command_topic are '
+         'published on.'),
     Spec('mqtt.qos', 1, 'Subscription QoS.', int_range=(0, 2)),
     Spec('mqtt.keepalive', 20, 'Keep-alive interval in seconds.', int_range=(1, 65535)),
     Spec('mqtt.clean_session', True, 'Start a clean MQTT session on every connect.'),
@@ -122,3 +174,23 @@ def declare_all(node) -> Dict[str, str]:
         if reason:
             refused[spec.name] = reason
     return refused
+
+
+def markdown_table() -> str:
+    """Return the parameter table for the README, generated from :data:`PARAMETERS`."""
+    rows = ['| name | type | default | range / choices | meaning |', '|---|---|---|---|---|']
+    for spec in PARAMETERS:
+        default = spec.default
+        if isinstance(default, bool):
+            shown = str(default).lower()
+        elif isinstance(default, list):
+            shown = '[' + ', '.join(str(v) for v in default) + ']'
+        else:
+            shown = str(default) if default != '' else '(empty)'
+        kind = type(default).__name__ if not isinstance(default, list) \
+            else f'{type(default[0]).__name__}[]'
+        limits = ', '.join(spec.choices) if spec.choices else \
+            '{} .. {}'.format(*spec.int_range) if spec.int_range else \
+            '{:g} .. {:g}'.format(*spec.float_range) if spec.float_range else ''
+        rows.append(f'| `{spec.name}` | {kind} | `{shown}` | {limits} | {spec.description} |')
+    return '\n'.join(rows) + '\n'

@@ -69,6 +69,7 @@ class PtyDevice:
             os.symlink(self.path, tmp)
             os.replace(tmp, link)
         self.overruns = 0
+        self._received = b''
 
     def try_write(self, data: bytes) -> bool:
         """Write without blocking; a full buffer loses the data, as a UART would."""
@@ -96,6 +97,21 @@ class PtyDevice:
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([], [self.master], [], left)[1]:
                 raise TimeoutError(f'nobody read {len(view)} bytes from {self.path}')
+
+    def read_line(self, timeout: float = 5.0) -> bytes:
+        """
+        Return the next line the bridge wrote to the device (a command), newline included.
+
+        :raises TimeoutError: when no full line comes within ``timeout`` seconds.
+        """
+        deadline = time.monotonic() + timeout
+        while b'\n' not in self._received:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self.master], [], [], left)[0]:
+                raise TimeoutError(f'no line from the bridge on {self.path}')
+            self._received += os.read(self.master, 4096)
+        line, _, self._received = self._received.partition(b'\n')
+        return line + b'\n'
 
     def close(self) -> None:
         """Unplug: close both ends and remove the link."""

@@ -1,0 +1,73 @@
+"""
+The bridge's health as one ``diagnostic_msgs/DiagnosticStatus``, from plain numbers.
+
+Levels: ERROR while the device or broker is lost; WARN while active when no message came for
+longer than the stale timeout or the rate is below the expected rate's tolerance; OK otherwise.
+"""
+
+from dataclasses import dataclass, field
+from typing import Dict
+
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+
+
+@dataclass
+class Health:
+    """What the node knows at one moment."""
+
+    transport: str
+    address: str
+    state: str                       # lifecycle state label
+    connected: bool
+    link_detail: str
+    received: int
+    published: int
+    dropped: int
+    bytes_discarded: int
+    reconnects: int
+    rate_hz: float
+    age_s: float                     # since the last message; inf when none yet
+    parse_errors: Dict[str, int] = field(default_factory=dict)
+
+
+def evaluate(health: Health, stale_timeout: float, expected_rate: float,
+             tolerance: float) -> tuple:
+    """Return ``(level, message)`` for ``health``."""
+    if not health.connected:
+        return ERROR, f'{health.transport} link down: {health.link_detail}'
+    if health.state != 'active':
+        return OK, f'{health.state}: connected, not publishing'
+    if health.age_s > stale_timeout:
+        age = 'no message yet' if health.age_s == float('inf') \
+            else f'no message for {health.age_s:.1f} s'
+        return WARN, f'{age} (stale_timeout {stale_timeout:g} s)'
+    if expected_rate > 0 and health.rate_hz < expected_rate * (1.0 - tolerance):
+        return WARN, f'rate {health.rate_hz:.1f} Hz below the expected {expected_rate:g} Hz'
+    return OK, f'publishing at {health.rate_hz:.1f} Hz'
+
+
+def status(health: Health, name: str, hardware_id: str, stale_timeout: float,
+           expected_rate: float, tolerance: float) -> DiagnosticStatus:
+    """Return the ``DiagnosticStatus`` for ``health``, with every key-value."""
+    level, message = evaluate(health, stale_timeout, expected_rate, tolerance)
+    values = {
+        'transport': health.transport,
+        'device' if health.transport == 'serial' else 'broker': health.address,
+        'lifecycle state': health.state,
+        'connected': str(health.connected).lower(),
+        'link': health.link_detail,
+        'messages received': str(health.received),
+        'messages published': str(health.published),
+        'messages dropped': str(health.dropped),
+        'bytes discarded': str(health.bytes_discarded),
+        'reconnects': str(health.reconnects),
+        'rate (Hz)': f'{health.rate_hz:.2f}',
+        'last message age (s)': 'never' if health.age_s == float('inf')
+        else f'{health.age_s:.3f}',
+    }
+    for kind, count in sorted(health.parse_errors.items()):
+        values[f'parse errors: {kind}'] = str(count)
+    return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,
+                            values=[KeyValue(key=k, value=v) for k, v in values.items()])

@@ -1,0 +1,24 @@
+"""Rewrite the parameter table in README.md from imu_bridge/parameters.py (the one source)."""
+
+from pathlib import Path
+import re
+import sys
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from imu_bridge.parameters import markdown_table  # noqa: E402
+
+BEGIN, END = '<!-- parameters:begin -->\n', '<!-- parameters:end -->'
+
+
+def main() -> int:
+    readme = Path(__file__).resolve().parents[1] / 'README.md'
+    text = readme.read_text()
+    new = re.sub(re.escape(BEGIN) + '.*?' + re.escape(END), BEGIN + markdown_table() + END,
+                 text, flags=re.S)
+    readme.write_text(new)
+    print('README.md parameter table', 'updated' if new != text else 'already current')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

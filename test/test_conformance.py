@@ -1,0 +1,113 @@
+"""REP-145 / REP-103 output: covariances, SI units, axis mapping, temperature, QoS profiles."""
+
+import math
+
+from harness import probe_until_received, reading_line, SEED_LINE, wait_until
+import pytest
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Imu, Temperature
+
+NODE = 'hardware_interface'
+
+
+def activate(ros, device, make_bridge, **params):
+    node = make_bridge(serial__port=device.link, **params)
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
+    sub.clear()
+    return node, sub
+
+
+def one_message(device, sub, line=SEED_LINE):
+    sub.clear()
+    device.write(line + b'\n')
+    assert sub.wait_count(1)
+    return sub.messages[0]
+
+
+def test_defaults_follow_rep145(ros, device, make_bridge):
+    node, sub = activate(ros, device, make_bridge)
+    msg = one_message(device, sub)
+    assert msg.orientation_covariance[0] == -1.0
+    assert (msg.orientation.x, msg.orientation.y, msg.orientation.z,
+            msg.orientation.w) == (0.0, 0.0, 0.0, 1.0)       # the message default, unused
+    assert list(msg.linear_acceleration_covariance) == [0.0] * 9       # unknown
+    assert list(msg.angular_velocity_covariance) == [0.0] * 9
+
+
+def test_covariances_from_matrix_and_from_stddev(ros, device, make_bridge):
+    matrix = [0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.03]
+    node, sub = activate(ros, device, make_bridge, linear_acceleration_covariance=matrix,
+                         angular_velocity_stddev=[0.1, 0.2, 0.3])
+    msg = one_message(device, sub)
+    assert list(msg.linear_acceleration_covariance) == matrix
+    assert list(msg.angular_velocity_covariance) == pytest.approx(
+        [0.01, 0, 0, 0, 0.04, 0, 0, 0, 0.09])
+
+
+def test_both_covariance_forms_at_once_fail_configure(ros, device, make_bridge, capfd):
+    make_bridge(serial__port=device.link, angular_velocity_covariance=[0.1] + [0.0] * 8,
+                angular_velocity_stddev=[0.1, 0.1, 0.1])
+    assert not ros.change_state(NODE, 'configure')
+    assert 'either the covariance matrix or the standard deviations' in capfd.readouterr().err
+
+
+def test_units_are_converted_to_si(ros, device, make_bridge):
+    node, sub = activate(ros, device, make_bridge, accel_units='g', gyro_units='deg/s')
+    msg = one_message(device, sub, b'{"accel":{"x":0,"y":0.5,"z":1},'
+                                   b'"gyro":{"x":180,"y":-90,"z":0}}')
+    assert msg.linear_acceleration.z == pytest.approx(9.80665)
+    assert msg.linear_acceleration.y == pytest.approx(9.80665 / 2)
+    assert msg.angular_velocity.x == pytest.approx(math.pi)
+    assert msg.angular_velocity.y == pytest.approx(-math.pi / 2)
+
+
+def test_axis_mapping_applies_to_both_vectors(ros, device, make_bridge):
+    node, sub = activate(ros, device, make_bridge, axes=['y', '-x', '-z'])
+    msg = one_message(device, sub, b'{"accel":{"x":1,"y":2,"z":3},"gyro":{"x":4,"y":5,"z":6}}')
+    a, g = msg.linear_acceleration, msg.angular_velocity
+    assert (a.x, a.y, a.z) == (2.0, -1.0, -3.0)
+    assert (g.x, g.y, g.z) == (5.0, -4.0, -6.0)
+
+
+def test_temperature_same_stamp_and_frame(ros, device, make_bridge):
+    temps = ros.subscribe(Temperature, 'temperature')
+    node, sub = activate(ros, device, make_bridge, frame_id='imu_top')
+    assert wait_until(lambda: len(temps) > 0, 5)
+    temps.clear()
+    msg = one_message(device, sub)
+    assert temps.wait_count(1)
+    temp = temps.messages[0]
+    assert temp.temperature == 41.01
+    assert temp.header == msg.header
+    assert msg.header.frame_id == 'imu_top'
+
+
+def test_temperature_can_be_switched_off(ros, device, make_bridge):
+    node, sub = activate(ros, device, make_bridge, publish_temperature=False)
+    one_message(device, sub)
+    assert ros.client.count_publishers('/temperature') == 0
+    assert ros.client.count_publishers('/imu_data') == 1
+
+
+@pytest.mark.parametrize('reliability', ['reliable', 'best_effort'])
+def test_qos_profiles(ros, device, make_bridge, reliability):
+    reliable = ros.subscribe(Imu, 'imu_data', QoSProfile(
+        depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    best_effort = ros.subscribe(Imu, 'imu_data', QoSProfile(
+        depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+    node = make_bridge(serial__port=device.link, qos__reliability=reliability, qos__depth=50)
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), best_effort)
+    info = ros.client.get_publishers_info_by_topic('/imu_data')   # as discovery sees it
+    assert [i.qos_profile.reliability for i in info] == [
+        ReliabilityPolicy.RELIABLE if reliability == 'reliable' else ReliabilityPolicy.BEST_EFFORT]
+    assert node._imu_pub.qos_profile.depth == 50           # depth is not shared by discovery
+    for i in range(5):
+        device.write(reading_line(i) + b'\n')
+    assert wait_until(lambda: 4.0 in best_effort.values(), 5)
+    if reliability == 'reliable':
+        assert wait_until(lambda: 4.0 in reliable.values(), 5)
+    else:   # a reliable subscriber is incompatible with a best-effort publisher
+        assert not wait_until(lambda: len(reliable) > 0, 0.5)

@@ -1,0 +1,108 @@
+"""Parameters explain themselves, refuse bad values with a reason, and match the README."""
+
+from pathlib import Path
+import subprocess
+
+from harness import bridge_command, REPO
+from imu_bridge.parameters import markdown_table, PARAMETERS
+import pytest
+from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType
+from rcl_interfaces.srv import DescribeParameters, SetParameters
+from rclpy.parameter import Parameter
+
+NODE = 'hardware_interface'
+
+
+def describe(ros, names):
+    request = DescribeParameters.Request(names=names)
+    return ros._call(DescribeParameters, f'{NODE}/describe_parameters', request,
+                     10).descriptors
+
+
+def set_remote(ros, name, value):
+    msg = ParameterMsg(name=name, value=Parameter(name, value=value).get_parameter_value())
+    request = SetParameters.Request(parameters=[msg])
+    return ros._call(SetParameters, f'{NODE}/set_parameters', request, 10).results[0]
+
+
+def test_every_parameter_is_described(ros, make_bridge):
+    make_bridge()
+    names = [spec.name for spec in PARAMETERS]
+    descriptors = {d.name: d for d in describe(ros, names)}
+    assert set(descriptors) == set(names)
+    for name, d in descriptors.items():
+        assert d.description, f'{name} has no description'
+        assert d.type != ParameterType.PARAMETER_NOT_SET
+    ranges = {name: (d.integer_range[0].from_value, d.integer_range[0].to_value)
+              for name, d in descriptors.items() if d.integer_range}
+    assert ranges['mqtt.port'] == (1, 65535)
+    assert ranges['mqtt.qos'] == (0, 2)
+    assert ranges['serial.baud_rate'][0] > 0
+    assert 'One of: serial, mqtt' in descriptors['transport'].description
+
+
+@pytest.mark.parametrize('name, value, reason', [
+    ('mqtt.port', 70000, 'mqtt.port'),
+    ('mqtt.qos', 3, 'mqtt.qos'),
+    ('serial.baud_rate', 0, 'serial.baud_rate'),
+    ('accel_units', 'furlongs', 'accel_units must be one of m/s^2, g'),
+    ('axes', ['x', 'y'], 'axes needs 3 entries'),
+    ('linear_acceleration_stddev', [0.1, -0.1, 0.1], 'must not be negative'),
+    ('mqtt.port', 'eighty', 'type'),
+])
+def test_bad_runtime_values_are_refused_with_a_reason(ros, make_bridge, name, value, reason):
+    node = make_bridge()
+    before = node.get_parameter(name).value
+    result = set_remote(ros, name, value)
+    assert not result.successful
+    assert reason in result.reason, result.reason
+    assert node.get_parameter(name).value == before
+
+
+def test_changes_refused_while_configured(ros, device, make_bridge):
+    make_bridge(serial__port=device.link)
+    assert ros.change_state(NODE, 'configure')
+    result = set_remote(ros, 'serial.baud_rate', 9600)
+    assert not result.successful and 'run cleanup first' in result.reason
+    assert ros.change_state(NODE, 'cleanup')
+    assert set_remote(ros, 'serial.baud_rate', 9600).successful
+
+
+def test_bad_yaml_value_fails_configure_naming_it(ros, tmp_path):
+    params = tmp_path / 'bad.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    transport: mqtt\n'
+                      '    mqtt:\n      port: 70000\n')
+    proc = subprocess.Popen(bridge_command('--params-file', str(params)), env=ros.env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert not ros.change_state(NODE, 'configure', timeout=30)
+        assert ros.get_state(NODE) == 'unconfigured'
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=15)
+    assert proc.returncode == 0
+    failed = [line for line in out.splitlines() if 'configure failed' in line]
+    assert len(failed) == 1 and 'mqtt.port' in failed[0], out
+
+
+def test_readme_parameter_table_is_generated_from_the_declarations():
+    readme = (REPO / 'README.md').read_text()
+    begin, end = '<!-- parameters:begin -->\n', '<!-- parameters:end -->'
+    table = readme[readme.index(begin) + len(begin):readme.index(end)]
+    assert table == markdown_table(), 'run: .venv/bin/python scripts/update_readme_params.py'
+
+
+def test_config_files_use_declared_names_and_wildcard_node():
+    import yaml
+    for path in sorted(Path(REPO, 'config').glob('*.yaml')):
+        data = yaml.safe_load(path.read_text())
+        assert list(data) == ['/**'], f'{path.name} must key its parameters with /**:'
+
+        def flatten(tree, prefix=''):
+            for key, value in tree.items():
+                if isinstance(value, dict):
+                    yield from flatten(value, f'{prefix}{key}.')
+                else:
+                    yield f'{prefix}{key}'
+        names = set(flatten(data['/**']['ros__parameters']))
+        assert names <= {spec.name for spec in PARAMETERS}, names
