@@ -18,7 +18,7 @@ from typing import NamedTuple, Optional, Tuple, Union
 
 Vector = Tuple[float, float, float]
 _ZERO: Vector = (0.0, 0.0, 0.0)
-_AXES = ('x', 'y', 'z')
+_isfinite = math.isfinite
 
 
 class ParseError(ValueError):
@@ -42,6 +42,10 @@ def _refuse_constant(name: str) -> float:
     raise ParseError('not_finite', f'{name} is not a finite number')
 
 
+# One decoder for all messages: json.loads with keyword arguments builds a new one per call.
+_decode = json.JSONDecoder(parse_constant=_refuse_constant).decode
+
+
 def _number(value: object, where: str) -> float:
     # bool is an int in Python, but `true` is not a measurement.
     if type(value) is float:
@@ -63,7 +67,11 @@ def _vector(obj: dict, key: str) -> Vector:
     if type(value) is not dict:
         raise ParseError('wrong_type', f'{key!r} must be an object, not {type(value).__name__}')
     get = value.get
-    x, y, z = get('x'), get('y'), get('z')
+    x, y, z = get('x', 0.0), get('y', 0.0), get('z', 0.0)
+    # The common case, three floats, in one test: a sum of finite floats is finite (or, for
+    # values near 1e308, overflows and takes the slow path below, which accepts them).
+    if type(x) is float and type(y) is float and type(z) is float and _isfinite(x + y + z):
+        return x, y, z
     return (0.0 if x is None else _number(x, key + '.x'),
             0.0 if y is None else _number(y, key + '.y'),
             0.0 if z is None else _number(z, key + '.z'))
@@ -80,7 +88,7 @@ def parse_reading(text: Union[bytes, str]) -> ImuReading:
     try:
         if type(text) is not str:
             text = text.decode()
-        obj = json.loads(text, parse_constant=_refuse_constant)
+        obj = _decode(text)
     except ParseError:
         raise
     except UnicodeDecodeError as exc:
