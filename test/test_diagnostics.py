@@ -101,3 +101,16 @@ def test_inactive_is_ok_and_says_so(ros, device, make_bridge, diag):
     status = wait_level(diag, DiagnosticStatus.OK)
     assert status.message.startswith('inactive')
     assert status.hardware_id == f'serial:{device.link}'
+
+
+def test_broker_lost_is_an_error(ros, broker, make_bridge, diag):
+    make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port)
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    status = wait_level(diag, DiagnosticStatus.WARN)        # active, nothing sent yet: stale
+    values = {kv.key: kv.value for kv in status.values}
+    assert values['broker'] == f'tcp://127.0.0.1:{broker.port}'
+    assert values['last message age (s)'] == 'never'
+    broker.stop()
+    lost = wait_level(diag, DiagnosticStatus.ERROR)
+    assert 'link down' in lost.message
+    assert ros.get_state(NODE) == 'active'
