@@ -37,8 +37,13 @@ lint: venv
 bench: venv system-deps
 	@scripts/isolated $(PY) -m imu_bridge_bench $(BENCH_ARGS)
 
-fuzz: venv
+# Coverage-guided fuzzing of framer + parser (atheris); not part of make test / CI.
+fuzz: $(VENV)/.fuzz-installed
 	@$(PY) test/fuzz_framer_parser.py $(FUZZ_ARGS)
+
+$(VENV)/.fuzz-installed: requirements-fuzz.txt $(STAMP)
+	$(PY) -m pip install -q --only-binary=atheris -r requirements-fuzz.txt
+	@touch $@
 
 clean:
 	rm -rf $(VENV) build install log .pytest_cache .hypothesis
