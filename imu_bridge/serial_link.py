@@ -4,10 +4,14 @@ The serial path: open a tty with pyserial and read it on a background thread.
 No ROS here. The reader hands every complete line (see :class:`LineFramer`) to ``on_line`` with
 the time the bytes were read, and reports the state of the link to ``on_link``. A lost
 device (read error, unplugged USB adapter, closed pty) is reopened at the same path with an
-exponential backoff until :meth:`SerialLink.stop` is called.
+exponential backoff until :meth:`SerialLink.stop` is called. The backoff wait ends early when the
+path turns into something new (the adapter was plugged back in), so a replug is picked up within
+:data:`PATH_POLL_S` whatever the backoff has grown to; a path that stays as it is but does not open
+is retried at the backoff's pace.
 """
 
 import errno
+import os
 import threading
 import time
 from typing import Callable, Optional
@@ -19,6 +23,9 @@ from .framer import LineFramer
 
 LineSink = Callable[[bytes, int], None]
 LinkSink = Callable[[bool, str], None]
+
+PATH_POLL_S = 0.05      # how often the device path is looked at while waiting to reopen
+WRITE_TIMEOUT_S = 2.0   # a device that stops reading must not hold the port lock for ever
 
 
 class SerialLink:
@@ -37,8 +44,14 @@ class SerialLink:
         self._log = logger
         self._serial: Optional[serial.Serial] = None
         self._lock = threading.Lock()        # guards _serial between reader, writer and closer
+        # Held while _serial is swapped out to be closed, and while start()/stop() use the port
+        # without _lock: a write stuck on a device that does not read (up to WRITE_TIMEOUT_S)
+        # must not delay an activate or a deactivate.
+        self._swap_lock = threading.Lock()
         self._thread: Optional[threading.Thread] = None
         self._stop = threading.Event()
+        self._tried: Optional[tuple] = None  # what the path was at the last open attempt
+        self._lost_at = 0.0
         self.reconnects = 0
 
     # -- device -------------------------------------------------------------------------------
@@ -55,8 +68,10 @@ class SerialLink:
         self._on_link(True, f'{self.port} open at {self.baud_rate} baud')
 
     def _new_port(self) -> serial.Serial:
+        self._tried = _identity(self.port)
         try:
-            return serial.Serial(self.port, self.baud_rate, timeout=None, exclusive=True)
+            return serial.Serial(self.port, self.baud_rate, timeout=None,
+                                 write_timeout=WRITE_TIMEOUT_S, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise TransportError(f'cannot open serial port {self.port}: {_reason(exc)}') from None
 
@@ -71,7 +86,8 @@ class SerialLink:
             self._close_locked()
 
     def _close_locked(self) -> None:
-        port, self._serial = self._serial, None
+        with self._swap_lock:
+            port, self._serial = self._serial, None
         if port is not None:
             try:
                 port.close()
@@ -95,9 +111,23 @@ class SerialLink:
 
     # -- reader -------------------------------------------------------------------------------
     def start(self) -> None:
-        """Start the reader thread (idempotent)."""
+        """
+        Start the reader thread (idempotent), from fresh data.
+
+        What the device sent while nobody read has waited in the kernel's buffer: stamped with the
+        time it is read, it would carry the wrong time, so it is dropped, and with it any half
+        line the framer kept from before.
+        """
         if self._thread is not None:
             return
+        with self._swap_lock:
+            port = self._serial
+            if port is not None:
+                try:
+                    port.reset_input_buffer()
+                except (serial.SerialException, OSError):
+                    pass
+        self.framer.reset()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f'imu-serial-{self.port}',
                                         daemon=True)
@@ -109,12 +139,15 @@ class SerialLink:
         if thread is None:
             return
         self._stop.set()
-        port = self._serial
-        if port is not None:
-            try:
-                port.cancel_read()
-            except (serial.SerialException, OSError, AttributeError):
-                pass
+        # Not while the port is being closed (the reader closes a lost one): the abort pipe's fd
+        # number could already belong to something else.
+        with self._swap_lock:
+            port = self._serial
+            if port is not None:
+                try:
+                    port.cancel_read()
+                except (serial.SerialException, OSError, AttributeError):
+                    pass
         thread.join()
         self._thread = None
 
@@ -128,7 +161,7 @@ class SerialLink:
         while not self._stop.is_set():
             port = self._serial
             if port is None:
-                if self._stop.wait(delay):
+                if self._wait_before_reopen(delay):
                     break
                 delay = min(delay * 2.0, self.backoff_max)
                 self._guarded(self._reopen)
@@ -144,6 +177,23 @@ class SerialLink:
             if data:
                 stamp = time.time_ns()
                 self._guarded(self._deliver, data, stamp)
+
+    def _wait_before_reopen(self, delay: float) -> bool:
+        """
+        Wait ``delay`` seconds, or less once the path is something new (a replug).
+
+        :return: True when :meth:`stop` was called meanwhile.
+        """
+        deadline = time.monotonic() + delay
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            if self._stop.wait(min(left, PATH_POLL_S)):
+                return True
+            now = _identity(self.port)
+            if now is not None and now != self._tried:
+                return False
 
     def _deliver(self, data: bytes, stamp: int) -> None:
         for line in self.framer.feed(data):
@@ -161,7 +211,9 @@ class SerialLink:
             if self._serial is port:
                 self._close_locked()
         self.framer.reset()
-        self._on_link(False, f'serial device {self.port} lost ({_reason(exc)}); reopening')
+        self._lost_at = time.monotonic()
+        self._on_link(False, f'serial device {self.port} lost ({_reason(exc)}); reopening it '
+                             f'(backoff {self.backoff_min:g} to {self.backoff_max:g} s)')
 
     def _reopen(self) -> None:
         with self._lock:
@@ -172,7 +224,22 @@ class SerialLink:
             except TransportError:
                 return
         self.reconnects += 1
-        self._on_link(True, f'serial device {self.port} back')
+        self._on_link(True, f'serial device {self.port} back after '
+                            f'{time.monotonic() - self._lost_at:.1f} s')
+
+
+def _identity(path: str) -> Optional[tuple]:
+    """
+    Return what ``path`` is now, or None when it does not exist.
+
+    A replugged adapter gets a new device node and a new by-id link, a new pty a new link: each
+    changes an inode number or a ctime here, even when the kernel reuses the device number.
+    """
+    try:
+        link, target = os.lstat(path), os.stat(path)
+    except OSError:
+        return None
+    return link.st_ino, link.st_ctime_ns, target.st_ino, target.st_ctime_ns, target.st_rdev
 
 
 _ERRNO_HINTS = {
@@ -189,4 +256,7 @@ def _reason(exc: BaseException) -> str:
     code = getattr(exc, 'errno', None)
     if code in _ERRNO_HINTS:
         return _ERRNO_HINTS[code]
-    return str(exc) or type(exc).__name__
+    text = str(exc)
+    if 'returned no data' in text:      # pyserial's words for a hung-up tty or closed pty
+        return 'device disconnected'
+    return text or type(exc).__name__

@@ -1,0 +1,253 @@
+"""
+Pull the serial cable while active and plug it back, twenty times: the bridge comes back.
+
+Also the link's own rules, without ROS: the backoff paces retries on a path that will not open, a
+replug is noticed at once whatever the backoff has grown to, and a write to a device that stopped
+reading gives up without holding up a stop.
+"""
+
+import os
+import re
+import threading
+import time
+
+from harness import open_fds, reading_line, wait_until
+from imu_bridge.errors import TransportError
+from imu_bridge.framer import LineFramer
+from imu_bridge.serial_link import SerialLink, WRITE_TIMEOUT_S
+from imu_bridge.simulator import PtyDevice
+import pytest
+from sensor_msgs.msg import Imu
+
+
+NODE = 'hardware_interface'
+ROUNDS = 20
+RECOVERY_LIMIT_S = 2.0          # the requirement: data again within 2 s of the replug
+# How long each unplug lasts: from shorter than the first backoff step to several steps of it.
+UNPLUGGED_S = [0.02, 0.1, 0.3, 0.7, 1.2]
+
+
+def first_arrival(device: PtyDevice, sub, seq: int, timeout: float) -> float:
+    """
+    Write line ``seq`` every 20 ms until the subscriber has it; return when it arrived.
+
+    pyserial flushes the input on open, so a line written before the bridge reopened the device
+    is lost; writing again until one arrives measures when data really flows again.
+
+    :raises AssertionError: when nothing arrives within ``timeout``.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        device.try_write(reading_line(seq) + b'\n')
+        if wait_until(lambda: float(seq) in sub.values(), 0.02, 0.002):
+            return time.monotonic()
+    raise AssertionError(f'no data {timeout:g} s after the replug')
+
+
+def bridge_fds(*devices: PtyDevice) -> list:
+    """Return this process's fd targets without the ones the test's own devices hold."""
+    ours = []
+    for dev in devices:
+        for fd in (dev.master, dev._slave):
+            try:
+                ours.append(os.readlink(f'/proc/self/fd/{fd}'))
+            except OSError:
+                pass
+    targets = open_fds()
+    for target in ours:
+        if target in targets:
+            targets.remove(target)
+    return sorted(targets)
+
+
+def lines(text: str, level: str, pattern: str) -> list:
+    regex = re.compile(pattern)
+    return [line for line in text.splitlines()
+            if line.startswith(f'[{level}]') and regex.search(line)]
+
+
+@pytest.mark.slow
+def test_twenty_unplug_replug_rounds(ros, device, make_bridge, capfd):
+    link = device.link
+    # The default backoff (0.1 s doubling to 2 s): a replug must still be seen within 2 s.
+    node = make_bridge(serial__port=link)
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    first_arrival(device, sub, 0, 10.0)             # DDS discovery, then the stream
+    fds_before = bridge_fds(device)
+    current = device
+    recoveries = []
+    try:
+        for round_ in range(1, ROUNDS + 1):
+            current.close()                         # unplug
+            assert wait_until(lambda: not node.hardware.link_up, 5), \
+                f'round {round_}: the bridge did not notice the unplug'
+            assert not node.hardware.is_device_open()
+            time.sleep(UNPLUGGED_S[round_ % len(UNPLUGGED_S)])  # the cable stays out a while
+            current = PtyDevice(link)               # replug: a new pty at the same path
+            plugged = time.monotonic()
+            arrived = first_arrival(current, sub, round_, 10.0)
+            recoveries.append(arrived - plugged)
+            assert node.hardware.link_up
+            assert ros.get_state(NODE) == 'active'
+        assert node.hardware.reconnects == ROUNDS
+        # The same number of fds as before, with the old ptys' gone (the bridge holds the new one).
+        assert wait_until(lambda: len(bridge_fds(current)) == len(fds_before), 5), \
+            (fds_before, bridge_fds(current))
+        held = [t for t in open_fds() if t == current.path]
+        assert len(held) == 2, f'expected the test and the bridge on {current.path}: {held}'
+        assert ros.change_state(NODE, 'deactivate') and ros.change_state(NODE, 'cleanup')
+    finally:
+        current.close()
+    with capfd.disabled():
+        print(f'\nrecovery after replug, {len(recoveries)} rounds: '
+              f'min {min(recoveries) * 1000:.0f} ms, max {max(recoveries) * 1000:.0f} ms, '
+              f'mean {sum(recoveries) / len(recoveries) * 1000:.0f} ms '
+              f'({", ".join(f"{r * 1000:.0f}" for r in recoveries)})')
+    assert max(recoveries) < RECOVERY_LIMIT_S, recoveries
+    err = capfd.readouterr().err
+    lost = lines(err, 'WARN', r'serial device .* lost')
+    back = lines(err, 'INFO', r'serial device .* back')
+    assert len(lost) == ROUNDS, '\n'.join(lost)     # once per unplug, not once per retry
+    assert len(back) == ROUNDS, '\n'.join(back)
+    assert not [line for line in err.splitlines() if line.startswith('[ERROR]')]
+    assert 'Traceback' not in err
+
+
+class ListLogger:
+    """A logger that keeps its lines, for a SerialLink tested without ROS."""
+
+    def __init__(self) -> None:
+        self.lines = []
+
+    def debug(self, text: str) -> None:
+        self.lines.append(('DEBUG', text))
+
+    def info(self, text: str) -> None:
+        self.lines.append(('INFO', text))
+
+    def warning(self, text: str) -> None:
+        self.lines.append(('WARN', text))
+
+    def error(self, text: str) -> None:
+        self.lines.append(('ERROR', text))
+
+
+def point_link(link: str, target: str) -> None:
+    tmp = f'{link}.test.tmp'
+    os.symlink(target, tmp)
+    os.replace(tmp, link)
+
+
+def test_backoff_grows_while_the_path_exists_but_will_not_open(device, monkeypatch):
+    """
+    A path that is there but is not the device (here: /dev/null) is retried with the backoff.
+
+    Only a missing path is watched for its return; anything else waits the full, doubling delay.
+    """
+    link = device.link
+    received, changes = [], []
+    serial_link = SerialLink(link, 115200, LineFramer(), lambda line, _: received.append(line),
+                             lambda up, detail: changes.append((up, detail)), ListLogger(),
+                             backoff_min=0.05, backoff_max=0.2)
+    attempts = []
+    new_port = serial_link._new_port
+
+    def counted_new_port():
+        attempts.append(time.monotonic())
+        return new_port()
+    monkeypatch.setattr(serial_link, '_new_port', counted_new_port)
+    current = device
+    try:
+        serial_link.open_port()
+        serial_link.start()
+        device.write(reading_line(1) + b'\n')
+        assert wait_until(lambda: received == [reading_line(1)])
+        attempts.clear()
+        device.close()
+        point_link(link, '/dev/null')                # something is there, but not a tty
+        assert wait_until(lambda: len(attempts) >= 6, 10)
+        gaps = [b - a for a, b in zip(attempts, attempts[1:])]
+        # Each wait is at least the backoff step (0.1, 0.2, then capped at 0.2 s); scheduling
+        # can only make it longer.
+        for gap, step in zip(gaps, [0.1, 0.2, 0.2, 0.2, 0.2]):
+            assert gap >= step * 0.95, gaps
+        current = PtyDevice(link)
+        assert wait_until(lambda: serial_link.is_open(), 5)
+        assert probe(current, received, 2)
+    finally:
+        serial_link.close()
+        current.close()
+        if os.path.islink(link):
+            os.unlink(link)
+    assert [up for up, _ in changes] == [True, False, True], changes
+    assert not serial_link.is_open() and not serial_link.reading
+
+
+def probe(device: PtyDevice, received: list, seq: int, timeout: float = 5.0) -> bool:
+    """Write line ``seq`` until the link delivered it (the open flushed what came before)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        device.try_write(reading_line(seq) + b'\n')
+        if wait_until(lambda: reading_line(seq) in received, 0.05):
+            return True
+    return False
+
+
+def test_replug_is_seen_at_once_whatever_the_backoff(device):
+    """With a 30 s backoff the link still reopens as soon as the path is back."""
+    link = device.link
+    received, changes = [], []
+    serial_link = SerialLink(link, 115200, LineFramer(), lambda line, _: received.append(line),
+                             lambda up, detail: changes.append((up, detail)), ListLogger(),
+                             backoff_min=30.0, backoff_max=30.0)
+    current = device
+    try:
+        serial_link.open_port()
+        serial_link.start()
+        assert probe(device, received, 1)
+        device.close()
+        assert wait_until(lambda: len(changes) == 2)          # opened, then lost
+        current = PtyDevice(link)
+        assert wait_until(serial_link.is_open, 10), 'waited for the backoff, not for the path'
+        assert probe(current, received, 2)
+        stopping = time.monotonic()
+        serial_link.stop()
+        assert time.monotonic() - stopping < 5, 'stop waited for the backoff'
+    finally:
+        serial_link.close()
+        current.close()
+    assert [up for up, _ in changes] == [True, False, True], changes
+    assert 'back after' in changes[-1][1]
+
+
+def test_a_stuck_write_times_out_and_does_not_hold_up_stop(device):
+    """
+    A device that stops reading fills the pty; the write gives up, and stop() does not wait.
+
+    Commands to the device are written from the executor; a write blocked for ever would hold
+    the port lock and every transition after it.
+    """
+    serial_link = SerialLink(device.link, 115200, LineFramer(), lambda *_: None,
+                             lambda *_: None, ListLogger())
+    outcome = []
+
+    def write_a_lot():
+        try:
+            serial_link.write(b'x' * (4 << 20))           # far more than a pty buffers
+            outcome.append('written')
+        except TransportError as exc:
+            outcome.append(str(exc))
+    writer = threading.Thread(target=write_a_lot, name='test-stuck-writer', daemon=True)
+    try:
+        serial_link.open_port()
+        serial_link.start()
+        writer.start()
+        assert not wait_until(lambda: outcome, 0.3), 'the write was expected to block'
+        serial_link.stop()
+        assert not outcome, 'stop() waited for the stuck write'
+        writer.join(timeout=WRITE_TIMEOUT_S + 10)
+        assert not writer.is_alive(), 'the write never gave up'
+        assert outcome and 'failed' in outcome[0] and device.link in outcome[0], outcome
+    finally:
+        serial_link.close()
