@@ -158,17 +158,19 @@ class ImuBridgeNode(LifecycleNode):
         return SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Start reading and enable the publishers."""
+        """Enable the publishers, then start reading (so no first reading meets a closed door)."""
+        result = super().on_activate(state)
         try:
             self._hw.start()
         except Exception as exc:    # noqa: B902
             self.get_logger().error(f'activate failed: {exc}')
             self._hw.stop()
+            super().on_deactivate(state)
             return FAILURE
         self._state = 'active'
         self._rate_window = (time.monotonic(), self.published)
         self.get_logger().info(f'active: publishing {self._imu_pub.topic_name}')
-        return super().on_activate(state)
+        return result
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop reading; no message is published once this returns."""
@@ -301,6 +303,7 @@ def main(args=None) -> int:
         if node.trigger_configure() == SUCCESS:
             node.trigger_activate()
     stop = threading.Event()
+    wakeup = node.create_guard_condition(lambda: None)   # ends a spin_once at once
 
     def spin() -> None:
         try:
@@ -315,7 +318,7 @@ def main(args=None) -> int:
         if signal.sigtimedwait(signals, 1.0) is not None:
             break
     stop.set()
-    executor.wake()
+    wakeup.trigger()
     spinner.join()
     node.get_logger().info('stopping: releasing the device')
     node.destroy_node()

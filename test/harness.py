@@ -89,6 +89,7 @@ class RosHarness:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.client)
         self._nodes = [self.client]
+        self._clients = {}
         self._thread = threading.Thread(target=self._spin, name='test-executor', daemon=True)
         self._running = True
         self._thread.start()
@@ -118,18 +119,20 @@ class RosHarness:
         return collector
 
     def _call(self, srv_type, name: str, request, timeout: float):
-        client = self.client.create_client(srv_type, name)
-        try:
-            if not client.wait_for_service(timeout_sec=timeout):
-                raise TimeoutError(f'service {name} did not appear')
-            future = client.call_async(request)
-            done = threading.Event()
-            future.add_done_callback(lambda _: done.set())
-            if not done.wait(timeout):
-                raise TimeoutError(f'service {name} did not answer')
-            return future.result()
-        finally:
-            self.client.destroy_client(client)
+        # One client per service, kept: a brand-new client's first request can be lost when the
+        # server has not yet matched the client's reply reader (DDS discovery is per endpoint).
+        client = self._clients.get((srv_type, name))
+        if client is None:
+            client = self._clients[(srv_type, name)] = self.client.create_client(srv_type, name)
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f'service {name} did not appear')
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            client.remove_pending_request(future)
+            raise TimeoutError(f'service {name} did not answer')
+        return future.result()
 
     def change_state(self, node: str, label: str, timeout: float = 15.0) -> bool:
         """Ask ``/<node>/change_state`` for a transition, as ``ros2 lifecycle set`` does."""
@@ -182,6 +185,7 @@ class Mosquitto:
                 'log_dest stderr\n'
                 'log_type all\n'
                 'connection_messages true\n'
+                'set_tcp_nodelay true\n'
                 f'{self.extra}')
 
     def start(self, timeout: float = 10.0) -> 'Mosquitto':
