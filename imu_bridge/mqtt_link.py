@@ -10,6 +10,7 @@ it survives a broker restart and a clean session.
 
 from dataclasses import dataclass
 import os
+import re
 import socket
 import ssl
 import threading
@@ -78,21 +79,46 @@ def _code(rc) -> int:
         return -1
 
 
-def _connack_text(rc) -> str:
-    if PAHO_MAJOR == 1:
-        return mqtt.connack_string(rc)
-    return str(rc)
+def _tidy(text: str) -> str:
+    """Return an error text without errno numbers, OpenSSL source positions or paho prefixes."""
+    text = re.sub(r'\s*\(_ssl\.c:\d+\)|\[Errno \d+\]\s*', '', str(text))
+    return text.replace('failed to receive on socket: ', '').strip().rstrip('.')
 
 
-_CONNACK_HINTS = {
-    1: 'the broker does not speak this MQTT protocol version',
-    2: 'the broker rejected the client id',
-    3: 'the broker is unavailable',
-    4: 'bad user name or password',
-    5: 'not authorised (check mqtt.username / mqtt.password)',
-    134: 'bad user name or password',
-    135: 'not authorised (check mqtt.username / mqtt.password)',
-}
+class _SslSocket(ssl.SSLSocket):
+    """
+    A TLS socket whose failures after the handshake read as a lost connection.
+
+    paho-mqtt 1.6 handles ``ConnectionError`` from ``recv``/``send`` but not ``ssl.SSLError``: a
+    TLS alert (a broker that now wants a client certificate, say) would end its network thread,
+    and with it every reconnect. 2.x copes either way; one behaviour for both is simpler.
+    """
+
+    def recv(self, buflen: int = 1024, flags: int = 0) -> bytes:
+        try:
+            return super().recv(buflen, flags)
+        except (ssl.SSLWantReadError, ssl.SSLWantWriteError):
+            raise
+        except ssl.SSLError as exc:
+            raise ConnectionResetError(str(exc)) from exc
+
+    def send(self, data, flags: int = 0) -> int:
+        try:
+            return super().send(data, flags)
+        except (ssl.SSLWantReadError, ssl.SSLWantWriteError):
+            raise
+        except ssl.SSLError as exc:
+            raise ConnectionResetError(str(exc)) from exc
+
+
+# CONNACK return codes (MQTT 3.1.1) and the reason codes paho 2.x turns them into.
+_BAD_PROTOCOL = (1, 132)
+_BAD_CLIENT_ID = (2, 133)
+_UNAVAILABLE = (3, 136)
+_BAD_CREDENTIALS = (4, 5, 134, 135)
+# OpenSSL verify codes that mean "the CA that signed it is not among the ones we trust".
+_UNKNOWN_ISSUER = (2, 18, 19, 20, 21)
+_NAME_MISMATCH = (62, 64)
 
 
 class MqttLink:
@@ -109,8 +135,12 @@ class MqttLink:
         self._connected = threading.Event()
         self._gone = threading.Event()             # set by on_disconnect
         self._first_result: Optional[str] = None    # why the first connection failed, if it did
+        self._first_error = ''                       # paho's first error line while connecting
         self._first_done = threading.Event()
         self._subscribed = False                     # dispatching wanted (active)
+        self._quiet = threading.Event()              # the broker routes nothing to us
+        self._quiet.set()
+        self._refusal_told = False                   # a refused reconnect is said once per outage
         self.reconnects = 0
         self._ever_connected = False
 
@@ -122,6 +152,11 @@ class MqttLink:
         :raises TransportError: for unusable TLS files or settings.
         """
         s = self.settings
+        if s.password and not s.username:
+            raise TransportError('a password is set (mqtt.password or mqtt.password_file) but '
+                                 'mqtt.username is empty: MQTT sends a password only with a '
+                                 'user name')
+        context = self._tls_context() if s.tls_enabled else None
         if CallbackAPIVersion is not None:
             client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=self.client_id,
                                  clean_session=s.clean_session, protocol=mqtt.MQTTv311)
@@ -130,28 +165,58 @@ class MqttLink:
                                  protocol=mqtt.MQTTv311)
         if s.username:
             client.username_pw_set(s.username, s.password or None)
-        if s.tls_enabled:
-            try:
-                context = ssl.create_default_context(cafile=s.tls_ca_file or None)
-                if s.tls_cert_file:
-                    context.load_cert_chain(s.tls_cert_file, s.tls_key_file or None)
-                if s.tls_insecure:
-                    context.check_hostname = False
-                    context.verify_mode = ssl.CERT_NONE
-            except (OSError, ssl.SSLError, ValueError) as exc:
-                raise TransportError(f'MQTT TLS set-up failed: {exc}') from None
+        if context is not None:
             client.tls_set_context(context)
         client.reconnect_delay_set(min_delay=s.backoff_min, max_delay=s.backoff_max)
         if PAHO_MAJOR == 2:
             client.connect_timeout = s.connect_timeout
+        else:
+            client._connect_timeout = s.connect_timeout   # 1.6 has the attribute, no setter
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
+        client.on_unsubscribe = self._on_unsubscribe
         self._client = client
+
+    def _tls_context(self) -> ssl.SSLContext:
+        """Return a context that verifies the broker (unless insecure) and holds our cert."""
+        s = self.settings
+        try:
+            context = ssl.create_default_context(cafile=s.tls_ca_file or None)
+        except (OSError, ssl.SSLError) as exc:
+            raise TransportError(f'cannot use mqtt.tls.ca_file {s.tls_ca_file}: '
+                                 f'{_tidy(exc.strerror or exc)}') from None
+        if s.tls_key_file and not s.tls_cert_file:
+            raise TransportError('mqtt.tls.key_file is set but mqtt.tls.cert_file is empty')
+        if s.tls_cert_file:
+            asked = []      # OpenSSL would otherwise prompt on the terminal, blocking configure
+            try:
+                context.load_cert_chain(s.tls_cert_file, s.tls_key_file or None,
+                                        password=lambda: asked.append(True) or b'')
+            except (OSError, ssl.SSLError) as exc:
+                if asked:
+                    raise TransportError(
+                        f'the client key {s.tls_key_file or s.tls_cert_file} is protected by a '
+                        f'passphrase, which the bridge cannot ask for: give mqtt.tls.key_file '
+                        f'an unencrypted copy, readable only by the user the bridge runs as'
+                    ) from None
+                raise TransportError(
+                    f'cannot use the client certificate mqtt.tls.cert_file {s.tls_cert_file} '
+                    f'with mqtt.tls.key_file {s.tls_key_file or "(empty)"}: '
+                    f'{_tidy(exc.strerror or exc)}') from None
+        if s.tls_insecure:
+            context.check_hostname = False
+            context.verify_mode = ssl.CERT_NONE
+        context.sslsocket_class = _SslSocket
+        return context
 
     def connect(self) -> None:
         """
         Connect and wait for the broker to accept us, then leave paho's thread running.
+
+        Until the broker has answered, ``on_log`` keeps paho's own account of a failure, which
+        paho reports only there; a refusal or an early close also stops paho's retries, so that
+        configure reports it once and leaves nothing behind.
 
         :raises TransportError: when the broker is unreachable, refuses the connection or does
             not answer within ``connect_timeout``; nothing is left running then.
@@ -162,42 +227,42 @@ class MqttLink:
         client = self._client
         self._first_done.clear()
         self._first_result = None
+        self._first_error = ''
+        deadline = time.monotonic() + s.connect_timeout
+        client.on_log = self._on_first_log
         try:
             client.connect(s.host, s.port, keepalive=s.keepalive)
         except ssl.SSLCertVerificationError as exc:
-            self._drop_client()
-            raise TransportError(f'MQTT broker {s.address}: TLS certificate not trusted '
-                                 f'({exc.verify_message})') from None
-        except ssl.SSLError as exc:
-            self._drop_client()
-            raise TransportError(f'MQTT broker {s.address}: TLS handshake failed '
-                                 f'({exc.reason or exc}); is this a TLS port?') from None
+            raise self._failed(self._untrusted(exc)) from None
         except (OSError, ValueError) as exc:
-            self._drop_client()
-            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-            raise TransportError(f'cannot reach MQTT broker {s.address}: {reason}') from None
+            raise self._failed(self._unreachable(exc)) from None
         client.loop_start()
-        if not self._first_done.wait(s.connect_timeout):
-            self._drop_client()
-            raise TransportError(f'MQTT broker {s.address} did not accept the connection within '
-                                 f'{s.connect_timeout:g} s (plain MQTT sent to a TLS port?)')
+        answered = self._first_done.wait(max(deadline - time.monotonic(), 0.0))
+        client.on_log = None
+        if not answered:
+            hint = '' if s.tls_enabled else ' (plain MQTT sent to a TLS port?)'
+            raise self._failed(f'did not accept the connection within {s.connect_timeout:g} s'
+                               f'{hint}')
         if self._first_result is not None:
-            reason = self._first_result
-            self._drop_client()
-            raise TransportError(f'MQTT broker {s.address} refused the connection: {reason}')
+            raise self._failed(self._first_result)
+
+    def _failed(self, reason: str) -> TransportError:
+        self._drop_client()
+        return TransportError(f'MQTT broker {self.settings.address}: {reason}')
 
     # -- dispatch -----------------------------------------------------------------------------
     def subscribe(self) -> None:
         """Subscribe now and after every reconnect, and hand payloads to the sink."""
         self._subscribed = True
         if self._client is not None and self._connected.is_set():
+            self._quiet.clear()
             self._client.subscribe(self.settings.topic, self.settings.qos)
 
     def unsubscribe(self) -> None:
         """Stop dispatching at once and drop the subscription; keep the connection."""
         was, self._subscribed = self._subscribed, False
         if was and self._client is not None and self._connected.is_set():
-            self._client.unsubscribe(self.settings.topic)
+            self._client.unsubscribe(self.settings.topic)     # _quiet is set by its UNSUBACK
 
     def publish(self, topic: str, payload: bytes, qos: int = 0) -> None:
         """
@@ -215,11 +280,14 @@ class MqttLink:
 
     def close(self) -> None:
         """Disconnect cleanly and stop paho's thread; safe in any state."""
-        self._subscribed = False
+        self.unsubscribe()
         client = self._client
         if client is None:
             return
         if self._connected.is_set():
+            # Until the UNSUBACK, messages routed to us may sit unread in the socket: closing it
+            # then sends a TCP reset, which can reach the broker before our DISCONNECT does.
+            self._quiet.wait(1.0)
             self._gone.clear()
             client.disconnect()
             # paho's thread sends DISCONNECT; stopping it first would just drop the socket.
@@ -237,23 +305,31 @@ class MqttLink:
                 pass
 
     # -- paho callbacks (network thread); nothing may escape them ----------------------------
+    def _on_first_log(self, client, userdata, level, buf) -> None:
+        if level == mqtt.MQTT_LOG_ERR and not self._first_error:
+            self._first_error = _tidy(buf)
+
     def _on_connect(self, client, userdata, flags, rc, properties=None) -> None:
         code = _code(rc)
         if code != 0:
-            text = _CONNACK_HINTS.get(code, _connack_text(rc))
+            text = self._refusal(code, rc)
             if not self._first_done.is_set():
                 self._first_result = text
                 self._first_done.set()
-                client.disconnect()   # no retry loop behind a refusal we already report
-            else:
-                self._log.warning(f'MQTT broker {self.settings.address} refused: {text}')
+                client.disconnect()   # no retry loop behind a refusal that configure reports
+            elif not self._refusal_told:
+                self._refusal_told = True
+                self._log.warning(f'MQTT broker {self.settings.address}: {text}; still '
+                                  f'retrying, at most {self.settings.backoff_max:g} s apart')
             return
         self._connected.set()
+        self._refusal_told = False
         if self._ever_connected:
             self.reconnects += 1
         self._ever_connected = True
         self._first_done.set()
         if self._subscribed:
+            self._quiet.clear()
             client.subscribe(self.settings.topic, self.settings.qos)
         self._on_link(True, f'connected to MQTT broker {self.settings.address} as '
                             f'{self.client_id!r}')
@@ -261,15 +337,20 @@ class MqttLink:
     def _on_disconnect(self, client, userdata, *args) -> None:
         was_up = self._connected.is_set()
         self._connected.clear()
+        self._quiet.set()             # clean session: the subscription ended with the connection
         self._gone.set()
         if not self._first_done.is_set():
-            self._first_result = ('the broker closed the connection before accepting it '
-                                  '(a TLS port without mqtt.tls.enabled?)')
+            self._first_result = self._closed_early(self._first_error)
             self._first_done.set()
+            client.disconnect()       # likewise: no retry behind an early close
             return
         rc = args[0] if len(args) == 1 else args[1]
         if was_up and _code(rc) != 0 and self._client is not None:
             self._on_link(False, f'lost MQTT broker {self.settings.address}; reconnecting')
+
+    def _on_unsubscribe(self, client, userdata, *args) -> None:
+        if not self._subscribed:
+            self._quiet.set()
 
     def _on_message(self, client, userdata, message) -> None:
         if not self._subscribed:
@@ -279,3 +360,71 @@ class MqttLink:
             self._on_payload(message.payload, stamp)
         except Exception as exc:    # noqa: B902 -- an escaping exception kills paho's thread
             self._log.error(f'dropping MQTT message, handler failed: {exc!r}')
+
+    # -- what went wrong, in words a user can act on -----------------------------------------
+    def _refusal(self, code: int, rc) -> str:
+        s = self.settings
+        if code in _BAD_CREDENTIALS and s.username:
+            return (f'refused the credentials of user {s.username!r} (wrong user name or '
+                    f'password; check mqtt.username and mqtt.password or mqtt.password_file)')
+        if code in _BAD_CREDENTIALS:
+            return ('refused an anonymous connection: it wants a user name and password '
+                    '(set mqtt.username and mqtt.password_file)')
+        if code in _BAD_CLIENT_ID:
+            return (f'refused the client id {self.client_id!r} (set another mqtt.client_id, '
+                    f'or leave it empty for a unique one)')
+        if code in _UNAVAILABLE:
+            return 'refused the connection: the broker says it is unavailable'
+        if code in _BAD_PROTOCOL:
+            return 'refused the connection: it does not speak MQTT 3.1.1'
+        return f'refused the connection ({mqtt.connack_string(rc) if PAHO_MAJOR == 1 else rc})'
+
+    def _unreachable(self, exc: Exception) -> str:
+        s = self.settings
+        reason = _tidy(exc.strerror if isinstance(exc, OSError) and exc.strerror else exc)
+        if s.tls_enabled and isinstance(exc, (ssl.SSLError, ConnectionResetError,
+                                              ConnectionAbortedError, BrokenPipeError)):
+            return self._tls_failed(reason, isinstance(exc, (ConnectionResetError,
+                                                             BrokenPipeError)))
+        if isinstance(exc, ConnectionRefusedError):
+            return f'cannot connect: connection refused (is the broker running on port {s.port}?)'
+        if isinstance(exc, socket.gaierror):
+            return f'cannot find host {s.host!r} ({reason}); check mqtt.host'
+        return f'cannot connect: {reason}'
+
+    def _untrusted(self, exc: ssl.SSLCertVerificationError) -> str:
+        s = self.settings
+        why = _tidy(exc.verify_message or exc)
+        if exc.verify_code in _NAME_MISMATCH:
+            return (f'its TLS certificate is not valid for {s.host!r} ({why}); set mqtt.host '
+                    f'to a name the certificate lists')
+        if exc.verify_code in _UNKNOWN_ISSUER:
+            where = (f'mqtt.tls.ca_file {s.tls_ca_file}' if s.tls_ca_file else
+                     'the system CA store (mqtt.tls.ca_file is empty)')
+            return (f'its TLS certificate is not trusted ({why}): {where} does not hold the CA '
+                    f'that signed it')
+        return f'its TLS certificate is not trusted ({why})'
+
+    def _tls_failed(self, reason: str, reset: bool) -> str:
+        s = self.settings
+        text = reason.lower()
+        if 'certificate required' in text:
+            return (f'wants a client certificate ({reason}); set mqtt.tls.cert_file and '
+                    f'mqtt.tls.key_file')
+        if not s.tls_cert_file and 'eof' in text:
+            return (f'ended the TLS session before accepting us ({reason}): it probably wants a '
+                    f'client certificate (set mqtt.tls.cert_file and mqtt.tls.key_file)')
+        if s.tls_cert_file and ('alert' in text or 'eof' in text):
+            return (f'did not accept the client certificate {s.tls_cert_file} ({reason}); it '
+                    f'must be signed by a CA that the broker trusts')
+        if reset or 'wrong version' in text or 'record' in text or 'packet length' in text:
+            return (f'the TLS handshake failed ({reason}); if this is not a TLS port, set '
+                    f'mqtt.tls.enabled false or use the TLS port of the broker')
+        return f'the TLS handshake failed ({reason})'
+
+    def _closed_early(self, reason: str) -> str:
+        if self.settings.tls_enabled:
+            return self._tls_failed(reason or 'EOF', False)
+        detail = f' ({reason})' if reason else ''
+        return (f'closed the connection before accepting it{detail}; if this is a TLS port, '
+                f'set mqtt.tls.enabled true (and mqtt.tls.ca_file)')

@@ -137,7 +137,8 @@ PARAMETERS: List[Spec] = [
          'the connection, in seconds.', float_range=(0.1, 120.0)),
     Spec('mqtt.reconnect_min_s', 0.5, 'First wait before reconnecting to a lost broker, in '
          'seconds; doubles up to mqtt.reconnect_max_s.', float_range=(0.1, 60.0)),
-    Spec('mqtt.reconnect_max_s', 4.0, 'Longest wait between reconnect attempts, in seconds.',
+    Spec('mqtt.reconnect_max_s', 2.0, 'Longest wait between reconnect attempts, in seconds; '
+         'after a long outage data flows again within about this long of the broker return.',
          float_range=(0.1, 300.0)),
     Spec('mqtt.tls.enabled', False, 'Connect with TLS (mqtts).'),
     Spec('mqtt.tls.ca_file', '', 'CA certificate(s) that signed the broker certificate; empty '

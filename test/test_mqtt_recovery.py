@@ -1,0 +1,188 @@
+"""
+The bridge survives its broker: a real mosquitto is killed and started again on the same port.
+
+Recovery is measured from the moment the new broker listens to the first message that a real
+subscription on ``imu_data`` receives again; the issue asks for 3 s at most. The node stays active
+all along, says once that the broker is gone, and resubscribes by itself (subscribe on connect).
+"""
+
+import re
+import threading
+import time
+
+from harness import MqttPublisher, probe_until_received, reading_line, wait_until
+from sensor_msgs.msg import Imu
+
+
+NODE = 'hardware_interface'
+RECOVERY_LIMIT_S = 3.0          # issue 3, point 2: data flows again within 3 s of the return
+
+
+def mqtt_params(broker, **extra):
+    params = {'transport': 'mqtt', 'mqtt__host': '127.0.0.1', 'mqtt__port': broker.port,
+              'mqtt__client_id': 'bridge-under-test'}
+    params.update(extra)
+    return params
+
+
+def warnings(text: str):
+    return [line for line in text.splitlines() if line.startswith('[WARN]')]
+
+
+def time_to_first_message(port: int, sub, sequence: int, timeout: float = 10.0) -> float:
+    """
+    Connect a device to the broker on ``port`` and send until the subscriber gets a message.
+
+    The clock starts before the device connects, so the figure covers everything after the
+    broker's return. Probes go out every 20 ms (QoS 0: a probe the bridge is not subscribed for
+    yet is simply lost), which bounds the error of the measurement.
+
+    :return: seconds from the call to the first message received, or ``inf`` on timeout.
+    """
+    started = time.monotonic()
+    sub.clear()
+    esp32 = MqttPublisher(port, qos=0)
+    try:
+        deadline = started + timeout
+        while time.monotonic() < deadline:
+            esp32.send(reading_line(sequence), wait=False)
+            if wait_until(lambda: len(sub) > 0, 0.02, 0.002):
+                return time.monotonic() - started
+    finally:
+        esp32.close()
+    return float('inf')
+
+
+def flowing(broker, sub) -> None:
+    """Assert that data goes through now (probes until one arrives: DDS discovery)."""
+    esp32 = MqttPublisher(broker.port)
+    try:
+        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
+    finally:
+        esp32.close()
+
+
+def test_broker_restart_while_active(ros, broker, make_bridge, capfd):
+    """A quick restart (``systemctl restart mosquitto``), three times, with default backoff."""
+    node = make_bridge(**mqtt_params(broker))
+    sub = ros.subscribe(Imu, 'imu_data')
+    threads = threading.active_count()
+    assert ros.change_state(NODE, 'configure')
+    assert ros.change_state(NODE, 'activate')
+    flowing(broker, sub)
+    capfd.readouterr()
+
+    recoveries = []
+    for round_ in range(3):
+        broker.stop()
+        assert wait_until(lambda: not node.hardware.link_up, 5), 'the loss went unnoticed'
+        broker.start()
+        recovery = time_to_first_message(broker.port, sub, round_)
+        recoveries.append(recovery)
+        assert recovery < RECOVERY_LIMIT_S, f'round {round_}: no data {recovery:.2f} s after ' \
+                                            f'the broker came back'
+        assert ros.get_state(NODE) == 'active'
+        assert node.hardware.link_up
+    with capfd.disabled():
+        print(f'\nrecovery after a quick broker restart: '
+              f'{", ".join(f"{r:.2f} s" for r in recoveries)}')
+
+    lost = warnings(capfd.readouterr().err)
+    assert len(lost) == 3, lost                      # one line per outage, none per retry
+    assert all(f'lost MQTT broker tcp://127.0.0.1:{broker.port}' in line for line in lost)
+    log = broker.log()
+    connects = re.findall(r'New client connected .* as bridge-under-test ', log)
+    assert len(connects) == 4, 'one connection per broker run, no more'
+    subscribes = re.findall(r'bridge-under-test 1 esp32/imu', log)
+    assert len(subscribes) == 4, 'the bridge must subscribe again on every connect'
+    assert ros.change_state(NODE, 'deactivate')
+    assert ros.change_state(NODE, 'cleanup')
+    assert wait_until(lambda: threading.active_count() == threads, 5), 'a thread was left behind'
+
+
+def test_long_broker_outage_while_active(ros, broker, make_bridge, capfd):
+    """
+    The broker stays away long enough for the backoff to reach its longest wait.
+
+    ``mqtt.reconnect_max_s`` is 2 s here: after a long outage the worst case is one whole longest
+    wait, and the issue's 3 s leave room for that plus the reconnect. The outages differ in length
+    so that the broker returns at different points of the bridge's retry cycle.
+    """
+    node = make_bridge(**mqtt_params(broker, mqtt__reconnect_min_s=0.25,
+                                     mqtt__reconnect_max_s=2.0))
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.change_state(NODE, 'configure')
+    assert ros.change_state(NODE, 'activate')
+    flowing(broker, sub)
+    capfd.readouterr()
+
+    recoveries = []
+    outages = (4.0, 4.6, 5.2)
+    for round_, outage in enumerate(outages):
+        broker.stop()
+        assert wait_until(lambda: not node.hardware.link_up, 5), 'the loss went unnoticed'
+        # Retries after 0.25, 0.5, 1 and 2 s, then every 2 s: all refused while it is away.
+        assert not wait_until(lambda: node.hardware.link_up, outage), 'up without a broker?'
+        assert ros.get_state(NODE) == 'active'
+        broker.start()
+        recovery = time_to_first_message(broker.port, sub, round_)
+        recoveries.append(recovery)
+        assert recovery < RECOVERY_LIMIT_S, f'round {round_}: no data {recovery:.2f} s after ' \
+                                            f'the broker came back'
+    with capfd.disabled():
+        print('\nrecovery after a long broker outage: ' + ', '.join(
+            f'{r:.2f} s (down {o:g} s)' for r, o in zip(recoveries, outages)))
+
+    lost = warnings(capfd.readouterr().err)
+    assert len(lost) == len(outages), lost         # one line per outage, none per retry
+    assert all('lost MQTT broker' in line and 'reconnecting' in line for line in lost)
+    assert ros.get_state(NODE) == 'active'
+
+
+def test_broker_down_when_activate_happens(ros, broker, make_bridge, capfd):
+    """Configure connects; the broker goes away; activate still succeeds and data flows later."""
+    node = make_bridge(**mqtt_params(broker))
+    sub = ros.subscribe(Imu, 'imu_data')
+    threads = threading.active_count()
+    assert ros.change_state(NODE, 'configure')
+    broker.stop()
+    assert wait_until(lambda: not node.hardware.link_up, 5)
+
+    assert ros.change_state(NODE, 'activate'), 'activate must not need the broker'
+    assert ros.get_state(NODE) == 'active'
+    assert not wait_until(lambda: node.hardware.link_up, 2.0)
+
+    broker.start()
+    recovery = time_to_first_message(broker.port, sub, 1)
+    with capfd.disabled():
+        print(f'\nbroker down at activate: first message {recovery:.2f} s after it came up')
+    assert recovery < RECOVERY_LIMIT_S
+    assert broker.wait_log(r'bridge-under-test 1 esp32/imu')     # resubscribed, QoS 1
+    assert ros.get_state(NODE) == 'active'
+
+    lost = warnings(capfd.readouterr().err)
+    assert len(lost) == 1, lost
+    assert ros.change_state(NODE, 'deactivate')
+    assert ros.change_state(NODE, 'cleanup')
+    assert wait_until(lambda: threading.active_count() == threads, 5), 'a thread was left behind'
+
+
+def test_cleanup_and_shutdown_while_the_broker_is_away(ros, broker, make_bridge):
+    """Releasing a link that is busy reconnecting is prompt and leaves no thread behind."""
+    make_bridge(**mqtt_params(broker))
+    threads = threading.active_count()
+    assert ros.change_state(NODE, 'configure')
+    assert ros.change_state(NODE, 'activate')
+    broker.stop()
+    assert ros.change_state(NODE, 'deactivate')
+    started = time.monotonic()
+    assert ros.change_state(NODE, 'cleanup')
+    assert time.monotonic() - started < 3.0
+    assert wait_until(lambda: threading.active_count() == threads, 5), 'a thread was left behind'
+    assert ros.get_state(NODE) == 'unconfigured'
+
+    broker.start()
+    assert ros.change_state(NODE, 'configure')
+    broker.stop()
+    assert ros.change_state(NODE, 'shutdown')
+    assert wait_until(lambda: threading.active_count() == threads, 5), 'a thread was left behind'
