@@ -1,0 +1,615 @@
+"""
+The benchmark's helper processes, one role each, driven over stdin/stdout (one JSON per line).
+
+``python -m imu_bridge_bench.agents ROLE [options]``. Roles:
+
+* writers (the device): ``pty-writer``, ``mqtt-writer``, and ``ros-talker`` (bare rclpy);
+  commands ``stream``, ``wait``, ``halt``, ``probe``;
+* observers (what arrived, when): ``ros-subscriber`` on ``imu_data``, and the bare transport
+  floors ``pty-reader`` and ``paho-reader``; commands ``arm``, ``status``, ``report``;
+* consumers measured against the bridge: ``serial-relay`` and ``mqtt-relay``, the minimal relays
+  of issue 5 (read, split, ``json.loads``, fill one prebuilt ``Imu``, publish).
+
+Every role answers ``exit``. Times are ``time.time_ns()`` (one clock for every process on this
+machine, and the clock the bridge stamps its messages with).
+"""
+
+import argparse
+import json
+import os
+import signal
+import struct
+import sys
+import threading
+import time
+from typing import Callable, List, Optional
+
+from . import wire
+
+IMU_QOS_DEPTH = 10          # the bridge's publisher: depth 10, reliable
+SUBSCRIBER_DEPTH = 10000    # the measuring subscriber keeps up, and queues deep when it cannot
+
+
+# -- writers -----------------------------------------------------------------------------------
+class Writer:
+    """Send sequence-numbered messages at a rate (or as fast as the wire takes them)."""
+
+    timeout = 2.0
+
+    def __init__(self) -> None:
+        self._thread: Optional[threading.Thread] = None
+        self._stop = threading.Event()
+        self._result: dict = {}
+        self._sent = 0
+
+    def emit(self, first: int, last: int) -> None:
+        """Send messages ``first`` .. ``last - 1`` in one write."""
+        raise NotImplementedError
+
+    def emit_recorded(self, seq: int) -> int:
+        """
+        Send one message in one write; return its send time.
+
+        The time is taken just before the write that carries the whole message: once the write
+        returns, the reader it woke may already have run (and stamped it) on the other core.
+        """
+        now = time.time_ns()
+        self.emit(seq, seq + 1)
+        return now
+
+    def emit_dropping(self, seq: int) -> bool:
+        """Send one message without waiting; return False when the wire was full."""
+        self.emit(seq, seq + 1)
+        return True
+
+    def finish(self, sent: int) -> dict:
+        return {}
+
+    def cmd_probe(self) -> dict:
+        self.emit(wire.PROBE, wire.PROBE + 1)
+        return {}
+
+    def cmd_stream(self, base: int, count: int, rate: float, record: bool = False,
+                   drop: bool = False) -> dict:
+        if self._thread is not None:
+            raise RuntimeError('a stream is already running')
+        self._stop.clear()
+        self._result = {}
+        self._sent = 0
+        self._thread = threading.Thread(target=self._run, name='stream', daemon=True,
+                                        args=(base, count, rate, record, drop))
+        self._thread.start()
+        return {}
+
+    def cmd_wait(self, timeout: float = 600.0) -> dict:
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout)
+            if thread.is_alive():
+                raise RuntimeError('the stream did not finish in time')
+            self._thread = None
+        return self._result
+
+    def cmd_progress(self) -> dict:
+        return {'running': self._thread is not None and self._thread.is_alive(),
+                'sent': self._sent}
+
+    def cmd_halt(self) -> dict:
+        self._stop.set()
+        return self.cmd_wait()
+
+    def _run(self, base: int, count: int, rate: float, record: bool, drop: bool) -> None:
+        send_ns: List[int] = []
+        sent = overruns = 0
+        error = ''
+        start = time.monotonic()
+        t0 = time.time_ns()
+        try:
+            while sent < count and not self._stop.is_set():
+                if rate > 0:
+                    due = min(count, int((time.monotonic() - start) * rate) + 1,
+                              sent + wire.MAX_BATCH)
+                    if due <= sent:
+                        delay = start + sent / rate - time.monotonic()
+                        if delay > 0:
+                            time.sleep(delay)
+                        continue
+                else:
+                    due = min(count, sent + 256)
+                if drop:
+                    for seq in range(sent, due):
+                        overruns += not self.emit_dropping(base + seq)
+                elif record:
+                    for seq in range(sent, due):
+                        send_ns.append(self.emit_recorded(base + seq))
+                else:
+                    self.emit(base + sent, base + due)
+                sent = self._sent = due
+        except Exception as exc:    # noqa: B902 -- reported to the controller, not raised here
+            error = f'{type(exc).__name__}: {exc}'
+        t1 = time.time_ns()
+        result = {'sent': sent, 'overruns': overruns, 't0_ns': t0, 't1_ns': t1,
+                  'achieved': sent / max(1e-9, (t1 - t0) / 1e9), 'fault': error}
+        if record:
+            result['send_ns'] = send_ns
+        result.update(self.finish(sent))
+        self._result = result
+
+
+class PtyWriter(Writer):
+    """The device on a pseudo-terminal, with no baud limit."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.wire = wire.PtyWire()
+
+    def hello(self) -> dict:
+        return {'path': self.wire.path}
+
+    def emit(self, first: int, last: int) -> None:
+        self.wire.write(b''.join([wire.line(seq) + b'\n' for seq in range(first, last)]),
+                        self.timeout)
+
+    def emit_dropping(self, seq: int) -> bool:
+        return self.wire.try_write(wire.line(seq) + b'\n')
+
+    def close(self) -> None:
+        self.wire.close()
+
+
+class MqttWriter(Writer):
+    """The device publishing to the broker over a raw socket."""
+
+    def __init__(self, port: int, topic: str, qos: int) -> None:
+        super().__init__()
+        self.wire = wire.MqttWire('127.0.0.1', port, topic, qos, f'bench-device-{os.getpid()}')
+        self._base_acked = 0
+
+    def hello(self) -> dict:
+        return {}
+
+    def emit(self, first: int, last: int) -> None:
+        packet = self.wire.packet
+        self.wire.write(b''.join([packet(wire.line(seq)) for seq in range(first, last)]),
+                        self.timeout)
+
+    def cmd_stream(self, **kwargs) -> dict:
+        self._base_acked = self.wire.acked
+        return super().cmd_stream(**kwargs)
+
+    def finish(self, sent: int) -> dict:
+        if not self.wire.qos:
+            return {}
+        return {'acked': self.wire.wait_acked(self._base_acked + sent, 10.0)}
+
+    def close(self) -> None:
+        self.wire.close()
+
+
+class RosTalker(Writer):
+    """Bare rclpy: publish ``Imu`` messages carrying the sequence number (latency floor)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Imu
+        self.ros = _Ros('imu_bench_talker')
+        self.pub = self.ros.node.create_publisher(
+            Imu, 'imu_data', QoSProfile(depth=IMU_QOS_DEPTH,
+                                        reliability=ReliabilityPolicy.RELIABLE))
+        self.msg = _prebuilt_imu()
+
+    def hello(self) -> dict:
+        return {}
+
+    def emit(self, first: int, last: int) -> None:
+        msg, publish = self.msg, self.pub.publish
+        stamp, accel = msg.header.stamp, msg.linear_acceleration
+        for seq in range(first, last):
+            stamp.sec, stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+            accel.x = float(seq)
+            publish(msg)
+
+    def emit_recorded(self, seq: int) -> int:
+        # The send time of a bare publish is taken before publish() is called.
+        now = time.time_ns()
+        msg = self.msg
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now, 1_000_000_000)
+        msg.linear_acceleration.x = float(seq)
+        self.pub.publish(msg)
+        return now
+
+    def close(self) -> None:
+        self.ros.close()
+
+
+# -- observers ---------------------------------------------------------------------------------
+class Tally:
+    """What arrived of the stream ``base`` .. ``base + count - 1``; replaced on every arm."""
+
+    def __init__(self, base: int = 0, count: int = 0, record: bool = False) -> None:
+        self.base = base
+        self.end = base + count
+        self.record = record
+        self.count = 0
+        self.first_ns = 0
+        self.last_ns = 0
+        self.seqs: List[int] = []
+        self.recv_ns: List[int] = []
+        self.stamp_ns: List[int] = []
+
+    def add(self, seq: int, now: int, stamp: int = 0) -> None:
+        if not self.base <= seq < self.end:
+            return
+        if not self.count:
+            self.first_ns = now
+        self.count += 1
+        self.last_ns = now
+        if self.record:
+            self.seqs.append(seq)
+            self.recv_ns.append(now)
+            self.stamp_ns.append(stamp)
+
+
+class Observer:
+    """Count (and with ``record``, time) what arrives; probes are counted apart."""
+
+    def __init__(self) -> None:
+        self.tally = Tally()
+        self.probes = 0
+        self.others = 0
+
+    def cmd_arm(self, base: int, count: int, record: bool = False) -> dict:
+        self.tally = Tally(base, count, record)
+        return {}
+
+    def cmd_status(self) -> dict:
+        tally = self.tally
+        return {'count': tally.count, 'probes': self.probes, 'others': self.others,
+                'first_ns': tally.first_ns, 'last_ns': tally.last_ns}
+
+    def cmd_report(self) -> dict:
+        tally = self.tally
+        return {'count': tally.count, 'seqs': tally.seqs, 'recv_ns': tally.recv_ns,
+                'stamp_ns': tally.stamp_ns, 'first_ns': tally.first_ns,
+                'last_ns': tally.last_ns}
+
+    def add(self, seq: int, now: int, stamp: int = 0) -> None:
+        if seq == wire.PROBE:
+            self.probes += 1
+            return
+        tally = self.tally
+        if tally.base <= seq < tally.end:
+            tally.add(seq, now, stamp)
+        else:
+            self.others += 1
+
+
+class RosSubscriber(Observer):
+    """
+    A subscriber on ``imu_data`` in its own process: raw CDR, taken in a loop of its own.
+
+    The stock ``SingleThreadedExecutor`` takes about 3,000 messages/s here, less than the bridge
+    publishes; this take loop (an rclpy wait set, then every waiting message) keeps up with
+    40,000/s, so that a loss it counts is the bridge's.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Imu
+        self.ros = _Ros('imu_bench_subscriber')
+        self.imu = Imu
+        self.offsets = wire.cdr_offsets()
+        self.sub = self.ros.node.create_subscription(
+            Imu, 'imu_data', lambda _: None,
+            QoSProfile(depth=SUBSCRIBER_DEPTH, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+        self._running = True
+        self._thread = threading.Thread(target=self._take_loop, name='take', daemon=True)
+        self._thread.start()
+
+    def hello(self) -> dict:
+        return {'offsets': self.offsets}
+
+    def _take_loop(self) -> None:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        read_x = struct.Struct('<d').unpack_from
+        read_u32 = struct.Struct('<I').unpack_from
+        off_x, off_sec, off_ns = (self.offsets[k] for k in ('accel_x', 'sec', 'nanosec'))
+        imu, add, now_ns = self.imu, self.add, time.time_ns
+        handle = self.sub.handle
+        context = self.ros.node.context.handle
+        with handle, context:
+            wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context)
+            while self._running:
+                wait_set.clear_entities()
+                wait_set.add_subscription(handle)
+                wait_set.wait(100_000_000)
+                while True:
+                    taken = handle.take_message(imu, True)
+                    if taken is None:
+                        break
+                    now = now_ns()
+                    raw = taken[0]
+                    stamp = read_u32(raw, off_sec)[0] * 1_000_000_000 + read_u32(raw, off_ns)[0]
+                    add(int(read_x(raw, off_x)[0]), now, stamp)
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(2.0)
+        self.ros.close()
+
+
+class PtyReader(Observer):
+    """The bare pty floor: read with pyserial as the bridge does, split lines, count them."""
+
+    def __init__(self, path: str) -> None:
+        super().__init__()
+        import serial
+        self.port = serial.Serial(path, 115200, timeout=None)
+        self._running = True
+        self._thread = threading.Thread(target=self._read_loop, name='read', daemon=True)
+        self._thread.start()
+
+    def hello(self) -> dict:
+        return {}
+
+    def _read_loop(self) -> None:
+        port, buf = self.port, b''
+        while self._running:
+            try:
+                data = port.read(port.in_waiting or 1)
+            except Exception:   # noqa: B902 -- cancelled or closed: the loop ends
+                return
+            now = time.time_ns()
+            lines = (buf + data).split(b'\n')
+            buf = lines.pop()
+            tally = self.tally
+            if tally.record:
+                for text in lines:
+                    self.add(wire.seq_of(text), now)
+            else:
+                if not tally.count:
+                    tally.first_ns = now
+                tally.count += len(lines)
+                tally.last_ns = now
+
+    def close(self) -> None:
+        self._running = False
+        try:
+            self.port.cancel_read()
+        except Exception:   # noqa: B902
+            pass
+        self._thread.join(2.0)
+        self.port.close()
+
+
+class PahoReader(Observer):
+    """The bare MQTT floor: paho receiving the same stream, counting (and timing) messages."""
+
+    def __init__(self, port: int, topic: str, qos: int) -> None:
+        super().__init__()
+        self.client = _paho_client(f'bench-paho-reader-{os.getpid()}')
+        subscribed = threading.Event()
+        self.client.on_connect = lambda c, *a: c.subscribe(topic, qos)
+        self.client.on_subscribe = lambda *a: subscribed.set()
+        self.client.on_message = self._on_message
+        self.client.connect('127.0.0.1', port, keepalive=60)
+        self.client.loop_start()
+        if not subscribed.wait(10.0):
+            raise RuntimeError('paho reader: no SUBACK')
+
+    def hello(self) -> dict:
+        return {}
+
+    def _on_message(self, client, userdata, message) -> None:
+        now = time.time_ns()
+        tally = self.tally
+        if tally.record:
+            self.add(wire.seq_of(message.payload), now)
+        else:
+            if not tally.count:
+                tally.first_ns = now
+            tally.count += 1
+            tally.last_ns = now
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+
+
+# -- minimal relays ----------------------------------------------------------------------------
+class _Relay:
+    """Fill one prebuilt ``Imu`` from ``json.loads`` of a line and publish it (no validation)."""
+
+    def __init__(self, name: str) -> None:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Imu
+        self.ros = _Ros(name)
+        self.pub = self.ros.node.create_publisher(
+            Imu, 'imu_data', QoSProfile(depth=IMU_QOS_DEPTH,
+                                        reliability=ReliabilityPolicy.RELIABLE))
+        self.msg = _prebuilt_imu()
+        self.received = 0
+
+    def hello(self) -> dict:
+        return {'pid': os.getpid()}
+
+    def cmd_status(self) -> dict:
+        return {'received': self.received}
+
+    def relay(self, lines, stamp_ns: int) -> None:
+        msg, publish, loads = self.msg, self.pub.publish, json.loads
+        stamp, accel, gyro = msg.header.stamp, msg.linear_acceleration, msg.angular_velocity
+        stamp.sec, stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        self.received += len(lines)
+        for text in lines:
+            try:
+                obj = loads(text)
+                a, g = obj['accel'], obj['gyro']
+            except (ValueError, KeyError, TypeError):
+                continue
+            accel.x, accel.y, accel.z = a['x'], a['y'], a['z']
+            gyro.x, gyro.y, gyro.z = g['x'], g['y'], g['z']
+            publish(msg)
+
+
+class SerialRelay(_Relay):
+    """The minimal serial relay: pyserial read, split on newline, relay each line."""
+
+    def __init__(self, path: str) -> None:
+        super().__init__('imu_bench_serial_relay')
+        import serial
+        self.port = serial.Serial(path, 115200, timeout=None)
+        self._running = True
+        self._thread = threading.Thread(target=self._read_loop, name='relay', daemon=True)
+        self._thread.start()
+
+    def _read_loop(self) -> None:
+        port, buf = self.port, b''
+        while self._running:
+            try:
+                data = port.read(port.in_waiting or 1)
+            except Exception:   # noqa: B902 -- cancelled or closed: the loop ends
+                return
+            stamp = time.time_ns()
+            lines = (buf + data).split(b'\n')
+            buf = lines.pop()
+            self.relay(lines, stamp)
+
+    def close(self) -> None:
+        self._running = False
+        try:
+            self.port.cancel_read()
+        except Exception:   # noqa: B902
+            pass
+        self._thread.join(2.0)
+        self.port.close()
+        self.ros.close()
+
+
+class MqttRelay(_Relay):
+    """The minimal MQTT relay: paho ``on_message`` -> ``json.loads`` -> fill -> publish."""
+
+    def __init__(self, port: int, topic: str, qos: int) -> None:
+        super().__init__('imu_bench_mqtt_relay')
+        self.client = _paho_client(f'bench-mqtt-relay-{os.getpid()}')
+        subscribed = threading.Event()
+        self.client.on_connect = lambda c, *a: c.subscribe(topic, qos)
+        self.client.on_subscribe = lambda *a: subscribed.set()
+        self.client.on_message = lambda c, u, m: self.relay((m.payload,), time.time_ns())
+        self.client.connect('127.0.0.1', port, keepalive=60)
+        self.client.loop_start()
+        if not subscribed.wait(10.0):
+            raise RuntimeError('mqtt relay: no SUBACK')
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+        self.ros.close()
+
+
+# -- shared pieces -----------------------------------------------------------------------------
+class _Ros:
+    """One rclpy context and node; nothing spins it (publishers and take loops need no spin)."""
+
+    def __init__(self, name: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.signals import SignalHandlerOptions
+        self.context = Context()
+        rclpy.init(args=[], context=self.context,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f'{name}_{os.getpid()}', context=self.context)
+
+    def close(self) -> None:
+        import rclpy
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _prebuilt_imu():
+    from sensor_msgs.msg import Imu
+    msg = Imu()
+    msg.header.frame_id = 'imu_link'
+    msg.orientation_covariance[0] = -1.0
+    return msg
+
+
+def _paho_client(client_id: str):
+    import paho.mqtt.client as mqtt
+    try:
+        from paho.mqtt.enums import CallbackAPIVersion
+        return mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id)
+    except ImportError:
+        return mqtt.Client(client_id=client_id)
+
+
+ROLES = {
+    'pty-writer': lambda a: PtyWriter(),
+    'mqtt-writer': lambda a: MqttWriter(a.port, a.topic, a.qos),
+    'ros-talker': lambda a: RosTalker(),
+    'ros-subscriber': lambda a: RosSubscriber(),
+    'pty-reader': lambda a: PtyReader(a.path),
+    'paho-reader': lambda a: PahoReader(a.port, a.topic, a.qos),
+    'serial-relay': lambda a: SerialRelay(a.path),
+    'mqtt-relay': lambda a: MqttRelay(a.port, a.topic, a.qos),
+}
+
+
+def serve(make: Callable[[], object], channel) -> None:
+    """Create the role, say hello, then answer one command per line until ``exit``."""
+    def send(reply: dict) -> None:
+        channel.write(json.dumps(reply, separators=(',', ':')) + '\n')
+        channel.flush()
+
+    try:
+        role = make()
+    except Exception as exc:    # noqa: B902 -- the controller shows why the role did not start
+        send({'error': f'{type(exc).__name__}: {exc}'})
+        return
+    try:
+        send({'hello': role.hello(), 'pid': os.getpid()})
+        for text in sys.stdin:
+            request = json.loads(text)
+            name = request.pop('cmd')
+            if name == 'exit':
+                send({})
+                break
+            try:
+                send(getattr(role, 'cmd_' + name)(**request))
+            except Exception as exc:    # noqa: B902 -- reported, the role keeps serving
+                send({'error': f'{name}: {type(exc).__name__}: {exc}'})
+    finally:
+        close = getattr(role, 'close', None)
+        if close is not None:
+            close()
+
+
+def main(argv=None) -> int:
+    """Run one role; the controller ends it with ``exit``, SIGINT or SIGTERM."""
+    parser = argparse.ArgumentParser(prog='imu_bridge_bench.agents')
+    parser.add_argument('role', choices=sorted(ROLES))
+    parser.add_argument('--path', default='')
+    parser.add_argument('--port', type=int, default=1883)
+    parser.add_argument('--topic', default='esp32/imu')
+    parser.add_argument('--qos', type=int, default=1)
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    # The reply channel is a private copy of stdout; fd 1 goes to stderr, so that nothing a
+    # library prints can corrupt a reply.
+    channel = os.fdopen(os.dup(1), 'w', encoding='utf-8')
+    os.dup2(2, 1)
+    try:
+        serve(lambda: ROLES[args.role](args), channel)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sys.stderr.flush()
+        # DDS threads can make interpreter teardown slow or stuck; everything is closed by now.
+        os._exit(0)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

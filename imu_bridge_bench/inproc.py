@@ -1,0 +1,181 @@
+"""
+In-process figures: the cost of one message through the bridge, and ``stop_read()``.
+
+The cost is taken on a real :class:`ImuBridgeNode`, configured and active on a pty, whose
+lifecycle publisher is matched by the measuring subscriber in another process: the bridge path
+``HardwareInterface._on_line -> ImuBridgeNode._on_reading`` (parse, validate, fill, publish)
+against the floor ``json.loads`` of the same line + ``publish()`` of a message built once, both
+in batches taken in turn, so that drift on this shared machine hits both alike.
+"""
+
+import json
+import logging
+import time
+from typing import Callable, Dict, List
+
+from . import stats, wire
+from .procs import Agent, BenchError, Processes, RosControl
+from .streams import Say
+
+LINES = [wire.line(seq) for seq in range(64)]
+
+
+def _per_message(function: Callable[[int], None], batch: int) -> float:
+    start = time.perf_counter_ns()
+    function(batch)
+    return (time.perf_counter_ns() - start) / batch / 1000.0      # microseconds
+
+
+def _turns(cases: Dict[str, Callable[[int], None]], rounds: int, batch: int) -> Dict:
+    """
+    Run every case ``rounds`` times in turn; return per-message microseconds.
+
+    ``us`` is the median over the rounds, ``best_us`` the fastest round: on a shared machine the
+    least disturbed round is the better estimate of what the code itself costs.
+    """
+    samples: Dict[str, List[float]] = {name: [] for name in cases}
+    for name, function in cases.items():          # warm-up
+        function(batch // 4)
+    for _ in range(rounds):
+        for name, function in cases.items():
+            samples[name].append(_per_message(function, batch))
+    return {name: {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
+            for name, values in samples.items()}
+
+
+def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
+                     params: Dict[str, str]) -> Dict:
+    """
+    Measure the bridge's per-message path against its floor, and the pieces of it.
+
+    :param params: bridge parameters (``--bridge-param``), values in ROS's YAML syntax.
+    """
+    from imu_bridge.imu_parser import parse_reading
+    from imu_bridge.lifecycle_node import ImuBridgeNode
+    from imu_bridge.messages import ImuMessageBuilder
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    import yaml
+    device = wire.PtyWire()
+    overrides = [Parameter('serial.port', value=device.path)]
+    overrides += [Parameter(key, value=yaml.safe_load(value)) for key, value in params.items()]
+    node = ImuBridgeNode('imu_bench_inproc', context=ros.context, parameter_overrides=overrides)
+    try:
+        if node.trigger_configure() != TransitionCallbackReturn.SUCCESS or \
+                node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+            raise BenchError('the in-process bridge did not become active')
+        hw = node.hardware
+        floor_pub = node.create_publisher(
+            Imu, 'imu_data', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        deadline = time.monotonic() + 15.0
+        while floor_pub.get_subscription_count() < 1 or node.count_subscribers('imu_data') < 1:
+            if time.monotonic() > deadline:
+                raise BenchError('the measuring subscriber did not match the in-process bridge')
+            time.sleep(0.05)
+        time.sleep(0.5)            # let the lifecycle publisher match too
+        prebuilt = Imu()
+        prebuilt.header.frame_id = 'imu_link'
+        loads, publish = json.loads, floor_pub.publish
+        stamp = time.time_ns()
+        on_line = getattr(hw, '_on_line', None)
+        on_reading = getattr(node, '_on_reading', None)
+        if on_line is not None and on_reading is not None:
+            path = 'HardwareInterface._on_line -> ImuBridgeNode._on_reading'
+        else:                      # the private names moved: the same pieces, public
+            builder = ImuMessageBuilder('imu_link')
+            path = 'parse_reading + ImuMessageBuilder.fill + publish (private path not found)'
+
+            def on_line(text: bytes, stamp_ns: int) -> None:
+                publish(builder.fill(parse_reading(text), stamp_ns))
+        feed = hw.framer.feed
+        framed = [text + b'\n' for text in LINES]
+
+        def bridge(n: int) -> None:
+            for i in range(n):
+                on_line(LINES[i & 63], stamp)
+
+        def floor(n: int) -> None:
+            for i in range(n):
+                loads(LINES[i & 63])
+                publish(prebuilt)
+
+        def bridge_read(n: int) -> None:
+            for i in range(n):
+                for text in feed(framed[i & 63]):
+                    on_line(text, stamp)
+
+        def floor_read(n: int) -> None:
+            for i in range(n):
+                for text in framed[i & 63].split(b'\n')[:-1]:
+                    loads(text)
+                    publish(prebuilt)
+
+        main = _turns({'bridge': bridge, 'floor': floor, 'bridge_read': bridge_read,
+                       'floor_read': floor_read}, rounds, batch)
+        reading = parse_reading(LINES[0])
+        builder = ImuMessageBuilder('imu_link')
+        life_pub = getattr(node, '_imu_pub', None) or floor_pub
+        filled = builder.fill(reading, stamp)
+        pieces = {
+            'json.loads': lambda n: [loads(LINES[i & 63]) for i in range(n)],
+            'parse_reading': lambda n: [parse_reading(LINES[i & 63]) for i in range(n)],
+            'ImuMessageBuilder.fill': lambda n: [builder.fill(reading, stamp) for _ in range(n)],
+            'LineFramer.feed (1 line)': lambda n: [feed(framed[i & 63]) for i in range(n)],
+            'lifecycle publish': lambda n: [life_pub.publish(filled) for _ in range(n)],
+            'plain publish': lambda n: [publish(prebuilt) for _ in range(n)],
+            'time.time_ns': lambda n: [time.time_ns() for _ in range(n)],
+        }
+        temp_pub, temp = getattr(node, '_temp_pub', None), getattr(node, '_temp', None)
+        if temp_pub is not None and temp is not None:
+            filled_temp = temp.fill(41.0, stamp)
+            pieces['temperature publish'] = lambda n: [temp_pub.publish(filled_temp)
+                                                       for _ in range(n)]
+        parts = _turns(pieces, max(3, rounds // 2), batch)
+        say(f'cost per message: bridge {main["bridge"]["us"]:.1f} us, floor '
+            f'{main["floor"]["us"]:.1f} us ({path})')
+        return {'path': path, 'main': main, 'pieces': parts,
+                'published': getattr(node, 'published', None)}
+    finally:
+        node.trigger_shutdown()
+        node.destroy_node()
+        device.close()
+
+
+def stop_read(procs: Processes, stops: int, say: Say) -> Dict:
+    """Time how long ``HardwareInterface.stop_read`` takes while a device writes 1,000 lines/s."""
+    from imu_bridge.hardware_interface import HardwareInterface, InterfaceConfig
+
+    writer = Agent(procs, 'pty-writer', name='stop-writer')
+    path = writer.hello['path']
+    got = [0]
+
+    def sink(reading, stamp_ns: int) -> None:
+        got[0] += 1
+
+    hw = HardwareInterface(InterfaceConfig(serial_port=path), sink, logging.getLogger('bench'))
+    times: List[float] = []
+    try:
+        if not hw.open_device(path, 115200):
+            raise BenchError(f'cannot open {path}: {hw.link_detail}')
+        writer.call('stream', base=0, count=10 ** 12, rate=1000.0, drop=True)
+        for _ in range(stops):
+            hw.start_read()
+            before = got[0]
+            deadline = time.monotonic() + 2.0
+            while got[0] < before + 3:             # data flows through the reader
+                if time.monotonic() > deadline:
+                    raise BenchError('no data reached the in-process HardwareInterface')
+                time.sleep(0.001)
+            start = time.perf_counter()
+            hw.stop_read()
+            times.append((time.perf_counter() - start) * 1000.0)
+        writer.call('halt')
+    finally:
+        hw.close()
+        writer.close()
+    result = stats.summary(times)
+    say(f'stop_read(): p50 {result["p50"]:.3f} ms, p99 {result["p99"]:.3f} ms over {stops}')
+    return {'ms': result}

@@ -1,0 +1,220 @@
+"""
+Streams through a path: device writer -> (bridge, relay or nothing) -> observer.
+
+A :class:`Rig` pairs a writer agent with an observer agent. A trial arms the observer for one
+range of sequence numbers, lets the writer send it at a rate, waits for the tail to drain and
+reports what arrived; with ``record`` every message's send and receive time is kept, and with
+``cpu_pid`` the CPU a process used over the stream is read from /proc.
+"""
+
+import math
+import time
+from typing import Callable, Dict, List, Optional
+
+from . import stats
+from .procs import Agent, BenchError
+
+Say = Callable[[str], None]
+
+
+class Rig:
+    """A device writer and an observer, with a consumer (or nothing) in between."""
+
+    def __init__(self, writer: Agent, observer: Agent, say: Say, probe: bool = True,
+                 cpu_pid: Optional[int] = None, relay: Optional[Agent] = None) -> None:
+        self.writer = writer
+        self.observer = observer
+        self.relay = relay
+        self.say = say
+        self.cpu_pid = cpu_pid
+        self._base = 1
+        if probe:
+            self.probe()
+
+    def next_base(self, count: int) -> int:
+        base = self._base
+        self._base += count + 1000
+        return base
+
+    def probe(self, timeout: float = 30.0) -> float:
+        """Send probes until one arrives (DDS discovery); return how long it took."""
+        start = time.monotonic()
+        seen = self.observer.call('status')['probes']
+        while time.monotonic() - start < timeout:
+            self.writer.call('probe')
+            deadline = time.monotonic() + 0.25
+            while time.monotonic() < deadline:
+                if self.observer.call('status')['probes'] > seen:
+                    return time.monotonic() - start
+                time.sleep(0.01)
+        raise BenchError(f'no probe from {self.writer.name} reached {self.observer.name} '
+                         f'within {timeout:g} s')
+
+    def trial(self, rate: float, count: int, record: bool = False, settle: float = 0.5,
+              cpu: bool = False) -> Dict:
+        """
+        Send ``count`` messages at ``rate`` per second (0: as fast as the wire takes them).
+
+        :return: sent, received, lost, achieved send rate, receive rate, and with ``record``
+            the per-message latencies; with ``cpu`` the share of one core ``cpu_pid`` used.
+        """
+        base = self.next_base(count)
+        self.observer.call('arm', base=base, count=count, record=record)
+        relayed = self.relay.call('status')['received'] if self.relay else 0
+        cpu0 = stats.cpu_seconds(self.cpu_pid) if cpu else 0.0
+        ticks0 = stats.stat_cpu_seconds(self.cpu_pid) if cpu else 0.0
+        wall0 = time.monotonic()
+        self.writer.call('stream', base=base, count=count, rate=rate, record=record)
+        expected = count / rate if rate > 0 else 0.0
+        sent = self.writer.call('wait', timeout=max(120.0, 4 * expected))
+        wall1 = time.monotonic()
+        cpu1 = stats.cpu_seconds(self.cpu_pid) if cpu else 0.0
+        ticks1 = stats.stat_cpu_seconds(self.cpu_pid) if cpu else 0.0
+        status = self.drain(count, settle)
+        out = {'offered': rate, 'count': count, 'sent': sent['sent'],
+               'achieved': sent['achieved'], 'received': status['count'],
+               'lost': sent['sent'] - status['count'], 'error': sent['fault']}
+        if self.relay is not None:
+            # Where a loss happened: before the relay (the wire, the broker) or after it (DDS).
+            out['relay_received'] = self.relay.call('status')['received'] - relayed
+        if sent.get('acked') is False:
+            out['error'] = out['error'] or 'the broker did not acknowledge every message'
+        if status['count'] > 1 and status['last_ns'] > sent['t0_ns']:
+            out['delivered_rate'] = status['count'] / ((status['last_ns'] - sent['t0_ns']) / 1e9)
+        if cpu:
+            out['cpu_share'] = (cpu1 - cpu0) / (wall1 - wall0)
+            out['cpu_share_stat_ticks'] = (ticks1 - ticks0) / (wall1 - wall0)
+            out['cpu_window_s'] = wall1 - wall0
+        if record:
+            out.update(latencies(sent['send_ns'], base, self.observer.call('report')))
+        return out
+
+    def drain(self, count: int, settle: float, longest: float = 15.0) -> Dict:
+        """Wait until ``count`` arrived, or nothing more arrived for ``settle`` seconds."""
+        deadline = time.monotonic() + longest
+        status = self.observer.call('status')
+        last, since = status['count'], time.monotonic()
+        while status['count'] < count and time.monotonic() < deadline:
+            time.sleep(0.02)
+            status = self.observer.call('status')
+            if status['count'] != last:
+                last, since = status['count'], time.monotonic()
+            elif time.monotonic() - since > settle:
+                break
+        return status
+
+
+def latencies(send_ns: List[int], base: int, report: Dict) -> Dict:
+    """Join send and receive times by sequence number; return latencies in milliseconds."""
+    total, to_read, after_read = [], [], []
+    for seq, recv, stamp in zip(report['seqs'], report['recv_ns'], report['stamp_ns']):
+        index = seq - base
+        if 0 <= index < len(send_ns):
+            sent = send_ns[index]
+            total.append((recv - sent) / 1e6)
+            if stamp:
+                to_read.append((stamp - sent) / 1e6)
+                after_read.append((recv - stamp) / 1e6)
+    out = {'latency_ms': stats.summary(total), 'samples_ms': total}
+    if to_read:
+        # The stamp is the consumer's receive time: device -> consumer read, read -> subscriber.
+        out['to_read_ms'] = stats.summary(to_read)
+        out['read_to_subscriber_ms'] = stats.summary(after_read)
+    return out
+
+
+def latency_window(rig: Rig, rate: float, seconds: float, cpu: bool = False) -> Dict:
+    """Measure latency (and CPU) at ``rate`` for ``seconds``, after a short warm-up."""
+    rig.trial(rate, max(20, int(rate * 0.2)), settle=0.2)
+    result = rig.trial(rate, max(50, int(rate * seconds)), record=True, cpu=cpu)
+    lat = result['latency_ms']
+    text = (f'{rig.writer.name} -> {rig.observer.name} at {rate:g}/s: '
+            f'p50 {_ms(lat["p50"])} p99 {_ms(lat["p99"])} ms, lost {result["lost"]}')
+    if cpu:
+        text += f', cpu {100 * result["cpu_share"]:.1f} %'
+    rig.say(text)
+    return result
+
+
+def _ms(value: Optional[float]) -> str:
+    return '-' if value is None else f'{value:.3f}'
+
+
+def _round(rate: float) -> int:
+    digits = max(0, int(math.log10(rate)) - 1)
+    return int(round(rate / 10 ** digits) * 10 ** digits)
+
+
+def ladder(rig: Rig, seconds: float, start: float = 2000.0, cap: float = 512000.0,
+           refine: int = 2, retry: int = 1, min_count: int = 2000) -> Dict:
+    """
+    Find the highest offered rate that arrives complete, and on time.
+
+    A rate passes when every message arrives, the writer kept the rate (a pty pushes back on a
+    slow reader) and the messages arrived at 80 % of the rate or better (a broker's and a
+    socket's buffers would otherwise let a short step pass that the reader cannot sustain:
+    ``delivered_rate`` counts up to the last arrival). Rates double until one fails,
+    then the gap is bisected ``refine`` times (geometrically); a failure is retried ``retry``
+    times, because this machine is shared.
+    """
+    trials: List[Dict] = []
+
+    def passes(rate: float) -> bool:
+        count = max(min_count, int(rate * seconds))
+        for _ in range(1 + retry):
+            result = rig.trial(rate, count, settle=0.3)
+            trials.append(result)
+            ok = (not result['error'] and result['lost'] == 0
+                  and result['achieved'] >= 0.97 * rate
+                  and result.get('delivered_rate', 0) >= 0.8 * rate)
+            where = ''
+            if 'relay_received' in result and result['lost']:
+                where = f' ({result["sent"] - result["relay_received"]} before the relay)'
+            rig.say(f'  {rig.observer.name} offered {rate:,.0f}/s: sent at '
+                    f'{result["achieved"]:,.0f}/s, arrived at '
+                    f'{result.get("delivered_rate", 0):,.0f}/s, lost {result["lost"]}{where}'
+                    f'{" (" + result["error"] + ")" if result["error"] else ""}'
+                    f' -> {"pass" if ok else "fail"}')
+            if ok:
+                return True
+        return False
+
+    best: Optional[float] = None
+    fail: Optional[float] = None
+    rate = start
+    while rate <= cap:
+        if passes(rate):
+            best = rate
+            rate *= 2
+        else:
+            fail = rate
+            break
+    if best is None:
+        rate = start / 2
+        while rate >= 250 and best is None:
+            if passes(rate):
+                best = rate
+            else:
+                fail = rate
+                rate /= 2
+    for _ in range(refine):
+        if best is None or fail is None:
+            break
+        middle = _round(math.sqrt(best * fail))
+        if middle in (best, fail):
+            break
+        if passes(middle):
+            best = middle
+        else:
+            fail = middle
+    return {'lossless_rate': best, 'first_failing_rate': fail,
+            'capped': fail is None, 'trials': trials}
+
+
+def burst(rig: Rig, count: int) -> Dict:
+    """Send ``count`` messages as fast as the wire takes them; report what arrived."""
+    result = rig.trial(0, count, settle=1.0)
+    rig.say(f'  {rig.writer.name} -> {rig.observer.name} burst of {count:,}: sent at '
+            f'{result["achieved"]:,.0f}/s, received {result["received"]:,} '
+            f'({result.get("delivered_rate", 0):,.0f}/s), lost {result["lost"]:,}')
+    return result
