@@ -64,6 +64,8 @@ class ImuBridgeNode(LifecycleNode):
         self._state = 'unconfigured'
         self._rate_window = (0.0, 0)         # (monotonic time, published) of the last tick
         self._rate_hz = 0.0
+        self._temp_period_ns = 0
+        self._temp_due_ns = 0
         self.published = 0
         super().__init__(node_name, **kwargs)
         self._refused = declare_all(self)
@@ -128,6 +130,9 @@ class ImuBridgeNode(LifecycleNode):
         self._imu = ImuMessageBuilder(frame, p('accel_units'), p('gyro_units'), p('axes'),
                                       accel_cov, gyro_cov)
         self._temp = TemperatureMessageBuilder(frame) if p('publish_temperature') else None
+        rate = p('temperature_rate_hz')
+        self._temp_period_ns = int(1e9 / rate) if rate > 0 else 0
+        self._temp_due_ns = 0
 
     # -- transitions --------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -227,8 +232,10 @@ class ImuBridgeNode(LifecycleNode):
 
     # -- the per-message path (reader thread) ------------------------------------------------
     def _on_reading(self, reading: ImuReading, stamp_ns: int) -> None:
-        self._imu_pub.publish(self._imu.fill(reading, stamp_ns))
-        if self._temp is not None and reading.temperature is not None:
+        self._imu_pub.publish(self._imu.serialized(reading, stamp_ns))
+        if self._temp is not None and reading.temperature is not None \
+                and stamp_ns >= self._temp_due_ns:
+            self._temp_due_ns = stamp_ns + self._temp_period_ns
             self._temp_pub.publish(self._temp.fill(reading.temperature, stamp_ns))
         self.published += 1
 

@@ -7,12 +7,16 @@ a unit scale, so the published vectors are SI (m/s^2, rad/s) in the frame ``fram
 
 Building a message (header, three vectors, three covariance arrays) costs more than filling one, so
 each builder owns one message and refills it; the caller publishes it before the next fill
-(publishing copies it).
+(publishing copies it). Turning the Python message into CDR costs about as much again, although
+only the stamp and six numbers change: :meth:`ImuMessageBuilder.serialized` serializes the
+message once and then patches those bytes in place, for ``publish(bytes)``.
 """
 
 import math
+import struct
 from typing import List, Sequence, Tuple
 
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu, Temperature
 
 from .imu_parser import ImuReading
@@ -90,6 +94,7 @@ class ImuMessageBuilder:
         a, g = ACCEL_SCALE[accel_units], GYRO_SCALE[gyro_units]
         self._accel_map = tuple((i, s * a) for i, s in mapping)
         self._gyro_map = tuple((i, s * g) for i, s in mapping)
+        self._cdr, self._offsets = _cdr_template(msg)
 
     def fill(self, reading: ImuReading, stamp_ns: int) -> Imu:
         """
@@ -107,6 +112,49 @@ class ImuMessageBuilder:
         out = self._gyro
         out.x, out.y, out.z = v[ax] * sx, v[ay] * sy, v[az] * sz
         return self.msg
+
+    def serialized(self, reading: ImuReading, stamp_ns: int) -> bytes:
+        """
+        Return the CDR bytes of the message :meth:`fill` would give, for ``publish(bytes)``.
+
+        A test checks that these bytes deserialize to exactly what :meth:`fill` builds.
+        """
+        buf, (stamp_at, gyro_at, accel_at, pack_stamp, pack_vector) = self._cdr, self._offsets
+        pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
+        (ax, sx), (ay, sy), (az, sz) = self._gyro_map
+        v = reading.gyro
+        pack_vector(buf, gyro_at, v[ax] * sx, v[ay] * sy, v[az] * sz)
+        (ax, sx), (ay, sy), (az, sz) = self._accel_map
+        v = reading.accel
+        pack_vector(buf, accel_at, v[ax] * sx, v[ay] * sy, v[az] * sz)
+        return bytes(buf)
+
+
+def _cdr_template(msg: Imu):
+    """
+    Serialize ``msg`` once and find where its stamp and vectors sit in the bytes.
+
+    The places are found, not computed, so nothing here depends on CDR's alignment rules: the
+    stamp and the vectors are set to marker values, serialized, and looked up.
+    """
+    markers = (-123456789, 987654321, 0.0123456789012345, 0.0234567890123456)
+    probe = Imu()
+    probe.header.frame_id = msg.header.frame_id
+    probe.orientation_covariance = msg.orientation_covariance
+    probe.linear_acceleration_covariance = msg.linear_acceleration_covariance
+    probe.angular_velocity_covariance = msg.angular_velocity_covariance
+    probe.header.stamp.sec, probe.header.stamp.nanosec = markers[0], markers[1]
+    probe.angular_velocity.x = probe.angular_velocity.y = probe.angular_velocity.z = markers[2]
+    probe.linear_acceleration.x = markers[3]
+    probe.linear_acceleration.y = probe.linear_acceleration.z = markers[3]
+    data = serialize_message(probe)
+    order = '<' if data[1] == 1 else '>'            # the CDR encapsulation header says
+    stamp = struct.Struct(order + 'iI')
+    vector = struct.Struct(order + 'ddd')
+    stamp_at = data.index(stamp.pack(markers[0], markers[1]))
+    gyro_at = data.index(vector.pack(*[markers[2]] * 3))
+    accel_at = data.index(vector.pack(*[markers[3]] * 3))
+    return bytearray(data), (stamp_at, gyro_at, accel_at, stamp.pack_into, vector.pack_into)
 
 
 class TemperatureMessageBuilder:

@@ -94,6 +94,9 @@ PARAMETERS: List[Spec] = [
          'when set, the covariance diagonal is their squares.', validate=_stddev3),
     Spec('publish_temperature', True, 'Publish the Temp field as sensor_msgs/Temperature.'),
     Spec('temperature_topic', 'temperature', 'Topic of the sensor_msgs/Temperature messages.'),
+    Spec('temperature_rate_hz', 10.0, 'Most Temperature messages per second (each with the stamp '
+         'of its Imu message); 0 publishes one per reading. A chip temperature changes slowly, '
+         'and a publish per reading costs as much as the Imu one.', float_range=(0.0, 100000.0)),
     Spec('qos.reliability', 'reliable', 'Reliability of the imu_data and temperature '
          'publishers (best_effort matches the sensor-data profile).',
          choices=('reliable', 'best_effort')),

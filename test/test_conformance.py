@@ -1,6 +1,7 @@
 """REP-145 / REP-103 output: covariances, SI units, axis mapping, temperature, QoS profiles."""
 
 import math
+import time
 
 from harness import probe_until_received, reading_line, SEED_LINE, wait_until
 import pytest
@@ -73,7 +74,7 @@ def test_axis_mapping_applies_to_both_vectors(ros, device, make_bridge):
 
 def test_temperature_same_stamp_and_frame(ros, device, make_bridge):
     temps = ros.subscribe(Temperature, 'temperature')
-    node, sub = activate(ros, device, make_bridge, frame_id='imu_top')
+    node, sub = activate(ros, device, make_bridge, frame_id='imu_top', temperature_rate_hz=0.0)
     assert wait_until(lambda: len(temps) > 0, 5)
     temps.clear()
     msg = one_message(device, sub)
@@ -111,3 +112,38 @@ def test_qos_profiles(ros, device, make_bridge, reliability):
         assert wait_until(lambda: 4.0 in reliable.values(), 5)
     else:   # a reliable subscriber is incompatible with a best-effort publisher
         assert not wait_until(lambda: len(reliable) > 0, 0.5)
+
+
+def test_temperature_rate_is_limited(ros, device, make_bridge):
+    temps = ros.subscribe(Temperature, 'temperature')
+    node, sub = activate(ros, device, make_bridge, temperature_rate_hz=5.0)
+    assert wait_until(lambda: len(temps) > 0, 5)
+    temps.clear()
+    for i in range(50):                      # 50 readings in about half a second
+        device.write(reading_line(i) + b'\n')
+        time.sleep(0.01)
+    assert sub.wait_count(50)
+    assert wait_until(lambda: len(temps) >= 2, 2)
+    assert 2 <= len(temps) <= 4, len(temps)  # 5 Hz over ~0.5-0.7 s
+    imu_stamps = {(m.header.stamp.sec, m.header.stamp.nanosec) for m in sub.messages}
+    assert all((t.header.stamp.sec, t.header.stamp.nanosec) in imu_stamps
+               for t in temps.messages)
+
+
+@pytest.mark.parametrize('frame_id, axes, units', [
+    ('imu_link', ['x', 'y', 'z'], ('m/s^2', 'rad/s')),
+    ('a', ['-z', 'x', '-y'], ('g', 'deg/s')),
+    ('a_much_longer_frame_name_x', ['y', 'z', 'x'], ('m/s^2', 'deg/s')),
+])
+def test_serialized_bytes_equal_the_filled_message(frame_id, axes, units):
+    from imu_bridge.imu_parser import ImuReading
+    from imu_bridge.messages import ImuMessageBuilder
+    from rclpy.serialization import deserialize_message, serialize_message
+    builder = ImuMessageBuilder(frame_id, units[0], units[1], axes,
+                                [0.1 * i for i in range(9)], [0.2] * 9)
+    for i, stamp in enumerate([0, 1, 1_797_000_000_123_456_789, 2**31 * 10**9 - 1]):
+        reading = ImuReading((0.1 * i, -2.5, 9.81), (-0.01, 0.02 * i, 3.0), 40.0)
+        raw = builder.serialized(reading, stamp)
+        filled = builder.fill(reading, stamp)
+        assert raw == serialize_message(filled)
+        assert deserialize_message(raw, Imu) == filled
