@@ -236,8 +236,9 @@ class HardwareInterface:
     def mqtt_configure(self) -> None:
         """Create the MQTT client from ``config.mqtt``."""
         self.close_mqtt_conn()
-        self._mqtt = MqttLink(self.config.mqtt, self._on_payload, self._on_link, self._log)
-        self._mqtt.configure()
+        link = MqttLink(self.config.mqtt, self._on_payload, self._on_link, self._log)
+        link.configure()            # raises TransportError for unusable settings: keep nothing
+        self._mqtt = link
 
     def mqtt_connect(self) -> None:
         """

@@ -24,13 +24,14 @@ import json
 import os
 from pathlib import Path
 import select
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -167,7 +168,7 @@ class Broker:
                        'log_type warning\n')
         conf = procs.log_dir / 'mosquitto.conf'
         conf.write_text(self.config)
-        binary = 'mosquitto' if _which('mosquitto') else '/usr/sbin/mosquitto'
+        binary = shutil.which('mosquitto') or '/usr/sbin/mosquitto'   # sbin: not always in PATH
         with procs.log('mosquitto') as log:
             self.proc = subprocess.Popen([binary, '-c', str(conf)], stdout=subprocess.DEVNULL,
                                          stderr=log, start_new_session=True)
@@ -188,14 +189,6 @@ class Broker:
 
     def __repr__(self) -> str:
         return f'<mosquitto :{self.port}>'
-
-
-def _which(name: str) -> Optional[str]:
-    for directory in os.environ.get('PATH', '').split(os.pathsep):
-        candidate = os.path.join(directory, name)
-        if os.access(candidate, os.X_OK):
-            return candidate
-    return None
 
 
 class RosControl:

@@ -23,6 +23,7 @@ import os
 from pathlib import Path
 import random
 import re
+import shutil
 import socket
 import subprocess
 import sys
@@ -205,7 +206,7 @@ class Mosquitto:
     def start(self, timeout: float = 10.0) -> 'Mosquitto':
         conf = self.directory / f'mosquitto-{self.port}.conf'
         conf.write_text(self.config)
-        binary = 'mosquitto' if _which('mosquitto') else '/usr/sbin/mosquitto'
+        binary = shutil.which('mosquitto') or '/usr/sbin/mosquitto'   # sbin: not always in PATH
         with open(self.log_path, 'ab') as log:       # stderr: unbuffered, line by line
             self.proc = subprocess.Popen([binary, '-c', str(conf)],
                                          stdout=subprocess.DEVNULL, stderr=log)
@@ -235,14 +236,6 @@ class Mosquitto:
     def wait_log(self, pattern: str, timeout: float = 5.0) -> bool:
         regex = re.compile(pattern)
         return wait_until(lambda: regex.search(self.log()), timeout, 0.02)
-
-
-def _which(name: str) -> Optional[str]:
-    for directory in os.environ.get('PATH', '').split(os.pathsep):
-        candidate = os.path.join(directory, name)
-        if os.access(candidate, os.X_OK):
-            return candidate
-    return None
 
 
 class MqttPublisher:
