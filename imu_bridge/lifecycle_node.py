@@ -263,18 +263,21 @@ class ImuBridgeNode(LifecycleNode):
         except TransportError as exc:
             self.get_logger().warning(f'command not sent: {exc}', throttle_duration_sec=5.0)
 
+    def _measure_rate(self) -> None:
+        # Once per diagnostics tick: messages published since the last tick, per second.
+        now = time.monotonic()
+        then, count = self._rate_window
+        if self._state != 'active':
+            self._rate_hz = 0.0
+        elif now - then >= 0.5:
+            self._rate_hz = (self.published - count) / (now - then)
+            self._rate_window = (now, self.published)
+
     def health(self) -> Optional[Health]:
         """Return the bridge's health now, or None while unconfigured."""
         hw = self._hw
         if hw is None:
             return None
-        now = time.monotonic()
-        then, count = self._rate_window
-        if self._state == 'active' and now - then >= 0.5:
-            self._rate_hz = (self.published - count) / (now - then)
-            self._rate_window = (now, self.published)
-        elif self._state != 'active':
-            self._rate_hz = 0.0
         last = hw.counters.last_stamp_ns
         return Health(
             transport=hw.transport, address=hw.config.address, state=self._state,
@@ -286,6 +289,7 @@ class ImuBridgeNode(LifecycleNode):
             parse_errors=dict(hw.counters.parse_errors))
 
     def _publish_diagnostics(self) -> None:
+        self._measure_rate()
         health = self.health()
         if health is None or self._diag_pub is None:
             return
