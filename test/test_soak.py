@@ -267,6 +267,8 @@ def test_serial_shutdown_from(state, ros, device, make_bridge):
     finally:
         stream.stop()
     assert not ros.change_state(NODE, 'configure'), 'finalized must be final'
+    assert not ros.change_state(NODE, 'shutdown'), 'finalized has no shutdown of its own'
+    assert ros.get_state(NODE) == 'finalized'
 
 
 @pytest.mark.parametrize('state', ['unconfigured', 'inactive', 'active'])
@@ -292,3 +294,5 @@ def test_mqtt_shutdown_from(state, ros, broker, make_bridge):
     finally:
         stream.stop()
     assert not ros.change_state(NODE, 'configure'), 'finalized must be final'
+    assert not ros.change_state(NODE, 'shutdown'), 'finalized has no shutdown of its own'
+    assert ros.get_state(NODE) == 'finalized'
