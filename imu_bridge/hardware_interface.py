@@ -65,7 +65,6 @@ class Counters:
     """What came in and what happened to it."""
 
     received: int = 0
-    parsed: int = 0
     oversize: int = 0
     parse_errors: Counter = field(default_factory=Counter)
     last_stamp_ns: int = 0
@@ -77,7 +76,7 @@ class Counters:
 
 
 class _Throttle:
-    """Let one line through per ``period`` seconds per key; count the ones held back."""
+    """Let one log line through per ``period`` seconds per key."""
 
     def __init__(self, period: float = 5.0) -> None:
         self.period = period
@@ -301,7 +300,6 @@ class HardwareInterface:
         counters.last_stamp_ns = stamp_ns
         reading = self.parse_data(data)
         if reading is not None:
-            counters.parsed += 1
             self.publish_imu_data(reading, stamp_ns)
 
     def _on_payload(self, data: bytes, stamp_ns: int) -> None:

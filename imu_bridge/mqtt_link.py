@@ -47,6 +47,15 @@ except ImportError:                       # paho-mqtt 1.6.x
 PAHO_MAJOR = 1 if CallbackAPIVersion is None else 2
 
 
+def new_client(client_id: str, clean_session: bool = True) -> mqtt.Client:
+    """Return an MQTT 3.1.1 client with the 2.x callback signatures under 2.x, as 1.6 has."""
+    if CallbackAPIVersion is not None:
+        return mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id,
+                           clean_session=clean_session, protocol=mqtt.MQTTv311)
+    return mqtt.Client(client_id=client_id, clean_session=clean_session,
+                       protocol=mqtt.MQTTv311)
+
+
 @dataclass
 class MqttSettings:
     """What a connection needs; ``password`` never appears in a log line or repr."""
@@ -171,12 +180,7 @@ class MqttLink:
                                  'mqtt.username is empty: MQTT sends a password only with a '
                                  'user name')
         context = self._tls_context() if s.tls_enabled else None
-        if CallbackAPIVersion is not None:
-            client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=self.client_id,
-                                 clean_session=s.clean_session, protocol=mqtt.MQTTv311)
-        else:
-            client = mqtt.Client(client_id=self.client_id, clean_session=s.clean_session,
-                                 protocol=mqtt.MQTTv311)
+        client = new_client(self.client_id, s.clean_session)
         if s.username:
             client.username_pw_set(s.username, s.password or None)
         if context is not None:

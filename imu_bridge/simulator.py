@@ -142,22 +142,25 @@ class PtyDevice:
                 pass
 
 
-def mqtt_sender(host: str, port: int, topic: str, qos: int) -> Callable[[bytes], bool]:
-    """Return a function that publishes one payload; paho 1.6 and 2.x both work."""
-    import paho.mqtt.client as mqtt
-    try:
-        from paho.mqtt.enums import CallbackAPIVersion
-        client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=f'fake_esp32-{os.getpid()}')
-    except ImportError:
-        client = mqtt.Client(client_id=f'fake_esp32-{os.getpid()}')
-    client.connect(host, port, keepalive=20)
-    client.loop_start()
+class MqttDevice:
+    """The device as an MQTT client: each line becomes one message on ``topic``."""
 
-    def send(payload: bytes) -> bool:
-        client.publish(topic, payload.rstrip(b'\n'), qos=qos)
+    def __init__(self, host: str, port: int, topic: str, qos: int) -> None:
+        from .mqtt_link import new_client
+        self.client = new_client(f'fake_esp32-{os.getpid()}')
+        self.topic, self.qos = topic, qos
+        self.client.connect(host, port, keepalive=20)
+        self.client.loop_start()
+
+    def try_write(self, payload: bytes) -> bool:
+        """Publish one line (without its newline) as one message."""
+        self.client.publish(self.topic, payload.rstrip(b'\n'), qos=self.qos)
         return True
-    send.close = lambda: (client.disconnect(), client.loop_stop())
-    return send
+
+    def close(self) -> None:
+        """Disconnect and stop paho's thread."""
+        self.client.disconnect()
+        self.client.loop_stop()
 
 
 def run(write: Callable[[bytes], bool], rate: float, seconds: float, faults: float,
@@ -206,13 +209,12 @@ def main(argv=None) -> int:
     try:
         if args.mqtt:
             host, _, port = args.mqtt.rpartition(':')
-            write = mqtt_sender(host or 'localhost', int(port), args.topic, args.qos)
+            device = MqttDevice(host or 'localhost', int(port), args.topic, args.qos)
             print(f'fake_esp32: publishing on {args.mqtt} topic {args.topic}', flush=True)
         else:
             device = PtyDevice(args.link)
-            write = device.try_write
             print(device.link or device.path, flush=True)
-        run(write, args.rate, args.seconds, args.faults, args.seed)
+        run(device.try_write, args.rate, args.seconds, args.faults, args.seed)
     except KeyboardInterrupt:
         pass
     except OSError as exc:
@@ -222,8 +224,6 @@ def main(argv=None) -> int:
     finally:
         if device is not None:
             device.close()
-        elif args.mqtt and 'write' in locals() and hasattr(write, 'close'):
-            write.close()
     return 0
 
 

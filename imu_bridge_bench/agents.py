@@ -551,12 +551,8 @@ def _prebuilt_imu():
 
 
 def _paho_client(client_id: str):
-    import paho.mqtt.client as mqtt
-    try:
-        from paho.mqtt.enums import CallbackAPIVersion
-        return mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id)
-    except ImportError:
-        return mqtt.Client(client_id=client_id)
+    from imu_bridge.mqtt_link import new_client
+    return new_client(client_id)
 
 
 ROLES = {

@@ -242,13 +242,8 @@ class MqttPublisher:
     """Another MQTT client, as the ESP32 would be."""
 
     def __init__(self, port: int, topic: str = 'esp32/imu', qos: int = 1) -> None:
-        import paho.mqtt.client as mqtt
-        try:
-            from paho.mqtt.enums import CallbackAPIVersion
-            self.client = mqtt.Client(CallbackAPIVersion.VERSION2,
-                                      client_id=f'test-esp32-{random.randrange(1 << 30)}')
-        except ImportError:
-            self.client = mqtt.Client(client_id=f'test-esp32-{random.randrange(1 << 30)}')
+        from imu_bridge.mqtt_link import new_client
+        self.client = new_client(f'test-esp32-{random.randrange(1 << 30)}')
         self.topic = topic
         self.qos = qos
         self.client.connect('127.0.0.1', port, keepalive=20)
