@@ -308,16 +308,18 @@ class RosSubscriber(Observer):
     40,000/s, so that a loss it counts is the bridge's.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, reliability: str = 'reliable') -> None:
         super().__init__()
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Imu
+        policy = {'reliable': ReliabilityPolicy.RELIABLE,
+                  'best_effort': ReliabilityPolicy.BEST_EFFORT}[reliability]
         self.ros = _Ros('imu_bench_subscriber')
         self.imu = Imu
         self.offsets = wire.cdr_offsets()
         self.sub = self.ros.node.create_subscription(
             Imu, 'imu_data', lambda _: None,
-            QoSProfile(depth=SUBSCRIBER_DEPTH, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+            QoSProfile(depth=SUBSCRIBER_DEPTH, reliability=policy), raw=True)
         self._running = True
         self._thread = threading.Thread(target=self._take_loop, name='take', daemon=True)
         self._thread.start()
@@ -559,7 +561,7 @@ ROLES = {
     'pty-writer': lambda a: PtyWriter(),
     'mqtt-writer': lambda a: MqttWriter(a.port, a.topic, a.qos),
     'ros-talker': lambda a: RosTalker(),
-    'ros-subscriber': lambda a: RosSubscriber(),
+    'ros-subscriber': lambda a: RosSubscriber(a.reliability),
     'pty-reader': lambda a: PtyReader(a.path),
     'paho-reader': lambda a: PahoReader(a.port, a.topic, a.qos),
     'serial-relay': lambda a: SerialRelay(a.path),
@@ -604,6 +606,8 @@ def main(argv=None) -> int:
     parser.add_argument('--port', type=int, default=1883)
     parser.add_argument('--topic', default='esp32/imu')
     parser.add_argument('--qos', type=int, default=1)
+    parser.add_argument('--reliability', choices=('reliable', 'best_effort'), default='reliable',
+                        help='of the ros-subscriber (a best-effort bridge matches no other)')
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     # The reply channel is a private copy of stdout; fd 1 goes to stderr, so that nothing a

@@ -54,7 +54,11 @@ def run_once(plan: sections.Plan, only: List[str], log_dir: Path) -> Dict:
     procs = Processes(log_dir)
     try:
         ros = procs.add(RosControl())
-        subscriber = Agent(procs, 'ros-subscriber')
+        # A best-effort bridge (--bridge-param qos.reliability:=best_effort) matches only a
+        # best-effort subscriber. The floors publish reliably: they match either, and deliver to
+        # a best-effort one without acknowledgements, as the bridge then does.
+        subscriber = Agent(procs, 'ros-subscriber', '--reliability',
+                           plan.bridge_params.get('qos.reliability', 'reliable'))
         steps = {
             'cost': lambda: inproc.cost_per_message(ros, plan.cost_rounds, plan.cost_batch, _say,
                                                     plan.bridge_params),
