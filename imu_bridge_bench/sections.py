@@ -71,6 +71,17 @@ def _ladder(rig: Rig, plan: Plan) -> Dict:
                   retry=plan.retry)
 
 
+def _relay_floor(plan: Plan, writer: Agent, relay: Agent, subscriber: Agent, say: Say) -> Dict:
+    """Measure a minimal relay as the bridge is measured (lossless rate only with context)."""
+    rig = Rig(writer, subscriber, say, cpu_pid=relay.pid, relay=relay)
+    out = {'latency': _latencies(rig, plan, plan.window_seconds, cpu=True)}
+    if plan.context:
+        out['ladder'] = _ladder(rig, plan)
+    relay.close()
+    writer.close()
+    return out
+
+
 def _start_bridge(procs: Processes, ros: RosControl, plan: Plan, name: str, **params) -> Bridge:
     bridge = Bridge(procs, ros, name, **dict(params, **plan.bridge_params))
     deadline = time.monotonic() + 30.0
@@ -165,12 +176,7 @@ def serial(plan: Plan, procs: Processes, ros: RosControl, subscriber: Agent, say
     say('serial floor: minimal relay (pyserial, split, json.loads, fill, publish)')
     writer = Agent(procs, 'pty-writer', name='pty-writer-relay')
     relay = Agent(procs, 'serial-relay', '--path', writer.hello['path'])
-    rig = Rig(writer, subscriber, say, cpu_pid=relay.pid, relay=relay)
-    out['relay'] = {'latency': _latencies(rig, plan, plan.window_seconds, cpu=True)}
-    if plan.context:
-        out['relay']['ladder'] = _ladder(rig, plan)
-    relay.close()
-    writer.close()
+    out['relay'] = _relay_floor(plan, writer, relay, subscriber, say)
 
     say('serial: the bridge (python -m imu_bridge.lifecycle_node)')
     writer = Agent(procs, 'pty-writer', name='pty-writer-bridge')
@@ -228,12 +234,7 @@ def mqtt(plan: Plan, procs: Processes, ros: RosControl, subscriber: Agent, say: 
                    '--qos', '1', name='mqtt-writer-relay')
     relay = Agent(procs, 'mqtt-relay', '--port', str(broker.port), '--topic', topic,
                   '--qos', '1')
-    rig = Rig(writer, subscriber, say, cpu_pid=relay.pid, relay=relay)
-    out['relay'] = {'latency': _latencies(rig, plan, plan.window_seconds, cpu=True)}
-    if plan.context:
-        out['relay']['ladder'] = _ladder(rig, plan)
-    relay.close()
-    writer.close()
+    out['relay'] = _relay_floor(plan, writer, relay, subscriber, say)
 
     for qos in (1, 0):
         topic = f'bench/bridge{qos}'
