@@ -118,20 +118,20 @@ class _SslSocket(ssl.SSLSocket):
     """
 
     def recv(self, buflen: int = 1024, flags: int = 0) -> bytes:
-        try:
-            return super().recv(buflen, flags)
-        except (ssl.SSLWantReadError, ssl.SSLWantWriteError):
-            raise
-        except ssl.SSLError as exc:
-            raise ConnectionResetError(str(exc)) from exc
+        return _as_lost_connection(super().recv, buflen, flags)
 
     def send(self, data, flags: int = 0) -> int:
-        try:
-            return super().send(data, flags)
-        except (ssl.SSLWantReadError, ssl.SSLWantWriteError):
-            raise
-        except ssl.SSLError as exc:
-            raise ConnectionResetError(str(exc)) from exc
+        return _as_lost_connection(super().send, data, flags)
+
+
+def _as_lost_connection(call, *args):
+    """Call a TLS socket method; an SSL failure (not a want-read/write) becomes a reset."""
+    try:
+        return call(*args)
+    except (ssl.SSLWantReadError, ssl.SSLWantWriteError):
+        raise
+    except ssl.SSLError as exc:
+        raise ConnectionResetError(str(exc)) from exc
 
 
 # CONNACK return codes (MQTT 3.1.1) and the reason codes paho 2.x turns them into.

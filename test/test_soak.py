@@ -244,6 +244,13 @@ def go_to(ros, state: str) -> None:
     assert ros.get_state(NODE) == state
 
 
+def assert_stays_finalized(ros) -> None:
+    """Check that finalized is final: no transition, not even a second shutdown, leaves it."""
+    assert not ros.change_state(NODE, 'configure'), 'finalized must be final'
+    assert not ros.change_state(NODE, 'shutdown'), 'finalized has no shutdown of its own'
+    assert ros.get_state(NODE) == 'finalized'
+
+
 @pytest.mark.parametrize('state', ['unconfigured', 'inactive', 'active'])
 def test_serial_shutdown_from(state, ros, device, make_bridge):
     node = make_bridge(serial__port=device.link)
@@ -266,9 +273,7 @@ def test_serial_shutdown_from(state, ros, device, make_bridge):
         assert not wait_until(lambda: node.published != published or len(sub) != count, 0.5)
     finally:
         stream.stop()
-    assert not ros.change_state(NODE, 'configure'), 'finalized must be final'
-    assert not ros.change_state(NODE, 'shutdown'), 'finalized has no shutdown of its own'
-    assert ros.get_state(NODE) == 'finalized'
+    assert_stays_finalized(ros)
 
 
 @pytest.mark.parametrize('state', ['unconfigured', 'inactive', 'active'])
@@ -293,6 +298,4 @@ def test_mqtt_shutdown_from(state, ros, broker, make_bridge):
         assert not wait_until(lambda: node.published != published or len(sub) != count, 0.5)
     finally:
         stream.stop()
-    assert not ros.change_state(NODE, 'configure'), 'finalized must be final'
-    assert not ros.change_state(NODE, 'shutdown'), 'finalized has no shutdown of its own'
-    assert ros.get_state(NODE) == 'finalized'
+    assert_stays_finalized(ros)
