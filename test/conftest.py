@@ -15,12 +15,20 @@
 """Fixtures: each test gets its own ROS domain, pty device and broker, and ends them all."""
 
 import os
+import random
 
 from harness import Mosquitto, RosHarness
 from imu_bridge.lifecycle_node import ImuBridgeNode
 from imu_bridge.simulator import PtyDevice
 import pytest
 from rclpy.parameter import Parameter
+
+# Isolation must not depend on who starts pytest (make test, a bare `pytest`, `colcon test`):
+# DDS discovery stays on this host, and no static peer list reaches beyond it. rcl reads these
+# when a context is initialised, not at import, so this is in time for every context of the run
+# and is inherited by every process a test starts.
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.pop('ROS_STATIC_PEERS', None)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -33,6 +41,14 @@ def pytest_collection_modifyitems(config, items):
 def pytest_configure(config):
     config.addinivalue_line('markers', 'mqtt: needs a mosquitto broker')
     config.addinivalue_line('markers', 'slow: long-running (soak, many rounds)')
+
+
+@pytest.fixture(autouse=True)
+def ros_domain(monkeypatch) -> int:
+    """Give each test a ROS domain of its own, for its contexts and the processes it starts."""
+    domain = random.randint(1, 100)
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+    return domain
 
 
 @pytest.fixture

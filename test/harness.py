@@ -97,7 +97,8 @@ class RosHarness:
     """A context on a random domain, an executor on a thread, and a client node."""
 
     def __init__(self) -> None:
-        self.domain_id = random.randint(1, 100)
+        # conftest gives every test its own domain in ROS_DOMAIN_ID; outside pytest, pick one.
+        self.domain_id = int(os.environ.get('ROS_DOMAIN_ID') or random.randint(1, 100))
         self.context = Context()
         rclpy.init(context=self.context, domain_id=self.domain_id)
         self.client = rclpy.create_node(f'test_client_{os.getpid()}', context=self.context)

@@ -1,0 +1,37 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""The suite isolates itself, whoever starts pytest: localhost discovery, a domain per test."""
+
+import json
+import os
+import subprocess
+import sys
+
+
+def test_discovery_is_limited_to_localhost_in_the_test_and_its_children(ros_domain):
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert 'ROS_STATIC_PEERS' not in os.environ
+    child = subprocess.run(
+        [sys.executable, '-c', 'import json, os; print(json.dumps(dict(os.environ)))'],
+        capture_output=True, text=True, timeout=30, check=True)
+    env = json.loads(child.stdout)
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert env['ROS_DOMAIN_ID'] == str(ros_domain)
+
+
+def test_the_harness_context_uses_the_tests_domain(ros, ros_domain):
+    assert ros.domain_id == ros_domain
+    assert ros.context.get_domain_id() == ros_domain
+    assert ros.env['ROS_DOMAIN_ID'] == str(ros_domain)
