@@ -13,10 +13,11 @@
 # limitations under the License.
 
 """
-Reassemble newline-terminated JSON objects from a byte stream.
+Reassemble newline-terminated JSON messages from a byte stream.
 
-The framer knows nothing of ROS or of JSON beyond its braces; it only decides which bytes form one
-message. It is fed whatever a read returned and yields complete candidate lines.
+The framer knows nothing of ROS or of JSON beyond its brackets; it only decides which bytes form
+one message. It is fed whatever a read returned and yields complete candidate lines: an object
+``{...}``, or a batch ``[{...},...]``.
 """
 
 from typing import List
@@ -27,15 +28,17 @@ _STRIP = b' \t\r\n\x00\x0b\x0c'
 
 class LineFramer:
     r"""
-    Split a byte stream into JSON object lines, keeping what is not complete yet.
+    Split a byte stream into JSON message lines, keeping what is not complete yet.
 
     Rules, in order:
 
     * the stream is cut at ``\n``; the last piece, without a newline yet, waits for more data;
-    * a line is trimmed, and anything before its first ``{`` is dropped (counted as discarded);
-    * a line that has a ``{`` but no ``}`` yet is kept and completed by the next line(s), as a
-      device may break one object over several lines;
-    * what follows the last ``}`` of a line is dropped (counted);
+    * a message starts at the first ``{`` of a line, or at a ``[`` that only white space
+      separates from that ``{`` (a batch); anything before it is dropped (counted as discarded);
+      a log line such as ``[  123][I] boot`` is therefore garbage, not a batch;
+    * a line that has the start but not yet the matching last ``}`` (``]`` for a batch) is kept
+      and completed by the next line(s), as a device may break one message over several lines;
+    * what follows the last ``}`` (``]``) of a line is dropped (counted);
     * nothing held may exceed ``max_line_bytes``: past it the held bytes are dropped, the
       overflow is counted and the rest of that line, up to the next newline, is skipped.
 
@@ -69,7 +72,7 @@ class LineFramer:
         Add the bytes of one read and return the complete message lines they finish.
 
         :param data: bytes as read from the device, cut anywhere.
-        :return: complete lines, each starting with ``{`` and ending with ``}``.
+        :return: complete lines, each ``{...}`` or ``[...]``.
         """
         if b'\n' not in data:
             self._append_tail(data)
@@ -120,7 +123,12 @@ class LineFramer:
         if start < 0:
             self.bytes_discarded += len(line.strip(_STRIP))
             return
-        end = line.rfind(b'}')
+        close = b'}'
+        if start:
+            bracket = line.rfind(b'[', 0, start)
+            if bracket >= 0 and not line[bracket + 1:start].strip(_STRIP):
+                start, close = bracket, b']'
+        end = line.rfind(close)
         if end < start:
             self.bytes_discarded += len(line[:start].strip(_STRIP))
             held = line[start:] + b'\n'

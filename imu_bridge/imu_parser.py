@@ -23,12 +23,15 @@ The device format::
 
     {"accel":{"x":0.037,"y":-1.164,"z":9.775},"gyro":{"x":-0.024,"y":-0.014,"z":-0.001},"Temp":41.01}
 
-Missing vectors or axes read as 0.0; a missing ``Temp`` reads as ``None``.
+Missing vectors or axes read as 0.0; a missing ``Temp`` reads as ``None``. A sample may carry its
+device time (a non-negative number under ``time_field``, ``t`` by default), and a message may be a
+batch of samples: a JSON array of sample objects, or ``{"samples": [...]}``. See
+``docs/protocol.md``.
 """
 
 import json
 import math
-from typing import NamedTuple, Optional, Tuple, Union
+from typing import List, NamedTuple, Optional, Tuple, Union
 
 Vector = Tuple[float, float, float]
 _ZERO: Vector = (0.0, 0.0, 0.0)
@@ -50,14 +53,24 @@ class ImuReading(NamedTuple):
     accel: Vector
     gyro: Vector
     temperature: Optional[float]
+    device_time: Optional[Union[int, float]] = None     # in the device's units; None: not sent
 
 
-def _refuse_constant(name: str) -> float:
-    raise ParseError('not_finite', f'{name} is not a finite number')
+class Message(NamedTuple):
+    """The usable samples of one message, in order, and the kinds of the samples refused."""
+
+    readings: List[ImuReading]
+    refused: List[str]
+    batch: bool                          # sent as a batch (array or ``{"samples": [...]}``)
+
+
+DEFAULT_MAX_BATCH_SAMPLES = 100
+TIME_LIMIT = 1 << 64                     # a device counter never reaches this
 
 
 # One decoder for all messages: json.loads with keyword arguments builds a new one per call.
-_decode = json.JSONDecoder(parse_constant=_refuse_constant).decode
+# NaN and Infinity decode to floats that no field accepts, so a batch refuses only the sample.
+_decode = json.JSONDecoder().decode
 
 
 def _number(value: object, where: str) -> float:
@@ -91,20 +104,35 @@ def _vector(obj: dict, key: str) -> Vector:
             0.0 if z is None else _number(z, key + '.z'))
 
 
-def parse_reading(text: Union[bytes, str]) -> ImuReading:
-    """
-    Parse and validate one message.
+def _device_time(value: object, field: str, limit: int) -> Union[int, float]:
+    if type(value) is int:
+        if 0 <= value < limit:
+            return value
+        raise ParseError('bad_time', f'{field} {value} is not in [0, {limit})')
+    if type(value) is float:
+        if not _isfinite(value):
+            raise ParseError('not_finite', f'{field} is not a finite number')
+        if 0.0 <= value < limit:
+            return value
+        raise ParseError('bad_time', f'{field} {value!r} is not in [0, {limit})')
+    raise ParseError('wrong_type', f'{field} must be a number, not {type(value).__name__}')
 
-    :param text: the JSON object, as bytes (UTF-8) or str.
-    :return: the reading; absent fields are 0.0 (``temperature`` is ``None``).
-    :raises ParseError: for anything that is not such an object.
-    """
+
+def _sample(obj: object, time_field: str, time_limit: int) -> ImuReading:
+    if type(obj) is not dict:
+        raise ParseError('not_object', f'a JSON {type(obj).__name__}, not an object')
+    temp = obj.get('Temp')
+    stamp = obj.get(time_field)
+    return ImuReading(_vector(obj, 'accel'), _vector(obj, 'gyro'),
+                      None if temp is None else _number(temp, 'Temp'),
+                      None if stamp is None else _device_time(stamp, time_field, time_limit))
+
+
+def _decode_text(text: Union[bytes, str]) -> object:
     try:
         if type(text) is not str:
             text = text.decode()
-        obj = _decode(text)
-    except ParseError:
-        raise
+        return _decode(text)
     except UnicodeDecodeError as exc:
         raise ParseError('encoding', f'not UTF-8 ({exc.reason})') from None
     except RecursionError:
@@ -113,8 +141,57 @@ def parse_reading(text: Union[bytes, str]) -> ImuReading:
         if not text.strip():
             raise ParseError('empty', 'empty message') from None
         raise ParseError('not_json', str(exc)) from None
-    if type(obj) is not dict:
-        raise ParseError('not_object', f'a JSON {type(obj).__name__}, not an object')
-    temp = obj.get('Temp')
-    return ImuReading(_vector(obj, 'accel'), _vector(obj, 'gyro'),
-                      None if temp is None else _number(temp, 'Temp'))
+
+
+def parse_reading(text: Union[bytes, str], time_field: str = 't',
+                  time_limit: int = TIME_LIMIT) -> ImuReading:
+    """
+    Parse and validate one message that holds one sample.
+
+    :param text: the JSON object, as bytes (UTF-8) or str.
+    :param time_field: the key of the device time.
+    :param time_limit: device times must be below this (``2**wrap_bits`` for a wrapping counter).
+    :return: the reading; absent fields are 0.0 (``temperature`` and ``device_time`` None).
+    :raises ParseError: for anything that is not such an object.
+    """
+    return _sample(_decode_text(text), time_field, time_limit)
+
+
+def parse_message(text: Union[bytes, str], time_field: str = 't',
+                  max_samples: int = DEFAULT_MAX_BATCH_SAMPLES,
+                  time_limit: int = TIME_LIMIT) -> Message:
+    """
+    Parse one message: a sample object, a JSON array of them, or ``{"samples": [...]}``.
+
+    A bad sample inside a batch is refused alone (its kind is listed in ``refused``) and the
+    other samples are kept; a message that is not valid JSON is refused whole.
+
+    :param text: the JSON text, as bytes (UTF-8) or str.
+    :param time_field: the key of the device time in each sample.
+    :param max_samples: the largest batch accepted.
+    :param time_limit: device times must be below this.
+    :return: the usable samples, in order, and the kinds of those refused.
+    :raises ParseError: when the message as a whole is unusable (including ``batch_too_large``).
+    """
+    obj = _decode_text(text)
+    if type(obj) is dict:
+        if 'samples' not in obj:
+            return Message([_sample(obj, time_field, time_limit)], [], False)
+        obj = obj['samples']
+        if type(obj) is not list:
+            raise ParseError('wrong_type', f"'samples' must be an array, not {type(obj).__name__}")
+    elif type(obj) is not list:
+        raise ParseError('not_object', f'a JSON {type(obj).__name__}, not an object or array')
+    if len(obj) > max_samples:
+        raise ParseError('batch_too_large', f'a batch of {len(obj)} samples '
+                                            f'(max_batch_samples is {max_samples})')
+    if not obj:
+        raise ParseError('empty', 'an empty batch')
+    readings: List[ImuReading] = []
+    refused: List[str] = []
+    for item in obj:
+        try:
+            readings.append(_sample(item, time_field, time_limit))
+        except ParseError as exc:
+            refused.append(exc.kind)
+    return Message(readings, refused, True)

@@ -31,6 +31,15 @@ CASES = [
     ('blank lines', [b'\n\n  \n{"a":1}\n'], [b'{"a":1}']),
     ('only garbage', [b'hello world\n'], []),
     ('nested braces', [b'{"a":{"b":{"c":1}}}\n'], [b'{"a":{"b":{"c":1}}}']),
+    ('a batch', [b'[{"a":1},{"b":2}]\n'], [b'[{"a":1},{"b":2}]']),
+    ('a batch with spaces', [b'noise [ \t{"a":1} ] tail\n'], [b'[ \t{"a":1} ]']),
+    ('a batch in fragments', [b'[{"a"', b':1},', b'{"b":2}]\n'], [b'[{"a":1},{"b":2}]']),
+    ('a batch over two lines', [b'[{"a":1},\n', b'{"b":2}]\n'], [b'[{"a":1},\n{"b":2}]']),
+    ('a batch lacking ] kept', [b'[{"a":1}\n', b']\n'], [b'[{"a":1}\n]']),
+    ('log line with brackets', [b'[  1234][I][main.cpp:12] boot\n{"a":1}\n'], [b'{"a":1}']),
+    ('brackets before an object', [b'[W] x {"a":1}\n'], [b'{"a":1}']),
+    ('an object holding an array', [b'{"samples":[{"a":1}]}\n'], [b'{"samples":[{"a":1}]}']),
+    ('an empty batch is garbage', [b'[]\n{"a":1}\n'], [b'{"a":1}']),
 ]
 
 
@@ -76,7 +85,11 @@ def test_reset_forgets_partial_message():
 # -- properties ---------------------------------------------------------------------------------
 messages = st.builds(lambda k, v: b'{"%s":%d}' % (k.encode(), v),
                      st.text('abcxyz', min_size=1, max_size=8), st.integers(-10**6, 10**6))
-garbage = st.binary(max_size=40).map(lambda b: b.replace(b'{', b'').replace(b'}', b''))
+# Garbage has no braces, and does not end in a '[' (which before a '{' opens a batch).
+garbage = st.binary(max_size=40).map(
+    lambda b: b.replace(b'{', b'').replace(b'}', b'')).map(
+    lambda b: b + b'x' if b.rstrip(b' \t\r\n\x00\x0b\x0c').endswith(b'[') else b)
+batches = st.lists(messages, min_size=1, max_size=5).map(lambda ms: b'[' + b','.join(ms) + b']')
 pieces = st.one_of(messages.map(lambda m: m + b'\n'), garbage,
                    st.sampled_from([b'\n', b'\r\n', b'\x00', b'{', b'}', b'{"a":', b'1}\n']))
 
@@ -120,12 +133,26 @@ def test_messages_survive_garbage_lines_and_cuts(msgs, noise, data):
     assert feed_all(LineFramer(), stream, cuts) == msgs
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(messages, batches), min_size=1, max_size=20),
+       st.lists(garbage, max_size=20), st.data())
+def test_batches_and_objects_survive_garbage_and_cuts(msgs, noise, data):
+    parts = []
+    for i, msg in enumerate(msgs):
+        parts.append(noise[i] if i < len(noise) else b'')
+        parts.append(msg + b'\n')
+    stream = b''.join(parts)
+    cuts = data.draw(st.lists(st.integers(0, len(stream)), max_size=30))
+    assert feed_all(LineFramer(), stream, cuts) == msgs
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.binary(max_size=300), max_size=20))
 def test_never_raises_and_stays_bounded(reads):
     framer = LineFramer(max_line_bytes=128)
     for data in reads:
         for line in framer.feed(data):
-            assert line.startswith(b'{') and line.endswith(b'}')
+            assert (line.startswith(b'{') and line.endswith(b'}')
+                    or line.startswith(b'[') and line.endswith(b']'))
             assert len(line) <= 128
         assert framer.buffered <= 128

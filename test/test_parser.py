@@ -15,7 +15,7 @@
 """The shared parser: the seed's JSON in, a validated reading or a counted ParseError out."""
 
 from harness import SEED_LINE
-from imu_bridge.imu_parser import ImuReading, parse_reading, ParseError
+from imu_bridge.imu_parser import ImuReading, Message, parse_message, parse_reading, ParseError
 import pytest
 
 
@@ -75,3 +75,79 @@ def test_refused(text, kind):
     with pytest.raises(ParseError) as info:
         parse_reading(text)
     assert info.value.kind == kind
+
+
+# -- device time and batches ---------------------------------------------------------------------
+def test_device_time_is_kept_in_its_units():
+    assert parse_reading(b'{"accel":{"x":1},"t":4294967295}').device_time == 4294967295
+    assert parse_reading(b'{"t":12.5}').device_time == 12.5
+    assert parse_reading(b'{"ts":7}', time_field='ts').device_time == 7
+    assert parse_reading(b'{"ts":7}').device_time is None
+    assert parse_reading(SEED_LINE).device_time is None
+
+
+@pytest.mark.parametrize('text, kind', [
+    (b'{"t":-1}', 'bad_time'),
+    (b'{"t":-0.5}', 'bad_time'),
+    (b'{"t":18446744073709551616}', 'bad_time'),      # 2**64
+    (b'{"t":1e300}', 'bad_time'),
+    (b'{"t":"123"}', 'wrong_type'),
+    (b'{"t":true}', 'wrong_type'),
+    (b'{"t":[1]}', 'wrong_type'),
+    (b'{"t":NaN}', 'not_finite'),
+])
+def test_bad_device_time(text, kind):
+    with pytest.raises(ParseError) as info:
+        parse_reading(text)
+    assert info.value.kind == kind
+
+
+def test_device_time_beyond_a_wrapping_counter_is_refused():
+    assert parse_reading(b'{"t":255}', time_limit=256).device_time == 255
+    with pytest.raises(ParseError) as info:
+        parse_reading(b'{"t":256}', time_limit=256)
+    assert info.value.kind == 'bad_time'
+
+
+def test_a_single_sample_message():
+    assert parse_message(SEED_LINE) == Message([parse_reading(SEED_LINE)], [], False)
+
+
+@pytest.mark.parametrize('text', [
+    b'[{"accel":{"x":1},"t":10},{"accel":{"x":2},"t":20}]',
+    b'{"samples":[{"accel":{"x":1},"t":10},{"accel":{"x":2},"t":20}]}',
+    b'{"samples":[{"accel":{"x":1},"t":10},{"accel":{"x":2},"t":20}],"extra":1}',
+])
+def test_batches_keep_their_order(text):
+    message = parse_message(text)
+    assert message.batch
+    assert message.refused == []
+    assert [(r.accel[0], r.device_time) for r in message.readings] == [(1.0, 10), (2.0, 20)]
+
+
+def test_bad_samples_in_a_batch_are_refused_alone():
+    message = parse_message(b'[{"t":1},{"accel":{"x":"no"}},7,{"gyro":{"z":NaN}},'
+                            b'{"t":-3},{"t":5}]')
+    assert [r.device_time for r in message.readings] == [1, 5]
+    assert message.refused == ['wrong_type', 'not_object', 'not_finite', 'bad_time']
+
+
+@pytest.mark.parametrize('text, kind', [
+    (b'[]', 'empty'),
+    (b'{"samples":[]}', 'empty'),
+    (b'{"samples":{"t":1}}', 'wrong_type'),
+    (b'[{"t":1},', 'not_json'),
+    (b'"x"', 'not_object'),
+    (b'[' + b','.join([b'{}'] * 101) + b']', 'batch_too_large'),
+])
+def test_refused_messages(text, kind):
+    with pytest.raises(ParseError) as info:
+        parse_message(text)
+    assert info.value.kind == kind
+
+
+def test_batch_limit_is_a_parameter():
+    batch = b'[' + b','.join([b'{}'] * 5) + b']'
+    assert len(parse_message(batch, max_samples=5).readings) == 5
+    with pytest.raises(ParseError):
+        parse_message(batch, max_samples=4)
