@@ -17,12 +17,30 @@ A simulated ESP32 + IMU: the device's JSON lines on a pseudo-terminal or an MQTT
 
 No ROS here. ``fake_esp32`` opens a pty, prints its path (and links it at ``--link``), and writes
 one JSON object per line at ``--rate`` Hz, like the firmware does over USB serial; ``--mqtt`` sends
-the same objects to a broker instead. ``--faults`` mixes in what real links do: lines cut into
-fragments, noise before a line, and broken JSON.
+the same objects to a broker instead (``--devices N``: a fleet of boards, one topic each).
+``--faults`` mixes in what real links do: lines cut into fragments, noise before a line, and broken
+JSON. The board can carry a device time ``t`` from a simulated crystal (skew, offset, wrap,
+reboots), send batches, and go through a link that bunches or delays its messages.
+
+The in-process API, for tests and the benchmark, keeps the truth: every sample's true time (host
+``time.time_ns()`` at which it was taken in the model), whatever the link did to it::
+
+    board = Board(crystal=Crystal(skew_ppm=40, wrap_bits=32), seq=True)
+    player = Player(Schedule(board, rate_hz=500, batch=10, bunch_ms=16, seconds=2), pty_device)
+    player.start()
+    ...                                   # the bridge reads pty_device.path
+    player.join()
+    truth = player.truth()                # {seq: true_ns} of every sample written
+
+``Crystal`` turns true time into device ticks, ``Board`` makes one sample object, ``Schedule``
+turns a board into timed writes (``Send``: batching, faults, delay and bunching applied), and
+``Player`` writes them at their times from a thread and records what it wrote.
 """
 
 import argparse
+import bisect
 import errno
+import heapq
 import json
 import math
 import os
@@ -31,9 +49,16 @@ import random
 import select
 import signal
 import sys
+import threading
 import time
 import tty
-from typing import Callable, Iterator, Optional
+from typing import (Callable, Dict, IO, Iterable, Iterator, List, Mapping, NamedTuple, Optional,
+                    Sequence, Tuple, Union)
+
+UNIT_NS = {'us': 1_000, 'ms': 1_000_000, 's': 1_000_000_000}
+GRAVITY = 9.80665
+BATCH_FORMS = ('array', 'object')
+Vector = Tuple[float, float, float]
 
 
 def sample(t: float) -> dict:
@@ -50,6 +75,20 @@ def sample(t: float) -> dict:
 def encode(reading: dict) -> bytes:
     """Return the reading as the firmware prints it: compact JSON and a newline."""
     return json.dumps(reading, separators=(',', ':')).encode() + b'\n'
+
+
+def encode_batch(readings: Sequence[dict], form: str = 'array') -> bytes:
+    """
+    Return several readings as one message: a JSON array, or ``{"samples": [...]}``.
+
+    :param form: ``'array'`` or ``'object'``.
+    """
+    body = b','.join(json.dumps(r, separators=(',', ':')).encode() for r in readings)
+    if form == 'array':
+        return b'[' + body + b']\n'
+    if form == 'object':
+        return b'{"samples":[' + body + b']}\n'
+    raise ValueError(f'batch form must be one of {BATCH_FORMS}, not {form!r}')
 
 
 def with_faults(lines: Iterator[bytes], rng: random.Random,
@@ -69,8 +108,372 @@ def with_faults(lines: Iterator[bytes], rng: random.Random,
             yield line[cut:]
 
 
+class Crystal:
+    """
+    A board's free-running counter: device time from true (host) time.
+
+    The counter reads ``offset_s`` at ``epoch_ns`` (host ns) and runs ``skew_ppm`` fast (negative:
+    slow): one true second lasts ``1 + skew_ppm * 1e-6`` device seconds. It counts in ``units``
+    (``us``, ``ms`` or ``s``) and, with ``wrap_bits`` (8..64; 0 = never), wraps modulo
+    ``2 ** wrap_bits``, as Arduino's 32-bit ``micros()`` does every 71.6 minutes. A reboot
+    restarts it near zero. Plain numbers in, plain numbers out: no clock is read here.
+    """
+
+    def __init__(self, skew_ppm: float = 0.0, offset_s: float = 0.0, units: str = 'us',
+                 wrap_bits: int = 0, epoch_ns: int = 0) -> None:
+        if units not in UNIT_NS:
+            raise ValueError(f'units must be one of {tuple(UNIT_NS)}, not {units!r}')
+        if wrap_bits and not 8 <= wrap_bits <= 64:
+            raise ValueError(f'wrap_bits must be 0 or 8..64, not {wrap_bits}')
+        if offset_s < 0:
+            raise ValueError('offset_s must not be negative (the counter starts at zero)')
+        if not -1e6 < skew_ppm < 1e6:
+            raise ValueError('skew_ppm must be within +/-1e6')
+        self.skew_ppm = float(skew_ppm)
+        self.offset_s = float(offset_s)
+        self.units = units
+        self.wrap_bits = int(wrap_bits)
+        self._unit_ns = UNIT_NS[units]
+        self._rate = self.skew_ppm * 1e-6
+        self._mask = (1 << self.wrap_bits) - 1 if self.wrap_bits else 0
+        self.restart(epoch_ns)
+
+    def restart(self, epoch_ns: int, offset_s: Optional[float] = None) -> None:
+        """Forget reboots: the counter reads ``offset_s`` (default: the first) at ``epoch_ns``."""
+        offset = self.offset_s if offset_s is None else offset_s
+        self._since: List[int] = [int(epoch_ns)]
+        self._offset_ns: List[int] = [round(offset * 1e9)]
+
+    @property
+    def epoch_ns(self) -> int:
+        """Return the host time at which the counter read ``offset_s``."""
+        return self._since[0]
+
+    @property
+    def reboots(self) -> List[int]:
+        """Return the host times of the reboots so far."""
+        return self._since[1:]
+
+    def reboot(self, at_ns: int, offset_s: float = 0.0) -> None:
+        """
+        Restart the counter: from host time ``at_ns`` on it counts up from ``offset_s``.
+
+        :raises ValueError: when ``at_ns`` is before the last start or reboot.
+        """
+        if at_ns < self._since[-1]:
+            raise ValueError('a reboot must not be earlier than the previous one')
+        self._since.append(int(at_ns))
+        self._offset_ns.append(round(offset_s * 1e9))
+
+    def device_ns(self, true_ns: int) -> int:
+        """Return the device time at host time ``true_ns`` in ns, before units and wrap."""
+        i = bisect.bisect_right(self._since, true_ns) - 1
+        if i < 0:
+            i = 0
+        elapsed = true_ns - self._since[i]
+        value = self._offset_ns[i] + elapsed + round(elapsed * self._rate)
+        if value < 0:
+            raise ValueError('the counter had not started at that time')
+        return value
+
+    def ticks(self, true_ns: int) -> int:
+        """Return what the counter reads at host time ``true_ns``: an integer in ``units``."""
+        ticks = self.device_ns(true_ns) // self._unit_ns
+        return ticks & self._mask if self._mask else ticks
+
+
+def _rotate(v: Vector, axis: Vector, angle: float) -> Vector:
+    # Rodrigues: v rotated by ``angle`` about the unit vector ``axis``.
+    c, s = math.cos(angle), math.sin(angle)
+    kx, ky, kz = axis
+    vx, vy, vz = v
+    dot = (kx * vx + ky * vy + kz * vz) * (1 - c)
+    return (vx * c + (ky * vz - kz * vy) * s + kx * dot,
+            vy * c + (kz * vx - kx * vz) * s + ky * dot,
+            vz * c + (kx * vy - ky * vx) * s + kz * dot)
+
+
+class Board:
+    """
+    The IMU on the board: one sample object per call, with device time from its ``Crystal``.
+
+    ``motion='wobble'`` gives today's plausible values (:func:`sample`); ``'still'`` a board at
+    rest, gravity on +z; ``rotate`` (rad/s, a body-frame vector, with ``'still'``) a constant
+    rotation from that rest pose: the gyro reads it and gravity turns in the body frame. On top,
+    ``gyro_bias`` (rad/s) and white noise (standard deviations ``gyro_noise`` rad/s,
+    ``accel_noise`` m/s^2) from a seeded RNG. ``seq=True`` puts the sample's sequence number in
+    ``accel.x`` (an integer) for matching messages. ``crystal=None`` sends no device time.
+    """
+
+    def __init__(self, crystal: Optional[Crystal] = None, time_field: str = 't',
+                 motion: str = 'wobble', rotate: Vector = (0.0, 0.0, 0.0),
+                 gyro_bias: Vector = (0.0, 0.0, 0.0), gyro_noise: float = 0.0,
+                 accel_noise: float = 0.0, seq: bool = False, temperature: bool = True,
+                 seed: int = 1) -> None:
+        if motion not in ('wobble', 'still'):
+            raise ValueError(f"motion must be 'wobble' or 'still', not {motion!r}")
+        rate = math.sqrt(sum(w * w for w in rotate))
+        if rate and motion != 'still':
+            raise ValueError("rotate needs motion='still' (the rotation starts from rest)")
+        if gyro_noise < 0 or accel_noise < 0:
+            raise ValueError('noise standard deviations must not be negative')
+        self.crystal = crystal
+        self.time_field = time_field
+        self.motion = motion
+        self.rotate = tuple(float(w) for w in rotate)
+        self.gyro_bias = tuple(float(b) for b in gyro_bias)
+        self.gyro_noise = float(gyro_noise)
+        self.accel_noise = float(accel_noise)
+        self.seq = seq
+        self.temperature = temperature
+        self.seed = seed
+        self._rate = rate
+        self._axis = tuple(w / rate for w in rotate) if rate else (0.0, 0.0, 1.0)
+        self._plain = (motion == 'wobble' and not any(self.gyro_bias)
+                       and not gyro_noise and not accel_noise)
+        self.start(0)
+
+    def start(self, start_ns: int) -> None:
+        """Power on at host time ``start_ns``: motion from zero, RNG reseeded, crystal reset."""
+        self.start_ns = int(start_ns)
+        self._rng = random.Random(self.seed)
+        if self.crystal is not None:
+            self.crystal.restart(start_ns)
+
+    def reading(self, true_ns: int, seq: int = 0) -> dict:
+        """Return the sample object taken at host time ``true_ns`` (JSON-ready, finite)."""
+        elapsed = (true_ns - self.start_ns) * 1e-9
+        if self.motion == 'wobble':
+            obj = sample(elapsed)
+            if not self._plain:
+                obj['accel'] = self._vector(obj['accel'].values(), self.accel_noise,
+                                            (0.0, 0.0, 0.0))
+                obj['gyro'] = self._vector(obj['gyro'].values(), self.gyro_noise,
+                                           self.gyro_bias)
+        else:
+            gravity: Vector = (0.0, 0.0, GRAVITY)
+            if self._rate:
+                # The body turned by rate * elapsed; gravity, fixed in the world, turns back.
+                gravity = _rotate(gravity, self._axis, -self._rate * elapsed)
+            obj = {'accel': self._vector(gravity, self.accel_noise, (0.0, 0.0, 0.0)),
+                   'gyro': self._vector(self.rotate, self.gyro_noise, self.gyro_bias)}
+            if self.temperature:
+                obj['Temp'] = round(41.0 + 0.5 * math.sin(elapsed / 600), 2)
+        if not self.temperature:
+            obj.pop('Temp', None)
+        if self.seq:
+            obj['accel']['x'] = seq
+        if self.crystal is not None:
+            obj[self.time_field] = self.crystal.ticks(true_ns)
+        return obj
+
+    def _vector(self, values: Iterable[float], noise: float, bias: Sequence[float]) -> dict:
+        gauss = self._rng.gauss
+        x, y, z = (v + b + (gauss(0.0, noise) if noise else 0.0) for v, b in zip(values, bias))
+        return {'x': round(x, 6), 'y': round(y, 6), 'z': round(z, 6)}
+
+
+class Sample(NamedTuple):
+    """One sample the board took: its sequence number and true time (host ns)."""
+
+    seq: int
+    true_ns: int
+
+
+class Message(NamedTuple):
+    """
+    One message as written: ``payload`` bytes (newline-terminated) and what it carries.
+
+    ``samples`` are what the bridge can decode from it; ``lost`` those a fault destroyed. A
+    fragment of a cut line carries none (the piece that completes the line carries them).
+    """
+
+    payload: bytes
+    samples: Tuple[Sample, ...]
+    lost: Tuple[Sample, ...] = ()
+
+
+class Send(NamedTuple):
+    """
+    One write to the device at host time ``at_ns``: ``payload`` is the bytes of its messages.
+
+    ``samples`` (flat, in order) are the samples those messages deliver; each ``true_ns`` is at
+    most ``at_ns``. Several messages share one Send when the link bunches them.
+    """
+
+    at_ns: int
+    payload: bytes
+    samples: Tuple[Sample, ...]
+    device: str = ''
+    messages: Tuple[Message, ...] = ()
+    lost: Tuple[Sample, ...] = ()
+
+
+def _make_send(at_ns: int, device: str, messages: Sequence[Message]) -> Send:
+    if len(messages) == 1:
+        m = messages[0]
+        return Send(at_ns, m.payload, m.samples, device, (m,), m.lost)
+    return Send(at_ns, b''.join(m.payload for m in messages),
+                tuple(s for m in messages for s in m.samples), device, tuple(messages),
+                tuple(s for m in messages for s in m.lost))
+
+
+class Schedule:
+    """
+    What one board sends and when: samples at ``rate_hz`` through batching and the link.
+
+    Sample ``i`` is taken at ``start + i / rate_hz`` (true time) and numbered in order (``seq``).
+    ``batch=0`` sends each sample as its own message; ``batch=N`` sends N samples per message
+    (``batch_form`` ``'array'`` or ``'object'``), once the last of them is taken. A reboot
+    (``reboot_after_s``, then every ``reboot_every_s``) loses the batch in progress, takes no
+    samples for ``reboot_silence_s`` and restarts the crystal at zero.
+
+    The link then acts on messages, in this order: ``faults`` (share of messages broken as
+    :func:`with_faults` does; ``framed`` links such as MQTT lose every faulted message), a random
+    delay of 0..``delay_ms`` per message that keeps their order (WiFi, a broker), and
+    ``bunch_ms``: a USB-serial latency timer that holds bytes and writes them together at the
+    next multiple of ``bunch_ms`` after the start. The run ends after ``seconds`` or ``count``
+    samples (0: never); the last, partial batch is sent.
+    """
+
+    def __init__(self, board: Board, rate_hz: float = 100.0, *, seconds: float = 0.0,
+                 count: int = 0, batch: int = 0, batch_form: str = 'array',
+                 bunch_ms: float = 0.0, delay_ms: float = 0.0, faults: float = 0.0,
+                 framed: bool = False, reboot_after_s: Optional[float] = None,
+                 reboot_every_s: Optional[float] = None, reboot_silence_s: float = 1.0,
+                 seed: int = 1, device: str = 'imu01') -> None:
+        if not rate_hz > 0:
+            raise ValueError('rate_hz must be positive')
+        if batch < 0 or count < 0 or seconds < 0:
+            raise ValueError('batch, count and seconds must not be negative')
+        if batch_form not in BATCH_FORMS:
+            raise ValueError(f'batch_form must be one of {BATCH_FORMS}, not {batch_form!r}')
+        if bunch_ms < 0 or delay_ms < 0 or not 0 <= faults <= 1:
+            raise ValueError('bunch_ms and delay_ms must not be negative, faults in 0..1')
+        if reboot_silence_s < 0:
+            raise ValueError('reboot_silence_s must not be negative')
+        for name, value in (('reboot_after_s', reboot_after_s),
+                            ('reboot_every_s', reboot_every_s)):
+            if value is not None and not value > 0:
+                raise ValueError(f'{name} must be positive')
+        if reboot_every_s is not None and reboot_silence_s >= reboot_every_s:
+            raise ValueError('reboot_silence_s must be shorter than reboot_every_s')
+        self.board = board
+        self.rate_hz = float(rate_hz)
+        self.seconds, self.count = seconds, count
+        self.batch, self.batch_form = batch, batch_form
+        self.bunch_ms, self.delay_ms, self.faults, self.framed = bunch_ms, delay_ms, faults, framed
+        self.reboot_after_s, self.reboot_every_s = reboot_after_s, reboot_every_s
+        self.reboot_silence_s = reboot_silence_s
+        self.seed = seed
+        self.device = device
+
+    def sends(self, start_ns: int) -> Iterator[Send]:
+        """
+        Yield the writes of a run that starts at host time ``start_ns``, in time order.
+
+        Pure: no clock is read, so ``sends(0)`` gives plain numbers. Each call restarts the board.
+        """
+        rng = random.Random(self.seed)
+        bunch_ns = round(self.bunch_ms * 1e6)
+        delay_ns = self.delay_ms * 1e6
+        prev_at = start_ns
+        held: List[Message] = []
+        held_at = None
+        for ready_ns, pieces in self._messages(start_ns, rng):
+            at = ready_ns
+            if delay_ns:
+                at += round(rng.random() * delay_ns)
+            at = prev_at = max(at, prev_at)          # a later message never overtakes
+            if not bunch_ns:
+                for piece in pieces:
+                    yield _make_send(at, self.device, (piece,))
+                continue
+            at = start_ns - (start_ns - at) // bunch_ns * bunch_ns   # next tick at or after
+            if held and at != held_at:
+                yield _make_send(held_at, self.device, held)
+                held = []
+            held.extend(pieces)
+            held_at = at
+        if held:
+            yield _make_send(held_at, self.device, held)
+
+    def _messages(self, start_ns: int, rng: random.Random) -> Iterator[Tuple[int, List[Message]]]:
+        board = self.board
+        board.start(start_ns)
+        crystal = board.crystal
+        period_ns = 1e9 / self.rate_hz
+        end_ns = start_ns + round(self.seconds * 1e9) if self.seconds else None
+        every_ns = round(self.reboot_every_s * 1e9) if self.reboot_every_s else 0
+        first = self.reboot_after_s if self.reboot_after_s is not None else self.reboot_every_s
+        next_reboot = start_ns + round(first * 1e9) if first is not None else None
+        silence_ns = round(self.reboot_silence_s * 1e9)
+        silent_until = start_ns
+        per_message = max(self.batch, 1)
+        pending: List[Tuple[Sample, dict]] = []
+        seq = 0
+        i = 0
+        while True:
+            true_ns = start_ns + round(i * period_ns)
+            i += 1
+            if (end_ns is not None and true_ns >= end_ns) or (self.count and seq >= self.count):
+                break
+            if next_reboot is not None and true_ns >= next_reboot:
+                pending = []                          # the batch in RAM dies with the board
+                silent_until = next_reboot + silence_ns
+                if crystal is not None:
+                    crystal.reboot(silent_until)
+                next_reboot = next_reboot + every_ns if every_ns else None
+            if true_ns < silent_until:
+                continue
+            pending.append((Sample(seq, true_ns), board.reading(true_ns, seq)))
+            seq += 1
+            if len(pending) >= per_message:
+                yield true_ns, self._pieces(pending, rng)
+                pending = []
+        if pending:
+            yield pending[-1][0].true_ns, self._pieces(pending, rng)
+
+    def _pieces(self, pending: List[Tuple[Sample, dict]], rng: random.Random) -> List[Message]:
+        samples = tuple(s for s, _ in pending)
+        if self.batch:
+            payload = encode_batch([r for _, r in pending], self.batch_form)
+        else:
+            payload = encode(pending[0][1])
+        if not self.faults:
+            return [Message(payload, samples)]
+        roll = rng.random()
+        p = self.faults
+        if roll >= p:
+            return [Message(payload, samples)]
+        if roll < p / 3:                                        # noise before the line
+            noisy = b'\x00\xffgarbage ' + payload
+            return [Message(noisy, (), samples) if self.framed else Message(noisy, samples)]
+        if roll < 2 * p / 3:                                    # broken JSON
+            half = len(payload) // 2
+            return [Message(payload[:half] + b'#' + payload[half:], (), samples)]
+        cut = rng.randrange(1, len(payload))                    # fragments
+        if self.framed:
+            return [Message(payload[:cut], (), samples), Message(payload[cut:], ())]
+        return [Message(payload[:cut], ()), Message(payload[cut:], samples)]
+
+
+def merge(streams: Iterable[Iterator[Send]]) -> Iterator[Send]:
+    """Merge the writes of several boards into one stream in time order."""
+    return heapq.merge(*streams, key=lambda send: send.at_ns)
+
+
+class Sent(NamedTuple):
+    """A write the player made: the ``Send`` and the host time just before its write call."""
+
+    send: Send
+    written_ns: int
+
+
 class PtyDevice:
     """The device end of a pseudo-terminal; the bridge opens ``path`` (or the link)."""
+
+    framed = False                                    # a byte stream: messages are lines
 
     def __init__(self, link: Optional[str] = None) -> None:
         self.master, self._slave = pty.openpty()
@@ -145,22 +548,143 @@ class PtyDevice:
 class MqttDevice:
     """The device as an MQTT client: each line becomes one message on ``topic``."""
 
-    def __init__(self, host: str, port: int, topic: str, qos: int) -> None:
+    framed = True                                     # one payload per message
+
+    def __init__(self, host: str, port: int, topic: str, qos: int,
+                 client_id: Optional[str] = None) -> None:
         from .mqtt_link import new_client
-        self.client = new_client(f'fake_esp32-{os.getpid()}')
+        self.client = new_client(client_id or f'fake_esp32-{os.getpid()}')
         self.topic, self.qos = topic, qos
+        self._connected = threading.Event()
+        self._last = None
+        self.client.on_connect = lambda *_: self._connected.set()
         self.client.connect(host, port, keepalive=20)
         self.client.loop_start()
 
+    def wait_connected(self, timeout: float = 10.0) -> bool:
+        """Wait for the broker's CONNACK; return whether it came (QoS 0 before it is lost)."""
+        return self._connected.wait(timeout)
+
     def try_write(self, payload: bytes) -> bool:
         """Publish one line (without its newline) as one message."""
-        self.client.publish(self.topic, payload.rstrip(b'\n'), qos=self.qos)
-        return True
+        self._last = self.client.publish(self.topic, payload.rstrip(b'\n'), qos=self.qos)
+        return self._last.rc == 0
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until the last message published has left (QoS 1/2: acknowledged)."""
+        if self._last is None:
+            return True
+        try:
+            self._last.wait_for_publish(timeout)
+        except (RuntimeError, ValueError):            # not connected / queue full
+            return False
+        return self._last.is_published()
 
     def close(self) -> None:
         """Disconnect and stop paho's thread."""
         self.client.disconnect()
         self.client.loop_stop()
+
+
+Device = Union[PtyDevice, MqttDevice]
+
+
+class Player:
+    """
+    Write the sends of one or more schedules at their times, from a thread, and record them.
+
+    ``device`` is where every send goes, or a mapping from ``Schedule.device`` names to devices
+    (a fleet). A send is never written before its ``at_ns``; when the machine is late it is
+    written at once, and its samples keep their true times. On a pty, ``blocking=True`` waits
+    up to ``write_timeout`` for a reader (a stalled bridge ends the run with ``error`` set);
+    ``blocking=False`` drops what does not fit, as a UART does. On MQTT each message is one
+    publish. ``keep=False`` keeps no ``record`` (long runs); ``on_sent(send, written_ns)`` is
+    called after each write, from the player's thread.
+    """
+
+    def __init__(self, schedules: Union[Schedule, Sequence[Schedule]],
+                 device: Union[Device, Mapping[str, Device]], *, blocking: bool = True,
+                 write_timeout: float = 5.0, keep: bool = True,
+                 on_sent: Optional[Callable[[Send, int], None]] = None) -> None:
+        self.schedules = [schedules] if isinstance(schedules, Schedule) else list(schedules)
+        self._devices = device if isinstance(device, Mapping) else None
+        self._device = None if isinstance(device, Mapping) else device
+        self.blocking = blocking
+        self.write_timeout = write_timeout
+        self.keep = keep
+        self.on_sent = on_sent
+        self.record: List[Sent] = []
+        self.error: Optional[BaseException] = None
+        self.start_ns: Optional[int] = None
+        self.sent_messages = 0
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+
+    def start(self, start_ns: Optional[int] = None) -> int:
+        """Start playing; the run starts at host time ``start_ns`` (default: now). Return it."""
+        if self._thread is not None:
+            raise RuntimeError('a player plays once')
+        self.start_ns = time.time_ns() if start_ns is None else int(start_ns)
+        sends = merge(s.sends(self.start_ns) for s in self.schedules)
+        self._thread = threading.Thread(target=self._play, args=(sends,),
+                                        name='fake-esp32-player', daemon=True)
+        self._thread.start()
+        return self.start_ns
+
+    def join(self, timeout: Optional[float] = None) -> bool:
+        """Wait for the schedules to end (or ``stop``); return whether the player has ended."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+    def stop(self, timeout: float = 10.0) -> bool:
+        """Stop at once (a write in progress finishes) and return whether the thread ended."""
+        self._stop.set()
+        return self.join(timeout)
+
+    @property
+    def running(self) -> bool:
+        """Return whether the player's thread is still writing."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def samples(self, device: Optional[str] = None) -> List[Sample]:
+        """Return the samples written so far (of ``device``, or all), in order."""
+        return [s for sent in list(self.record)
+                if device is None or sent.send.device == device for s in sent.send.samples]
+
+    def truth(self, device: Optional[str] = None) -> Dict[int, int]:
+        """Return ``{seq: true_ns}`` of the samples written so far (of one device in a fleet)."""
+        return {s.seq: s.true_ns for s in self.samples(device)}
+
+    def _play(self, sends: Iterator[Send]) -> None:
+        try:
+            for send in sends:
+                now = time.time_ns()
+                while now < send.at_ns:               # never before the time; wake on stop
+                    if self._stop.wait((send.at_ns - now) * 1e-9):
+                        return
+                    now = time.time_ns()
+                if self._stop.is_set():
+                    return
+                self._write(send)
+                self.sent_messages += len(send.messages)
+                if self.keep:
+                    self.record.append(Sent(send, now))
+                if self.on_sent is not None:
+                    self.on_sent(send, now)
+        except Exception as exc:                      # noqa: B902 kept for the caller
+            self.error = exc
+
+    def _write(self, send: Send) -> None:
+        device = self._device if self._devices is None else self._devices[send.device]
+        if device.framed:
+            for message in send.messages:
+                device.try_write(message.payload)
+        elif self.blocking:
+            device.write(send.payload, self.write_timeout)
+        else:
+            device.try_write(send.payload)
 
 
 def run(write: Callable[[bytes], bool], rate: float, seconds: float, faults: float,
@@ -191,30 +715,189 @@ def run(write: Callable[[bytes], bool], rate: float, seconds: float, faults: flo
     return sent
 
 
+def _floats(text: str, count: Optional[int] = None) -> List[float]:
+    values = [float(v) for v in text.split(',')]
+    if count is not None and len(values) != count:
+        raise argparse.ArgumentTypeError(f'expected {count} comma-separated numbers: {text!r}')
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f'numbers must be finite: {text!r}')
+    return values
+
+
+def _vector_arg(text: str) -> Vector:
+    x, y, z = _floats(text, 3)
+    return x, y, z
+
+
+def _per_device(values: Optional[List[float]], devices: int, name: str) -> Optional[List[float]]:
+    if values is None or len(values) == devices:
+        return values
+    if len(values) == 1:
+        return values * devices
+    raise SystemExit(f'fake_esp32: {name} takes one value or one per device ({devices})')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command line of ``fake_esp32``."""
+    p = argparse.ArgumentParser(prog='fake_esp32', description=__doc__.split('\n\n')[0].strip())
+    p.add_argument('--rate', type=float, default=100.0,
+                   help='samples per second, per board (default 100)')
+    p.add_argument('--seconds', type=float, default=0.0, help='stop after (0: never)')
+    p.add_argument('--link', help='also make this path a symlink to the pty')
+    p.add_argument('--mqtt', metavar='HOST:PORT', help='publish to a broker, not a pty')
+    p.add_argument('--topic', help='MQTT topic; {device} becomes the board id (default '
+                   'esp32/imu, with --devices > 1 esp32/{device}/imu)')
+    p.add_argument('--qos', type=int, default=1, choices=(0, 1, 2))
+    p.add_argument('--faults', type=float, default=0.0,
+                   help='share of messages to break (0..1): noise before, broken JSON, '
+                   'fragments')
+    p.add_argument('--seed', type=int, default=1, help='seed of every random choice')
+    p.add_argument('--truth', metavar='FILE',
+                   help='write one JSON line per message sent: device, at_ns, written_ns and '
+                   'samples [[seq, true_ns], ...] (true host time of each sample)')
+    g = p.add_argument_group('device time (any of these turns the time field on)')
+    g.add_argument('--time-field', help='JSON key of the device time (t when another flag of '
+                   'this group is given; default: no device time)')
+    g.add_argument('--time-units', choices=tuple(UNIT_NS), help='counter units (default us)')
+    g.add_argument('--skew-ppm', metavar='PPM[,PPM...]', type=_floats,
+                   help='crystal error: positive runs fast; one value, or one per device '
+                   '(default 0; with --devices > 1 drawn from the seed within +/-100)')
+    g.add_argument('--clock-offset-s', metavar='S[,S...]', type=_floats,
+                   help='counter reading at the start, in seconds (default 0; e.g. 4290 '
+                   'with --wrap-bits 32 wraps a us counter 5 s in)')
+    g.add_argument('--wrap-bits', type=int, help='counter wraps modulo 2**N (8..64; '
+                   'Arduino micros(): 32; default 0 = never)')
+    g = p.add_argument_group('reboots')
+    g.add_argument('--reboot-after', type=float, metavar='S', help='reboot once, S seconds in')
+    g.add_argument('--reboot-every', type=float, metavar='S',
+                   help='reboot every S seconds (after --reboot-after, if given)')
+    g.add_argument('--reboot-silence', type=float, default=1.0, metavar='S',
+                   help='silence of a reboot before the counter restarts near 0 (default 1)')
+    g = p.add_argument_group('messages and link')
+    g.add_argument('--batch', type=int, default=0, metavar='N',
+                   help='N samples per message (default 0: one sample object per message)')
+    g.add_argument('--batch-form', choices=BATCH_FORMS, default='array',
+                   help='a batch as a JSON array or as {"samples": [...]} (default array)')
+    g.add_argument('--bunch-ms', type=float, default=0.0, metavar='MS',
+                   help='USB-serial latency timer: hold bytes and write them together every '
+                   'MS ms (FTDI default 16)')
+    g.add_argument('--delay-ms', type=float, default=0.0, metavar='MS',
+                   help='random delay 0..MS ms per message, order kept (WiFi, broker)')
+    g = p.add_argument_group('the IMU')
+    g.add_argument('--still', action='store_true',
+                   help='a board at rest: gravity on +z (default: a slow wobble)')
+    g.add_argument('--rotate', type=_vector_arg, metavar='X,Y,Z',
+                   help='rotate at this body-frame rate in rad/s from rest (implies --still)')
+    g.add_argument('--gyro-bias', type=_vector_arg, default=(0.0, 0.0, 0.0), metavar='X,Y,Z',
+                   help='gyro bias in rad/s')
+    g.add_argument('--gyro-noise', type=float, default=0.0, metavar='STD',
+                   help='gyro white noise standard deviation in rad/s')
+    g.add_argument('--accel-noise', type=float, default=0.0, metavar='STD',
+                   help='accel white noise standard deviation in m/s^2')
+    g.add_argument('--seq', action='store_true',
+                   help='put the sample sequence number (0, 1, ...) in accel.x')
+    g.add_argument('--devices', type=int, default=1, metavar='N',
+                   help='play N boards imu01..imuNN on MQTT, one topic and crystal each')
+    return p
+
+
+def schedules_from_args(args: argparse.Namespace) -> List[Schedule]:
+    """Return one schedule per board that the command line describes."""
+    n = args.devices
+    if n < 1 or n > 99:
+        raise SystemExit('fake_esp32: --devices must be 1..99')
+    timed = any(v is not None for v in (args.time_field, args.time_units, args.skew_ppm,
+                                        args.clock_offset_s, args.wrap_bits))
+    skews = _per_device(args.skew_ppm, n, '--skew-ppm')
+    if skews is None:
+        draw = random.Random(args.seed)
+        skews = [0.0] if n == 1 else [round(draw.uniform(-100, 100), 3) for _ in range(n)]
+    offsets = _per_device(args.clock_offset_s, n, '--clock-offset-s') or [0.0] * n
+    out = []
+    for i in range(n):
+        crystal = None
+        if timed:
+            crystal = Crystal(skews[i], offsets[i], args.time_units or 'us', args.wrap_bits or 0)
+        board = Board(crystal, args.time_field or 't',
+                      'still' if args.still or args.rotate else 'wobble',
+                      args.rotate or (0.0, 0.0, 0.0), args.gyro_bias, args.gyro_noise,
+                      args.accel_noise, args.seq, seed=args.seed * 1000 + i)
+        out.append(Schedule(board, args.rate, seconds=args.seconds, batch=args.batch,
+                            batch_form=args.batch_form, bunch_ms=args.bunch_ms,
+                            delay_ms=args.delay_ms, faults=args.faults,
+                            framed=bool(args.mqtt), reboot_after_s=args.reboot_after,
+                            reboot_every_s=args.reboot_every,
+                            reboot_silence_s=args.reboot_silence,
+                            seed=args.seed * 1000 + 500 + i, device=f'imu{i + 1:02d}'))
+    return out
+
+
+def _truth_writer(out: IO[str]) -> Callable[[Send, int], None]:
+    def write(send: Send, written_ns: int) -> None:
+        for m in send.messages:
+            if not m.samples and not m.lost:
+                continue                              # a fragment: its samples come later
+            line = {'device': send.device, 'at_ns': send.at_ns, 'written_ns': written_ns,
+                    'samples': [list(s) for s in m.samples]}
+            if m.lost:
+                line['lost'] = [list(s) for s in m.lost]
+            out.write(json.dumps(line, separators=(',', ':')) + '\n')
+    return write
+
+
 def main(argv=None) -> int:
     """Run the simulated ESP32 until Ctrl-C, SIGTERM or ``--seconds``."""
-    parser = argparse.ArgumentParser(prog='fake_esp32', description=__doc__.split('\n\n')[0])
-    parser.add_argument('--rate', type=float, default=100.0, help='lines per second')
-    parser.add_argument('--seconds', type=float, default=0.0, help='stop after (0: never)')
-    parser.add_argument('--link', help='also make this path a symlink to the pty')
-    parser.add_argument('--mqtt', metavar='HOST:PORT', help='publish to a broker, not a pty')
-    parser.add_argument('--topic', default='esp32/imu')
-    parser.add_argument('--qos', type=int, default=1, choices=(0, 1, 2))
-    parser.add_argument('--faults', type=float, default=0.0,
-                        help='share of lines to break (0..1)')
-    parser.add_argument('--seed', type=int, default=1)
-    args = parser.parse_args(argv)
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    device = None
+    args = build_parser().parse_args(argv)
+    if args.devices > 1 and not args.mqtt:
+        print('fake_esp32: --devices needs --mqtt (one pty is one board)', file=sys.stderr)
+        return 2
     try:
+        schedules = schedules_from_args(args)
+    except ValueError as exc:
+        print(f'fake_esp32: {exc}', file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    devices: Dict[str, Device] = {}
+    truth = None
+    player = None
+    try:
+        if args.truth:
+            truth = open(args.truth, 'w', buffering=1)
         if args.mqtt:
             host, _, port = args.mqtt.rpartition(':')
-            device = MqttDevice(host or 'localhost', int(port), args.topic, args.qos)
-            print(f'fake_esp32: publishing on {args.mqtt} topic {args.topic}', flush=True)
+            template = args.topic or ('esp32/{device}/imu' if args.devices > 1 else 'esp32/imu')
+            for s in schedules:
+                topic = template.replace('{device}', s.device)
+                client_id = f'fake_esp32-{os.getpid()}'
+                if args.devices > 1:
+                    client_id += f'-{s.device}'
+                devices[s.device] = MqttDevice(host or 'localhost', int(port), topic, args.qos,
+                                               client_id)
+                if args.devices > 1:
+                    skew = s.board.crystal.skew_ppm if s.board.crystal else 0.0
+                    print(f'fake_esp32: {s.device} publishing on {args.mqtt} topic {topic} '
+                          f'(skew {skew:+g} ppm)', flush=True)
+                else:
+                    print(f'fake_esp32: publishing on {args.mqtt} topic {topic}', flush=True)
+            for device in devices.values():
+                device.wait_connected(10.0)
         else:
             device = PtyDevice(args.link)
+            devices[schedules[0].device] = device
             print(device.link or device.path, flush=True)
-        run(device.try_write, args.rate, args.seconds, args.faults, args.seed)
+        player = Player(schedules, devices, blocking=False, keep=False,
+                        on_sent=_truth_writer(truth) if truth else None)
+        player.start()
+        while not player.join(0.5):
+            pass
+        if isinstance(player.error, OSError):
+            raise player.error
+        if player.error is not None:
+            print(f'fake_esp32: {player.error!r}', file=sys.stderr)
+            return 1
+        for device in devices.values():
+            if isinstance(device, MqttDevice):
+                device.flush()
     except KeyboardInterrupt:
         pass
     except OSError as exc:
@@ -222,8 +905,12 @@ def main(argv=None) -> int:
             print(f'fake_esp32: {exc}', file=sys.stderr)
             return 1
     finally:
-        if device is not None:
+        if player is not None:
+            player.stop()
+        for device in devices.values():
             device.close()
+        if truth is not None:
+            truth.close()
     return 0
 
 
