@@ -40,6 +40,7 @@ turns a board into timed writes (``Send``: batching, faults, delay and bunching 
 import argparse
 import bisect
 import errno
+import fcntl
 import heapq
 import json
 import math
@@ -48,7 +49,9 @@ import pty
 import random
 import select
 import signal
+import struct
 import sys
+import termios
 import threading
 import time
 import tty
@@ -450,8 +453,10 @@ class Schedule:
             noisy = b'\x00\xffgarbage ' + payload
             return [Message(noisy, (), samples) if self.framed else Message(noisy, samples)]
         if roll < 2 * p / 3:                                    # broken JSON
-            half = len(payload) // 2
-            return [Message(payload[:half] + b'#' + payload[half:], (), samples)]
+            # Before a comma, never inside a key: "Te#mp" would still be valid JSON.
+            at = payload.find(b',', len(payload) // 2)
+            at = at if at > 0 else payload.rindex(b'}')
+            return [Message(payload[:at] + b'#' + payload[at:], (), samples)]
         cut = rng.randrange(1, len(payload))                    # fragments
         if self.framed:
             return [Message(payload[:cut], (), samples), Message(payload[cut:], ())]
@@ -514,6 +519,23 @@ class PtyDevice:
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([], [self.master], [], left)[1]:
                 raise TimeoutError(f'nobody read {len(view)} bytes from {self.path}')
+
+    def unread(self) -> int:
+        """Return how many bytes written to the device the reader has not taken yet."""
+        try:
+            raw = fcntl.ioctl(self._slave, termios.FIONREAD, b'\0\0\0\0')
+        except OSError:
+            return 0
+        return struct.unpack('i', raw)[0]
+
+    def drain(self, timeout: float = 2.0) -> bool:
+        """Wait until the reader has taken everything written; return whether it did."""
+        deadline = time.monotonic() + timeout
+        while self.unread():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
 
     def read_line(self, timeout: float = 5.0) -> bytes:
         """
@@ -761,7 +783,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument('--time-units', choices=tuple(UNIT_NS), help='counter units (default us)')
     g.add_argument('--skew-ppm', metavar='PPM[,PPM...]', type=_floats,
                    help='crystal error: positive runs fast; one value, or one per device '
-                   '(default 0; with --devices > 1 drawn from the seed within +/-100)')
+                   '(default 0; with --devices > 1 drawn from the seed within +/-100); '
+                   'a negative first value needs the = form: --skew-ppm=-20,0,30')
     g.add_argument('--clock-offset-s', metavar='S[,S...]', type=_floats,
                    help='counter reading at the start, in seconds (default 0; e.g. 4290 '
                    'with --wrap-bits 32 wraps a us counter 5 s in)')
@@ -895,9 +918,11 @@ def main(argv=None) -> int:
         if player.error is not None:
             print(f'fake_esp32: {player.error!r}', file=sys.stderr)
             return 1
-        for device in devices.values():
+        for device in devices.values():             # the end of --seconds: let it all out
             if isinstance(device, MqttDevice):
                 device.flush()
+            else:
+                device.drain()
     except KeyboardInterrupt:
         pass
     except OSError as exc:
