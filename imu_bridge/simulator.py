@@ -897,9 +897,10 @@ def main(argv=None) -> int:
                 devices[s.device] = MqttDevice(host or 'localhost', int(port), topic, args.qos,
                                                client_id)
                 if args.devices > 1:
-                    skew = s.board.crystal.skew_ppm if s.board.crystal else 0.0
-                    print(f'fake_esp32: {s.device} publishing on {args.mqtt} topic {topic} '
-                          f'(skew {skew:+g} ppm)', flush=True)
+                    crystal = s.board.crystal
+                    clock = f' (skew {crystal.skew_ppm:+g} ppm)' if crystal else ''
+                    print(f'fake_esp32: {s.device} publishing on {args.mqtt} topic {topic}'
+                          f'{clock}', flush=True)
                 else:
                     print(f'fake_esp32: publishing on {args.mqtt} topic {topic}', flush=True)
             for device in devices.values():

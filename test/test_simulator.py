@@ -25,6 +25,7 @@ import os
 from pathlib import Path
 import re
 import select
+import signal
 import statistics
 import subprocess
 import sys
@@ -34,7 +35,8 @@ import time
 from harness import REPO, wait_until
 from hypothesis import given, settings, strategies as st
 from imu_bridge.simulator import (
-    Board, Crystal, encode, GRAVITY, merge, MqttDevice, Player, sample, Schedule)
+    Board, build_parser, Crystal, encode, GRAVITY, main, merge, MqttDevice, Player, sample,
+    Schedule, schedules_from_args)
 import pytest
 
 MS = 1_000_000
@@ -531,3 +533,45 @@ def test_the_command_line_plays_a_fleet_on_mqtt(broker, subscriber, tmp_path):
         got = [json.loads(p)['accel']['x'] for topic, p, _ in subscriber.messages
                if topic == f'esp32/{name}/imu']
         assert got == list(range(50))
+
+
+def test_sigterm_ends_an_endless_run_and_removes_the_link(tmp_path):
+    link = tmp_path / 'ttyESP32'
+    proc = simulator('--link', str(link), '--rate', '200', '--batch', '2', '--time-units', 'us')
+    pty_reader = None
+    try:
+        assert proc.stdout.readline().strip() == str(link)
+        pty_reader = PtyReader(str(link))
+        assert wait_until(lambda: len(pty_reader.lines) >= 3)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0
+    finally:
+        if pty_reader is not None:
+            pty_reader.close()
+        end(proc)
+    assert not os.path.lexists(link)
+
+
+def test_a_fleet_draws_its_skews_from_the_seed():
+    def skews(*argv):
+        args = build_parser().parse_args(['--mqtt', 'h:1', '--devices', '4', '--time-units',
+                                          'us', *argv])
+        return [s.board.crystal.skew_ppm for s in schedules_from_args(args)]
+
+    drawn = skews()
+    assert len(set(drawn)) == 4 and all(-100 <= s <= 100 for s in drawn)
+    assert skews() == drawn and skews('--seed', '2') != drawn
+    assert skews('--skew-ppm', '7') == [7.0] * 4
+    with pytest.raises(SystemExit):
+        skews('--skew-ppm', '1,2')
+
+
+@pytest.mark.parametrize('argv', [['--devices', '2'], ['--batch-form', 'list'],
+                                  ['--wrap-bits', '4'], ['--rotate', '1,2'],
+                                  ['--gyro-bias', 'nan,0,0']])
+def test_the_command_line_refuses_what_it_cannot_play(argv, capsys):
+    try:
+        assert main(argv) == 2
+    except SystemExit as exc:                                 # argparse's own refusal
+        assert exc.code == 2
+    assert capsys.readouterr().err
