@@ -22,6 +22,8 @@ and what the simulator sends in each of its modes validates.
 import json
 from pathlib import Path
 import re
+import subprocess
+import sys
 
 from imu_bridge.simulator import build_parser, schedules_from_args
 import jsonschema
@@ -84,6 +86,25 @@ def test_the_serial_transcript_holds_valid_messages_after_the_boot_noise():
     assert len(messages) >= 3
     for message in messages:
         VALIDATOR.validate(strict_loads(message))
+
+
+def test_the_documents_capture_check_reports_each_bad_line(tmp_path):
+    (command,) = fenced('bash')
+    assert command.startswith("python3 -c '")
+    capture = tmp_path / 'capture.txt'
+    capture.write_text('ets Jun  8 2016 00:22:57 rst:0x1 (POWERON_RESET)\n'
+                       'I (1234) imu: {"accel":{"x":1},"t":5}\n'
+                       '{"t":-1}\n'
+                       '[{"accel":{"x":"a"}}]\n'
+                       '{"gyro":{"x":NaN}}\n'
+                       '{"samples":[{"t":1},{"t":2}]}\n'
+                       '{"accel":{"x":1}#,"t":5}\n')
+    script = re.match(r"python3 -c '(.*)' \S+ < \S+\n$", command, re.S).group(1)
+    result = subprocess.run([sys.executable, '-c', script, str(DOCS / 'imu_message.schema.json')],
+                            stdin=capture.open(), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert [line.split(':')[0] for line in result.stdout.splitlines()] == [
+        'line 3', 'line 4', 'line 5', 'line 7']
 
 
 def test_the_bad_messages_the_document_names_are_refused():
