@@ -122,6 +122,8 @@ def test_the_bad_messages_the_document_names_are_refused():
     {'accel': {'x': -1.5e299, 'w': 'ignored'}, 'extra': [1, 'two']},
     dict(SAMPLE, t=0),
     dict(SAMPLE, t=2 ** 64 - 1),
+    dict(SAMPLE, t=12.5),                         # the bridge takes a fraction, too
+    dict(SAMPLE, t=None),                         # null reads as absent, as for Temp
     [SAMPLE],
     [SAMPLE] * 100,
     {'samples': [SAMPLE] * 100, 'id': 'imu01'},
@@ -141,10 +143,11 @@ def test_the_schema_accepts(message):
     '{"accel":{"x":NaN}}',                        # not JSON at all
     '{"gyro":{"z":-Infinity}}',
     '{"t":-1}',                                   # negative device time
-    '{"t":12.5}',                                 # fractional
+    '{"t":-0.5}',
     '{"t":"123"}',
-    '{"t":null}',
+    '{"t":true}',
     '{"t":18446744073709551616}',                 # beyond 64 bits
+    '{"t":1.8446744073709552e19}',
     '42', '"text"', 'null', 'true',               # not an object or an array
     '[]',                                         # an empty batch
     '[1,2,3]',                                    # elements that are not samples
