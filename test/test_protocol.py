@@ -22,6 +22,8 @@ and what the simulator sends in each of its modes validates.
 import json
 from pathlib import Path
 import re
+import subprocess
+import sys
 
 from imu_bridge.simulator import build_parser, schedules_from_args
 import jsonschema
@@ -86,6 +88,25 @@ def test_the_serial_transcript_holds_valid_messages_after_the_boot_noise():
         VALIDATOR.validate(strict_loads(message))
 
 
+def test_the_documents_capture_check_reports_each_bad_line(tmp_path):
+    (command,) = fenced('bash')
+    assert command.startswith("python3 -c '")
+    capture = tmp_path / 'capture.txt'
+    capture.write_text('ets Jun  8 2016 00:22:57 rst:0x1 (POWERON_RESET)\n'
+                       'I (1234) imu: {"accel":{"x":1},"t":5}\n'
+                       '{"t":-1}\n'
+                       '[{"accel":{"x":"a"}}]\n'
+                       '{"gyro":{"x":NaN}}\n'
+                       '{"samples":[{"t":1},{"t":2}]}\n'
+                       '{"accel":{"x":1}#,"t":5}\n')
+    script = re.match(r"python3 -c '(.*)' \S+ < \S+\n$", command, re.S).group(1)
+    result = subprocess.run([sys.executable, '-c', script, str(DOCS / 'imu_message.schema.json')],
+                            stdin=capture.open(), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert [line.split(':')[0] for line in result.stdout.splitlines()] == [
+        'line 3', 'line 4', 'line 5', 'line 7']
+
+
 def test_the_bad_messages_the_document_names_are_refused():
     paragraph = PROTOCOL.split('These, for instance, are bad messages:')[1].split('\n\n')[0]
     bad = re.findall(r'`([^`]+)`', paragraph)
@@ -101,6 +122,8 @@ def test_the_bad_messages_the_document_names_are_refused():
     {'accel': {'x': -1.5e299, 'w': 'ignored'}, 'extra': [1, 'two']},
     dict(SAMPLE, t=0),
     dict(SAMPLE, t=2 ** 64 - 1),
+    dict(SAMPLE, t=12.5),                         # the bridge takes a fraction, too
+    dict(SAMPLE, t=None),                         # null reads as absent, as for Temp
     [SAMPLE],
     [SAMPLE] * 100,
     {'samples': [SAMPLE] * 100, 'id': 'imu01'},
@@ -120,10 +143,11 @@ def test_the_schema_accepts(message):
     '{"accel":{"x":NaN}}',                        # not JSON at all
     '{"gyro":{"z":-Infinity}}',
     '{"t":-1}',                                   # negative device time
-    '{"t":12.5}',                                 # fractional
+    '{"t":-0.5}',
     '{"t":"123"}',
-    '{"t":null}',
+    '{"t":true}',
     '{"t":18446744073709551616}',                 # beyond 64 bits
+    '{"t":1.8446744073709552e19}',
     '42', '"text"', 'null', 'true',               # not an object or an array
     '[]',                                         # an empty batch
     '[1,2,3]',                                    # elements that are not samples
