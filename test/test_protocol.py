@@ -122,7 +122,6 @@ def test_the_bad_messages_the_document_names_are_refused():
     {'accel': {'x': -1.5e299, 'w': 'ignored'}, 'extra': [1, 'two']},
     dict(SAMPLE, t=0),
     dict(SAMPLE, t=2 ** 64 - 1),
-    dict(SAMPLE, t=12.5),                         # the bridge takes a fraction, too
     dict(SAMPLE, t=None),                         # null reads as absent, as for Temp
     [SAMPLE],
     [SAMPLE] * 100,
@@ -144,6 +143,7 @@ def test_the_schema_accepts(message):
     '{"gyro":{"z":-Infinity}}',
     '{"t":-1}',                                   # negative device time
     '{"t":-0.5}',
+    '{"t":12.5}',                                 # fractional
     '{"t":"123"}',
     '{"t":true}',
     '{"t":18446744073709551616}',                 # beyond 64 bits
