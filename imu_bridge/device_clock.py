@@ -1,0 +1,633 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Turn device sample times into host stamps: unwrap, lower-bound offset and skew, reboot resync.
+
+Pure arithmetic, no I/O and no ROS: every time is passed in. One :class:`DeviceClock` and one
+:class:`Stamper` per device.
+
+The model
+---------
+``host = offset + rate * device``. Each sample gives a point (device time ``x``, receive time
+``h``); the receive time is the sample time plus a delay that is never negative and now and then
+close to its minimum, so the points lie on or above the true line and the estimate follows their
+*lower* boundary (Zhang, Liu and Xia, "Clock synchronization algorithms for network
+measurements", INFOCOM 2002; ethz-asl's TimestampCorrector), never their mean. Internally a point
+is ``(x, y = h - x)`` in seconds from the first sample of the epoch, and the line is
+``y = a + s * x`` (``s = rate - 1``).
+
+* Device time is cut into buckets of ``window_s / 240`` (0.25 s by default); a bucket keeps only
+  its point with the smallest ``y``. Buckets older than ``window_s`` of device time are dropped,
+  so memory is bounded (at most 241 points) whatever the input.
+* When a bucket closes, the lower convex hull of the bucket points is rebuilt (monotone chain,
+  O(n)) and the line is that of the hull edge spanning the mean device time of the points:
+  Zhang's linear-programming optimum, the line below all points with the least summed distance
+  to them. The rate is clamped to 1 +/- 1000 ppm; then ``a`` is lowered, if need be, so that the
+  line is below every point. Between refits a sample costs O(1) arithmetic.
+* A new point below the line (a delay smaller than any in the window) lowers ``a`` at once, so the
+  line stays below every point seen and a mapped time is never later than its receive time.
+* Until the points span ``MIN_SPAN_S`` (2 s) of device time there is no slope: the rate is 1 (or
+  the rate estimated before the last resync: the same crystal, most likely) and ``a`` is the
+  smallest ``y`` seen, so the first stamp after a start or a resync is its receive time. After a
+  silence longer than the window the last slope is kept.
+* All points of a batch are added before any of them is mapped: they share one receive time, of
+  which only the last sample is a tight bound.
+
+Wrapping counters (``wrap_bits`` > 0) are unwrapped by a modular difference to the last accepted
+sample. When the wrap period is long (more than ``4 * max_jump_s``) the difference is taken
+around the device time that the line predicts for the receive time (so that a silence of several
+periods does not lose whole periods); for a short period it is the plain signed difference.
+
+Resync (the device rebooted, or a clock was reset)
+--------------------------------------------------
+Each rule clears the history, counts one resync, records a sentence in ``last_resync_reason`` and
+starts a new epoch at the sample that triggered it, whose stamp is then its receive time.
+
+1. Device time went back by more than ``max_jump_s``: a reboot.
+2. Device time went forward more than the receive time allows: ahead of the line by more than
+   ``max_jump_s`` plus 1000 ppm of the receive time elapsed since the last sample (a device clock
+   set by SNTP, or a reboot seen across a wrap).
+3. Samples have been dropped as out of order for more than ``max_jump_s`` of receive time.
+4. Every sample for more than ``max_jump_s`` of receive time was later than the line by more
+   than ``max_jump_s / 4``.
+
+Rule 4 is for a board that rebooted after a short uptime: its new counter is only a little
+behind the old one (or even ahead of it), so rules 1 and 2 do not fire, and after the few samples
+dropped by the back step its points lie above the old line by the time between the two boots.
+That shift is at least the time from power-on to the first sample (about 0.3 s for an ESP32, plus
+the WiFi connection over MQTT), so a shift above ``max_jump_s / 4`` (0.25 s) that lasts: every
+sample in that time (a batch's last sample included) is more than 0.25 s late, is taken for a
+reboot. A link that delivers a backlog late (a WiFi stall) drains it faster than real time, so
+one of its samples comes close to the line again within the second and the run ends; a link whose
+every delay stays above 0.25 s for a second is resynced too, and its stamps are then receive times
+until its delays fall again and the new line follows them down. While the rule waits, the samples
+of a rebooted board are stamped up to that shift early (or dropped by the back step): about 1 s
+of wrong stamps per short-uptime reboot, against a whole window of them without the rule.
+
+Stamps
+------
+A stamp is never later than its receive time and the stamps of one :class:`Stamper` strictly
+increase: a mapped time at or before the previous stamp becomes the previous stamp + 1 ns. Where
+both cannot hold (two messages of one read share a receive time; a batch of more samples than ns
+since the last stamp; the host clock stepped back a little), increasing wins and the stamp, a few
+ns past its receive time, is counted in ``late_stamps``. The one exception to increasing: a host
+clock that stepped back by more than ``max_jump_s`` is a resync of its own (rule 5), and stamps go
+back with it, rather than crawling 1 ns apart until the host catches up.
+
+Defaults
+--------
+``DEFAULT_WINDOW_S`` = 60 s. A longer window gives more chances of a near-minimum delay and a
+better slope (a point 0.1 ms off over 60 s is under 2 ppm), and bridges a congested stretch of
+tens of seconds; a shorter one follows temperature drift better. A crystal drifting even 5 ppm a
+minute (a board warming up) bends the offset by ``d(skew)/dt * W**2 / 12`` = 25 us over a 60 s
+line; at 240 buckets a refit costs about 0.1 ms, four times a second.
+
+``DEFAULT_MAX_JUMP_S`` = 1 s. It must exceed every legitimate disagreement of device and receive
+time: USB-serial latency timers (16 ms), WiFi and broker jitter (1-50 ms), scheduling on a loaded
+host (~0.1 s), MQTT redeliveries of a few hundred ms of in-flight messages after a reconnect, and
+the skew over a silence (covered by the added 1000 ppm of elapsed time). It should stay below a
+reboot's signature: an ESP32 reboot takes at least ~0.3 s before its first sample (more with a
+WiFi reconnect), and ``max_jump_s / 4`` = 0.25 s (rule 4) stays below that.
+"""
+
+from collections import deque
+from heapq import nsmallest
+from operator import itemgetter
+from typing import List, Optional, Sequence, Union
+
+DEFAULT_WINDOW_S = 60.0
+DEFAULT_MAX_JUMP_S = 1.0
+
+UNITS = {'us': 1e-6, 'ms': 1e-3, 's': 1.0}
+SOURCES = ('receive', 'device', 'auto')
+MAX_RATE_ERROR = 1e-3       # the rate is clamped to 1 +/- 1000 ppm
+MIN_SPAN_S = 2.0            # device time the points must span before a slope is fitted
+BUCKETS_PER_WINDOW = 240
+MIN_BUCKET_S = 0.05
+HULL_GAP_S = 2.0           # the hull edge that gives the slope is at least this long
+PRIOR_SKEW = 300e-6        # spread of device rates before any data (typical crystals: tens of ppm)
+SLOPE_NOISE = 2.0          # slope uncertainty = SLOPE_NOISE * floor spread / baseline
+REBASE_S = 0.05            # a point this far below the line discards the points above it
+LATE_FRACTION = 0.25        # rule 4: late by more than max_jump_s * LATE_FRACTION
+DELAY_HISTORY = 4096        # samples kept for transport_delay_ms (the last second, at most these)
+
+Number = Union[int, float]
+_BIG = 1e15                 # seconds: beyond this a device time is not a time (and floats lose ns)
+_NEVER = -(1 << 63)
+_first = itemgetter(0)         # "no stamp yet"; below any stamp
+
+
+class _NoTime:
+    """Marker of a sample without a usable device time (internal)."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return 'NO_TIME'
+
+
+NO_TIME = _NoTime()
+
+
+class DeviceClock:
+    """
+    The mapping of one device's clock to host time, with unwrap and reboot detection.
+
+    Used through :class:`Stamper`; see the module docstring for the rules.
+    """
+
+    def __init__(self, units: str = 'us', wrap_bits: int = 0,
+                 window_s: float = DEFAULT_WINDOW_S,
+                 max_jump_s: float = DEFAULT_MAX_JUMP_S) -> None:
+        if units not in UNITS:
+            raise ValueError(f'units must be one of {", ".join(UNITS)}, not {units!r}')
+        if type(wrap_bits) is not int or not (wrap_bits == 0 or 8 <= wrap_bits <= 64):
+            raise ValueError(f'wrap_bits must be 0 (no wrap) or 8 to 64, not {wrap_bits!r}')
+        if not (isinstance(window_s, (int, float)) and 0 < window_s < 1e6):
+            raise ValueError(f'window_s must be a positive number of seconds, not {window_s!r}')
+        if not (isinstance(max_jump_s, (int, float)) and 0 < max_jump_s < 1e6):
+            raise ValueError(
+                f'max_jump_s must be a positive number of seconds, not {max_jump_s!r}')
+        self.units = units
+        self.wrap_bits = wrap_bits
+        self.window_s = float(window_s)
+        self.max_jump_s = float(max_jump_s)
+        self._scale = UNITS[units]
+        self._modulus = 1 << wrap_bits if wrap_bits else 0
+        self._centred = bool(wrap_bits) and self._modulus * self._scale > 4 * self.max_jump_s
+        self._late_s = self.max_jump_s * LATE_FRACTION
+        self._jump_ns = int(self.max_jump_s * 1e9)
+        self._bucket_s = max(self.window_s / BUCKETS_PER_WINDOW, MIN_BUCKET_S)
+        self.resyncs = 0
+        self.backwards = 0
+        self.invalid = 0
+        self.last_resync_reason = ''
+        self._prior_s = 0.0
+        self._clear()
+
+    # -- what diagnostics read ------------------------------------------------------------------
+    @property
+    def offset_s(self) -> Optional[float]:
+        """
+        Return the host time (s since the Unix epoch) at which the device time read 0.
+
+        For a counter that starts at power-on this is the board's boot time in host time. With a
+        wrapping counter, 0 is the unwrapped zero: the raw counter's last 0 before the first
+        sample of the epoch. ``None`` before the first sample of an epoch.
+        """
+        if self._origin_raw is None:
+            return None
+        x0 = -self._origin_raw * self._scale
+        return self._origin_ns * 1e-9 + self._a + (1.0 + self._s) * x0
+
+    @property
+    def skew_ppm(self) -> Optional[float]:
+        """
+        Return the estimated rate - 1 in ppm (host seconds per device second, minus one).
+
+        Positive when the device clock runs slow. ``None`` until this epoch's points span
+        ``MIN_SPAN_S`` of device time.
+        """
+        return self._s * 1e6 if self._fitted else None
+
+    @property
+    def rate(self) -> float:
+        """Return the host seconds per device second in use (1.0 before any estimate)."""
+        return 1.0 + self._s
+
+    def restart(self, reason: str) -> None:
+        """
+        Forget the history and count a resync; the next sample starts a new epoch.
+
+        :param reason: a sentence for the log, e.g. why the device is thought to have rebooted.
+        """
+        if self._fitted:
+            self._prior_s = self._s
+        self.resyncs += 1
+        self.last_resync_reason = reason
+        self._clear()
+
+    def _clear(self) -> None:
+        self._origin_raw: Optional[Number] = None   # raw device time of the epoch's first sample
+        self._origin_ns = 0                         # its receive time
+        self._raw_last: Number = 0                  # raw and unwrapped device time (ticks from
+        self._ticks_last: Number = 0                # the origin) of the last accepted sample
+        self._x_last = 0.0
+        self._h_last = 0.0
+        self._a = 0.0
+        self._s = self._prior_s
+        self._fitted = False
+        self._buckets: deque = deque()
+        self._bucket_k = 0
+        self._bx = 0.0
+        self._by = 0.0
+        self._bq = 0.0
+        self._late_since: Optional[int] = None
+        self._drop_since: Optional[int] = None
+
+    # -- the per-sample work --------------------------------------------------------------------
+    def map_batch(self, times: Sequence[Optional[Number]], receive_ns: int) -> list:
+        """
+        Add the samples of one message and return their mapped host times.
+
+        :param times: device times of the samples, in order; ``None`` for a sample without one.
+        :param receive_ns: host time (ns) when the message was read.
+        :return: per sample an int (ns), ``None`` when dropped as out of order, or ``NO_TIME``
+            when it has no usable device time. Not yet made increasing (:class:`Stamper` does).
+        """
+        out: list = []
+        pending: list = []          # index in out, x, ... of accepted samples, mapped at the end
+        add = self._add
+        for t in times:
+            if t is None:
+                out.append(NO_TIME)
+                continue
+            x = add(t, receive_ns, out, pending)
+            if x.__class__ is float:
+                pending.append(len(out))
+                pending.append(x)
+                out.append(None)
+            else:
+                out.append(x)
+        if pending:
+            self._flush(out, pending)
+        return out
+
+    def _flush(self, out: list, pending: list) -> None:
+        a, rate, origin = self._a, 1.0 + self._s, self._origin_ns
+        for j in range(0, len(pending), 2):
+            out[pending[j]] = origin + int((a + rate * pending[j + 1]) * 1e9)
+        pending.clear()
+
+    def _add(self, t: Number, receive_ns: int, out: list, pending: list):
+        """Classify one sample and add its point; return its x, ``None`` (dropped) or NO_TIME."""
+        origin_raw = self._origin_raw
+        if origin_raw is None:
+            return self._start(t, receive_ns)
+        try:
+            ticks = self._unwrap(t, receive_ns) if self._modulus else t - origin_raw
+            x = float(ticks * self._scale)
+            if not -_BIG < x < _BIG:        # also false for NaN
+                raise OverflowError
+        except (ArithmeticError, TypeError, ValueError):
+            self.invalid += 1
+            return NO_TIME
+        h = (receive_ns - self._origin_ns) * 1e-9
+        y = h - x
+        q = y - self._s * x                 # y detrended by the current slope
+        r = q - self._a                     # how far this point lies above the line
+        if x <= self._x_last:
+            return self._behind(t, receive_ns, x, r, out, pending)
+        if r < 0.0:
+            slack = MAX_RATE_ERROR * (h - self._h_last)
+            if r < -(self.max_jump_s + slack):
+                return self._resync(t, receive_ns, out, pending,
+                                    f'device time jumped ahead {-r:.3f} s more than host time: '
+                                    f'device clock reset or device rebooted')
+            self._a += r                    # a new lowest point: the line goes below it
+            self._late_since = None
+            if r < -(REBASE_S + slack):
+                self._rebase(x, y, q)
+        elif r > self._late_s:
+            if self._late_too_long(receive_ns):
+                return self._resync(
+                    t, receive_ns, out, pending,
+                    f'device time fell {r:.3f} s behind host time and stayed behind for over '
+                    f'{self.max_jump_s:g} s: device rebooted after a short uptime (or the host '
+                    f'clock jumped ahead)')
+        else:
+            self._late_since = None
+        self._drop_since = None
+        self._x_last = x
+        self._h_last = h
+        if self._modulus:
+            self._raw_last = t
+            self._ticks_last = ticks
+        k = int(x / self._bucket_s)
+        if k != self._bucket_k:
+            self._close_bucket(k, x, y)
+        elif q < self._bq:                  # the bucket keeps its least delayed point
+            self._bx = x
+            self._by = y
+            self._bq = q
+        return x
+
+    def _behind(self, t: Number, receive_ns: int, x: float, r: float, out: list,
+                pending: list) -> Union[None, float, _NoTime]:
+        """Handle a device time at or before the last one: a reboot, or a sample to drop."""
+        back = self._x_last - x
+        if back > self.max_jump_s:
+            return self._resync(t, receive_ns, out, pending,
+                                f'device time jumped back {back:.3f} s: device rebooted')
+        if self._drop_since is None:
+            self._drop_since = receive_ns
+        elif receive_ns - self._drop_since > self._jump_ns:
+            return self._resync(
+                t, receive_ns, out, pending,
+                f'device time stayed behind its last value for '
+                f'{(receive_ns - self._drop_since) * 1e-9:.3f} s (samples dropped as out of '
+                f'order): device rebooted after a short uptime')
+        if r > self._late_s:
+            self._late_too_long(receive_ns)
+        else:
+            self._late_since = None
+        self.backwards += 1
+        return None
+
+    def _rebase(self, x: float, y: float, q: float) -> None:
+        """Drop the points above a far lower new one: they were not at the floor."""
+        if self._fitted:
+            self._prior_s = self._s
+        self._buckets.clear()
+        self._bucket_k = int(x / self._bucket_s)
+        self._bx = x
+        self._by = y
+        self._bq = q
+
+    def _late_too_long(self, receive_ns: int) -> bool:
+        """Rule 4, for a late sample: return True once samples have been late for too long."""
+        if self._late_since is None:
+            self._late_since = receive_ns
+            return False
+        return receive_ns - self._late_since > self._jump_ns
+
+    def _unwrap(self, t: Number, receive_ns: int) -> Number:
+        modulus = self._modulus
+        centre = 0
+        if self._centred:
+            # the device time the line gives for this receive time, as ticks after the last sample
+            h = (receive_ns - self._origin_ns) * 1e-9
+            centre = round(((h - self._a) / (1.0 + self._s) - self._x_last) / self._scale)
+        d = (t - self._raw_last - centre) % modulus
+        if d >= modulus >> 1:
+            d -= modulus
+        return self._ticks_last + centre + d
+
+    def _start(self, t: Number, receive_ns: int) -> Union[float, _NoTime]:
+        try:
+            if not -_BIG < t * self._scale < _BIG:
+                raise OverflowError
+        except (ArithmeticError, TypeError, ValueError):
+            self.invalid += 1
+            return NO_TIME
+        self._origin_raw = t
+        self._origin_ns = receive_ns
+        self._raw_last = t
+        self._ticks_last = 0
+        self._x_last = 0.0
+        self._h_last = 0.0
+        self._a = 0.0
+        self._bucket_k = 0
+        self._bx = 0.0
+        self._by = 0.0
+        self._bq = 0.0
+        return 0.0
+
+    def _resync(self, t: Number, receive_ns: int, out: list, pending: list,
+                reason: str) -> Union[float, _NoTime]:
+        self._flush(out, pending)           # this batch's earlier samples belong to the old epoch
+        self.restart(reason)
+        return self._start(t, receive_ns)
+
+    def _close_bucket(self, k: int, x: float, y: float) -> None:
+        buckets = self._buckets
+        buckets.append((self._bx, self._by))
+        oldest = x - self.window_s
+        while buckets and buckets[0][0] < oldest:
+            buckets.popleft()
+        if not buckets and self._fitted:
+            self._prior_s = self._s         # a silence longer than the window: keep the rate
+        self._bucket_k = k
+        self._bx = x
+        self._by = y
+        self._refit()
+        self._bq = y - self._s * x
+
+    def _refit(self) -> None:
+        points = list(self._buckets)
+        points.append((self._bx, self._by))
+        s = self._s
+        span = points[-1][0] - points[0][0]
+        if span >= MIN_SPAN_S:
+            s = _hull_slope(points)
+            # Weigh the fitted slope against the prior by their uncertainties: early on, with
+            # few points near the floor, a fitted slope can be off by hundreds of ppm.
+            noise = _slope_noise(points, s, span)
+            prior = self._prior_s
+            s = prior + (s - prior) * PRIOR_SKEW ** 2 / (PRIOR_SKEW ** 2 + noise ** 2)
+            if s > MAX_RATE_ERROR:
+                s = MAX_RATE_ERROR
+            elif s < -MAX_RATE_ERROR:
+                s = -MAX_RATE_ERROR
+            self._fitted = True
+        self._s = s
+        self._a = min(py - s * px for px, py in points)
+
+
+def _slope_noise(points: List[tuple], s: float, span: float) -> float:
+    """
+    Estimate how far off a slope fitted to ``points`` may be.
+
+    The slope rests on the lowest points of the older and the newer part of the window, whose own
+    delays are unknown; but how far the second-lowest point of each outer third lies above the
+    line tells how sparse the points near the floor are there (for any delay distribution, the
+    lowest of n points lies above the floor by about the gap to the next one).
+
+    :param points: the bucket points ``(x, y)``, increasing x.
+    :param s: the fitted slope.
+    :param span: their span of x.
+    :return: the uncertainty of ``s`` (dimensionless, like ``s``).
+    """
+    third = span / 3.0
+    older = points[0][0] + third
+    newer = points[-1][0] - third
+    a = min(py - s * px for px, py in points)
+    spread = 0.0
+    for part in ([py - s * px for px, py in points if px <= older],
+                 [py - s * px for px, py in points if px >= newer]):
+        spread += nsmallest(2, part)[-1] - a
+    return SLOPE_NOISE * (spread / 2.0) / (2.0 * third)
+
+
+def _hull_slope(points: List[tuple]) -> float:
+    """
+    Return the slope of the lower-hull edge that crosses the mean x of ``points``.
+
+    The points within ``HULL_GAP_S`` (at most a third of their span) around the mean are left
+    out of the hull, so that the edge is at least that long: Zhang's edge, but never a short
+    one between two close points whose delays happen to differ.
+
+    :param points: ``(x, y)`` with strictly increasing x, at least two.
+    :return: dy/dx of that edge.
+    """
+    first, last = points[0][0], points[-1][0]
+    mean_x = sum(map(_first, points)) / len(points)
+    gap = min((last - first) / 3.0, HULL_GAP_S)
+    lo = max(mean_x - gap / 2.0, first)
+    hi = min(mean_x + gap / 2.0, last)
+    hx: List[float] = []            # the lower hull (monotone chain), as two lists
+    hy: List[float] = []
+    n = 0
+    for px, py in points:
+        if lo < px < hi:
+            continue
+        while n >= 2:
+            ox, oy = hx[n - 2], hy[n - 2]
+            if (hx[n - 1] - ox) * (py - oy) > (hy[n - 1] - oy) * (px - ox):
+                break
+            hx.pop()
+            hy.pop()
+            n -= 1
+        hx.append(px)
+        hy.append(py)
+        n += 1
+    for i in range(1, n):
+        if hx[i] >= hi:
+            return (hy[i] - hy[i - 1]) / (hx[i] - hx[i - 1])
+    return 0.0      # not reached: the last point is in the hull, at or beyond hi
+
+
+class Stamper:
+    """
+    The stamps of one device's samples: receive times, mapped device times, or both.
+
+    Counters, read by diagnostics from another thread: ``no_time`` (dropped in ``'device'`` mode
+    for lack of a device time), ``backwards`` (dropped as out of order), ``resyncs``, ``samples``
+    (stamped) and ``late_stamps`` (stamped a few ns after their receive time to stay increasing).
+    """
+
+    def __init__(self, source: str = 'auto', clock: Optional[DeviceClock] = None) -> None:
+        if source not in SOURCES:
+            raise ValueError(f'source must be one of {", ".join(SOURCES)}, not {source!r}')
+        if source != 'receive' and clock is None:
+            raise ValueError(f'source {source!r} needs a DeviceClock')
+        self.source = source
+        self.clock = clock if source != 'receive' else None
+        self.no_time = 0
+        self.samples = 0
+        self.late_stamps = 0
+        self._own_resyncs = 0
+        self._own_reason = ''
+        self._last = _NEVER
+        self._last_receive: Optional[int] = None
+        self._step_back_ns = int((clock.max_jump_s if clock else DEFAULT_MAX_JUMP_S) * 1e9)
+        self._delays: deque = deque(maxlen=DELAY_HISTORY)
+
+    @property
+    def backwards(self) -> int:
+        """Return how many samples were dropped because their device time went back."""
+        return self.clock.backwards if self.clock else 0
+
+    @property
+    def resyncs(self) -> int:
+        """Return how many times the mapping was started again (reboots, clock steps)."""
+        return self._own_resyncs + (self.clock.resyncs if self.clock else 0)
+
+    @property
+    def last_resync_reason(self) -> str:
+        """Return why the last resync happened, as a sentence ('' if none yet)."""
+        return self.clock.last_resync_reason if self.clock else self._own_reason
+
+    @property
+    def offset_s(self) -> Optional[float]:
+        """Return the host time (s) at device time 0 (see :attr:`DeviceClock.offset_s`)."""
+        return self.clock.offset_s if self.clock else None
+
+    @property
+    def skew_ppm(self) -> Optional[float]:
+        """Return the device clock's rate - 1 in ppm (see :attr:`DeviceClock.skew_ppm`)."""
+        return self.clock.skew_ppm if self.clock else None
+
+    def transport_delay_ms(self, now_ns: int) -> Optional[float]:
+        """
+        Return the median receive time minus stamp of the last second's device-stamped samples.
+
+        :param now_ns: host time now (ns).
+        :return: milliseconds, or ``None`` without such samples in the last second.
+        """
+        for _ in range(3):
+            try:
+                recent = tuple(self._delays)
+                break
+            except RuntimeError:            # appended to by the stamping thread meanwhile
+                continue
+        else:
+            return None
+        since = now_ns - 1_000_000_000
+        delays = sorted(d for at, d in recent if at >= since)
+        if not delays:
+            return None
+        mid = len(delays) // 2
+        median = delays[mid] if len(delays) % 2 else (delays[mid - 1] + delays[mid]) / 2
+        return median * 1e-6
+
+    def stamps(self, device_times: Sequence[Optional[Number]], receive_ns: int) -> list:
+        """
+        Stamp the samples of one message.
+
+        :param device_times: the device time of each sample in order (``None`` if it has none).
+        :param receive_ns: host time (``time.time_ns()``) when the message's bytes were read.
+        :return: per sample its stamp (int ns), or ``None`` to drop it.
+        """
+        if receive_ns.__class__ is not int:
+            receive_ns = int(receive_ns)
+        last_receive = self._last_receive
+        self._last_receive = receive_ns
+        if last_receive is not None and last_receive - receive_ns > self._step_back_ns:
+            self._host_stepped_back((last_receive - receive_ns) * 1e-9)
+        n = len(device_times)
+        clock = self.clock
+        if clock is None:
+            mapped = [NO_TIME] * n
+        else:
+            mapped = clock.map_batch(device_times, receive_ns)
+        last = self._last
+        out: list = []
+        append = out.append
+        record = self._delays.append
+        for m in mapped:
+            if m.__class__ is int:
+                if m <= last:
+                    m = last + 1
+                if m > receive_ns:
+                    self.late_stamps += 1
+                last = m
+                append(m)
+                record((receive_ns, receive_ns - m))
+            elif m is None:
+                append(None)
+            elif self.source == 'device':
+                self.no_time += 1
+                append(None)
+            else:
+                m = receive_ns - (n - 1 - len(out))     # receive-based, the last at receive_ns
+                if m <= last:
+                    m = last + 1
+                if m > receive_ns:
+                    self.late_stamps += 1
+                last = m
+                append(m)
+        self.samples += n - out.count(None)
+        self._last = last
+        return out
+
+    def _host_stepped_back(self, step_s: float) -> None:
+        reason = f'host clock stepped back {step_s:.3f} s: stamps restart from the new host time'
+        if self.clock:
+            self.clock.restart(reason)
+        else:
+            self._own_resyncs += 1
+            self._own_reason = reason
+        self._last = _NEVER
