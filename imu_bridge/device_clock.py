@@ -195,12 +195,13 @@ class DeviceClock:
     @property
     def skew_ppm(self) -> Optional[float]:
         """
-        Return the estimated rate - 1 in ppm (host seconds per device second, minus one).
+        Return how fast the device clock runs, in ppm: device seconds per host second, minus one.
 
-        Positive when the device clock runs slow. ``None`` until this epoch's points span
-        ``MIN_SPAN_S`` of device time.
+        Positive when the device clock runs fast (as a crystal's tolerance is quoted, and as the
+        simulator's ``skew_ppm``); ``rate`` is its inverse. ``None`` until this epoch's points
+        span ``MIN_SPAN_S`` of device time.
         """
-        return self._s * 1e6 if self._fitted else None
+        return (1.0 / (1.0 + self._s) - 1.0) * 1e6 if self._fitted else None
 
     @property
     def rate(self) -> float:
@@ -547,7 +548,7 @@ class Stamper:
 
     @property
     def skew_ppm(self) -> Optional[float]:
-        """Return the device clock's rate - 1 in ppm (see :attr:`DeviceClock.skew_ppm`)."""
+        """Return how fast the device clock runs, in ppm (see :attr:`DeviceClock.skew_ppm`)."""
         return self.clock.skew_ppm if self.clock else None
 
     def transport_delay_ms(self, now_ns: int) -> Optional[float]:

@@ -44,6 +44,7 @@ class Health:
     rate_hz: float
     age_s: float                     # since the last message; inf when none yet
     parse_errors: Dict[str, int] = field(default_factory=dict)
+    extra: Dict[str, str] = field(default_factory=dict)     # further keys (the sample time)
 
 
 def evaluate(health: Health, stale_timeout: float, expected_rate: float,
@@ -81,6 +82,7 @@ def status(health: Health, name: str, hardware_id: str, stale_timeout: float,
         'last message age (s)': 'never' if health.age_s == float('inf')
         else f'{health.age_s:.3f}',
     }
+    values.update(health.extra)
     for kind, count in sorted(health.parse_errors.items()):
         values[f'parse errors: {kind}'] = str(count)
     return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,

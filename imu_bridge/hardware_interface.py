@@ -17,8 +17,9 @@ The HardwareInterface: one device, over serial or MQTT, feeding one sink.
 
 It keeps the seed's public surface (``open_device``, ``start_read``, ``mqtt_connect``, ...) and
 adds transport-neutral ``connect/start/stop/close`` for the lifecycle node, which holds no
-transport details. Every complete message goes through :func:`parse_reading`; good readings reach
-the sink with their receive time, bad ones are counted by kind and dropped. No ROS here: the logger
+transport details. Every complete message goes through :func:`parse_message`; its good samples
+reach the sink together, with the message's receive time; bad messages and bad samples inside a
+batch are counted by kind and dropped. No ROS here: the logger
 is anything with ``debug/info/warning/error`` methods.
 """
 
@@ -26,17 +27,18 @@ from collections import Counter
 from dataclasses import dataclass, field
 import threading
 import time
-from typing import Callable, Dict, Optional, Union
+from typing import Callable, Dict, List, Optional, Union
 
 from .errors import TransportError
 from .framer import DEFAULT_MAX_LINE_BYTES, LineFramer
-from .imu_parser import ImuReading, parse_reading, ParseError
+from .imu_parser import (DEFAULT_MAX_BATCH_SAMPLES, ImuReading, Message, parse_message,
+                         ParseError, TIME_LIMIT)
 from .mqtt_link import MqttLink, MqttSettings
 from .serial_link import SerialLink
 
 __all__ = ['HardwareInterface', 'InterfaceConfig', 'MqttSettings', 'TransportError']
 
-ReadingSink = Callable[[ImuReading, int], None]
+ReadingSink = Callable[[List[ImuReading], int], None]     # the samples of one message, receive ns
 LinkSink = Callable[[bool, str], None]
 TRANSPORTS = ('serial', 'mqtt')
 
@@ -51,6 +53,9 @@ class InterfaceConfig:
     reconnect_min: float = 0.1
     reconnect_max: float = 2.0
     max_line_bytes: int = DEFAULT_MAX_LINE_BYTES
+    max_batch_samples: int = DEFAULT_MAX_BATCH_SAMPLES
+    time_field: str = 't'
+    time_limit: int = TIME_LIMIT                 # 2**wrap_bits for a wrapping device counter
     mqtt: MqttSettings = field(default_factory=MqttSettings)
     command_topic: str = 'esp32/imu/cmd'        # MQTT topic for send()
 
@@ -66,12 +71,13 @@ class Counters:
 
     received: int = 0
     oversize: int = 0
-    parse_errors: Counter = field(default_factory=Counter)
+    parse_errors: Counter = field(default_factory=Counter)     # messages and batch samples
+    batch_samples: int = 0                                      # good samples that came in batches
     last_stamp_ns: int = 0
 
     @property
     def dropped(self) -> int:
-        """Return the messages that were not usable."""
+        """Return the messages, and samples inside batches, that were not usable."""
         return sum(self.parse_errors.values()) + self.oversize
 
 
@@ -273,34 +279,45 @@ class HardwareInterface:
         return self._mqtt.client_id if self._mqtt is not None else None
 
     # -- the per-message path ------------------------------------------------------------------
-    def parse_data(self, text: Union[bytes, str]) -> Optional[ImuReading]:
+    def parse_data(self, text: Union[bytes, str]) -> Optional[Message]:
         """
-        Parse one message; count and drop it when it is not usable.
+        Parse one message; count and drop what is not usable.
 
-        :return: the reading, or None when the message was dropped.
+        :return: the message's good samples, or None when the whole message was dropped.
         """
+        config = self.config
         try:
-            return parse_reading(text)
+            message = parse_message(text, config.time_field, config.max_batch_samples,
+                                    config.time_limit)
         except ParseError as exc:
-            self.counters.parse_errors[exc.kind] += 1
-            if self._throttle.ready(exc.kind):
-                self._log.warning(f'dropped a bad message ({exc.kind}: {exc.detail[:120]}); '
-                                  f'{self.counters.parse_errors[exc.kind]} so far')
+            self._count(exc.kind, exc.detail)
             return None
+        if message.batch:
+            self.counters.batch_samples += len(message.readings)
+            for kind in message.refused:
+                self._count(kind, 'a sample inside a batch')
+        return message
 
-    def publish_imu_data(self, reading: ImuReading, stamp_ns: int) -> None:
-        """Hand a reading to the sink, unless reading has been stopped."""
+    def _count(self, kind: str, detail: str) -> None:
+        errors = self.counters.parse_errors
+        errors[kind] += 1
+        if self._throttle.ready(kind):
+            self._log.warning(f'dropped a bad message ({kind}: {detail[:120]}); '
+                              f'{errors[kind]} so far')
+
+    def publish_imu_data(self, readings: List[ImuReading], stamp_ns: int) -> None:
+        """Hand the samples of one message to the sink, unless reading has been stopped."""
         with self._gate:
             if self._dispatching:
-                self._sink(reading, stamp_ns)
+                self._sink(readings, stamp_ns)
 
     def _on_line(self, data: bytes, stamp_ns: int) -> None:
         counters = self.counters
         counters.received += 1
         counters.last_stamp_ns = stamp_ns
-        reading = self.parse_data(data)
-        if reading is not None:
-            self.publish_imu_data(reading, stamp_ns)
+        message = self.parse_data(data)
+        if message is not None and message.readings:
+            self.publish_imu_data(message.readings, stamp_ns)
 
     def _on_payload(self, data: bytes, stamp_ns: int) -> None:
         if len(data) > self.config.max_line_bytes:

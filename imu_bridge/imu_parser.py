@@ -24,7 +24,7 @@ The device format::
     {"accel":{"x":0.037,"y":-1.164,"z":9.775},"gyro":{"x":-0.024,"y":-0.014,"z":-0.001},"Temp":41.01}
 
 Missing vectors or axes read as 0.0; a missing ``Temp`` reads as ``None``. A sample may carry its
-device time (a non-negative number under ``time_field``, ``t`` by default), and a message may be a
+device time (a non-negative integer under ``time_field``, ``t`` by default), and a message may be a
 batch of samples: a JSON array of sample objects, or ``{"samples": [...]}``. See
 ``docs/protocol.md``.
 """
@@ -53,7 +53,7 @@ class ImuReading(NamedTuple):
     accel: Vector
     gyro: Vector
     temperature: Optional[float]
-    device_time: Optional[Union[int, float]] = None     # in the device's units; None: not sent
+    device_time: Optional[int] = None    # the device's counter, in its units; None: not sent
 
 
 class Message(NamedTuple):
@@ -104,18 +104,13 @@ def _vector(obj: dict, key: str) -> Vector:
             0.0 if z is None else _number(z, key + '.z'))
 
 
-def _device_time(value: object, field: str, limit: int) -> Union[int, float]:
+def _device_time(value: object, field: str, limit: int) -> int:
+    # The board's counter: an integer (bool is an int in Python, but not a time).
     if type(value) is int:
         if 0 <= value < limit:
             return value
         raise ParseError('bad_time', f'{field} {value} is not in [0, {limit})')
-    if type(value) is float:
-        if not _isfinite(value):
-            raise ParseError('not_finite', f'{field} is not a finite number')
-        if 0.0 <= value < limit:
-            return value
-        raise ParseError('bad_time', f'{field} {value!r} is not in [0, {limit})')
-    raise ParseError('wrong_type', f'{field} must be a number, not {type(value).__name__}')
+    raise ParseError('wrong_type', f'{field} must be an integer, not {type(value).__name__}')
 
 
 def _sample(obj: object, time_field: str, time_limit: int) -> ImuReading:
@@ -191,6 +186,8 @@ def parse_message(text: Union[bytes, str], time_field: str = 't',
     refused: List[str] = []
     for item in obj:
         try:
+            if type(item) is dict and 'samples' in item:
+                raise ParseError('wrong_type', 'a batch inside a batch')
             readings.append(_sample(item, time_field, time_limit))
         except ParseError as exc:
             refused.append(exc.kind)

@@ -49,10 +49,11 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import Imu, Temperature
 from std_msgs.msg import String
 
+from .device_clock import DeviceClock, Stamper
 from .diagnostics import Health, status
 from .errors import TransportError
 from .hardware_interface import HardwareInterface, InterfaceConfig, MqttSettings
-from .imu_parser import ImuReading
+from .imu_stream import ImuStream
 from .messages import covariance, ImuMessageBuilder, TemperatureMessageBuilder
 from .parameters import declare_all, SPECS
 
@@ -70,17 +71,14 @@ class ImuBridgeNode(LifecycleNode):
         self._hw: Optional[HardwareInterface] = None
         self._imu_pub: Optional[LifecyclePublisher] = None
         self._temp_pub: Optional[LifecyclePublisher] = None
-        self._imu: Optional[ImuMessageBuilder] = None
-        self._temp: Optional[TemperatureMessageBuilder] = None
+        self._stream: Optional[ImuStream] = None
         self._diag_pub = None
         self._diag_timer = None
         self._command_sub = None
         self._state = 'unconfigured'
         self._rate_window = (0.0, 0)         # (monotonic time, published) of the last tick
         self._rate_hz = 0.0
-        self._temp_period_ns = 0
-        self._temp_due_ns = 0
-        self.published = 0
+        self._published_before = 0           # by the streams of earlier configures
         super().__init__(node_name, **kwargs)
         self._refused = declare_all(self)
         for reason in self._refused.values():
@@ -130,9 +128,12 @@ class ImuBridgeNode(LifecycleNode):
             transport=p('transport'), serial_port=p('serial.port'),
             baud_rate=p('serial.baud_rate'), reconnect_min=p('serial.reconnect_min_s'),
             reconnect_max=p('serial.reconnect_max_s'), max_line_bytes=p('max_line_bytes'),
+            max_batch_samples=p('max_batch_samples'), time_field=p('device_time.field'),
+            time_limit=1 << (p('device_time.wrap_bits') or 64),
             mqtt=mqtt, command_topic=p('mqtt.command_topic'))
 
-    def _message_builders(self) -> None:
+    def _make_stream(self, qos: QoSProfile) -> ImuStream:
+        """Create the device's builders, clock and lifecycle publishers from the parameters."""
         p = self._param
         try:
             accel_cov = covariance(p('linear_acceleration_covariance'),
@@ -141,12 +142,22 @@ class ImuBridgeNode(LifecycleNode):
         except ValueError as exc:
             raise TransportError(f'covariance parameters: {exc}') from None
         frame = p('frame_id')
-        self._imu = ImuMessageBuilder(frame, p('accel_units'), p('gyro_units'), p('axes'),
-                                      accel_cov, gyro_cov)
-        self._temp = TemperatureMessageBuilder(frame) if p('publish_temperature') else None
-        rate = p('temperature_rate_hz')
-        self._temp_period_ns = int(1e9 / rate) if rate > 0 else 0
-        self._temp_due_ns = 0
+        imu = ImuMessageBuilder(frame, p('accel_units'), p('gyro_units'), p('axes'),
+                                accel_cov, gyro_cov)
+        source = p('time_source')
+        clock = None if source == 'receive' else DeviceClock(
+            units=p('device_time.units'), wrap_bits=p('device_time.wrap_bits'),
+            window_s=p('device_time.window_s'), max_jump_s=p('device_time.max_jump_s'))
+        self._imu_pub = self.create_lifecycle_publisher(Imu, 'imu_data', qos)
+        temp = temp_period_ns = None
+        if p('publish_temperature'):
+            temp = TemperatureMessageBuilder(frame)
+            rate = p('temperature_rate_hz')
+            temp_period_ns = int(1e9 / rate) if rate > 0 else 0
+            self._temp_pub = self.create_lifecycle_publisher(
+                Temperature, p('temperature_topic'), qos)
+        return ImuStream(self._imu_pub, imu, Stamper(source, clock), self.get_logger(),
+                         self._temp_pub, temp, temp_period_ns or 0)
 
     # -- transitions --------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -155,14 +166,10 @@ class ImuBridgeNode(LifecycleNode):
             if self._refused:
                 raise TransportError('; '.join(self._refused.values()))
             config = self._interface_config()
-            self._message_builders()
             qos = QoSProfile(depth=self._param('qos.depth'),
                              reliability=RELIABILITY[self._param('qos.reliability')])
-            self._imu_pub = self.create_lifecycle_publisher(Imu, 'imu_data', qos)
-            if self._temp is not None:
-                self._temp_pub = self.create_lifecycle_publisher(
-                    Temperature, self._param('temperature_topic'), qos)
-            self._hw = HardwareInterface(config, self._on_reading, self.get_logger())
+            self._stream = self._make_stream(qos)
+            self._hw = HardwareInterface(config, self._stream.publish, self.get_logger())
             self._hw.connect()
             self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
@@ -229,6 +236,9 @@ class ImuBridgeNode(LifecycleNode):
                 hw.close()
             except Exception as exc:    # noqa: B902 -- releasing must go on
                 self.get_logger().error(f'closing the device failed: {exc}')
+        stream, self._stream = self._stream, None
+        if stream is not None:
+            self._published_before += stream.published
         for name, destroy in (('_imu_pub', self.destroy_lifecycle_publisher),
                               ('_temp_pub', self.destroy_lifecycle_publisher),
                               ('_diag_pub', self.destroy_publisher),
@@ -244,14 +254,11 @@ class ImuBridgeNode(LifecycleNode):
         self.release()
         super().destroy_node()
 
-    # -- the per-message path (reader thread) ------------------------------------------------
-    def _on_reading(self, reading: ImuReading, stamp_ns: int) -> None:
-        self._imu_pub.publish(self._imu.serialized(reading, stamp_ns))
-        if self._temp is not None and reading.temperature is not None \
-                and stamp_ns >= self._temp_due_ns:
-            self._temp_due_ns = stamp_ns + self._temp_period_ns
-            self._temp_pub.publish(self._temp.fill(reading.temperature, stamp_ns))
-        self.published += 1
+    @property
+    def published(self) -> int:
+        """Return the Imu messages this node has published."""
+        stream = self._stream
+        return self._published_before + (stream.published if stream is not None else 0)
 
     # -- commands and diagnostics (executor thread) -------------------------------------------
     def _on_command(self, msg: String) -> None:
@@ -279,14 +286,17 @@ class ImuBridgeNode(LifecycleNode):
         if hw is None:
             return None
         last = hw.counters.last_stamp_ns
+        now = time.time_ns()
+        extra = self._stream.time_values(now) if self._stream is not None else {}
+        extra['batch samples'] = str(hw.counters.batch_samples)
         return Health(
             transport=hw.transport, address=hw.config.address, state=self._state,
             connected=hw.link_up, link_detail=hw.link_detail, received=hw.counters.received,
             published=self.published, dropped=hw.dropped,
             bytes_discarded=hw.framer.bytes_discarded, reconnects=hw.reconnects,
             rate_hz=self._rate_hz,
-            age_s=(time.time_ns() - last) / 1e9 if last else float('inf'),
-            parse_errors=dict(hw.counters.parse_errors))
+            age_s=(now - last) / 1e9 if last else float('inf'),
+            parse_errors=dict(hw.counters.parse_errors), extra=extra)
 
     def _publish_diagnostics(self) -> None:
         self._measure_rate()

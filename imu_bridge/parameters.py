@@ -26,6 +26,8 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
+from .device_clock import DEFAULT_MAX_JUMP_S, DEFAULT_WINDOW_S, SOURCES, UNITS
+from .imu_parser import DEFAULT_MAX_BATCH_SAMPLES
 from .messages import ACCEL_SCALE, covariance, GYRO_SCALE, parse_axes
 
 CONFIGURE_NOTE = 'read at configure; changes are refused unless the node is unconfigured'
@@ -86,6 +88,11 @@ def _stddev3(values) -> None:
     covariance([0.0] * 9, values)
 
 
+def _wrap_bits(bits: int) -> None:
+    if 0 < bits < 8:
+        raise ValueError(f'must be 0 (no wrap) or 8..64, not {bits}')
+
+
 PARAMETERS: List[Spec] = [
     Spec('transport', 'serial', 'Where the IMU data comes from.', choices=('serial', 'mqtt')),
     Spec('frame_id', 'imu_link', 'header.frame_id of the published messages.'),
@@ -126,6 +133,22 @@ PARAMETERS: List[Spec] = [
          'rate check.', float_range=(0.0, 100000.0)),
     Spec('diagnostics.rate_tolerance', 0.2, 'WARN when the measured rate is below '
          'expected_rate_hz * (1 - rate_tolerance).', float_range=(0.0, 1.0)),
+    Spec('time_source', 'auto', 'Stamp of each Imu: receive = when its bytes were read; device = '
+         'the device time field mapped to ROS time (samples without it are dropped); auto = '
+         'device time for samples that carry it, receive time otherwise.',
+         choices=SOURCES),
+    Spec('device_time.field', 't', 'JSON key of the device time in each sample.'),
+    Spec('device_time.units', 'us', 'Unit of the device time.', choices=tuple(UNITS)),
+    Spec('device_time.wrap_bits', 0, 'Bits of the device counter: 0 = it never wraps; 32 for '
+         'Arduino micros()/millis().', int_range=(0, 64), validate=_wrap_bits),
+    Spec('device_time.window_s', DEFAULT_WINDOW_S, 'Seconds of history the device clock '
+         'estimate (offset and skew) uses.', float_range=(2.0, 3600.0)),
+    Spec('device_time.max_jump_s', DEFAULT_MAX_JUMP_S, 'A jump of device time larger than '
+         'this (backward, or forward beyond the elapsed receive time) is a device reboot: '
+         'the clock is resynchronised; a smaller backward step is a sample out of order, '
+         'dropped.', float_range=(0.01, 3600.0)),
+    Spec('max_batch_samples', DEFAULT_MAX_BATCH_SAMPLES, 'Most samples in one batch message; a '
+         'longer batch is dropped whole and counted.', int_range=(1, 10000)),
     Spec('max_line_bytes', 65536, 'Longest message accepted; longer lines or payloads are '
          'dropped and counted, which bounds memory.', int_range=(64, 16 * 1024 * 1024)),
     Spec('serial.port', '/dev/ttyUSB0', 'Serial device path (a stable /dev/serial/by-id/... '

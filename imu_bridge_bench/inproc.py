@@ -17,7 +17,7 @@ In-process figures: the cost of one message through the bridge, and ``stop_read(
 
 The cost is taken on a real :class:`ImuBridgeNode`, configured and active on a pty, whose
 lifecycle publisher is matched by the measuring subscriber in another process: the bridge path
-``HardwareInterface._on_line -> ImuBridgeNode._on_reading`` (parse, validate, fill, publish)
+``HardwareInterface._on_line -> ImuStream.publish`` (parse, validate, fill, publish)
 against the floor ``json.loads`` of the same line + ``publish()`` of a message built once, both
 in batches taken in turn, so that drift on this shared machine hits both alike.
 """
@@ -95,9 +95,9 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
         loads, publish = json.loads, floor_pub.publish
         stamp = time.time_ns()
         on_line = getattr(hw, '_on_line', None)
-        on_reading = getattr(node, '_on_reading', None)
-        if on_line is not None and on_reading is not None:
-            path = 'HardwareInterface._on_line -> ImuBridgeNode._on_reading'
+        stream = getattr(node, '_stream', None)
+        if on_line is not None and stream is not None:
+            path = 'HardwareInterface._on_line -> ImuStream.publish'
         else:                      # the private names moved: the same pieces, public
             builder = ImuMessageBuilder('imu_link')
             path = 'parse_reading + ImuMessageBuilder.fill + publish (private path not found)'
@@ -142,7 +142,7 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
             'plain publish': lambda n: [publish(prebuilt) for _ in range(n)],
             'time.time_ns': lambda n: [time.time_ns() for _ in range(n)],
         }
-        temp_pub, temp = getattr(node, '_temp_pub', None), getattr(node, '_temp', None)
+        temp_pub, temp = getattr(node, '_temp_pub', None), getattr(stream, '_temp', None)
         if temp_pub is not None and temp is not None:
             filled_temp = temp.fill(41.0, stamp)
             pieces['temperature publish'] = lambda n: [temp_pub.publish(filled_temp)

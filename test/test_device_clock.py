@@ -410,7 +410,7 @@ def test_skew_and_offset_are_what_they_say():
     stamper = stamper_for()
     Run(stream, stamper)
     # the device runs 300 ppm slow: each device second is 1/(1 - 300e-6) host seconds
-    assert stamper.skew_ppm == pytest.approx((1 / (1 - 300e-6) - 1) * 1e6, abs=5.0)
+    assert stamper.skew_ppm == pytest.approx(-300.0, abs=5.0)
     # host time at device time 0: 50 device seconds before the stream's host start
     assert stamper.offset_s == pytest.approx(HOST0_NS / 1e9 - 50.0 / (1 - 300e-6), abs=1e-3)
 
@@ -446,7 +446,7 @@ def test_serial_200hz_bunched_by_a_16ms_latency_timer(seed):
     assert p99(run.errors_ms(0.0)) <= 1.0
     assert max(errors) <= BOUND_BUNCH_MS
     assert p99(run.dt_errors_ms(3.0)) <= DT_P99_MS
-    assert abs(stamper.skew_ppm - (1 / (1 + 80e-6) - 1) * 1e6) <= SKEW_60S_PPM
+    assert abs(stamper.skew_ppm - 80.0) <= SKEW_60S_PPM
 
 
 @pytest.mark.parametrize('seed', [0, 1, 2])
@@ -459,7 +459,7 @@ def test_mqtt_500hz_batches_of_10_with_random_30ms_delays(seed):
     assert p99(run.errors_ms(3.0)) <= 1.0
     assert max(run.errors_ms(3.0)) <= 3.0
     assert p99(run.dt_errors_ms(3.0)) <= DT_P99_MS
-    assert abs(stamper.skew_ppm - (1 / (1 + 80e-6) - 1) * 1e6) <= SKEW_60S_PPM
+    assert abs(stamper.skew_ppm - 80.0) <= SKEW_60S_PPM
 
 
 # -- properties over simulated boards -----------------------------------------------------------
@@ -569,7 +569,7 @@ def test_skew_is_within_5ppm_after_60s(skew_ppm, link, seed):
     stream = simulate(61.0, hz=hz, batch=batch, skew_ppm=skew_ppm, link=link, seed=seed)
     stamper = stamper_for()
     Run(stream, stamper)
-    assert abs(stamper.skew_ppm - (1 / (1 + skew_ppm * 1e-6) - 1) * 1e6) <= SKEW_60S_PPM
+    assert abs(stamper.skew_ppm - skew_ppm) <= SKEW_60S_PPM
 
 
 # -- the checks must be able to fail --------------------------------------------------------------

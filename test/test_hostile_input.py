@@ -40,7 +40,8 @@ CASES = [
 ]
 MQTT_ONLY = [
     ('empty payload', b'', 'empty'),
-    ('JSON array', b'[1,2,3]', 'not_object'),
+    ('a batch of one number', b'[7]', 'not_object'),
+    ('a batch too large', b'[' + b','.join([b'{}'] * 101) + b']', 'batch_too_large'),
     ('JSON string', b'"accel"', 'not_object'),
     ('16 MB payload', b'{"x":"' + b'7' * (16 << 20) + b'"}', 'oversize'),
 ]

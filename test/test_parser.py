@@ -80,7 +80,6 @@ def test_refused(text, kind):
 # -- device time and batches ---------------------------------------------------------------------
 def test_device_time_is_kept_in_its_units():
     assert parse_reading(b'{"accel":{"x":1},"t":4294967295}').device_time == 4294967295
-    assert parse_reading(b'{"t":12.5}').device_time == 12.5
     assert parse_reading(b'{"ts":7}', time_field='ts').device_time == 7
     assert parse_reading(b'{"ts":7}').device_time is None
     assert parse_reading(SEED_LINE).device_time is None
@@ -88,13 +87,13 @@ def test_device_time_is_kept_in_its_units():
 
 @pytest.mark.parametrize('text, kind', [
     (b'{"t":-1}', 'bad_time'),
-    (b'{"t":-0.5}', 'bad_time'),
     (b'{"t":18446744073709551616}', 'bad_time'),      # 2**64
-    (b'{"t":1e300}', 'bad_time'),
+    (b'{"t":12.5}', 'wrong_type'),                    # a counter is an integer
+    (b'{"t":1e6}', 'wrong_type'),
     (b'{"t":"123"}', 'wrong_type'),
     (b'{"t":true}', 'wrong_type'),
     (b'{"t":[1]}', 'wrong_type'),
-    (b'{"t":NaN}', 'not_finite'),
+    (b'{"t":NaN}', 'wrong_type'),
 ])
 def test_bad_device_time(text, kind):
     with pytest.raises(ParseError) as info:
@@ -127,9 +126,10 @@ def test_batches_keep_their_order(text):
 
 def test_bad_samples_in_a_batch_are_refused_alone():
     message = parse_message(b'[{"t":1},{"accel":{"x":"no"}},7,{"gyro":{"z":NaN}},'
-                            b'{"t":-3},{"t":5}]')
+                            b'{"t":-3},[{"t":4}],{"samples":[{"t":4}]},{"t":5}]')
     assert [r.device_time for r in message.readings] == [1, 5]
-    assert message.refused == ['wrong_type', 'not_object', 'not_finite', 'bad_time']
+    assert message.refused == ['wrong_type', 'not_object', 'not_finite', 'bad_time',
+                               'not_object', 'wrong_type']
 
 
 @pytest.mark.parametrize('text, kind', [

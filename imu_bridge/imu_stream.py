@@ -1,0 +1,92 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+One device's stream: its clock, its message builders, its publishers and its counters.
+
+The node owns one :class:`ImuStream` for a single board. :meth:`ImuStream.publish` runs on the
+reader thread for every message: it stamps the message's samples (device clock or receive time,
+see :mod:`imu_bridge.device_clock`), then publishes an ``Imu`` per sample and a ``Temperature``
+within the temperature rate. The publishers are passed in, so this module creates no ROS entity.
+"""
+
+from typing import Dict, Optional, Sequence
+
+from .device_clock import Stamper
+from .imu_parser import ImuReading
+from .messages import ImuMessageBuilder, TemperatureMessageBuilder
+
+
+class ImuStream:
+    """Stamp and publish the samples of one device."""
+
+    def __init__(self, imu_pub, imu: ImuMessageBuilder, stamper: Stamper, logger,
+                 temp_pub=None, temp: Optional[TemperatureMessageBuilder] = None,
+                 temp_period_ns: int = 0) -> None:
+        """
+        Keep what the stream publishes with.
+
+        :param imu_pub: publisher of ``Imu`` (takes the CDR bytes from ``imu.serialized``).
+        :param imu: the ``Imu`` builder (frame, units, axes, covariances).
+        :param stamper: the device's stamper: time source, clock mapping, monotonic stamps.
+        :param logger: where a clock resync is reported (one INFO line each).
+        :param temp_pub: publisher of ``Temperature``, or None.
+        :param temp: the ``Temperature`` builder, or None to publish no temperature.
+        :param temp_period_ns: least time between two ``Temperature`` stamps (0: every sample).
+        """
+        self.stamper = stamper
+        self.published = 0
+        self._imu_pub = imu_pub
+        self._imu = imu
+        self._temp_pub = temp_pub
+        self._temp = temp if temp_pub is not None else None
+        self._temp_period_ns = temp_period_ns
+        self._temp_due_ns = 0
+        self._log = logger
+        self._resyncs_seen = 0
+
+    def publish(self, readings: Sequence[ImuReading], receive_ns: int) -> None:
+        """Stamp the samples of one message and publish each that gets a stamp."""
+        stamper = self.stamper
+        stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
+        imu_publish, serialized = self._imu_pub.publish, self._imu.serialized
+        temp = self._temp
+        for reading, stamp in zip(readings, stamps):
+            if stamp is None:
+                continue
+            imu_publish(serialized(reading, stamp))
+            if temp is not None and reading.temperature is not None \
+                    and stamp >= self._temp_due_ns:
+                self._temp_due_ns = stamp + self._temp_period_ns
+                self._temp_pub.publish(temp.fill(reading.temperature, stamp))
+            self.published += 1
+        if stamper.resyncs != self._resyncs_seen:
+            self._resyncs_seen = stamper.resyncs
+            self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
+                           f'{stamper.last_resync_reason}')
+
+    def time_values(self, now_ns: int) -> Dict[str, str]:
+        """Return the diagnostics key-values of the sample time."""
+        stamper = self.stamper
+        offset, skew = stamper.offset_s, stamper.skew_ppm
+        delay = stamper.transport_delay_ms(now_ns)
+        return {
+            'time source': stamper.source,
+            'clock offset (s)': 'unknown' if offset is None else f'{offset:.6f}',
+            'clock skew (ppm)': 'unknown' if skew is None else f'{skew:.1f}',
+            'transport delay (ms)': 'unknown' if delay is None else f'{delay:.3f}',
+            'clock resyncs': str(stamper.resyncs),
+            'samples without time': str(stamper.no_time),
+            'time went backwards': str(stamper.backwards),
+        }
