@@ -24,6 +24,7 @@ from pathlib import Path
 import random
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -134,32 +135,65 @@ class RosHarness:
                                         qos if qos is not None else QoSProfile(depth=1000))
         return collector
 
-    def _call(self, srv_type, name: str, request, timeout: float):
+    def _client_for(self, srv_type, name: str):
         # One client per service, kept: a brand-new client's first request can be lost when the
         # server has not yet matched the client's reply reader (DDS discovery is per endpoint).
         client = self._clients.get((srv_type, name))
         if client is None:
             client = self._clients[(srv_type, name)] = self.client.create_client(srv_type, name)
+        return client
+
+    def _call(self, srv_type, name: str, request, timeout: float, repeat: bool = False):
+        """
+        Call ``name`` and return the response.
+
+        :param repeat: the request is safe to send again (a query): when no answer comes within
+            a second, ask again, until ``timeout``. A server that has not matched this client's
+            reply reader yet drops its answer (rmw_fastrtps waits 100 ms for the match, then
+            gives up with "client will not receive response"), which a node that has just
+            started in another process does on a loaded machine.
+        :raises TimeoutError: when the service does not appear or does not answer in time.
+        """
+        client = self._client_for(srv_type, name)
+        deadline = time.monotonic() + timeout
         if not client.wait_for_service(timeout_sec=timeout):
             raise TimeoutError(f'service {name} did not appear')
-        future = client.call_async(request)
-        done = threading.Event()
-        future.add_done_callback(lambda _: done.set())
-        if not done.wait(timeout):
+        while True:
+            left = deadline - time.monotonic()
+            future = client.call_async(request)
+            done = threading.Event()
+            future.add_done_callback(lambda _: done.set())
+            if done.wait(max(min(left, 1.0) if repeat else left, 0.0)):
+                return future.result()
             client.remove_pending_request(future)
-            raise TimeoutError(f'service {name} did not answer')
-        return future.result()
+            if not repeat or time.monotonic() >= deadline:
+                raise TimeoutError(f'service {name} did not answer')
+
+    def _lifecycle_ready(self, node: str, timeout: float) -> None:
+        """
+        Make sure that ``node`` can answer this harness's change_state before it is called.
+
+        A transition cannot be asked for twice (a second configure is refused), so its answer
+        must not be lost (see :meth:`_call`). Both lifecycle clients are made together,
+        change_state's first; get_state is then asked until it is answered. A server matches the
+        readers of one participant in the order they were announced, so once get_state's reply
+        reader is matched, change_state's is too.
+        """
+        self._client_for(ChangeState, f'{node}/change_state')
+        self._call(GetState, f'{node}/get_state', GetState.Request(), timeout, repeat=True)
 
     def change_state(self, node: str, label: str, timeout: float = 15.0) -> bool:
         """Ask ``/<node>/change_state`` for a transition, as ``ros2 lifecycle set`` does."""
+        self._lifecycle_ready(node, timeout)
         request = ChangeState.Request()
         request.transition.label = label
         return self._call(ChangeState, f'{node}/change_state', request, timeout).success
 
     def get_state(self, node: str, timeout: float = 15.0) -> str:
         """Return the label of ``/<node>``'s current lifecycle state."""
-        return self._call(GetState, f'{node}/get_state', GetState.Request(),
-                          timeout).current_state.label
+        self._client_for(ChangeState, f'{node}/change_state')    # see _lifecycle_ready
+        return self._call(GetState, f'{node}/get_state', GetState.Request(), timeout,
+                          repeat=True).current_state.label
 
     def close(self) -> None:
         self._running = False
@@ -269,6 +303,26 @@ def open_fds() -> List[str]:
         except OSError:
             pass
     return out
+
+
+def end_process(proc: subprocess.Popen, signum: int = signal.SIGINT,
+                timeout: float = 15.0) -> str:
+    """
+    Send ``signum`` to ``proc`` unless it has exited, and return its output once it has.
+
+    A process that does not exit within ``timeout`` is killed, so that no test leaves one
+    running; its output then ends with a line that says so (and its exit code is SIGKILL's).
+    """
+    if proc.poll() is None:
+        proc.send_signal(signum)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate(timeout=10)
+        out = (out or '') + (f'\n[test: no exit {timeout:g} s after '
+                             f'{signal.Signals(signum).name}; killed]')
+    return out or ''
 
 
 def bridge_command(*ros_args: str, executable: Optional[str] = None) -> List[str]:

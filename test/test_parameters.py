@@ -15,9 +15,10 @@
 """Parameters explain themselves, refuse bad values with a reason, and match the README."""
 
 from pathlib import Path
+import signal
 import subprocess
 
-from harness import bridge_command, REPO
+from harness import bridge_command, end_process, REPO
 from imu_bridge.parameters import markdown_table, PARAMETERS
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType
@@ -89,12 +90,13 @@ def test_bad_yaml_value_fails_configure_naming_it(ros, tmp_path):
     proc = subprocess.Popen(bridge_command('--params-file', str(params)), env=ros.env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
+        # A node that has just started in another process: its first answers can be lost, which
+        # made this test flaky; the harness makes sure the server can answer before it asks.
         assert not ros.change_state(NODE, 'configure', timeout=30)
         assert ros.get_state(NODE) == 'unconfigured'
     finally:
-        proc.terminate()
-        out, _ = proc.communicate(timeout=15)
-    assert proc.returncode == 0
+        out = end_process(proc, signal.SIGTERM)
+    assert proc.returncode == 0, out
     failed = [line for line in out.splitlines() if 'configure failed' in line]
     assert len(failed) == 1 and 'mqtt.port' in failed[0], out
 
