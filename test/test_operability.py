@@ -14,11 +14,10 @@
 
 """Autostart, commands back to the device, and two bridges side by side."""
 
-import signal
 import subprocess
 
-from harness import (bridge_command, MqttPublisher, probe_until_received, reading_line, REPO,
-                     wait_until)
+from harness import (bridge_command, end_process, MqttPublisher, probe_until_received,
+                     reading_line, REPO, wait_until)
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu
 from std_msgs.msg import String
@@ -34,10 +33,9 @@ class Bridge:
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.output = ''
 
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-        self.output, _ = self.proc.communicate(timeout=15)
+    def stop(self) -> int:
+        """End the bridge with SIGINT (killed if it does not exit); return its exit code."""
+        self.output = end_process(self.proc)
         return self.proc.returncode
 
 
@@ -51,7 +49,8 @@ def test_autostart_comes_up_active_and_stays_manageable(ros, device):
         assert ros.get_state(NODE) == 'inactive'
         assert ros.change_state(NODE, 'activate')
     finally:
-        assert bridge.stop() == 0, bridge.output
+        code = bridge.stop()
+    assert code == 0, bridge.output
 
 
 def _state(ros):
@@ -120,6 +119,8 @@ def test_two_bridges_renamed_and_namespaced_do_not_cross_talk(ros, device, broke
         assert broker.log().count('New client connected') == 2     # right + the esp32
         assert 'already connected, closing old connection' not in broker.log()
     finally:
+        # Both are stopped whatever happened; their exit codes are checked only after that, and
+        # only when the test body passed, so that the first error is the one reported.
         esp32.close()
-        assert left.stop() == 0, left.output
-        assert right.stop() == 0, right.output
+        codes = left.stop(), right.stop()
+    assert codes == (0, 0), f'left:\n{left.output}\nright:\n{right.output}'

@@ -22,7 +22,7 @@ import signal
 import subprocess
 import sys
 
-from harness import REPO
+from harness import end_process, REPO
 import pytest
 
 pytestmark = pytest.mark.packaging
@@ -76,8 +76,7 @@ def test_installed_executable_starts_unconfigured(workspace, ros):
     try:
         assert ros.get_state('hardware_interface', timeout=20) == 'unconfigured'
     finally:
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=10)
+        out = end_process(proc, signal.SIGTERM)
     assert proc.returncode == 0, out
 
 
