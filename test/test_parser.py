@@ -33,6 +33,12 @@ def test_seed_message():
     (b'{"accel":{"x":1},"extra":[1,2,{"deep":null}]}',
      ImuReading((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
     (b'{"accel":null,"gyro":{"x":null}}', ImuReading((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
+    # Three finite floats whose sum overflows: the one-test fast path fails, the checked path
+    # must still accept them.
+    (b'{"accel":{"x":1e308,"y":1e308,"z":0.5}}',
+     ImuReading((1e308, 1e308, 0.5), (0.0, 0.0, 0.0), None)),
+    (b'{"gyro":{"x":-1.7e308,"y":0.0,"z":-1.7e308}}',
+     ImuReading((0.0, 0.0, 0.0), (-1.7e308, 0.0, -1.7e308), None)),
 ])
 def test_valid(text, expected):
     reading = parse_reading(text)
