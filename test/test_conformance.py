@@ -30,6 +30,9 @@ def activate(ros, device, make_bridge, **params):
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
+    # Every probe that went out has come in before the slate is cleared: a late one would be
+    # taken for the message a test sends next.
+    assert wait_until(lambda: node.published == len(sub), 5)
     sub.clear()
     return node, sub
 
@@ -46,7 +49,7 @@ def test_defaults_follow_rep145(ros, device, make_bridge):
     msg = one_message(device, sub)
     assert msg.orientation_covariance[0] == -1.0
     assert (msg.orientation.x, msg.orientation.y, msg.orientation.z,
-            msg.orientation.w) == (0.0, 0.0, 0.0, 1.0)       # the message default, unused
+            msg.orientation.w) == (0.0, 0.0, 0.0, 1.0)   # the default, as the README says
     assert list(msg.linear_acceleration_covariance) == [0.0] * 9       # unknown
     assert list(msg.angular_velocity_covariance) == [0.0] * 9
 
@@ -89,14 +92,22 @@ def test_axis_mapping_applies_to_both_vectors(ros, device, make_bridge):
 def test_temperature_same_stamp_and_frame(ros, device, make_bridge):
     temps = ros.subscribe(Temperature, 'temperature')
     node, sub = activate(ros, device, make_bridge, frame_id='imu_top', temperature_rate_hz=0.0)
-    assert wait_until(lambda: len(temps) > 0, 5)
-    temps.clear()
     msg = one_message(device, sub)
-    assert temps.wait_count(1)
-    temp = temps.messages[0]
+    # Found by its header, so that a probe's Temperature still on its way does not matter.
+    assert wait_until(lambda: any(t.header == msg.header for t in temps.messages), 5), \
+        [t.header for t in temps.messages]
+    temp = next(t for t in temps.messages if t.header == msg.header)
     assert temp.temperature == 41.01
-    assert temp.header == msg.header
     assert msg.header.frame_id == 'imu_top'
+
+
+def test_temperature_topic_is_a_parameter(ros, device, make_bridge):
+    temps = ros.subscribe(Temperature, 'imu/chip_temperature')
+    node, sub = activate(ros, device, make_bridge, temperature_rate_hz=0.0,
+                         temperature_topic='imu/chip_temperature')
+    msg = one_message(device, sub)
+    assert wait_until(lambda: any(t.header == msg.header for t in temps.messages), 5)
+    assert ros.client.count_publishers('/temperature') == 0
 
 
 def test_temperature_can_be_switched_off(ros, device, make_bridge):
@@ -128,20 +139,57 @@ def test_qos_profiles(ros, device, make_bridge, reliability):
         assert not wait_until(lambda: len(reliable) > 0, 0.5)
 
 
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def rate_limited(stamps, first: int, period_ns: int) -> list:
+    """
+    Return which of ``stamps`` get a Temperature, from the one at ``first`` on.
+
+    The bridge's rule: a reading gets one when its stamp is at least one period after the stamp
+    of the last reading that got one.
+    """
+    chosen, due = [], None
+    for stamp in stamps:
+        if stamp < first or (due is not None and stamp < due):
+            continue
+        chosen.append(stamp)
+        due = stamp + period_ns
+    return chosen
+
+
 def test_temperature_rate_is_limited(ros, device, make_bridge):
+    """
+    At most ``temperature_rate_hz`` Temperature messages a second, each with an Imu stamp.
+
+    How many there must be follows from the stamps the Imu messages really got, not from how
+    fast this machine sent them: from the first Temperature of the stream on, the rule picks
+    exactly one set of readings.
+    """
+    period_ns = 200_000_000                  # 5 Hz
     temps = ros.subscribe(Temperature, 'temperature')
     node, sub = activate(ros, device, make_bridge, temperature_rate_hz=5.0)
-    assert wait_until(lambda: len(temps) > 0, 5)
-    temps.clear()
-    for i in range(50):                      # 50 readings in about half a second
+    for i in range(50):                      # spread over about half a second
         device.write(reading_line(i) + b'\n')
         time.sleep(0.01)
     assert sub.wait_count(50)
-    assert wait_until(lambda: len(temps) >= 2, 2)
-    assert 2 <= len(temps) <= 4, len(temps)  # 5 Hz over ~0.5-0.7 s
-    imu_stamps = {(m.header.stamp.sec, m.header.stamp.nanosec) for m in sub.messages}
-    assert all((t.header.stamp.sec, t.header.stamp.nanosec) in imu_stamps
-               for t in temps.messages)
+    stamps = [_ns(m.header.stamp) for m in sub.messages]      # in the order of publishing
+    start = stamps[0]
+    assert stamps[-1] - start >= 2 * period_ns, 'the readings were expected to span 0.4 s'
+
+    def in_stream():
+        return sorted(t for t in (_ns(m.header.stamp) for m in temps.messages) if t >= start)
+    # The period that the probes' Temperature began ended within one period of the stream's
+    # start, so the stream gets its first Temperature by then.
+    assert wait_until(lambda: in_stream() and in_stream()[0] in stamps, 5), in_stream()
+    first = in_stream()[0]
+    assert not [s for s in stamps if start + period_ns <= s < first], \
+        'a reading a period after the stream began got no Temperature'
+    expected = rate_limited(stamps, first, period_ns)
+    assert wait_until(lambda: in_stream() == expected, 5), (in_stream(), expected)
+    assert not wait_until(lambda: len(in_stream()) > len(expected), 0.3), in_stream()
+    assert all(t.header.frame_id == 'imu_link' for t in temps.messages)
 
 
 @pytest.mark.parametrize('frame_id, axes, units', [
