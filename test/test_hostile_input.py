@@ -14,6 +14,8 @@
 
 """Untrusted input, through the serial path and the MQTT path: dropped, counted, stream goes on."""
 
+import time
+
 from harness import MqttPublisher, probe_until_received, reading_line, wait_until
 import pytest
 from sensor_msgs.msg import Imu
@@ -46,11 +48,13 @@ MQTT_ONLY = [
 ]
 
 
-def counts(hw) -> dict:
-    out = dict(hw.counters.parse_errors)
-    out['oversize'] = hw.counters.oversize
-    out['overflow'] = hw.framer.overflows
-    out['discarded'] = hw.framer.bytes_discarded
+def counts(node) -> dict:
+    """Return every counter of the bridge: what came in, each way it was dropped, what went out."""
+    hw = node.hardware
+    out = {f'parse_errors.{kind}': n for kind, n in hw.counters.parse_errors.items()}
+    out.update(received=hw.counters.received, oversize=hw.counters.oversize,
+               overflow=hw.framer.overflows, discarded=hw.framer.bytes_discarded,
+               dropped=hw.dropped, reconnects=hw.reconnects, published=node.published)
     return out
 
 
@@ -59,13 +63,19 @@ def delta(before: dict, after: dict) -> dict:
             if after.get(k, 0) != before.get(k, 0)}
 
 
+def settled(node, sub) -> None:
+    """Wait until everything published has been received, so that a clear() loses nothing late."""
+    assert wait_until(lambda: node.published == len(sub), 5), (node.published, len(sub))
+
+
 @pytest.fixture
 def serial_bridge(ros, device, make_bridge):
     node = make_bridge(serial__port=device.link, max_line_bytes=MAX_LINE)
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
-    return node.hardware, sub, lambda data: device.write(data, timeout=20)
+    settled(node, sub)
+    return node, sub, lambda data: device.write(data, timeout=20)
 
 
 @pytest.fixture
@@ -76,35 +86,39 @@ def mqtt_bridge(ros, broker, make_bridge):
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     esp32 = MqttPublisher(broker.port)
     assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
-    yield node.hardware, sub, esp32.send
+    settled(node, sub)
+    yield node, sub, esp32.send
     esp32.close()
 
 
-def check_stream_goes_on(hw, sub, send, cases, frame=lambda b: b):
+def check_stream_goes_on(node, sub, send, cases, frame=lambda b: b):
     for seq, (name, payload, kind) in enumerate(cases, start=1):
-        before = counts(hw)
+        before = counts(node)
         sub.clear()
         send(frame(payload))
         send(frame(reading_line(seq)))
         assert wait_until(lambda: float(seq) in sub.values(), 10), \
             f'{name}: the next good message did not arrive'
         assert sub.values() == [float(seq)], f'{name}: published something it should not'
-        changed = delta(before, counts(hw))
-        assert changed.get(kind) == 1, f'{name}: expected one {kind}, counters moved {changed}'
+        # The whole state: the bad message counted once, under its kind and nowhere else.
+        counter = kind if kind == 'oversize' else f'parse_errors.{kind}'
+        expected = {counter: 1, 'received': 2, 'dropped': 1, 'published': 1}
+        assert delta(before, counts(node)) == expected, name
 
 
 def test_serial_hostile_lines(serial_bridge):
-    hw, sub, send = serial_bridge
-    check_stream_goes_on(hw, sub, send, CASES, frame=lambda b: b + b'\n')
+    node, sub, send = serial_bridge
+    check_stream_goes_on(node, sub, send, CASES, frame=lambda b: b + b'\n')
 
 
 def test_serial_framing_faults(serial_bridge):
-    hw, sub, send = serial_bridge
-    before = counts(hw)
+    node, sub, send = serial_bridge
+    hw = node.hardware
+    before = counts(node)
     send(b'[1,2,3]\n' + b'\n\n' + b'\x00\x00\x00' + reading_line(1) + b'\x00\r\n')
     send(reading_line(2) + b'\r\n')
     assert wait_until(lambda: sub.values()[-2:] == [1.0, 2.0], 5), sub.values()
-    assert delta(before, counts(hw)).get('discarded', 0) >= len(b'[1,2,3]')
+    assert delta(before, counts(node)).get('discarded', 0) >= len(b'[1,2,3]')
     # 16 MB without a newline: bounded by max_line_bytes, counted once, next line parses.
     send(b'{"junk":"' + b'x' * (16 << 20))
     assert wait_until(lambda: hw.framer.overflows == before['overflow'] + 1, 20)
@@ -115,12 +129,84 @@ def test_serial_framing_faults(serial_bridge):
 
 
 def test_mqtt_hostile_payloads(mqtt_bridge):
-    hw, sub, send = mqtt_bridge
-    check_stream_goes_on(hw, sub, send, CASES + MQTT_ONLY)
+    node, sub, send = mqtt_bridge
+    check_stream_goes_on(node, sub, send, CASES + MQTT_ONLY)
 
 
 def test_mqtt_crlf_and_padding_parse(mqtt_bridge):
-    hw, sub, send = mqtt_bridge
+    node, sub, send = mqtt_bridge
     sub.clear()
     send(b'  ' + reading_line(5) + b'\r\n')
     assert wait_until(lambda: sub.values() == [5.0], 5)
+
+
+# -- the warning throttle: a bad message gives a warning at most every 5 s per kind -----------
+THROTTLE_S = 5.0
+BURST = 300
+
+
+WARNING = {'oversize': 'dropped an MQTT payload of'}     # the others: 'dropped a bad message'
+
+
+def warnings_about(text: str, kind: str) -> list:
+    needle = WARNING.get(kind, f'dropped a bad message ({kind}:')
+    return [line for line in text.splitlines() if line.startswith('[WARN]') and needle in line]
+
+
+def check_throttled(node, sub, capfd, send_burst, kinds, seq: int) -> None:
+    """
+    Send ``BURST`` bad messages of every kind in ``kinds``, then a good one; count the warnings.
+
+    At 1 kHz of bad input an unthrottled bridge would log a line per message; throttled, each
+    kind gets one line per 5 s, and one kind does not silence another.
+    """
+    capfd.readouterr()
+    before = counts(node)
+    started = time.monotonic()
+    send_burst()
+    assert wait_until(lambda: float(seq) in sub.values(), 30), 'the good message did not arrive'
+    allowed = int((time.monotonic() - started) // THROTTLE_S) + 1
+    changed = delta(before, counts(node))
+    err = capfd.readouterr().err
+    for kind in kinds:
+        counter = kind if kind == 'oversize' else f'parse_errors.{kind}'
+        assert changed.get(counter) == BURST, changed
+        lines = warnings_about(err, kind)
+        assert 1 <= len(lines) <= allowed, f'{kind}: {len(lines)} warnings for {BURST} ' \
+                                           f'messages, at most {allowed} allowed:\n' + \
+                                           '\n'.join(lines[:10])
+
+
+def test_serial_burst_of_bad_lines_is_warned_about_once_per_kind(serial_bridge, capfd):
+    node, sub, send = serial_bridge
+    bad = {'not_json': b'{not json}', 'not_finite': b'{"accel":{"x":NaN}}',
+           'wrong_type': b'{"accel":{"x":true}}'}
+    chunk = b''.join(line + b'\n' for line in bad.values())
+
+    def burst():
+        for _ in range(BURST):
+            send(chunk)
+        send(reading_line(1) + b'\n')
+    check_throttled(node, sub, capfd, burst, bad, 1)
+
+
+def test_mqtt_burst_of_bad_payloads_is_warned_about_once_per_kind(ros, broker, make_bridge,
+                                                                  capfd):
+    node = make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port,
+                       max_line_bytes=1024)
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    esp32 = MqttPublisher(broker.port)
+    try:
+        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
+        settled(node, sub)
+        bad = {'empty': b'', 'not_object': b'[1,2,3]', 'oversize': b'{"x":"' + b'7' * 2048 + b'"}'}
+
+        def burst():
+            for _ in range(BURST):
+                for payload in bad.values():
+                    esp32.send(payload, wait=False)
+            esp32.send(reading_line(1))          # QoS 1, in order: after every bad one
+        check_throttled(node, sub, capfd, burst, bad, 1)
+    finally:
+        esp32.close()
