@@ -14,7 +14,12 @@
 
 """The bridge against a real mosquitto: connect, subscribe, stop, resume, disconnect."""
 
+import re
+import socket
+import threading
+
 from harness import MqttPublisher, probe_until_received, reading_line, SEED_LINE, wait_until
+import pytest
 from sensor_msgs.msg import Imu
 
 
@@ -52,6 +57,7 @@ def test_configure_connects_activate_subscribes_cleanup_disconnects(ros, broker,
         assert ros.change_state(NODE, 'activate')
         assert broker.wait_log(r'bridge-under-test 1 esp32/imu')      # SUBSCRIBE, QoS 1
         assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
+        assert wait_until(lambda: node.published == len(sub), 5)    # no probe still on its way
         sub.clear()
         esp32.send(SEED_LINE)
         assert sub.wait_count(1)
@@ -74,9 +80,17 @@ def test_configure_connects_activate_subscribes_cleanup_disconnects(ros, broker,
         assert not wait_until(lambda: len(sub) > 0, 1.0), 'published after deactivate'
         assert node.hardware.link_up, 'deactivate must keep the connection'
 
+        published = node.published
         assert ros.change_state(NODE, 'activate')
-        assert probe_until_received(lambda: esp32.send(reading_line(7)), sub)
-        assert 7.0 in sub.values()
+        assert probe_until_received(lambda: esp32.send(reading_line(1000)), sub)
+        for i in range(100, 105):
+            esp32.send(reading_line(i))
+        assert wait_until(lambda: 104.0 in sub.values(), 5)
+        assert wait_until(lambda: node.published - published == len(sub), 5)
+        # Nothing of what was sent while inactive (0 .. 19) came after re-activation: only the
+        # probes, then exactly the fresh messages.
+        assert [v for v in sub.values() if v != 1000.0] == [100.0, 101.0, 102.0, 103.0, 104.0], \
+            sub.values()
 
         assert ros.change_state(NODE, 'deactivate')
         assert ros.change_state(NODE, 'cleanup')
@@ -95,3 +109,97 @@ def test_unique_client_ids_by_default(ros, broker, make_bridge):
     assert ids[0] != ids[1]
     assert all(broker.wait_log(rf'New client connected .* as {i} ') for i in ids)
     assert first.hardware.link_up and second.hardware.link_up
+
+
+@pytest.mark.parametrize('qos', [0, 2])
+def test_subscription_qos_is_the_parameter(ros, broker, make_bridge, qos):
+    """``mqtt.qos`` 0 and 2 (1 is above): the broker sees it and delivers with it."""
+    make_bridge(**mqtt_params(broker, mqtt__qos=qos))
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    assert broker.wait_log(rf'bridge-under-test {qos} esp32/imu')           # SUBSCRIBE
+    esp32 = MqttPublisher(broker.port, qos=2)
+    try:
+        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
+        for i in range(10):
+            esp32.send(reading_line(i))
+        assert wait_until(lambda: 9.0 in sub.values(), 5)
+    finally:
+        esp32.close()
+    assert [v for v in sub.values() if v != -1.0] == [float(i) for i in range(10)]
+    # A QoS 2 publisher's messages reach a subscriber at the lower of the two QoS levels.
+    assert broker.wait_log(rf'Sending PUBLISH to bridge-under-test \(d0, q{qos},')
+    if qos == 2:
+        assert broker.wait_log(r'Received PUBREC from bridge-under-test')
+    else:
+        assert not re.search(r'Sending PUBLISH to bridge-under-test \(d0, q[12],', broker.log())
+
+
+def test_persistent_session_when_clean_session_is_false(ros, broker, make_bridge):
+    make_bridge(**mqtt_params(broker, mqtt__clean_session=False))
+    assert ros.change_state(NODE, 'configure')
+    assert broker.wait_log(r'New client connected .* as bridge-under-test \(p2, c0, k20')
+    assert ros.change_state(NODE, 'cleanup')
+
+
+class RefusingBroker:
+    """
+    A TCP server that answers every MQTT CONNECT with a refusal code.
+
+    mosquitto rejects a client id only when it is empty (which the bridge never sends); other
+    brokers reject ids by policy, with CONNACK 2, "identifier rejected".
+    """
+
+    def __init__(self, code: int) -> None:
+        self.code = code
+        self.client_ids = []
+        self._server = socket.create_server(('127.0.0.1', 0))
+        self._server.settimeout(0.1)
+        self.port = self._server.getsockname()[1]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name='test-refusing-broker',
+                                        daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._server.accept()
+            except socket.timeout:
+                continue
+            with conn:
+                conn.settimeout(5)
+                packet = conn.recv(65536)      # CONNECT: fixed header, then 10 bytes, then id
+                length_bytes = next(i for i in range(1, 5) if packet[i] < 128)
+                at = 1 + length_bytes + 10
+                size = int.from_bytes(packet[at:at + 2], 'big')
+                self.client_ids.append(packet[at + 2:at + 2 + size].decode())
+                conn.sendall(bytes([0x20, 2, 0, self.code]))
+                try:
+                    while conn.recv(4096):     # until the client hangs up
+                        pass
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self._server.close()
+
+
+@pytest.mark.mqtt
+def test_client_id_the_broker_refuses(ros, make_bridge, capfd):
+    server = RefusingBroker(code=2)
+    try:
+        make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=server.port,
+                    mqtt__client_id='imu-left')
+        assert not ros.change_state(NODE, 'configure')
+        assert ros.get_state(NODE) == 'unconfigured'
+    finally:
+        server.close()
+    assert server.client_ids[:1] == ['imu-left']
+    errors = [line for line in capfd.readouterr().err.splitlines()
+              if line.startswith('[ERROR]')]
+    assert len(errors) == 1, errors
+    assert f'MQTT broker tcp://127.0.0.1:{server.port}' in errors[0]
+    assert "refused the client id 'imu-left'" in errors[0] and 'mqtt.client_id' in errors[0]

@@ -35,6 +35,8 @@ from typing import Dict
 from harness import (free_port, Mosquitto, MqttPublisher, open_fds, probe_until_received,
                      reading_line, wait_until)
 import pytest
+from rcl_interfaces.srv import GetParameters, ListParameters
+from rclpy.parameter import parameter_value_to_python
 from sensor_msgs.msg import Imu
 
 
@@ -179,19 +181,29 @@ def assert_no_secret(text: str) -> None:
         assert secret not in text, 'a password reached the log'
 
 
-def configure_and_receive(ros, broker: SecureMosquitto, capfd) -> str:
-    """Configure and activate the bridge, receive a device message, clean up; return the log."""
+def configure_and_receive(ros, broker: SecureMosquitto, capfd, configured=None) -> str:
+    """
+    Configure and activate the bridge, receive a device message, clean up; return the log.
+
+    :param configured: called once configure has succeeded, before activate.
+    """
     sub = ros.subscribe(Imu, 'imu_data')
     threads = threading.active_count()
     assert ros.change_state(NODE, 'configure'), capfd.readouterr().err
     assert broker.wait_log(r'New client connected .* as bridge-under-test ')
+    if configured is not None:
+        configured()
     assert ros.change_state(NODE, 'activate')
     esp32 = MqttPublisher(broker.port)
     try:
-        assert probe_until_received(lambda: esp32.send(reading_line(5)), sub)
+        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
+        for i in range(1, 6):
+            esp32.send(reading_line(i))
+        assert wait_until(lambda: 5.0 in sub.values(), 5)
     finally:
         esp32.close()
-    assert 5.0 in sub.values()
+    # Through the secured link came the probes and then exactly what was sent, nothing else.
+    assert [v for v in sub.values() if v != -1.0] == [1.0, 2.0, 3.0, 4.0, 5.0], sub.values()
     assert ros.change_state(NODE, 'deactivate')
     assert ros.change_state(NODE, 'cleanup')
     assert broker.wait_log(r'Client bridge-under-test disconnected\.')
@@ -204,7 +216,15 @@ def configure_and_receive(ros, broker: SecureMosquitto, capfd) -> str:
 
 
 def refused(ros, capfd) -> str:
-    """Configure, which must fail cleanly; return its one error line."""
+    """
+    Configure, which must fail cleanly; return its one error line.
+
+    A first configure warms up: DDS creates some threads and shared-memory files lazily, on
+    first use, and a count around that first use would blame the bridge for them. The second,
+    counted one must then leave exactly as many threads and file descriptors as it found.
+    """
+    assert not ros.change_state(NODE, 'configure')
+    capfd.readouterr()
     gc.collect()            # what earlier tests left to the collector is not this test's
     threads, fds = threading.active_count(), len(open_fds())
     assert not ros.change_state(NODE, 'configure')
@@ -216,6 +236,15 @@ def refused(ros, capfd) -> str:
     errors = error_lines(captured.err)
     assert len(errors) == 1, errors
     return errors[0]
+
+
+def graph_parameters(ros) -> Dict[str, object]:
+    """Return every parameter of the bridge as another node on the ROS graph reads it."""
+    names = ros._call(ListParameters, f'{NODE}/list_parameters', ListParameters.Request(),
+                      10).result.names
+    values = ros._call(GetParameters, f'{NODE}/get_parameters',
+                       GetParameters.Request(names=names), 10).values
+    return {name: parameter_value_to_python(value) for name, value in zip(names, values)}
 
 
 # -- authentication --------------------------------------------------------------------------
@@ -230,10 +259,17 @@ def test_password_from_a_file(ros, secure_broker, make_bridge, capfd, tmp_path):
     secret = tmp_path / 'imu_bridge.secret'
     secret.write_text(PASSWORD + '\n')
     os.chmod(secret, 0o600)
-    node = make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
-                                       mqtt__password_file=str(secret)))
-    assert node.get_parameter('mqtt.password').value == ''       # not on the ROS graph
-    configure_and_receive(ros, secure_broker, capfd)
+    make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
+                                mqtt__password_file=str(secret)))
+
+    def not_on_the_graph():
+        # Once configure has read the file (and used it: the broker accepted us), no parameter
+        # that another node can read holds the password.
+        parameters = graph_parameters(ros)
+        assert parameters['mqtt.password'] == ''
+        assert parameters['mqtt.password_file'] == str(secret)
+        assert not [name for name, value in parameters.items() if PASSWORD in str(value)]
+    configure_and_receive(ros, secure_broker, capfd, configured=not_on_the_graph)
 
 
 def test_wrong_password_fails_configure(ros, secure_broker, make_bridge, capfd):
@@ -252,6 +288,15 @@ def test_wrong_password_from_a_file(ros, secure_broker, make_bridge, capfd, tmp_
                                 mqtt__password_file=str(secret)))
     line = refused(ros, capfd)
     assert 'refused' in line and USER in line and 'password' in line
+
+
+def test_unreadable_password_file(ros, secure_broker, make_bridge, capfd, tmp_path):
+    missing = str(tmp_path / 'no-such.secret')
+    make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
+                                mqtt__password_file=missing))
+    line = refused(ros, capfd)
+    assert f'cannot read mqtt.password_file {missing}' in line, line
+    assert not secure_broker.wait_log(r'as bridge-under-test', 0.2), 'it connected anyway'
 
 
 def test_anonymous_to_a_broker_that_wants_a_password(ros, secure_broker, make_bridge, capfd):
@@ -305,6 +350,19 @@ def test_tls_with_a_password(ros, tmp_path, pki, make_bridge, capfd):
         broker.stop()
 
 
+@pytest.mark.parametrize('listener', ['rogue', 'other_name'])
+def test_tls_insecure_skips_the_broker_check(ros, secure_broker, make_bridge, capfd, pki,
+                                             listener):
+    """
+    ``mqtt.tls.insecure`` accepts what verification refuses (see the two tests below).
+
+    It is for testing only: the link is encrypted, but to whom is not checked.
+    """
+    make_bridge(**bridge_params(secure_broker.ports[listener], mqtt__tls__enabled=True,
+                                mqtt__tls__ca_file=pki.ca_crt, mqtt__tls__insecure=True))
+    configure_and_receive(ros, secure_broker, capfd)
+
+
 def test_server_certificate_from_another_ca(ros, secure_broker, make_bridge, capfd, pki):
     port = secure_broker.ports['rogue']
     make_bridge(**bridge_params(port, mqtt__tls__enabled=True, mqtt__tls__ca_file=pki.ca_crt))
@@ -348,6 +406,14 @@ def test_unreadable_ca_file(ros, secure_broker, make_bridge, capfd, tmp_path):
                                 mqtt__tls__ca_file=missing))
     line = refused(ros, capfd)
     assert missing in line and 'mqtt.tls.ca_file' in line
+
+
+def test_client_key_without_a_client_certificate(ros, secure_broker, make_bridge, capfd, pki):
+    make_bridge(**bridge_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
+                                mqtt__tls__ca_file=pki.ca_crt,
+                                mqtt__tls__key_file=pki.client_key))
+    line = refused(ros, capfd)
+    assert 'mqtt.tls.key_file is set but mqtt.tls.cert_file is empty' in line, line
 
 
 def test_client_key_that_does_not_match_the_certificate(ros, secure_broker, make_bridge, capfd,
