@@ -76,6 +76,14 @@ def test_command_reaches_the_serial_device(ros, device, make_bridge):
     assert device.read_line() == b'CALIBRATE\n'
 
 
+def test_command_topic_is_a_parameter(ros, device, make_bridge):
+    make_bridge(serial__port=device.link, command_topic='left/imu_command')
+    assert ros.change_state(NODE, 'configure')
+    send_command(ros, 'PING', topic='left/imu_command')
+    assert device.read_line() == b'PING\n'
+    assert ros.client.count_subscribers('/imu_command') == 0
+
+
 def test_command_reaches_the_mqtt_command_topic(ros, broker, make_bridge):
     make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port,
                 mqtt__command_topic='esp32/imu/cmd')

@@ -15,6 +15,8 @@
 """The bridge over a real pty, driven through its lifecycle services, read by a subscriber."""
 
 import os
+import termios
+import time
 
 from harness import open_fds, probe_until_received, reading_line, SEED_LINE, wait_until
 import pytest
@@ -41,15 +43,20 @@ def active(ros, device, make_bridge):
 
 def test_seed_message_arrives_with_exact_values(active, device):
     node, sub = active
+    written = time.time_ns()
     device.write(SEED_LINE + b'\n')
     assert sub.wait_count(1)
+    received = time.time_ns()
     msg = sub.messages[0]
     assert msg.header.frame_id == 'imu_link'
     assert (msg.linear_acceleration.x, msg.linear_acceleration.y,
             msg.linear_acceleration.z) == (0.037, -1.164, 9.775)
     assert (msg.angular_velocity.x, msg.angular_velocity.y,
             msg.angular_velocity.z) == (-0.024, -0.014, -0.001)
-    assert msg.header.stamp.sec > 1_600_000_000        # receive time, not zero
+    # The receive time: taken when the bridge read the line, after it was written and before the
+    # subscriber had it (the same clock, CLOCK_REALTIME, in this process).
+    stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    assert written <= stamp <= received, (written, stamp, received)
 
 
 def test_split_at_every_byte_position(active, device):
@@ -93,8 +100,29 @@ def test_nothing_arrives_while_inactive_and_pty_released_on_cleanup(ros, active,
     device.write(reading_line(99) + b'\n')
     assert wait_until(lambda: 99.0 in sub.values(), 5)
     assert ros.change_state(NODE, 'deactivate')
+    assert wait_until(lambda: graph(ros) == (1, 1, 1, 1), 5), graph(ros)
     assert ros.change_state(NODE, 'cleanup')
     assert ros.get_state(NODE) == 'unconfigured'
+    assert wait_until(lambda: graph(ros) == (0, 0, 0, 0), 5), 'cleanup left on the graph ' \
+        '(imu_data, temperature, /diagnostics publishers; imu_command subscriptions): ' + \
+        str(graph(ros))
     ours = os.readlink(f'/proc/self/fd/{device._slave}')
     held = [target for target in open_fds() if target == ours]
     assert held == [ours], 'the bridge still holds the pty open after cleanup'
+
+
+def graph(ros) -> tuple:
+    """Return how many of the bridge's publishers and subscriptions the graph shows."""
+    client = ros.client
+    return (client.count_publishers('/imu_data'), client.count_publishers('/temperature'),
+            client.count_publishers('/diagnostics'), client.count_subscribers('/imu_command'))
+
+
+@pytest.mark.parametrize('baud, speed', [(9600, termios.B9600), (921600, termios.B921600)])
+def test_baud_rate_is_applied_to_the_port(ros, device, make_bridge, baud, speed):
+    make_bridge(serial__port=device.link, serial__baud_rate=baud)
+    before = termios.tcgetattr(device._slave)
+    assert before[4] != speed
+    assert ros.change_state(NODE, 'configure')
+    settings = termios.tcgetattr(device._slave)        # a tty's settings are shared by its fds
+    assert (settings[4], settings[5]) == (speed, speed)
