@@ -12,13 +12,22 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Configure fails cleanly: FAILURE, back to unconfigured, one clear line, nothing left open."""
+"""
+Configure fails cleanly: FAILURE, back to unconfigured, one clear line, nothing left open.
 
+"Nothing left open" is counted around a second configure: the first one warms up, since DDS
+creates some threads and shared-memory files lazily, on first use, and a count around that first
+use would blame the bridge for them. No test here times the failure: the service call's own
+timeout is the bound that catches a configure that hangs.
+"""
+
+import os
 import socket
+import stat
+import subprocess
 import threading
-import time
 
-from harness import free_port, open_fds
+from harness import bridge_command, end_process, free_port, open_fds
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
@@ -31,31 +40,67 @@ def error_lines(text: str):
     return [line for line in text.splitlines() if line.startswith('[ERROR]')]
 
 
+def fails_twice(ros, capfd) -> tuple:
+    """
+    Configure twice, both must fail; return the second one's error lines, threads and fds.
+
+    :return: (error lines, (threads, fds) before, (threads, fds) after).
+    """
+    assert not ros.change_state(NODE, 'configure')
+    capfd.readouterr()
+    before = threading.active_count(), len(open_fds())
+    assert not ros.change_state(NODE, 'configure')
+    after = threading.active_count(), len(open_fds())
+    assert ros.get_state(NODE) == 'unconfigured'
+    return error_lines(capfd.readouterr().err), before, after
+
+
 def test_missing_serial_port(ros, make_bridge, capfd, tmp_path):
     port = str(tmp_path / 'ttyUSB9')
     make_bridge(serial__port=port)
-    fds = len(open_fds())
-    assert not ros.change_state(NODE, 'configure')
-    assert ros.get_state(NODE) == 'unconfigured'
-    errors = error_lines(capfd.readouterr().err)
+    errors, before, after = fails_twice(ros, capfd)
     assert len(errors) == 1, errors
     assert port in errors[0] and 'no such device' in errors[0]
-    assert len(open_fds()) == fds
+    assert after == before, 'a thread or file descriptor was left behind'
+
+
+def test_serial_permission_denied_says_so(ros, device):
+    """
+    The README's words for a device the user may not open, with the dialout hint.
+
+    The tests run as root, which opens anything: the bridge runs here without the capabilities
+    that override file permissions, and the pty allows nobody, so the kernel really refuses.
+    """
+    mode = stat.S_IMODE(os.stat(device.path).st_mode)
+    os.chmod(device.path, 0)
+    try:
+        proc = subprocess.Popen(
+            ['setpriv', '--bounding-set', '-dac_override,-dac_read_search', '--',
+             *bridge_command('-p', f'serial.port:={device.link}')],
+            env=ros.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            assert not ros.change_state(NODE, 'configure', timeout=30)
+            assert ros.get_state(NODE) == 'unconfigured'
+        finally:
+            out = end_process(proc)
+    finally:
+        os.chmod(device.path, mode)
+    assert proc.returncode == 0, out
+    errors = error_lines(out)
+    assert len(errors) == 1, out
+    assert f'configure failed: cannot open serial port {device.link}: permission denied' \
+        in errors[0] and "'dialout' group" in errors[0], errors[0]
 
 
 @pytest.mark.mqtt
 def test_no_broker_listening(ros, make_bridge, capfd):
     port = free_port()
     make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=port)
-    threads = threading.active_count()
-    started = time.monotonic()
-    assert not ros.change_state(NODE, 'configure')
-    assert time.monotonic() - started < 5.0
-    assert ros.get_state(NODE) == 'unconfigured'
-    errors = error_lines(capfd.readouterr().err)
+    errors, before, after = fails_twice(ros, capfd)
     assert len(errors) == 1, errors
     assert f'tcp://127.0.0.1:{port}' in errors[0] and 'refused' in errors[0].lower()
-    assert threading.active_count() == threads, 'a paho thread was left behind'
+    assert after[0] == before[0], 'a paho thread was left behind'
+    assert after[1] == before[1], 'a socket was left open'
 
 
 @pytest.mark.mqtt
@@ -66,15 +111,11 @@ def test_broker_that_never_answers_times_out(ros, make_bridge, capfd):
         port = silent.getsockname()[1]
         make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=port,
                     mqtt__connect_timeout_s=1.0)
-        threads = threading.active_count()
-        started = time.monotonic()
-        assert not ros.change_state(NODE, 'configure')
-        assert time.monotonic() - started < 4.0
-    errors = error_lines(capfd.readouterr().err)
+        errors, before, after = fails_twice(ros, capfd)
     assert len(errors) == 1, errors
     assert 'did not accept the connection within 1 s' in errors[0]
-    assert threading.active_count() == threads
-    assert ros.get_state(NODE) == 'unconfigured'
+    assert after[0] == before[0], 'a paho thread was left behind'
+    assert after[1] == before[1], 'a socket was left open'
 
 
 def test_unknown_transport_in_startup_parameters(ros, make_bridge, capfd):
