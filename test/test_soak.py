@@ -75,26 +75,35 @@ def seen_since(sub, seq: int) -> bool:
     return any(value >= seq for value in sub.values())
 
 
+def one_round(ros, sub, stream, label: str) -> None:
+    """Configure, activate, see fresh data, deactivate, clean up."""
+    assert ros.change_state(NODE, 'configure'), f'{label}: configure'
+    assert ros.change_state(NODE, 'activate'), f'{label}: activate'
+    assert ros.get_state(NODE) == 'active'
+    mark = stream.sent
+    assert wait_until(lambda: seen_since(sub, mark), 10), f'{label}: no data while active'
+    assert ros.change_state(NODE, 'deactivate'), f'{label}: deactivate'
+    assert ros.change_state(NODE, 'cleanup'), f'{label}: cleanup'
+    sub.clear()
+
+
 def soak(ros, node, sub, stream, label: str) -> dict:
     """
     Cycle the node :data:`ROUNDS` times; in each active period wait for fresh data.
 
+    The baseline is taken after one warm-up round: DDS creates some threads and shared-memory
+    files lazily, when a publisher first matches or a service is first called, and they would
+    otherwise count as the soak's leak.
+
     :return: figures for the report.
     """
+    one_round(ros, sub, stream, f'{label} warm-up round')
     before = settled_resources()
     began = time.monotonic()
     slowest = (0.0, 0)
     for round_ in range(1, ROUNDS + 1):
         started = time.monotonic()
-        assert ros.change_state(NODE, 'configure'), f'{label} round {round_}: configure'
-        assert ros.change_state(NODE, 'activate'), f'{label} round {round_}: activate'
-        assert ros.get_state(NODE) == 'active'
-        mark = stream.sent
-        assert wait_until(lambda: seen_since(sub, mark), 10), \
-            f'{label} round {round_}: no data while active'
-        assert ros.change_state(NODE, 'deactivate'), f'{label} round {round_}: deactivate'
-        assert ros.change_state(NODE, 'cleanup'), f'{label} round {round_}: cleanup'
-        sub.clear()
+        one_round(ros, sub, stream, f'{label} round {round_}')
         slowest = max(slowest, (time.monotonic() - started, round_))
     duration = time.monotonic() - began
     assert ros.get_state(NODE) == 'unconfigured'
@@ -142,11 +151,12 @@ def test_mqtt_soak(ros, broker, make_bridge, capfd):
     stream = MqttStream(broker.port, SOAK_RATE).start()
     try:
         figures = soak(ros, node, sub, stream, 'mqtt')
-        # Every connection of ours has ended at the broker, and none is left open.
-        assert wait_until(lambda: sum(endings(broker.log()).values()) >= ROUNDS, 10), \
+        # Every connection of ours (the warm-up round's too) has ended at the broker, and none
+        # is left open.
+        assert wait_until(lambda: sum(endings(broker.log()).values()) >= ROUNDS + 1, 10), \
             endings(broker.log())
         ends = endings(broker.log())
-        assert len(connections(broker.log())) == sum(ends.values()) == ROUNDS, ends
+        assert len(connections(broker.log())) == sum(ends.values()) == ROUNDS + 1, ends
         assert established_to(broker.port) == 1, 'only the test stream should be connected'
     finally:
         stream.stop()
