@@ -19,11 +19,13 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from harness import probe_until_received, reading_line, wait_until
+from imu_bridge.simulator import PtyDevice
 import pytest
 from sensor_msgs.msg import Imu
 
 NODE = 'hardware_interface'
-KEYS = {'transport', 'device', 'lifecycle state', 'connected', 'messages received',
+STATUS_NAME = f'{NODE}: IMU link'
+KEYS = {'transport', 'device', 'lifecycle state', 'connected', 'link', 'messages received',
         'messages published', 'messages dropped', 'bytes discarded', 'rate (Hz)',
         'last message age (s)', 'reconnects'}
 
@@ -59,16 +61,29 @@ def diag(ros):
     return ros.subscribe(DiagnosticArray, '/diagnostics')
 
 
-def latest(diag):
-    msg = diag.messages[-1].status[0]
-    return msg.level, msg.message, {kv.key: kv.value for kv in msg.values}
+def values_of(status) -> dict:
+    return {kv.key: kv.value for kv in status.values}
+
+
+def wait_status(diag, predicate, timeout=8.0, what=''):
+    """Return the first status from now on for which ``predicate`` holds."""
+    start = len(diag)
+    found = []
+
+    def seen():
+        found[:] = [m.status[0] for m in diag.messages[start:] if predicate(m.status[0])]
+        return found
+    assert wait_until(seen, timeout), \
+        f'no status {what}: ' + str([m.status[0].message for m in diag.messages[start:]])
+    return found[0]
 
 
 def wait_level(diag, level, timeout=6.0):
-    start = len(diag)
-    assert wait_until(lambda: any(m.status[0].level == level for m in diag.messages[start:]),
-                      timeout), [m.status[0].message for m in diag.messages[start:]]
-    return next(m.status[0] for m in diag.messages[start:] if m.status[0].level == level)
+    return wait_status(diag, lambda status: status.level == level, timeout, f'at level {level}')
+
+
+def stamp_ns(array) -> int:
+    return array.header.stamp.sec * 1_000_000_000 + array.header.stamp.nanosec
 
 
 def test_ok_then_stale_then_slow_then_error(ros, device, make_bridge, diag):
@@ -84,9 +99,11 @@ def test_ok_then_stale_then_slow_then_error(ros, device, make_bridge, diag):
         ok = wait_level(diag, DiagnosticStatus.OK)
     finally:
         writer.stop()
-    values = {kv.key: kv.value for kv in ok.values}
+    values = values_of(ok)
     assert KEYS <= set(values), KEYS - set(values)
+    assert ok.name == STATUS_NAME
     assert ok.hardware_id == 'esp32-test'
+    assert values['link'] == f'{device.link} open at 115200 baud', values['link']
     assert values['transport'] == 'serial' and values['device'] == device.link
     assert values['connected'] == 'true' and int(values['messages published']) > 0
     assert values['parse errors: not_json'] == '1' and values['messages dropped'] == '1'
@@ -97,16 +114,82 @@ def test_ok_then_stale_then_slow_then_error(ros, device, make_bridge, diag):
 
     writer = Writer(device, 10)                           # 10 Hz, far below 100 +- 20 %
     try:
-        assert wait_until(lambda: 'below the expected' in latest(diag)[1], 8), latest(diag)
+        # Judged while the writer runs, by a status that says why: slow, not stale.
+        slow = wait_status(diag, lambda status: 'below the expected' in status.message,
+                           what='saying the rate is low')
     finally:
         writer.stop()
-    assert latest(diag)[0] == DiagnosticStatus.WARN
+    assert slow.level == DiagnosticStatus.WARN
+    assert float(values_of(slow)['last message age (s)']) < 0.5, values_of(slow)
 
     device.close()                                       # unplug
     lost = wait_level(diag, DiagnosticStatus.ERROR)
     assert 'link down' in lost.message
-    assert {kv.key: kv.value for kv in lost.values}['connected'] == 'false'
+    assert values_of(lost)['connected'] == 'false'
     assert ros.get_state(NODE) == 'active'
+
+    replugged = PtyDevice(device.link)                   # and back: ERROR clears by itself
+    writer = Writer(replugged, 100)
+    try:
+        back = wait_status(diag, lambda status: status.level == DiagnosticStatus.OK and
+                           'publishing at' in status.message, 10, 'OK again after the replug')
+    finally:
+        writer.stop()
+        replugged.close()
+    assert values_of(back)['connected'] == 'true' and values_of(back)['reconnects'] == '1'
+
+
+@pytest.mark.parametrize('tolerance', [0.75, 0.25])
+def test_rate_tolerance_sets_the_threshold(ros, device, make_bridge, diag, tolerance):
+    """
+    At about 50 Hz of an expected 100 Hz, 0.75 tolerates the rate (above 25 Hz), 0.25 does not.
+
+    Each status is judged by the rate it reports itself, so a machine too loaded to keep 50 Hz
+    still gets the verdict the rule gives for the rate it measured; at least one status must show
+    a rate between the two thresholds, where the two tolerances disagree.
+    """
+    make_bridge(serial__port=device.link, diagnostics__expected_rate_hz=100.0,
+                diagnostics__rate_tolerance=tolerance)
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
+    threshold = 100.0 * (1.0 - tolerance)
+    writer = Writer(device, 50)
+    try:
+        between = wait_status(diag, lambda status: 30.0 <= float(values_of(status)['rate (Hz)'])
+                              <= 70.0, 10, 'with a rate of about 50 Hz')
+        judged = wait_status(diag, lambda status: True)  # and the one after it, for good measure
+    finally:
+        writer.stop()
+    for status in (between, judged):
+        rate = float(values_of(status)['rate (Hz)'])
+        if float(values_of(status)['last message age (s)']) > 1.0:
+            continue                                       # stale: another rule
+        expected = DiagnosticStatus.WARN if rate < threshold else DiagnosticStatus.OK
+        assert status.level == expected, (tolerance, rate, status.message)
+    assert between.level == (DiagnosticStatus.OK if tolerance == 0.75 else DiagnosticStatus.WARN)
+
+
+def test_only_while_configured_and_at_1_hz(ros, device, make_bridge):
+    """Nothing on /diagnostics while unconfigured, about one array a second while configured."""
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')   # before the node: matched in time
+    make_bridge(serial__port=device.link)
+    # A bridge that published while unconfigured would have sent two or three arrays by now.
+    assert not wait_until(lambda: len(diag) > 0, 2.5), 'published while unconfigured'
+    assert ros.client.count_publishers('/diagnostics') == 0
+    asked = time.time_ns()
+    assert ros.change_state(NODE, 'configure')
+    assert wait_until(lambda: len(diag) >= 5, 15), len(diag)
+    stamps = [stamp_ns(m) for m in diag.messages]
+    assert min(stamps) >= asked, 'a status from before configure'
+    assert all(m.status[0].name == STATUS_NAME for m in diag.messages)
+    period = (stamps[4] - stamps[0]) / 4 / 1e9
+    assert 0.5 <= period <= 2.0, f'one array every {period:.2f} s, not 1 Hz'
+    assert ros.change_state(NODE, 'cleanup')
+    cleaned = time.time_ns()
+    assert wait_until(lambda: ros.client.count_publishers('/diagnostics') == 0, 5)
+    assert not wait_until(lambda: any(stamp_ns(m) >= cleaned for m in diag.messages), 2.5), \
+        'published after cleanup'
 
 
 def test_inactive_is_ok_and_says_so(ros, device, make_bridge, diag):
@@ -121,10 +204,14 @@ def test_broker_lost_is_an_error(ros, broker, make_bridge, diag):
     make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port)
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     status = wait_level(diag, DiagnosticStatus.WARN)        # active, nothing sent yet: stale
-    values = {kv.key: kv.value for kv in status.values}
+    values = values_of(status)
     assert values['broker'] == f'tcp://127.0.0.1:{broker.port}'
     assert values['last message age (s)'] == 'never'
     broker.stop()
     lost = wait_level(diag, DiagnosticStatus.ERROR)
     assert 'link down' in lost.message
     assert ros.get_state(NODE) == 'active'
+    broker.start()                                          # back: ERROR clears by itself
+    back = wait_status(diag, lambda status: values_of(status)['connected'] == 'true', 15,
+                       'connected again')
+    assert back.level == DiagnosticStatus.WARN and 'no message' in back.message, back.message
