@@ -196,8 +196,10 @@ class ImuBridgeNode(LifecycleNode):
         try:
             self._hw.stop()
         except Exception as exc:    # noqa: B902
+            # FAILURE would leave it 'active' with dispatching already off: an error instead,
+            # and on_error releases everything (DESIGN.md, lifecycle contract).
             self.get_logger().error(f'deactivate failed: {exc}')
-            return FAILURE
+            return TransitionCallbackReturn.ERROR
         self._state = 'inactive'
         self.get_logger().info(f'inactive ({self.published} messages published so far)')
         return super().on_deactivate(state)
