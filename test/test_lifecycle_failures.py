@@ -95,8 +95,8 @@ def test_mqtt_activate_that_fails_stays_inactive(ros, broker, make_bridge, capfd
         esp32.close()
 
 
-def test_deactivate_that_fails_is_an_error_that_releases_everything(ros, device, make_bridge,
-                                                                      capfd, monkeypatch):
+def test_deactivate_that_fails_is_an_error_that_releases_everything(
+        ros, device, make_bridge, capfd, monkeypatch):
     """
     A reader that cannot be stopped leaves the node in no state it could claim.
 

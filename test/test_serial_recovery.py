@@ -85,7 +85,7 @@ def lines(text: str, level: str, pattern: str) -> list:
 @pytest.mark.slow
 def test_twenty_unplug_replug_rounds(ros, device, make_bridge, capfd):
     link = device.link
-    # The default backoff (0.1 s doubling to 2 s); the replug is picked up whatever it has grown to.
+    # The default backoff (0.1 s doubling to 2 s): a replug is seen whatever it has grown to.
     node = make_bridge(serial__port=link)
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
