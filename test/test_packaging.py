@@ -15,12 +15,14 @@
 """colcon builds the package the way a ROS user does, and the installed executable starts."""
 
 import ast
+import importlib.util
 import os
 from pathlib import Path
 import shutil
 import signal
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 
 from harness import end_process, REPO
 import pytest
@@ -101,15 +103,74 @@ def test_package_xml_parses_and_names_every_import():
         {d.name for d in package.test_depends}
 
 
-def test_colcon_test_runs_the_suite(workspace):
-    ws = workspace.parent
-    # The suite itself, minus this module (it would build and test itself again, endlessly).
-    result = colcon(ws, 'test', '--packages-select', 'imu_bridge', '--event-handlers',
-                    'console_cohesion-', '--pytest-args', '-m', 'not packaging and not slow',
-                    timeout=900)
+NESTED_MARKERS = 'not packaging and not slow'    # minus this module: it would test itself again
+
+
+def expected_skips() -> dict:
+    """
+    Return what may be skipped in the nested run here: test id -> words of the reason.
+
+    A test that starts skipping without being named here fails the packaging test, so that a
+    skip is a decision, not an accident.
+    """
+    skips = {}
+    if importlib.util.find_spec('ament_copyright') is None:
+        skips['test.test_copyright'] = 'ament_copyright is not installed'
+    return skips
+
+
+def junit_id(nodeid: str) -> str:
+    """Return ``test/test_x.py::test_y[p]`` as junit names it: ``test.test_x.test_y[p]``."""
+    path, *names = nodeid.split('::')
+    return '.'.join([path[:-len('.py')].replace('/', '.'), *names])
+
+
+def collected(src: Path) -> set:
+    """Return the ids that pytest collects in ``src`` with the nested run's markers."""
+    result = subprocess.run([sys.executable, '-m', 'pytest', '--collect-only', '-q',
+                             '-p', 'no:cacheprovider', '-m', NESTED_MARKERS],
+                            cwd=src, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
-    summary = colcon(ws, 'test-result', '--all', '--verbose')
-    assert summary.returncode == 0, summary.stdout + summary.stderr
-    totals = summary.stdout.strip().splitlines()[-1]
-    assert ' 0 errors, 0 failures' in totals, summary.stdout
-    assert int(totals.split()[1]) > 50, totals        # "Summary: N tests, ..."
+    return {junit_id(line.strip()) for line in result.stdout.splitlines() if '::' in line}
+
+
+def junit_results(path: Path, prefix: str) -> dict:
+    """Return test id -> ('passed' | 'skipped' | 'failed', text) from a junit file."""
+    results = {}
+    for case in ET.parse(path).getroot().iter('testcase'):
+        name = '.'.join(filter(None, [case.get('classname'), case.get('name')]))
+        name = name[len(prefix) + 1:] if name.startswith(prefix + '.') else name
+        outcome, text = 'passed', ''
+        for child in case:
+            if child.tag in ('failure', 'error', 'skipped'):
+                outcome = 'skipped' if child.tag == 'skipped' else 'failed'
+                text = (child.get('message') or '') + ' ' + (child.text or '')
+        results[name] = (outcome, text)
+    return results
+
+
+def test_colcon_test_runs_the_suite(workspace):
+    """
+    ``colcon test`` runs exactly the tests that pytest collects, and they pass.
+
+    The expected set is derived, not pinned as a number: the same tree is collected in the same
+    environment, so a test added by anyone is expected at once. Skips are pinned by name and
+    reason (:func:`expected_skips`).
+    """
+    ws = workspace.parent
+    expected = collected(ws / 'src' / 'imu_bridge')
+    assert len(expected) > 50, sorted(expected)      # the collection itself found the suite
+    result = colcon(ws, 'test', '--packages-select', 'imu_bridge', '--event-handlers',
+                    'console_cohesion-', '--pytest-args', '-m', NESTED_MARKERS, timeout=900)
+    assert result.returncode == 0, result.stdout + result.stderr
+    results = junit_results(ws / 'build' / 'imu_bridge' / 'pytest.xml', 'imu_bridge')
+    failed = {name: text for name, (outcome, text) in results.items() if outcome == 'failed'}
+    assert not failed, '\n'.join(f'{name}: {text[:2000]}' for name, text in failed.items())
+    skipped = {name: text for name, (outcome, text) in results.items() if outcome == 'skipped'}
+    skips = expected_skips()
+    assert set(skipped) == set(skips), f'skipped {sorted(skipped)}, expected {sorted(skips)}'
+    for name, words in skips.items():
+        assert words in skipped[name], f'{name} skipped for another reason: {skipped[name]}'
+    ran = {name for name, (outcome, _) in results.items() if outcome == 'passed'}
+    assert ran == expected, f'collected, not run: {sorted(expected - ran)}; run, not ' \
+                            f'collected: {sorted(ran - expected)}'
