@@ -34,10 +34,10 @@ import tempfile
 import time
 from typing import Dict, List
 
-from . import inproc, report, sections
+from . import inproc, recovery, report, sections
 from .procs import Agent, BenchError, Processes, REPO, RosControl
 
-SECTIONS = ('cost', 'stop', 'serial', 'rclpy', 'mqtt')
+SECTIONS = ('cost', 'stop', 'serial', 'rclpy', 'mqtt', 'recovery')
 
 
 def _say(text: str) -> None:
@@ -66,6 +66,7 @@ def run_once(plan: sections.Plan, only: List[str], log_dir: Path) -> Dict:
             'rclpy': lambda: sections.rclpy_floor(plan, procs, subscriber, _say),
             'serial': lambda: sections.serial(plan, procs, ros, subscriber, _say),
             'mqtt': lambda: sections.mqtt(plan, procs, ros, subscriber, _say),
+            'recovery': lambda: recovery.measure(plan, procs, ros, subscriber, _say),
         }
         for name in SECTIONS:
             if name not in only:

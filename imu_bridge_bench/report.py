@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional
 
 from . import stats
+from .recovery import rows as recovery_rows
 
 Getter = Callable[[Dict], Optional[float]]
 Check = Callable[[Optional[float], Optional[float], Optional[float], Optional[float]],
@@ -189,6 +190,7 @@ def rows() -> List[Row]:
         Row('memory', '  messages sent in that run', 'msg',
             _get('serial', 'bridge', 'memory', 'messages')),
     ]
+    out += recovery_rows(Row, _get)
     return out
 
 
