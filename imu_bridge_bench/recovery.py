@@ -27,7 +27,8 @@ it reopened the device (pyserial flushes the input at open).
 
 mqtt: the bridge's mosquitto is killed and started again on the same port: at once (a restart),
 or after longer than ``mqtt.reconnect_max_s`` (an outage: the bridge's backoff is at its
-longest; the outages differ, so that the broker returns at different points of the retry cycle). The figure runs from the moment the new broker listens to the first message the
+longest; the outages differ, so that the broker returns at different points of the retry
+cycle). The figure runs from the moment the new broker listens to the first message the
 subscriber receives; the device connects at once and publishes every 2 ms at QoS 0 (a message
 sent before the bridge has subscribed again is lost, not queued).
 """
