@@ -1,0 +1,419 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Estimate the gyro bias: a calibration while the board is still, and tracking afterwards.
+
+Pure code: no ROS, no I/O and no clock reads; times are passed in. Every input is SI after units
+and axes (accelerations in m/s^2, rates in rad/s, each a 3-tuple of finite floats, which is what
+the parser guarantees), so the bias found is the one to subtract from the published
+``angular_velocity``. A bias is always a plain 3-tuple, cheap to read and to subtract.
+
+- :class:`Calibration` collects a window of samples (``calibration.duration_s``) and accepts their
+  mean gyro as the bias only if the board was still: per axis the gyro's standard deviation is
+  below ``max_gyro_stddev``, the mean acceleration has the norm of gravity (within
+  ``accel_tolerance``) and the acceleration did not wander (per axis standard deviation below
+  ``max_accel_stddev``). Running moments (Welford), O(1) per sample, a fixed amount of memory.
+- :class:`BiasTracker` follows a slowly changing bias while the board is still, with the rules of
+  imu_complementary_filter, and never moves the bias on a sample that fails them.
+
+Neither class locks: one thread feeds a collector or a tracker. Readers on other threads may read
+:attr:`BiasTracker.bias` and :attr:`BiasTracker.version`, each replaced in one assignment.
+"""
+
+import math
+from typing import NamedTuple, Optional, Tuple
+
+Vector = Tuple[float, float, float]
+STANDARD_GRAVITY = 9.80665      # m/s^2; also in messages.py, which imports ROS and so is not used
+AXES = ('x', 'y', 'z')
+
+# Defaults of the calibration.* parameters. Sensor figures are datasheet noise densities; the
+# rms noise is density * sqrt(1.57 * bandwidth) for the usual low-pass filters.
+#
+# 3 s (the issue's figure): at 100 Hz that is 300 samples, a standard error of the bias of
+# sigma / 17, about 1e-4 rad/s for an MPU6050; a person can keep a board still that long.
+CALIBRATION_DURATION_S = 3.0
+# The gyro's noise when still: MPU6050 0.005 deg/s/sqrt(Hz) -> 0.0009 rad/s rms at 100 Hz
+# bandwidth, 0.0018 at 256 Hz (filter off); BMI270 0.007 -> 0.0033 rad/s at 750 Hz; ICM-20948
+# 0.015 -> 0.006 rad/s at 361 Hz. 0.01 rad/s (0.57 deg/s) is 1.6 to 10 times that, and a stddev
+# estimated from 50 or more samples is within 10 % of the truth, so noise alone is not refused;
+# a hand holding a board, or a wobble of 0.015 rad/s amplitude, is. A noisier configuration (an
+# ICM-20948 with its filter off, 0.03 rad/s) is refused with a reason that gives the figure.
+CALIBRATION_MAX_GYRO_STDDEV = 0.01
+# The norm of the *mean* acceleration, not of every sample (see Calibration): noise averages out,
+# so what is left is the accelerometer's own error when still. An uncalibrated MPU6050 may be off
+# by its zero-g offset (up to 80 mg, 0.8 m/s^2, datasheet) plus 3 % scale; 1.0 m/s^2 (0.1 g) does
+# not refuse such a board forever. Linear acceleration does not change a gyro's bias, so a wider
+# tolerance costs little: this check catches free fall, spinning (centripetal) and wrong units.
+CALIBRATION_ACCEL_TOLERANCE = 1.0
+# The acceleration wanders when the board tilts or is shaken, even at a constant rotation rate
+# that the gyro's stddev cannot see. Still accelerometer noise is 0.08 m/s^2 per axis for an
+# MPU6050 at 256 Hz bandwidth (400 ug/sqrt(Hz)), less for ICM-20948 and BMI270; 0.5 m/s^2 is six
+# times that and refuses a steady tilt of more than about 10 degrees over the window.
+CALIBRATION_MAX_ACCEL_STDDEV = 0.5
+# At least 50 samples: their stddev is then within 10 % (1/sqrt(2N)) and the mean within
+# sigma / 7; fewer means the link lost most of the window.
+CALIBRATION_MIN_SAMPLES = 50
+# Tracking rate, per sample as imu_complementary_filter's bias_alpha: the time constant is
+# 1 / (alpha * rate), 10 s at 100 Hz (what a 115200 baud link carries of ~95-byte JSON messages).
+# That follows the thermal drift of a warming board (lag = drift rate * 10 s) while a slow
+# rotation the stillness rules miss needs seconds, not milliseconds, to leak into the bias; the
+# estimate's own noise is sigma * sqrt(alpha / (2 - alpha)) = sigma / 45, better than a 3 s
+# calibration at 100 Hz. At other rates use alpha_for_time_constant(10.0, rate_hz).
+TRACK_ALPHA = 0.001
+
+# imu_complementary_filter's steady-state thresholds (CCNYRoboticsLab/imu_tools,
+# imu_complementary_filter/src/complementary_filter.cpp, kAccelerationThreshold,
+# kDeltaAngularVelocityThreshold, kAngularVelocityThreshold).
+TRACK_ACCEL_THRESHOLD = 0.1             # m/s^2, | |accel| - g |
+TRACK_DELTA_THRESHOLD = 0.01            # rad/s, |gyro - previous gyro| per axis
+TRACK_ANGULAR_THRESHOLD = 0.2           # rad/s, |gyro - bias| per axis
+
+
+def alpha_for_time_constant(time_constant_s: float, rate_hz: float) -> float:
+    """
+    Return the per-sample tracking rate that gives a time constant at a sample rate.
+
+    :param time_constant_s: how long the tracker takes to follow 63 % of a bias step, in s.
+    :param rate_hz: the samples per second that reach the tracker.
+    :return: ``alpha`` for :class:`BiasTracker`, in (0, 1).
+    :raises ValueError: unless both are positive and finite.
+    """
+    _positive('time_constant_s', time_constant_s)
+    _positive('rate_hz', rate_hz)
+    return -math.expm1(-1.0 / (time_constant_s * rate_hz))
+
+
+class CalibrationResult(NamedTuple):
+    """The verdict on a window of samples; ``bias`` is only to be used when ``ok``."""
+
+    ok: bool
+    bias: Vector                # rad/s, the mean gyro per axis
+    samples: int
+    stddev: Vector              # rad/s, the gyro's sample standard deviation per axis
+    reason: str                 # why it was refused; '' when ok
+    accel_norm: float           # m/s^2, the norm of the mean acceleration
+    accel_stddev: Vector        # m/s^2, per axis
+
+    def describe(self) -> str:
+        """Return one sentence for an operator: the bias found, or why it was refused."""
+        if not self.ok:
+            return f'refused: {self.reason}'
+        bias = ' '.join(f'{name} {value:+.5f}' for name, value in zip(AXES, self.bias))
+        spread = ' '.join(f'{value:.2g}' for value in self.stddev)
+        return f'gyro bias {bias} rad/s from {self.samples} samples (stddev {spread} rad/s)'
+
+
+class Calibration:
+    """
+    Collect one calibration window and judge whether the board was still.
+
+    The window is ``[start, start + duration_s)`` in the caller's time (seconds, any monotonic
+    origin, e.g. the samples' stamps). It starts at ``start_s`` or else at the first time that
+    :meth:`add` or :meth:`done` sees, so a silent device still ends the window (and is refused
+    for too few samples). Samples outside the window are not counted.
+
+    Stillness is judged on the window's statistics, not on each sample: a check of every sample
+    refuses a still board more often the more samples there are (at 30 kHz, 3 s hold 90 000
+    samples and their extremes reach 4.5 sigma) and on any single glitch, while a mean and a
+    standard deviation converge. Motion that averages out in the mean (a shake, a tilt at a
+    constant rate) shows in the per-axis acceleration stddev instead.
+
+    A rotation at a constant rate about the vertical is not detectable by any of these (the gyro
+    is steady and gravity does not change): it reads as a bias. ``max_bias`` bounds what is
+    accepted; the default accepts any.
+    """
+
+    def __init__(self, duration_s: float = CALIBRATION_DURATION_S,
+                 max_gyro_stddev: float = CALIBRATION_MAX_GYRO_STDDEV,
+                 accel_tolerance: float = CALIBRATION_ACCEL_TOLERANCE,
+                 min_samples: int = CALIBRATION_MIN_SAMPLES, *,
+                 max_accel_stddev: float = CALIBRATION_MAX_ACCEL_STDDEV,
+                 max_bias: float = math.inf,
+                 gravity: float = STANDARD_GRAVITY,
+                 start_s: Optional[float] = None) -> None:
+        """
+        Set the window and the thresholds.
+
+        :param duration_s: length of the window, s.
+        :param max_gyro_stddev: largest gyro standard deviation per axis that counts as still.
+        :param accel_tolerance: largest distance of the mean acceleration's norm from ``gravity``.
+        :param min_samples: fewest samples a window needs (at least 2).
+        :param max_accel_stddev: largest acceleration standard deviation per axis, m/s^2.
+        :param max_bias: largest accepted bias per axis, rad/s (inf: any).
+        :param gravity: the norm of the acceleration when still, m/s^2.
+        :param start_s: when the window starts; None: at the first time seen.
+        :raises ValueError: for a threshold that is not positive or a ``min_samples`` below 2.
+        """
+        for name, value in (('duration_s', duration_s), ('max_gyro_stddev', max_gyro_stddev),
+                            ('accel_tolerance', accel_tolerance),
+                            ('max_accel_stddev', max_accel_stddev), ('gravity', gravity)):
+            _positive(name, value)
+        if not max_bias > 0:
+            raise ValueError(f'max_bias must be positive, not {max_bias}')
+        if type(min_samples) is not int or min_samples < 2:
+            raise ValueError(f'min_samples must be an integer of at least 2, not {min_samples!r}')
+        if start_s is not None and not math.isfinite(start_s):
+            raise ValueError(f'start_s must be finite, not {start_s}')
+        self.duration_s = duration_s
+        self.max_gyro_stddev = max_gyro_stddev
+        self.accel_tolerance = accel_tolerance
+        self.min_samples = min_samples
+        self.max_accel_stddev = max_accel_stddev
+        self.max_bias = max_bias
+        self.gravity = gravity
+        self._start = start_s
+        self._end = math.inf if start_s is None else start_s + duration_s
+        self._n = 0
+        # Welford's running mean and sum of squared deviations, gyro then accel, per axis.
+        self._mean = [0.0] * 6
+        self._m2 = [0.0] * 6
+
+    def add(self, gyro: Vector, accel: Vector, t_s: float) -> bool:
+        """
+        Count one sample taken at ``t_s``, if it falls in the window.
+
+        :param gyro: rad/s per axis.
+        :param accel: m/s^2 per axis.
+        :param t_s: the sample's time, s.
+        :return: whether it was counted.
+        """
+        if self._start is None:
+            self._start, self._end = t_s, t_s + self.duration_s
+        if not self._start <= t_s < self._end:
+            return False
+        n = self._n + 1
+        self._n = n
+        k = 1.0 / n
+        mean, m2 = self._mean, self._m2
+        gx, gy, gz = gyro
+        ax, ay, az = accel
+        # Unrolled: a loop over six axes costs twice as much in CPython.
+        m = mean[0]
+        d = gx - m
+        m += d * k
+        mean[0] = m
+        m2[0] += d * (gx - m)
+        m = mean[1]
+        d = gy - m
+        m += d * k
+        mean[1] = m
+        m2[1] += d * (gy - m)
+        m = mean[2]
+        d = gz - m
+        m += d * k
+        mean[2] = m
+        m2[2] += d * (gz - m)
+        m = mean[3]
+        d = ax - m
+        m += d * k
+        mean[3] = m
+        m2[3] += d * (ax - m)
+        m = mean[4]
+        d = ay - m
+        m += d * k
+        mean[4] = m
+        m2[4] += d * (ay - m)
+        m = mean[5]
+        d = az - m
+        m += d * k
+        mean[5] = m
+        m2[5] += d * (az - m)
+        return True
+
+    def done(self, t_s: float) -> bool:
+        """
+        Tell whether the window is over at ``t_s``.
+
+        :param t_s: the current time, on the clock of the samples' times, s.
+        :return: True once ``t_s`` reaches the end of the window.
+        """
+        if self._start is None:
+            self._start, self._end = t_s, t_s + self.duration_s
+        return t_s >= self._end
+
+    @property
+    def samples(self) -> int:
+        """Return how many samples have been counted."""
+        return self._n
+
+    def result(self) -> CalibrationResult:
+        """
+        Judge the samples counted so far.
+
+        :return: ``ok`` with the mean gyro as ``bias``, or not ``ok`` with every reason found.
+        """
+        n = self._n
+        mean = tuple(self._mean)
+        if n >= 2:
+            spread = tuple(math.sqrt(max(m2, 0.0) / (n - 1)) for m2 in self._m2)
+        else:
+            spread = (0.0,) * 6
+        bias, gyro_stddev = mean[:3], spread[:3]
+        accel_norm = math.sqrt(mean[3] ** 2 + mean[4] ** 2 + mean[5] ** 2)
+        accel_stddev = spread[3:]
+        reasons = []
+        if n < self.min_samples:
+            reasons.append(f'too few samples: {n} < {self.min_samples}')
+        else:
+            # Written as `not value <= limit` so that a NaN is refused too.
+            reasons.extend(f'gyro stddev on {name} {value:.3g} rad/s > {self.max_gyro_stddev:g}'
+                           for name, value in zip(AXES, gyro_stddev)
+                           if not value <= self.max_gyro_stddev)
+            off = accel_norm - self.gravity
+            if not abs(off) <= self.accel_tolerance:
+                units = '; that is about 1 g: is accel_units right?' \
+                    if abs(accel_norm - 1.0) < 0.2 else ''
+                reasons.append(f'|mean accel| {accel_norm:.3g} m/s^2 is {abs(off):.3g} from g '
+                               f'(tolerance {self.accel_tolerance:g}){units}')
+            reasons.extend(f'accel stddev on {name} {value:.3g} m/s^2 > '
+                           f'{self.max_accel_stddev:g}'
+                           for name, value in zip(AXES, accel_stddev)
+                           if not value <= self.max_accel_stddev)
+            if reasons:
+                reasons[0] = 'moving: ' + reasons[0]
+            reasons.extend(f'gyro bias on {name} {value:.3g} rad/s is beyond {self.max_bias:g} '
+                           '(a steady rotation?)'
+                           for name, value in zip(AXES, bias) if not abs(value) <= self.max_bias)
+        return CalibrationResult(not reasons, bias, n, gyro_stddev, '; '.join(reasons),
+                                 accel_norm, accel_stddev)
+
+
+class BiasTracker:
+    """
+    Follow a slowly changing gyro bias while the board is still.
+
+    The rules are imu_complementary_filter's (CCNYRoboticsLab/imu_tools,
+    ``ComplementaryFilter::checkState`` and ``updateBiases`` in complementary_filter.cpp). A sample
+    is steady when all of these hold:
+
+    - ``| |accel| - g | <= accel_threshold``      (kAccelerationThreshold = 0.1 m/s^2)
+    - ``|gyro - previous gyro| <= delta_threshold`` per axis
+      (kDeltaAngularVelocityThreshold = 0.01 rad/s)
+    - ``|gyro - bias| <= angular_threshold`` per axis  (kAngularVelocityThreshold = 0.2 rad/s)
+
+    and then ``bias += alpha * (gyro - bias)`` per axis (their ``bias_alpha``, default 0.01). The
+    previous gyro is remembered on every sample, steady or not. Two differences: g is standard
+    gravity, 9.80665 (theirs is 9.81), and the first sample, or the first after
+    :meth:`forget_previous`, has no previous one and is never steady (theirs compares with zero).
+
+    What the rules cannot tell from a bias: a rotation slower than ``angular_threshold`` whose rate
+    changes by less than ``delta_threshold`` between samples (smooth turning at a high sample
+    rate) passes them and leaks into the bias with the time constant ``1 / (alpha * rate)``.
+    """
+
+    def __init__(self, bias: Vector = (0.0, 0.0, 0.0), alpha: float = TRACK_ALPHA, *,
+                 accel_threshold: float = TRACK_ACCEL_THRESHOLD,
+                 delta_threshold: float = TRACK_DELTA_THRESHOLD,
+                 angular_threshold: float = TRACK_ANGULAR_THRESHOLD,
+                 gravity: float = STANDARD_GRAVITY) -> None:
+        """
+        Start from ``bias``.
+
+        :param bias: the bias to start from, rad/s per axis (a calibration's, or the parameter).
+        :param alpha: the share of each steady sample's difference taken into the bias, [0, 1].
+        :param accel_threshold: largest | |accel| - gravity | of a steady sample, m/s^2.
+        :param delta_threshold: largest change of the gyro from the previous sample, rad/s.
+        :param angular_threshold: largest distance of the gyro from the bias, rad/s.
+        :param gravity: the acceleration norm when still, m/s^2 (e.g. a calibration's measured
+            ``accel_norm``, for an accelerometer whose scale is off).
+        :raises ValueError: for an ``alpha`` outside [0, 1] or a threshold that is not positive.
+        """
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f'alpha must be in [0, 1], not {alpha}')
+        for name, value in (('accel_threshold', accel_threshold),
+                            ('delta_threshold', delta_threshold),
+                            ('angular_threshold', angular_threshold), ('gravity', gravity)):
+            _positive(name, value)
+        self.alpha = alpha
+        self.accel_threshold = accel_threshold
+        self.delta_threshold = delta_threshold
+        self.angular_threshold = angular_threshold
+        self.gravity = gravity
+        # | |a| - g | <= t compared as squares, to spare a square root per sample.
+        self._norm2_low = max(gravity - accel_threshold, 0.0) ** 2
+        self._norm2_high = (gravity + accel_threshold) ** 2
+        self._bias = _vector('bias', bias)
+        self._previous = (math.inf, math.inf, math.inf)
+        self._version = 0
+
+    @property
+    def bias(self) -> Vector:
+        """Return the current bias, rad/s per axis."""
+        return self._bias
+
+    @property
+    def version(self) -> int:
+        """
+        Return a counter that grows on every change of the bias.
+
+        A publisher that remembers the version it last sent knows whether there is news (and can
+        publish at most once a second), without comparing floats.
+        """
+        return self._version
+
+    def set_bias(self, bias: Vector) -> None:
+        """
+        Replace the bias, e.g. after a calibration; the previous sample is forgotten.
+
+        :param bias: rad/s per axis.
+        :raises ValueError: unless it is three finite numbers.
+        """
+        self._bias = _vector('bias', bias)
+        self._previous = (math.inf, math.inf, math.inf)
+        self._version += 1
+
+    def forget_previous(self) -> None:
+        """Forget the previous sample (after a gap: a reconnect, lost messages)."""
+        self._previous = (math.inf, math.inf, math.inf)
+
+    def update(self, gyro: Vector, accel: Vector) -> bool:
+        """
+        Take one sample; move the bias towards it if the board is steady.
+
+        :param gyro: rad/s per axis.
+        :param accel: m/s^2 per axis.
+        :return: whether the sample was steady and the bias moved (False: the board moves).
+        """
+        gx, gy, gz = gyro
+        px, py, pz = self._previous
+        self._previous = (gx, gy, gz)
+        ax, ay, az = accel
+        # Each test is written so that NaN fails it (a comparison with NaN is False).
+        if not self._norm2_low <= ax * ax + ay * ay + az * az <= self._norm2_high:
+            return False
+        d = self.delta_threshold
+        if not (-d <= gx - px <= d and -d <= gy - py <= d and -d <= gz - pz <= d):
+            return False
+        bx, by, bz = self._bias
+        ex, ey, ez = gx - bx, gy - by, gz - bz
+        w = self.angular_threshold
+        if not (-w <= ex <= w and -w <= ey <= w and -w <= ez <= w):
+            return False
+        a = self.alpha
+        self._bias = (bx + a * ex, by + a * ey, bz + a * ez)
+        self._version += 1
+        return True
+
+
+def _positive(name: str, value: float) -> None:
+    if not (0.0 < value < math.inf):
+        raise ValueError(f'{name} must be positive and finite, not {value}')
+
+
+def _vector(name: str, value: Vector) -> Vector:
+    if len(value) != 3 or not all(math.isfinite(v) for v in value):
+        raise ValueError(f'{name} must be three finite numbers, not {value!r}')
+    return (float(value[0]), float(value[1]), float(value[2]))
