@@ -28,10 +28,13 @@ the parser guarantees), so the bias found is the one to subtract from the publis
 - :class:`BiasTracker` follows a slowly changing bias while the board is still, with the rules of
   imu_complementary_filter, and never moves the bias on a sample that fails them.
 
-Neither class locks: one thread feeds a collector or a tracker. Readers on other threads may read
-:attr:`BiasTracker.bias` and :attr:`BiasTracker.version`, each replaced in one assignment.
+A :class:`Calibration` belongs to one thread. A :class:`BiasTracker` is fed by one thread, the
+only one that changes its state; any thread may read its ``bias`` and ``version`` or call
+:meth:`BiasTracker.set_bias` (e.g. a parameter change on the executor), which hands the new bias
+to the feeding thread in one assignment, so no lock is taken per sample and no change is lost.
 """
 
+import itertools
 import math
 from typing import NamedTuple, Optional, Tuple
 
@@ -348,35 +351,42 @@ class BiasTracker:
         self._bias = _vector('bias', bias)
         self._previous = (math.inf, math.inf, math.inf)
         self._version = 0
+        # set_bias from any thread: (request number, bias), taken up by the next update.
+        self._numbers = itertools.count(1)
+        self._request = (0, self._bias)
+        self._taken = 0
 
     @property
     def bias(self) -> Vector:
-        """Return the current bias, rad/s per axis."""
-        return self._bias
+        """Return the current bias, rad/s per axis (one set by :meth:`set_bias` at once)."""
+        number, bias = self._request
+        return bias if number != self._taken else self._bias
 
     @property
     def version(self) -> int:
         """
-        Return a counter that grows on every change of the bias.
+        Return a counter that grows on every change of the bias, counted by :meth:`update`.
 
         A publisher that remembers the version it last sent knows whether there is news (and can
-        publish at most once a second), without comparing floats.
+        publish at most once a second), without comparing floats. A :meth:`set_bias` counts when
+        the next sample takes it up.
         """
         return self._version
 
     def set_bias(self, bias: Vector) -> None:
         """
-        Replace the bias, e.g. after a calibration; the previous sample is forgotten.
+        Replace the bias, e.g. after a calibration or a parameter change; from any thread.
+
+        :attr:`bias` returns it at once; the next :meth:`update` takes it up before it judges its
+        sample, and counts a version. The previous sample stays: the gyro's signal goes on.
 
         :param bias: rad/s per axis.
         :raises ValueError: unless it is three finite numbers.
         """
-        self._bias = _vector('bias', bias)
-        self._previous = (math.inf, math.inf, math.inf)
-        self._version += 1
+        self._request = (next(self._numbers), _vector('bias', bias))
 
     def forget_previous(self) -> None:
-        """Forget the previous sample (after a gap: a reconnect, lost messages)."""
+        """Forget the previous sample (after a gap: a reconnect, lost messages); feeding thread."""
         self._previous = (math.inf, math.inf, math.inf)
 
     def update(self, gyro: Vector, accel: Vector) -> bool:
@@ -385,8 +395,11 @@ class BiasTracker:
 
         :param gyro: rad/s per axis.
         :param accel: m/s^2 per axis.
-        :return: whether the sample was steady and the bias moved (False: the board moves).
+        :return: whether the sample was steady, so the bias took ``alpha`` of its difference
+            (False: the board moves, the bias is unchanged).
         """
+        if self._request[0] != self._taken:
+            self._take_request()
         gx, gy, gz = gyro
         px, py, pz = self._previous
         self._previous = (gx, gy, gz)
@@ -406,6 +419,12 @@ class BiasTracker:
         self._bias = (bx + a * ex, by + a * ey, bz + a * ez)
         self._version += 1
         return True
+
+    def _take_request(self) -> None:
+        number, bias = self._request
+        self._bias = bias
+        self._taken = number
+        self._version += 1
 
 
 def _positive(name: str, value: float) -> None:

@@ -399,11 +399,18 @@ def test_set_bias_replaces_it_and_counts_a_change():
     tracker = settled()
     version = tracker.version
     tracker.set_bias((0.1, 0.2, 0.3))
-    assert tracker.bias == (0.1, 0.2, 0.3)
+    assert tracker.bias == (0.1, 0.2, 0.3)                      # visible at once
+    assert tracker.version == version                           # counted by the next sample
+    assert not tracker.update((0.1, 0.2, 0.3), (0.0, 0.0, G))   # a jump from the last sample
     assert tracker.version == version + 1
-    assert not tracker.update((0.1, 0.2, 0.3), (0.0, 0.0, G))      # previous forgotten
+    assert tracker.bias == (0.1, 0.2, 0.3)
+    assert tracker.update((0.1, 0.2, 0.3), (0.0, 0.0, G))
     with pytest.raises(ValueError):
         tracker.set_bias((0.0, math.nan, 0.0))
+    tracker.set_bias((1.0, 1.0, 1.0))
+    tracker.set_bias((2.0, 2.0, 2.0))                           # the last one wins
+    tracker.update((0.0, 0.0, 0.0), (0.0, 0.0, G))
+    assert tracker.bias == (2.0, 2.0, 2.0)
 
 
 def test_each_steady_sample_takes_alpha_of_the_difference():
