@@ -198,8 +198,10 @@ def format_calibration(calibration: StoredCalibration) -> str:
         if not isinstance(calibration.frame_id, str):
             raise ValueError(f'frame_id must be a str, not {calibration.frame_id!r}')
         doc['frame_id'] = calibration.frame_id
+    # allow_unicode=False: PyYAML writes U+0085 and U+2028 raw, and reads them back as line
+    # breaks (a space); escaped, every text comes back exactly.
     return HEADER + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None,
-                                   allow_unicode=True, width=120)
+                                   allow_unicode=False, width=120)
 
 
 def write_calibration(path: PathLike, calibration: StoredCalibration) -> None:

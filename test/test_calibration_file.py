@@ -20,7 +20,7 @@ import os
 import stat
 import textwrap
 
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 from imu_bridge import calibration_file
 from imu_bridge.calibration_file import (CalibrationFileError, format_calibration,
                                          parse_calibration, read_calibration,
@@ -55,6 +55,11 @@ def listing(directory) -> list:
 
 @settings(max_examples=300, deadline=None)
 @given(calibrations)
+@example(StoredCalibration((0.0, 0.0, 0.0), frame_id='\x85'))        # YAML line breaks
+@example(StoredCalibration((0.0, 0.0, 0.0), frame_id='a\u2028b\u2029'))
+@example(StoredCalibration((0.0, 0.0, 0.0), frame_id=' \ufeff\x00\ttrail \r\n'))
+@example(StoredCalibration((0.0, 0.0, 0.0), frame_id='imu_link: {x}  # not a comment'))
+@example(StoredCalibration((5e-324, -1.7976931348623157e308, 1e-5), 0.0, 0, (0.0, 0.0, 0.0), ''))
 def test_text_round_trip_is_exact(calibration):
     back = parse_calibration(format_calibration(calibration))
     assert same(back, calibration), (back, calibration)
