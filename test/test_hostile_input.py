@@ -201,7 +201,7 @@ def test_mqtt_burst_of_bad_payloads_is_warned_about_once_per_kind(ros, broker, m
     try:
         assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
         settled(node, sub)
-        bad = {'empty': b'', 'not_object': b'[1,2,3]', 'oversize': b'{"x":"' + b'7' * 2048 + b'"}'}
+        bad = {'empty': b'', 'not_object': b'"accel"', 'oversize': b'{"x":"' + b'7' * 2048 + b'"}'}
 
         def burst():
             for _ in range(BURST):
