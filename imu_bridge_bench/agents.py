@@ -23,6 +23,8 @@ The benchmark's helper processes, one role each, driven over stdin/stdout (one J
   floors ``pty-reader`` and ``paho-reader``; commands ``arm``, ``status``, ``report``;
 * consumers measured against the bridge: ``serial-relay`` and ``mqtt-relay``, the minimal relays
   of issue 5 (read, split, ``json.loads``, fill one prebuilt ``Imu``, publish).
+* the devices of the sample-time figures (simulated board with true times, batched MQTT):
+  see :mod:`imu_bridge_bench.agents_time`.
 
 Every role answers ``exit``. Times are ``time.time_ns()`` (one clock for every process on this
 machine, and the clock the bridge stamps its messages with).
@@ -567,6 +569,18 @@ ROLES = {
     'serial-relay': lambda a: SerialRelay(a.path),
     'mqtt-relay': lambda a: MqttRelay(a.port, a.topic, a.qos),
 }
+
+
+def _sample_time_role(name: str) -> Callable:
+    def make(args):
+        from . import agents_time       # imported late: it builds on the classes above
+        return agents_time.ROLES[name](args)
+    return make
+
+
+# The devices of the sample-time figures (issue 9): see agents_time.
+ROLES.update({name: _sample_time_role(name)
+              for name in ('sim-pty-writer', 'sim-mqtt-writer', 'mqtt-batch-writer')})
 
 
 def serve(make: Callable[[], object], channel) -> None:
