@@ -34,10 +34,10 @@ import tempfile
 import time
 from typing import Dict, List
 
-from . import inproc, report, sections
+from . import batch, inproc, report, report_time, sections, stamp
 from .procs import Agent, BenchError, Processes, REPO, RosControl
 
-SECTIONS = ('cost', 'stop', 'serial', 'rclpy', 'mqtt')
+SECTIONS = ('cost', 'stop', 'serial', 'rclpy', 'mqtt', 'batch', 'stamp')
 
 
 def _say(text: str) -> None:
@@ -66,6 +66,11 @@ def run_once(plan: sections.Plan, only: List[str], log_dir: Path) -> Dict:
             'rclpy': lambda: sections.rclpy_floor(plan, procs, subscriber, _say),
             'serial': lambda: sections.serial(plan, procs, ros, subscriber, _say),
             'mqtt': lambda: sections.mqtt(plan, procs, ros, subscriber, _say),
+            # Issue 9; a run they cannot do is listed in errors, and the others go on.
+            'batch': lambda: batch.section(plan, procs, ros, subscriber, _say,
+                                           results['errors']),
+            'stamp': lambda: stamp.section(plan, procs, ros, subscriber, _say,
+                                           results['errors']),
         }
         for name in SECTIONS:
             if name not in only:
@@ -119,9 +124,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog='python -m imu_bridge_bench',
         description='The bridge beside its floors: cost per message, lossless throughput, '
-                    'end-to-end latency, CPU, stop latency and memory (issue 5).')
+                    'end-to-end latency, CPU, stop latency and memory (issue 5); batches and '
+                    'stamp accuracy against the true sample times (issue 9).')
     parser.add_argument('--quick', action='store_true',
-                        help='short windows (about a minute); memory over 100,000 messages')
+                        help='short windows (a few minutes); memory over 100,000 messages; '
+                             'device-time runs of 15 s, not 65')
     parser.add_argument('--repeat', type=int, default=1, metavar='N',
                         help='repeat everything N times and report medians')
     parser.add_argument('--json', metavar='FILE', help='also write the results as JSON')
@@ -170,7 +177,7 @@ def main(argv=None) -> int:
         else:
             _say(f'logs kept in {log_dir}')
     elapsed = time.monotonic() - started
-    table = report.aggregate(runs)
+    table = report.aggregate(runs, report_time.rows())
     machine = _machine()
     extra = ''.join(f' {k}:={v}' for k, v in params.items())
     print(f'imu_bridge benchmark: {plan.name} plan, {args.repeat} repetition(s), '
@@ -184,6 +191,8 @@ def main(argv=None) -> int:
     for rep, run in enumerate(runs, 1):
         for name, error in run['errors'].items():
             print(f'FAILED in repetition {rep}: {name}: {error}')
+    for text in report_time.notes(plan.name, runs):
+        print(text)
     if plan.memory_messages < 1_000_000 and 'serial' in only:
         print(f'note: --quick measures memory over {plan.memory_messages:,} messages, not the '
               '1,000,000 of the target.')

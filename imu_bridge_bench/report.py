@@ -21,7 +21,7 @@ ratio pairs a figure with the floor measured in the same repetition).
 """
 
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Sequence
 
 from . import stats
 
@@ -206,10 +206,10 @@ def add_floor_sums(results: Dict) -> None:
     results['floor_sums'] = sums
 
 
-def aggregate(runs: List[Dict]) -> List[Dict]:
-    """Return one dict per row: medians over the repetitions, ratio, delta and verdict."""
+def aggregate(runs: List[Dict], extra: Sequence[Row] = ()) -> List[Dict]:
+    """Return one dict per row (``rows()``, then ``extra``): medians, ratio, delta, verdict."""
     table = []
-    for row in rows():
+    for row in rows() + list(extra):
         figures = [row.figure(run) for run in runs]
         floors = [row.floor(run) if row.floor else None for run in runs]
         ratios = [b / f if b is not None and f else None for b, f in zip(figures, floors)]
@@ -228,7 +228,7 @@ def aggregate(runs: List[Dict]) -> List[Dict]:
 def _number(value: Optional[float], unit: str) -> str:
     if value is None:
         return '-'
-    if unit in ('msg/s', 'msg'):
+    if unit in ('msg/s', 'msg', 'sample/s', 'count'):
         return f'{value:,.0f}'
     if abs(value) >= 100:
         return f'{value:.0f}'
@@ -250,7 +250,7 @@ def format_table(table: List[Dict]) -> str:
         lines.append((entry['figure'], unit, _number(entry['value'], unit),
                       _number(entry['floor'], unit),
                       '-' if entry['ratio'] is None else f'{entry["ratio"]:.2f}',
-                      '-' if entry['delta'] is None or unit not in ('ms', 'us')
+                      '-' if entry['delta'] is None or unit not in ('ms', 'us', 'ppm')
                       else f'{entry["delta"]:+.3f}',
                       entry['target'], met, entry['floor_used']))
     widths = [max(len(str(x[i])) for x in lines + [head]) for i in range(len(head))]
