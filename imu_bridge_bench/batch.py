@@ -82,6 +82,8 @@ def mqtt_throughput(plan: Plan, procs: Processes, ros: RosControl, subscriber: A
                 continue
         say(f'batches over MQTT QoS 1: {size} sample(s) per payload, lossless search '
             '(rates in samples/s)')
+        before = _counters(diag, time.time_ns())
+        others = subscriber.call('status')['others']
         try:
             out[key] = {'ladder': ladder(rig, plan.ladder_seconds, cap=plan.ladder_cap,
                                          refine=plan.refine, retry=plan.retry)}
@@ -89,9 +91,54 @@ def mqtt_throughput(plan: Plan, procs: Processes, ros: RosControl, subscriber: A
             say(f'batches over MQTT, {key}: FAILED: {exc}')
             errors[f'batch: mqtt {key}'] = str(exc)
             continue
+        trials = out[key]['ladder']['trials']
+        where = _where_lost(before, _counters(diag, time.time_ns()),
+                            sum(t['sent'] for t in trials), sum(t['received'] for t in trials),
+                            subscriber.call('status')['others'] - others)
+        out[key]['losses'] = where
         rate = out[key]['ladder']['lossless_rate']
-        say(f'batches over MQTT, {key}: lossless {rate or 0:,.0f} samples/s')
+        say(f'batches over MQTT, {key}: lossless {rate or 0:,.0f} samples/s; over the whole '
+            f'search {where["sent"]:,} samples sent, {where["published"] or 0:,} published by '
+            f'the bridge, {where["received"]:,} received in their trial and {where["late"]:,} '
+            'after it')
     return out
+
+
+COUNTERS = ('messages received', 'messages published', 'messages dropped')
+
+
+def _counters(diag: DiagnosticsWatch, after_ns: int, timeout: float = 3.0) -> Dict[str, int]:
+    """Return the bridge's counters from the first status heard at or after ``after_ns``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for at, values in diag.heard():
+            if at >= after_ns:
+                try:
+                    return {k: int(values[k]) for k in COUNTERS}
+                except (KeyError, ValueError):
+                    return {}
+        time.sleep(0.05)
+    return {}
+
+
+def _where_lost(before: Dict[str, int], after: Dict[str, int], sent: int, received: int,
+                late: int) -> Dict[str, Optional[int]]:
+    """
+    Split the samples a search counted as lost by where they went.
+
+    ``late`` arrived after their trial had ended (counted by the subscriber as others): a
+    backlog, not a loss. ``published`` (the bridge's Imu messages) minus what arrived was lost
+    in DDS; ``sent`` minus ``published``, before or inside the bridge (or still queued when the
+    bridge's counters were read).
+    """
+    def delta(key: str) -> Optional[int]:
+        return after[key] - before[key] if key in after and key in before else None
+    published = delta('messages published')
+    return {'sent': sent, 'payloads_received': delta('messages received'),
+            'published': published, 'received': received, 'late': late,
+            'dropped': delta('messages dropped'),
+            'lost_in_dds': None if published is None else published - received - late,
+            'lost_before_publish': None if published is None else sent - published}
 
 
 def _refused(rig: Rig, diag: DiagnosticsWatch, size: int) -> Optional[str]:
