@@ -29,26 +29,45 @@ is ``(x, y = h - x)`` in seconds from the first sample of the epoch, and the lin
 ``y = a + s * x`` (``s = rate - 1``).
 
 * Device time is cut into buckets of ``window_s / 240`` (0.25 s by default); a bucket keeps only
-  its point with the smallest ``y``. Buckets older than ``window_s`` of device time are dropped,
-  so memory is bounded (at most 241 points) whatever the input.
-* When a bucket closes, the lower convex hull of the bucket points is rebuilt (monotone chain,
-  O(n)) and the line is that of the hull edge spanning the mean device time of the points:
-  Zhang's linear-programming optimum, the line below all points with the least summed distance
-  to them. The rate is clamped to 1 +/- 1000 ppm; then ``a`` is lowered, if need be, so that the
-  line is below every point. Between refits a sample costs O(1) arithmetic.
-* A new point below the line (a delay smaller than any in the window) lowers ``a`` at once, so the
-  line stays below every point seen and a mapped time is never later than its receive time.
-* Until the points span ``MIN_SPAN_S`` (2 s) of device time there is no slope: the rate is 1 (or
-  the rate estimated before the last resync: the same crystal, most likely) and ``a`` is the
-  smallest ``y`` seen, so the first stamp after a start or a resync is its receive time. After a
-  silence longer than the window the last slope is kept.
+  its least delayed point (the smallest ``y`` once detrended by the current slope). Buckets older
+  than ``window_s`` of device time are dropped: at most 241 points, whatever the input.
+* When a bucket closes, the slope is refitted from the lower convex hull of the bucket points
+  (monotone chain, O(n)): the hull edge that crosses the mean device time, which is Zhang's
+  linear-programming optimum (the line below all points with the least summed distance to them),
+  except that the points within ``min(span / 3, 2 s)`` of the mean are left out of the hull, so
+  the edge is never a short one between two close points whose delays happen to differ. Early on
+  that slope is still uncertain (few points near the floor), so it is weighed against the prior
+  rate by their uncertainties: the prior (1, or the last estimate) counts as +/- 300 ppm, the fit
+  as ``2 * spread / baseline``, where ``spread`` is how far the second-lowest point of each outer
+  third lies above the line (a measure of how sparse points near the floor are). The rate is
+  clamped to 1 +/- 1000 ppm and ``a`` is set so that the line is below every point.
+* Between refits a sample costs O(1): a point below the line lowers ``a`` at once, so the line
+  stays below every point seen and a mapped time is never later than its receive time. A point
+  more than 50 ms below shows that the earlier points were not at the floor (a backlog when the
+  epoch started, a clock step too small for a resync): those are dropped, the rate is kept.
+* Until the points span ``MIN_SPAN_S`` (2 s) of device time there is no fit: the rate is the prior
+  (1 at the start; after a resync the rate of the epoch before, the same crystal most likely; after
+  a silence longer than the window the last estimate) and ``a`` is the lowest ``y`` seen, so the
+  first stamp of an epoch is its receive time.
 * All points of a batch are added before any of them is mapped: they share one receive time, of
   which only the last sample is a tight bound.
+
+Why the gap and the prior, measured on simulated links like those of the tests (MQTT at 500 Hz in
+batches of 10, 0-30 ms random delays, 20 runs of 60 s each): with Zhang's edge alone the error
+after the first 3 s reached 3.7 ms; with the gap it stayed under 2.7 ms, but at 80 ppm its p99
+was above 1 ms in 5 runs of 20; with the prior too, at 80 ppm, p99 <= 0.94 ms and the maximum
+<= 1.6 ms in all 20. At +/-500 ppm the prior costs some early accuracy (maximum after 3 s up to
+2.6 ms); after 60 s the skew is within 3.7 ppm in every case.
 
 Wrapping counters (``wrap_bits`` > 0) are unwrapped by a modular difference to the last accepted
 sample. When the wrap period is long (more than ``4 * max_jump_s``) the difference is taken
 around the device time that the line predicts for the receive time (so that a silence of several
-periods does not lose whole periods); for a short period it is the plain signed difference.
+periods does not lose whole periods); for a short period it is the plain signed difference. A
+reboot that happens to put a wrapped counter within ``max_jump_s`` of where the old one would be
+cannot be told from jitter: ahead of it, the points above are dropped (no resync is counted);
+behind it by less than ``max_jump_s / 4``, stamps are that much early until the window has passed.
+
+A time that is not a finite number (NaN, inf, an int too large for a float) counts as no time.
 
 Resync (the device rebooted, or a clock was reset)
 --------------------------------------------------
@@ -62,6 +81,10 @@ starts a new epoch at the sample that triggered it, whose stamp is then its rece
 3. Samples have been dropped as out of order for more than ``max_jump_s`` of receive time.
 4. Every sample for more than ``max_jump_s`` of receive time was later than the line by more
    than ``max_jump_s / 4``.
+5. The host clock went back by more than ``max_jump_s`` (:class:`Stamper`).
+
+A smaller step back, or a repeated device time, is a sample out of order (a redelivery): dropped
+and counted in ``backwards``.
 
 Rule 4 is for a board that rebooted after a short uptime: its new counter is only a little
 behind the old one (or even ahead of it), so rules 1 and 2 do not fire, and after the few samples
@@ -89,10 +112,11 @@ back with it, rather than crawling 1 ns apart until the host catches up.
 Defaults
 --------
 ``DEFAULT_WINDOW_S`` = 60 s. A longer window gives more chances of a near-minimum delay and a
-better slope (a point 0.1 ms off over 60 s is under 2 ppm), and bridges a congested stretch of
-tens of seconds; a shorter one follows temperature drift better. A crystal drifting even 5 ppm a
+better slope (ends 0.05 ms off over 40 s are 2.5 ppm), and bridges a congested stretch of tens
+of seconds; a shorter one follows temperature drift better. A crystal drifting even 5 ppm a
 minute (a board warming up) bends the offset by ``d(skew)/dt * W**2 / 12`` = 25 us over a 60 s
-line; at 240 buckets a refit costs about 0.1 ms, four times a second.
+line, far below the link's jitter; at 240 buckets a refit costs about 0.1 ms, four times a
+second.
 
 ``DEFAULT_MAX_JUMP_S`` = 1 s. It must exceed every legitimate disagreement of device and receive
 time: USB-serial latency timers (16 ms), WiFi and broker jitter (1-50 ms), scheduling on a loaded

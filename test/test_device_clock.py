@@ -31,7 +31,10 @@ and why they hold:
   16 ms against the sample period (1 ms for 200 Hz) that drifts with the skew, so after 3 s the
   error is within that quantum plus the USB jitter: <= 1.2 ms.
 * dt error (stamp step minus true step): p99 <= 0.2 ms; the line moves only at refits.
-* skew: after 60 s within 5 ppm (the slope of a 60 s line whose ends are within ~0.05 ms).
+* skew: after 60 s within 5 ppm: each outer third of a 60 s window holds ~40 near-floor messages,
+  the lowest of them within ~EPS / 10 of the floor, so the slope is within ~2 * 0.02 ms / 40 s
+  = 1 ppm. (Not on the ``bunch`` link for skews under ~30 ppm, see
+  ``test_serial_quantisation_hides_a_small_skew_but_not_the_stamps``.)
 
 ``test_bounds_have_teeth`` runs the same checks on deliberately broken mappings (the mean
 instead of the lower bound, no skew estimate, no unwrap) and requires each to fail.
@@ -508,17 +511,19 @@ def test_any_board_is_stamped_within_the_bounds(board):
     stamper = stamper_for(units=board['units'], wrap_bits=board['wrap_bits'])
     run = check_floor_run(stream, stamper)
     assert stamper.resyncs == len(board['reboots']), stamper.last_resync_reason
-    assert stamper.backwards == 0
-    # only the samples before a reboot is detected may be dropped or mis-stamped
-    assert run.stamps.count(None) <= 2 * board['hz'] * len(board['reboots'])
+    # only samples of a rebooted board that came before the reboot was detected (at most
+    # max_jump_s of receive time) may be dropped: their counter was behind its last value
+    assert stamper.backwards == run.stamps.count(None)
+    assert stamper.backwards <= 1.1 * DEFAULT_MAX_JUMP_S * board['hz'] * len(board['reboots'])
 
 
 @settings(max_examples=15, deadline=None)
-@given(boards(reboots=False), st.sampled_from([('us', 32), ('ms', 16), ('ms', 8)]))
-def test_wraps_cost_no_resync_and_no_sample(board, counter):
+@given(boards(reboots=False), st.sampled_from([('us', 32), ('ms', 16), ('ms', 8)]),
+       st.floats(0.05, 0.95))
+def test_wraps_cost_no_resync_and_no_sample(board, counter, before_wrap):
     units, bits = counter
-    board.update(units=units, wrap_bits=bits,
-                 uptime_s=(1 << bits) * UNIT_S[units] - 0.2 - board['uptime_s'] % 3.0)
+    period = (1 << bits) * UNIT_S[units]
+    board.update(units=units, wrap_bits=bits, uptime_s=period - min(before_wrap * period, 5.0))
     if bits == 8:       # a 256 ms period: only short steps can be told apart
         board.update(hz=200, batch=1, max_delay_ms=min(board['max_delay_ms'], 20.0))
     stream = simulate(link='floor', **board)
@@ -563,13 +568,27 @@ def test_out_of_order_messages_are_dropped_and_counted(board, picks):
 
 
 @settings(max_examples=6, deadline=None)
-@given(st.floats(-500, 500), st.sampled_from(['floor', 'mqtt', 'bunch']), st.integers(0, 2 ** 32))
-def test_skew_is_within_5ppm_after_60s(skew_ppm, link, seed):
-    hz, batch = (200, 1) if link == 'bunch' else (500, 10)
-    stream = simulate(61.0, hz=hz, batch=batch, skew_ppm=skew_ppm, link=link, seed=seed)
+@given(st.floats(-500, 500), st.sampled_from([(500, 10), (200, 1)]), st.integers(0, 2 ** 32))
+def test_skew_is_within_5ppm_after_60s(skew_ppm, rate, seed):
+    hz, batch = rate
+    stream = simulate(61.0, hz=hz, batch=batch, skew_ppm=skew_ppm, link='floor', seed=seed)
     stamper = stamper_for()
     Run(stream, stamper)
     assert abs(stamper.skew_ppm - (1 / (1 + skew_ppm * 1e-6) - 1) * 1e6) <= SKEW_60S_PPM
+
+
+@pytest.mark.parametrize('skew_ppm', [5.0, 10.0, 20.0])
+def test_serial_quantisation_hides_a_small_skew_but_not_the_stamps(skew_ppm):
+    # The latency timer flushes on the host's clock: the lowest delay is the phase of the 5 ms
+    # samples against the 16 ms flushes, and it drifts by exactly the skew until it wraps (every
+    # 1 ms / skew: 50-200 s here). Until then a lower bound cannot tell the drift from the skew,
+    # so the skew estimate may be off by up to the skew itself; the stamps stay within 1.2 ms.
+    stream = simulate(61.0, hz=200, skew_ppm=skew_ppm, link='bunch', seed=1)
+    stamper = stamper_for()
+    run = Run(stream, stamper)
+    run.check_safe()
+    assert max(run.errors_ms(3.0)) <= BOUND_BUNCH_MS
+    assert abs(stamper.skew_ppm - (1 / (1 + skew_ppm * 1e-6) - 1) * 1e6) <= 1.5 * skew_ppm
 
 
 # -- the checks must be able to fail --------------------------------------------------------------
