@@ -126,8 +126,8 @@ reboot's signature: an ESP32 reboot takes at least ~0.3 s before its first sampl
 WiFi reconnect), and ``max_jump_s / 4`` = 0.25 s (rule 4) stays below that.
 """
 
+from bisect import bisect_left, bisect_right
 from collections import deque
-from heapq import nsmallest
 from operator import itemgetter
 from typing import List, Optional, Sequence, Union
 
@@ -139,6 +139,7 @@ SOURCES = ('receive', 'device', 'auto')
 MAX_RATE_ERROR = 1e-3       # the rate is clamped to 1 +/- 1000 ppm
 MIN_SPAN_S = 2.0            # device time the points must span before a slope is fitted
 BUCKETS_PER_WINDOW = 240
+REFIT_EVERY = 4             # buckets between refits once the window is a third full
 MIN_BUCKET_S = 0.05
 HULL_GAP_S = 2.0           # the hull edge that gives the slope is at least this long
 PRIOR_SKEW = 300e-6        # spread of device rates before any data (typical crystals: tens of ppm)
@@ -258,6 +259,7 @@ class DeviceClock:
         self._bx = 0.0
         self._by = 0.0
         self._bq = 0.0
+        self._refit_wait = 0
         self._late_since: Optional[int] = None
         self._drop_since: Optional[int] = None
 
@@ -273,6 +275,12 @@ class DeviceClock:
         """
         out: list = []
         pending: list = []          # index in out, x, ... of accepted samples, mapped at the end
+        if len(times) == 1:         # the common case, without the batch bookkeeping
+            t = times[0]
+            x = NO_TIME if t is None else self._add(t, receive_ns, out, pending)
+            if x.__class__ is float:
+                return [self._origin_ns + int((self._a + (1.0 + self._s) * x) * 1e9)]
+            return [x]
         add = self._add
         for t in times:
             if t is None:
@@ -436,7 +444,13 @@ class DeviceClock:
         self._bucket_k = k
         self._bx = x
         self._by = y
-        self._refit()
+        # Refit at every bucket while the window fills (the slope is still settling), then at
+        # every REFIT_EVERY-th: a full window's line moves little, and new low points lower it
+        # at once anyway.
+        self._refit_wait -= 1
+        if self._refit_wait <= 0 or len(buckets) < BUCKETS_PER_WINDOW // 3:
+            self._refit_wait = REFIT_EVERY
+            self._refit()
         self._bq = y - self._s * x
 
     def _refit(self) -> None:
@@ -457,7 +471,7 @@ class DeviceClock:
                 s = -MAX_RATE_ERROR
             self._fitted = True
         self._s = s
-        self._a = min(py - s * px for px, py in points)
+        self._a = min([py - s * px for px, py in points])
 
 
 def _slope_noise(points: List[tuple], s: float, span: float) -> float:
@@ -475,13 +489,12 @@ def _slope_noise(points: List[tuple], s: float, span: float) -> float:
     :return: the uncertainty of ``s`` (dimensionless, like ``s``).
     """
     third = span / 3.0
-    older = points[0][0] + third
-    newer = points[-1][0] - third
-    a = min(py - s * px for px, py in points)
-    spread = 0.0
-    for part in ([py - s * px for px, py in points if px <= older],
-                 [py - s * px for px, py in points if px >= newer]):
-        spread += nsmallest(2, part)[-1] - a
+    q = [py - s * px for px, py in points]
+    xs = list(map(_first, points))
+    older = bisect_right(xs, points[0][0] + third)
+    newer = bisect_left(xs, points[-1][0] - third)
+    a = min(q)
+    spread = sorted(q[:older])[:2][-1] + sorted(q[newer:])[:2][-1] - 2.0 * a
     return SLOPE_NOISE * (spread / 2.0) / (2.0 * third)
 
 
@@ -497,29 +510,28 @@ def _hull_slope(points: List[tuple]) -> float:
     :return: dy/dx of that edge.
     """
     first, last = points[0][0], points[-1][0]
-    mean_x = sum(map(_first, points)) / len(points)
+    xs = list(map(_first, points))
+    mean_x = sum(xs) / len(xs)
     gap = min((last - first) / 3.0, HULL_GAP_S)
     lo = max(mean_x - gap / 2.0, first)
     hi = min(mean_x + gap / 2.0, last)
-    hx: List[float] = []            # the lower hull (monotone chain), as two lists
-    hy: List[float] = []
-    n = 0
-    for px, py in points:
-        if lo < px < hi:
-            continue
-        while n >= 2:
-            ox, oy = hx[n - 2], hy[n - 2]
-            if (hx[n - 1] - ox) * (py - oy) > (hy[n - 1] - oy) * (px - ox):
+    hull: List[tuple] = []          # the lower hull, by monotone chain
+    pop = hull.pop
+    push = hull.append
+    for p in points[:bisect_right(xs, lo)] + points[bisect_left(xs, hi):]:
+        px, py = p
+        while len(hull) > 1:
+            ox, oy = hull[-2]
+            qx, qy = hull[-1]
+            if (qx - ox) * (py - oy) > (qy - oy) * (px - ox):
                 break
-            hx.pop()
-            hy.pop()
-            n -= 1
-        hx.append(px)
-        hy.append(py)
-        n += 1
-    for i in range(1, n):
-        if hx[i] >= hi:
-            return (hy[i] - hy[i - 1]) / (hx[i] - hx[i - 1])
+            pop()
+        push(p)
+    x1, y1 = hull[0]
+    for x2, y2 in hull:
+        if x2 >= hi and x2 > x1:
+            return (y2 - y1) / (x2 - x1)
+        x1, y1 = x2, y2
     return 0.0      # not reached: the last point is in the hull, at or beyond hi
 
 
@@ -617,6 +629,16 @@ class Stamper:
             mapped = [NO_TIME] * n
         else:
             mapped = clock.map_batch(device_times, receive_ns)
+            if n == 1 and mapped[0].__class__ is int:     # the common case, in short
+                m = mapped[0]
+                if m <= self._last:
+                    m = self._last + 1
+                if m > receive_ns:
+                    self.late_stamps += 1
+                self._last = m
+                self.samples += 1
+                self._delays.append((receive_ns, receive_ns - m))
+                return [m]
         last = self._last
         out: list = []
         append = out.append
