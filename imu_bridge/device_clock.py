@@ -29,26 +29,45 @@ is ``(x, y = h - x)`` in seconds from the first sample of the epoch, and the lin
 ``y = a + s * x`` (``s = rate - 1``).
 
 * Device time is cut into buckets of ``window_s / 240`` (0.25 s by default); a bucket keeps only
-  its point with the smallest ``y``. Buckets older than ``window_s`` of device time are dropped,
-  so memory is bounded (at most 241 points) whatever the input.
-* When a bucket closes, the lower convex hull of the bucket points is rebuilt (monotone chain,
-  O(n)) and the line is that of the hull edge spanning the mean device time of the points:
-  Zhang's linear-programming optimum, the line below all points with the least summed distance
-  to them. The rate is clamped to 1 +/- 1000 ppm; then ``a`` is lowered, if need be, so that the
-  line is below every point. Between refits a sample costs O(1) arithmetic.
-* A new point below the line (a delay smaller than any in the window) lowers ``a`` at once, so the
-  line stays below every point seen and a mapped time is never later than its receive time.
-* Until the points span ``MIN_SPAN_S`` (2 s) of device time there is no slope: the rate is 1 (or
-  the rate estimated before the last resync: the same crystal, most likely) and ``a`` is the
-  smallest ``y`` seen, so the first stamp after a start or a resync is its receive time. After a
-  silence longer than the window the last slope is kept.
+  its least delayed point (the smallest ``y`` once detrended by the current slope). Buckets older
+  than ``window_s`` of device time are dropped: at most 241 points, whatever the input.
+* When a bucket closes, the slope is refitted from the lower convex hull of the bucket points
+  (monotone chain, O(n)): the hull edge that crosses the mean device time, which is Zhang's
+  linear-programming optimum (the line below all points with the least summed distance to them),
+  except that the points within ``min(span / 3, 2 s)`` of the mean are left out of the hull, so
+  the edge is never a short one between two close points whose delays happen to differ. Early on
+  that slope is still uncertain (few points near the floor), so it is weighed against the prior
+  rate by their uncertainties: the prior (1, or the last estimate) counts as +/- 300 ppm, the fit
+  as ``2 * spread / baseline``, where ``spread`` is how far the second-lowest point of each outer
+  third lies above the line (a measure of how sparse points near the floor are). The rate is
+  clamped to 1 +/- 1000 ppm and ``a`` is set so that the line is below every point.
+* Between refits a sample costs O(1): a point below the line lowers ``a`` at once, so the line
+  stays below every point seen and a mapped time is never later than its receive time. A point
+  more than 50 ms below shows that the earlier points were not at the floor (a backlog when the
+  epoch started, a clock step too small for a resync): those are dropped, the rate is kept.
+* Until the points span ``MIN_SPAN_S`` (2 s) of device time there is no fit: the rate is the prior
+  (1 at the start; after a resync the rate of the epoch before, the same crystal most likely; after
+  a silence longer than the window the last estimate) and ``a`` is the lowest ``y`` seen, so the
+  first stamp of an epoch is its receive time.
 * All points of a batch are added before any of them is mapped: they share one receive time, of
   which only the last sample is a tight bound.
+
+Why the gap and the prior, measured on simulated links like those of the tests (MQTT at 500 Hz in
+batches of 10, 0-30 ms random delays, 20 runs of 60 s each): with Zhang's edge alone the error
+after the first 3 s reached 3.7 ms; with the gap it stayed under 2.7 ms, but at 80 ppm its p99
+was above 1 ms in 5 runs of 20; with the prior too, at 80 ppm, p99 <= 0.94 ms and the maximum
+<= 1.6 ms in all 20. At +/-500 ppm the prior costs some early accuracy (maximum after 3 s up to
+2.6 ms); after 60 s the skew is within 3.7 ppm in every case.
 
 Wrapping counters (``wrap_bits`` > 0) are unwrapped by a modular difference to the last accepted
 sample. When the wrap period is long (more than ``4 * max_jump_s``) the difference is taken
 around the device time that the line predicts for the receive time (so that a silence of several
-periods does not lose whole periods); for a short period it is the plain signed difference.
+periods does not lose whole periods); for a short period it is the plain signed difference. A
+reboot that happens to put a wrapped counter within ``max_jump_s`` of where the old one would be
+cannot be told from jitter: ahead of it, the points above are dropped (no resync is counted);
+behind it by less than ``max_jump_s / 4``, stamps are that much early until the window has passed.
+
+A time that is not a finite number (NaN, inf, an int too large for a float) counts as no time.
 
 Resync (the device rebooted, or a clock was reset)
 --------------------------------------------------
@@ -62,6 +81,10 @@ starts a new epoch at the sample that triggered it, whose stamp is then its rece
 3. Samples have been dropped as out of order for more than ``max_jump_s`` of receive time.
 4. Every sample for more than ``max_jump_s`` of receive time was later than the line by more
    than ``max_jump_s / 4``.
+5. The host clock went back by more than ``max_jump_s`` (:class:`Stamper`).
+
+A smaller step back, or a repeated device time, is a sample out of order (a redelivery): dropped
+and counted in ``backwards``.
 
 Rule 4 is for a board that rebooted after a short uptime: its new counter is only a little
 behind the old one (or even ahead of it), so rules 1 and 2 do not fire, and after the few samples
@@ -89,10 +112,11 @@ back with it, rather than crawling 1 ns apart until the host catches up.
 Defaults
 --------
 ``DEFAULT_WINDOW_S`` = 60 s. A longer window gives more chances of a near-minimum delay and a
-better slope (a point 0.1 ms off over 60 s is under 2 ppm), and bridges a congested stretch of
-tens of seconds; a shorter one follows temperature drift better. A crystal drifting even 5 ppm a
+better slope (ends 0.05 ms off over 40 s are 2.5 ppm), and bridges a congested stretch of tens
+of seconds; a shorter one follows temperature drift better. A crystal drifting even 5 ppm a
 minute (a board warming up) bends the offset by ``d(skew)/dt * W**2 / 12`` = 25 us over a 60 s
-line; at 240 buckets a refit costs about 0.1 ms, four times a second.
+line, far below the link's jitter; at 240 buckets a refit costs about 0.1 ms, four times a
+second.
 
 ``DEFAULT_MAX_JUMP_S`` = 1 s. It must exceed every legitimate disagreement of device and receive
 time: USB-serial latency timers (16 ms), WiFi and broker jitter (1-50 ms), scheduling on a loaded
@@ -102,8 +126,8 @@ reboot's signature: an ESP32 reboot takes at least ~0.3 s before its first sampl
 WiFi reconnect), and ``max_jump_s / 4`` = 0.25 s (rule 4) stays below that.
 """
 
+from bisect import bisect_left, bisect_right
 from collections import deque
-from heapq import nsmallest
 from operator import itemgetter
 from typing import List, Optional, Sequence, Union
 
@@ -115,6 +139,7 @@ SOURCES = ('receive', 'device', 'auto')
 MAX_RATE_ERROR = 1e-3       # the rate is clamped to 1 +/- 1000 ppm
 MIN_SPAN_S = 2.0            # device time the points must span before a slope is fitted
 BUCKETS_PER_WINDOW = 240
+REFIT_EVERY = 4             # buckets between refits once the window is a third full
 MIN_BUCKET_S = 0.05
 HULL_GAP_S = 2.0           # the hull edge that gives the slope is at least this long
 PRIOR_SKEW = 300e-6        # spread of device rates before any data (typical crystals: tens of ppm)
@@ -235,6 +260,7 @@ class DeviceClock:
         self._bx = 0.0
         self._by = 0.0
         self._bq = 0.0
+        self._refit_wait = 0
         self._late_since: Optional[int] = None
         self._drop_since: Optional[int] = None
 
@@ -250,6 +276,12 @@ class DeviceClock:
         """
         out: list = []
         pending: list = []          # index in out, x, ... of accepted samples, mapped at the end
+        if len(times) == 1:         # the common case, without the batch bookkeeping
+            t = times[0]
+            x = NO_TIME if t is None else self._add(t, receive_ns, out, pending)
+            if x.__class__ is float:
+                return [self._origin_ns + int((self._a + (1.0 + self._s) * x) * 1e9)]
+            return [x]
         add = self._add
         for t in times:
             if t is None:
@@ -413,7 +445,13 @@ class DeviceClock:
         self._bucket_k = k
         self._bx = x
         self._by = y
-        self._refit()
+        # Refit at every bucket while the window fills (the slope is still settling), then at
+        # every REFIT_EVERY-th: a full window's line moves little, and new low points lower it
+        # at once anyway.
+        self._refit_wait -= 1
+        if self._refit_wait <= 0 or len(buckets) < BUCKETS_PER_WINDOW // 3:
+            self._refit_wait = REFIT_EVERY
+            self._refit()
         self._bq = y - self._s * x
 
     def _refit(self) -> None:
@@ -434,7 +472,7 @@ class DeviceClock:
                 s = -MAX_RATE_ERROR
             self._fitted = True
         self._s = s
-        self._a = min(py - s * px for px, py in points)
+        self._a = min([py - s * px for px, py in points])
 
 
 def _slope_noise(points: List[tuple], s: float, span: float) -> float:
@@ -452,13 +490,12 @@ def _slope_noise(points: List[tuple], s: float, span: float) -> float:
     :return: the uncertainty of ``s`` (dimensionless, like ``s``).
     """
     third = span / 3.0
-    older = points[0][0] + third
-    newer = points[-1][0] - third
-    a = min(py - s * px for px, py in points)
-    spread = 0.0
-    for part in ([py - s * px for px, py in points if px <= older],
-                 [py - s * px for px, py in points if px >= newer]):
-        spread += nsmallest(2, part)[-1] - a
+    q = [py - s * px for px, py in points]
+    xs = list(map(_first, points))
+    older = bisect_right(xs, points[0][0] + third)
+    newer = bisect_left(xs, points[-1][0] - third)
+    a = min(q)
+    spread = sorted(q[:older])[:2][-1] + sorted(q[newer:])[:2][-1] - 2.0 * a
     return SLOPE_NOISE * (spread / 2.0) / (2.0 * third)
 
 
@@ -474,29 +511,28 @@ def _hull_slope(points: List[tuple]) -> float:
     :return: dy/dx of that edge.
     """
     first, last = points[0][0], points[-1][0]
-    mean_x = sum(map(_first, points)) / len(points)
+    xs = list(map(_first, points))
+    mean_x = sum(xs) / len(xs)
     gap = min((last - first) / 3.0, HULL_GAP_S)
     lo = max(mean_x - gap / 2.0, first)
     hi = min(mean_x + gap / 2.0, last)
-    hx: List[float] = []            # the lower hull (monotone chain), as two lists
-    hy: List[float] = []
-    n = 0
-    for px, py in points:
-        if lo < px < hi:
-            continue
-        while n >= 2:
-            ox, oy = hx[n - 2], hy[n - 2]
-            if (hx[n - 1] - ox) * (py - oy) > (hy[n - 1] - oy) * (px - ox):
+    hull: List[tuple] = []          # the lower hull, by monotone chain
+    pop = hull.pop
+    push = hull.append
+    for p in points[:bisect_right(xs, lo)] + points[bisect_left(xs, hi):]:
+        px, py = p
+        while len(hull) > 1:
+            ox, oy = hull[-2]
+            qx, qy = hull[-1]
+            if (qx - ox) * (py - oy) > (qy - oy) * (px - ox):
                 break
-            hx.pop()
-            hy.pop()
-            n -= 1
-        hx.append(px)
-        hy.append(py)
-        n += 1
-    for i in range(1, n):
-        if hx[i] >= hi:
-            return (hy[i] - hy[i - 1]) / (hx[i] - hx[i - 1])
+            pop()
+        push(p)
+    x1, y1 = hull[0]
+    for x2, y2 in hull:
+        if x2 >= hi and x2 > x1:
+            return (y2 - y1) / (x2 - x1)
+        x1, y1 = x2, y2
     return 0.0      # not reached: the last point is in the hull, at or beyond hi
 
 
@@ -594,6 +630,16 @@ class Stamper:
             mapped = [NO_TIME] * n
         else:
             mapped = clock.map_batch(device_times, receive_ns)
+            if n == 1 and mapped[0].__class__ is int:     # the common case, in short
+                m = mapped[0]
+                if m <= self._last:
+                    m = self._last + 1
+                if m > receive_ns:
+                    self.late_stamps += 1
+                self._last = m
+                self.samples += 1
+                self._delays.append((receive_ns, receive_ns - m))
+                return [m]
         last = self._last
         out: list = []
         append = out.append
