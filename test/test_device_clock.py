@@ -588,7 +588,7 @@ def test_serial_quantisation_hides_a_small_skew_but_not_the_stamps(skew_ppm):
     run = Run(stream, stamper)
     run.check_safe()
     assert max(run.errors_ms(3.0)) <= BOUND_BUNCH_MS
-    assert abs(stamper.skew_ppm - (1 / (1 + skew_ppm * 1e-6) - 1) * 1e6) <= 1.5 * skew_ppm
+    assert abs(stamper.skew_ppm - skew_ppm) <= 1.5 * skew_ppm
 
 
 # -- the checks must be able to fail --------------------------------------------------------------
