@@ -16,12 +16,29 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-paho-mqtt</exec_depend>
+  <!-- the launch files in share/imu_bridge/launch, and `ros2 launch` to run them -->
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2launch</exec_depend>
 
+  <!-- Everything the tests import or run (test/test_declared_dependencies.py checks it). The
+       system keys are from rosdistro's rosdep/base.yaml and rosdep/python.yaml. -->
+  <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-jsonschema</test_depend>
+  <test_depend>python3-yaml</test_depend>
+  <test_depend>python3-catkin-pkg-modules</test_depend>
+  <test_depend>python3-colcon-common-extensions</test_depend>
+  <test_depend>mosquitto</test_depend>     <!-- mosquitto and mosquitto_passwd -->
+  <test_depend>openssl</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
