@@ -26,6 +26,8 @@ demo: venv
 	@scripts/demo $(SECONDS)
 
 # The whole suite with paho-mqtt 2.x, then every MQTT test again with paho-mqtt 1.6.
+# system-deps installed every program the tests run: one that is missing fails, not skips.
+test: export IMU_BRIDGE_REQUIRE_ALL = 1
 test: venv system-deps
 	@IMU_BRIDGE_PAHO_MAJOR=2 scripts/isolated $(PY) -m pytest $(PYTEST_ARGS)
 	@echo '--- MQTT tests again with paho-mqtt 1.6.1 (Ubuntu 24.04 python3-paho-mqtt) ---'

@@ -32,6 +32,7 @@ import time
 from typing import Callable, List, Optional
 
 from lifecycle_msgs.srv import ChangeState, GetState
+import pytest
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -52,6 +53,30 @@ def wait_until(predicate: Callable[[], object], timeout: float = 5.0,
         if time.monotonic() > deadline:
             return bool(predicate())
         time.sleep(interval)
+
+
+def require_programs(*names: str) -> List[str]:
+    """
+    Return the paths of the programs ``names``; skip the calling test or module if one is missing.
+
+    A workspace that rosdep did not give every test dependency (no mosquitto, say) skips what it
+    cannot run, with the reason. Where everything is meant to be installed (``make test``, CI), the
+    Makefile sets ``IMU_BRIDGE_REQUIRE_ALL=1`` and a missing program fails instead, so that a
+    broken set-up cannot pass as a run full of skips.
+    """
+    found, missing = [], []
+    for name in names:
+        # sbin is not always in PATH (mosquitto lives in /usr/sbin)
+        path = shutil.which(name) or shutil.which(name, path='/usr/sbin:/sbin')
+        (found if path else missing).append(path or name)
+    if missing:
+        reason = (f'{", ".join(missing)} not installed (`rosdep install --from-paths src` '
+                  'installs the test_depends of package.xml)')
+        if os.environ.get('IMU_BRIDGE_REQUIRE_ALL') == '1':
+            pytest.fail(f'{reason}; IMU_BRIDGE_REQUIRE_ALL is set, so this is an error',
+                        pytrace=False)
+        pytest.skip(reason, allow_module_level=True)
+    return found
 
 
 def free_port() -> int:
@@ -207,7 +232,7 @@ class Mosquitto:
     def start(self, timeout: float = 10.0) -> 'Mosquitto':
         conf = self.directory / f'mosquitto-{self.port}.conf'
         conf.write_text(self.config)
-        binary = shutil.which('mosquitto') or '/usr/sbin/mosquitto'   # sbin: not always in PATH
+        binary, = require_programs('mosquitto')
         with open(self.log_path, 'ab') as log:       # stderr: unbuffered, line by line
             self.proc = subprocess.Popen([binary, '-c', str(conf)],
                                          stdout=subprocess.DEVNULL, stderr=log)

@@ -33,12 +33,13 @@ from types import SimpleNamespace
 from typing import Dict
 
 from harness import (free_port, Mosquitto, MqttPublisher, open_fds, probe_until_received,
-                     reading_line, wait_until)
+                     reading_line, require_programs, wait_until)
 import pytest
 from sensor_msgs.msg import Imu
 
 
 pytestmark = pytest.mark.mqtt
+require_programs('mosquitto', 'mosquitto_passwd', 'openssl')     # every test here needs all three
 
 NODE = 'hardware_interface'
 USER = 'imu_bridge'
