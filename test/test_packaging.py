@@ -55,6 +55,8 @@ def test_install_layout(workspace):
     assert (prefix / 'share' / 'imu_bridge' / 'package.xml').is_file()
     for name in ('serial.yaml', 'mqtt.yaml'):
         assert (prefix / 'share' / 'imu_bridge' / 'config' / name).is_file()
+    for name in ('imu_bridge.launch.py', 'two_imus.launch.py'):     # ros2 launch imu_bridge NAME
+        assert (prefix / 'share' / 'imu_bridge' / 'launch' / name).is_file()
 
 
 def run_installed(workspace, env, *ros_args):
