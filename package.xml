@@ -20,6 +20,7 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-paho-mqtt</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>     <!-- the calibration file -->
   <!-- the launch files in share/imu_bridge/launch, and `ros2 launch` to run them -->
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>launch</exec_depend>
@@ -34,6 +35,8 @@
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-jsonschema</test_depend>
+  <test_depend>python3-numpy</test_depend>
+  <test_depend>git</test_depend>
   <test_depend>python3-yaml</test_depend>
   <test_depend>python3-catkin-pkg-modules</test_depend>
   <test_depend>python3-colcon-common-extensions</test_depend>

@@ -332,6 +332,12 @@ def main(args=None) -> int:
     """
     signals = {signal.SIGINT, signal.SIGTERM}
     signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    # A thread started before this point (numpy's OpenBLAS pool, at the import of sensor_msgs)
+    # does not block them: a signal it takes must only ask for the stop, never raise
+    # KeyboardInterrupt into the shutdown below or kill the process (SIGTERM's default).
+    requested = threading.Event()
+    for signum in signals:
+        signal.signal(signum, lambda *_: requested.set())
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = ImuBridgeNode()
     executor = SingleThreadedExecutor()
@@ -351,9 +357,11 @@ def main(args=None) -> int:
 
     spinner = threading.Thread(target=spin, name='imu-executor')
     spinner.start()
-    while spinner.is_alive():
-        if signal.sigtimedwait(signals, 1.0) is not None:
+    while spinner.is_alive() and not requested.is_set():
+        if signal.sigtimedwait(signals, 0.5) is not None:
             break
+    for signum in signals:      # stopping now: a second Ctrl-C, or launch's own SIGINT, is moot
+        signal.signal(signum, signal.SIG_IGN)
     stop.set()
     wakeup.trigger()
     spinner.join()

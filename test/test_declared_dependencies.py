@@ -37,6 +37,7 @@ MODULE_KEYS = {
     'catkin_pkg': 'python3-catkin-pkg-modules',
     'hypothesis': 'python3-hypothesis',
     'jsonschema': 'python3-jsonschema',
+    'numpy': 'python3-numpy',
     'paho': 'python3-paho-mqtt',
     'pytest': 'python3-pytest',
     'serial': 'python3-serial',
@@ -47,10 +48,12 @@ MODULE_KEYS = {
 PROGRAM_KEYS = {
     'bash': None,
     'colcon': 'python3-colcon-common-extensions',
+    'git': 'git',                              # test_license_headers lists the tracked files
     'mosquitto': 'mosquitto',
     'mosquitto_passwd': 'mosquitto',           # the Debian package mosquitto ships it
     'openssl': 'openssl',
     'ros2': 'ros2launch',                      # `ros2 launch` (ros2launch pulls in ros2cli)
+    'setpriv': None,                           # util-linux, Essential on Debian and Ubuntu
 }
 # test/ files that no test run imports: make fuzz's script has its own requirements-fuzz.txt.
 NOT_RUN_BY_THE_SUITE = {'fuzz_framer_parser.py'}

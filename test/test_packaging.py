@@ -90,7 +90,7 @@ def test_package_xml_parses_and_names_every_import():
     assert package.name == 'imu_bridge' and package.package_format == 3
     assert package.get_build_type() == 'ament_python'
     declared = {d.name for d in package.exec_depends}
-    rosdep_key = {'serial': 'python3-serial', 'paho': 'python3-paho-mqtt'}
+    rosdep_key = {'serial': 'python3-serial', 'paho': 'python3-paho-mqtt', 'yaml': 'python3-yaml'}
     imported = set()
     for path in (REPO / 'imu_bridge').glob('*.py'):
         for node in ast.walk(ast.parse(path.read_text())):
