@@ -121,9 +121,7 @@ def test_any_cut_gives_the_same_messages(parts, data, limit):
     assert cut.overflows == whole.overflows
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.lists(messages, min_size=1, max_size=20), st.lists(garbage, max_size=20), st.data())
-def test_messages_survive_garbage_lines_and_cuts(msgs, noise, data):
+def survive_garbage_and_cuts(msgs, noise, data):
     parts = []
     for i, msg in enumerate(msgs):
         parts.append(noise[i] if i < len(noise) else b'')
@@ -131,19 +129,19 @@ def test_messages_survive_garbage_lines_and_cuts(msgs, noise, data):
     stream = b''.join(parts)
     cuts = data.draw(st.lists(st.integers(0, len(stream)), max_size=30))
     assert feed_all(LineFramer(), stream, cuts) == msgs
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(messages, min_size=1, max_size=20), st.lists(garbage, max_size=20), st.data())
+def test_messages_survive_garbage_lines_and_cuts(msgs, noise, data):
+    survive_garbage_and_cuts(msgs, noise, data)
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.one_of(messages, batches), min_size=1, max_size=20),
        st.lists(garbage, max_size=20), st.data())
 def test_batches_and_objects_survive_garbage_and_cuts(msgs, noise, data):
-    parts = []
-    for i, msg in enumerate(msgs):
-        parts.append(noise[i] if i < len(noise) else b'')
-        parts.append(msg + b'\n')
-    stream = b''.join(parts)
-    cuts = data.draw(st.lists(st.integers(0, len(stream)), max_size=30))
-    assert feed_all(LineFramer(), stream, cuts) == msgs
+    survive_garbage_and_cuts(msgs, noise, data)
 
 
 @settings(max_examples=300, deadline=None)
