@@ -118,6 +118,12 @@ def expected_skips() -> dict:
     skips = {}
     if importlib.util.find_spec('ament_copyright') is None:
         skips['test.test_copyright'] = 'ament_copyright is not installed'
+    if importlib.util.find_spec('launch_ros') is None:     # the module skips as a whole
+        skips['test.test_launch'] = 'launch_ros is not installed'
+    if os.geteuid() == 0:                                  # permissions do not bind root
+        skips['test.test_calibration_file.test_unreadable_file'] = 'root reads any file'
+        skips['test.test_calibration_file.test_a_read_only_directory'] = \
+            'root writes into any directory'
     return skips
 
 
