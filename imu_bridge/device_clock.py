@@ -31,8 +31,9 @@ is ``(x, y = h - x)`` in seconds from the first sample of the epoch, and the lin
 * Device time is cut into buckets of ``window_s / 240`` (0.25 s by default); a bucket keeps only
   its least delayed point (the smallest ``y`` once detrended by the current slope). Buckets older
   than ``window_s`` of device time are dropped: at most 241 points, whatever the input.
-* When a bucket closes, the slope is refitted from the lower convex hull of the bucket points
-  (monotone chain, O(n)): the hull edge that crosses the mean device time, which is Zhang's
+* When a bucket closes (each one until the window is a third full, then every fourth: once a
+  second), the slope is refitted from the lower convex hull of the bucket points (monotone
+  chain, O(n)): the hull edge that crosses the mean device time, which is Zhang's
   linear-programming optimum (the line below all points with the least summed distance to them),
   except that the points within ``min(span / 3, 2 s)`` of the mean are left out of the hull, so
   the edge is never a short one between two close points whose delays happen to differ. Early on
@@ -69,6 +70,12 @@ behind it by less than ``max_jump_s / 4``, stamps are that much early until the 
 
 A time that is not a finite number (NaN, inf, an int too large for a float) counts as no time.
 
+Where the link quantises receive times on the host's clock (a USB-serial latency timer), the
+lowest delay is the phase of the sample period against that grid, which drifts by the skew
+itself: until it wraps (every 1 ms / skew for 200 Hz against 16 ms), no lower bound can tell
+that drift from the skew, so a skew under ~30 ppm may read as up to that far off for a minute or
+more; the stamps stay within the 1 ms of the quantum all the same.
+
 Resync (the device rebooted, or a clock was reset)
 --------------------------------------------------
 Each rule clears the history, counts one resync, records a sentence in ``last_resync_reason`` and
@@ -84,7 +91,9 @@ starts a new epoch at the sample that triggered it, whose stamp is then its rece
 5. The host clock went back by more than ``max_jump_s`` (:class:`Stamper`).
 
 A smaller step back, or a repeated device time, is a sample out of order (a redelivery): dropped
-and counted in ``backwards``.
+and counted in ``backwards``. A redelivery older than ``max_jump_s`` (an MQTT QoS 1 resend after
+a long reconnect) is taken for a reboot by rule 1, and the fresh samples after it resync again
+by rule 2: two resyncs, after which the new line starts again from the receive times.
 
 Rule 4 is for a board that rebooted after a short uptime: its new counter is only a little
 behind the old one (or even ahead of it), so rules 1 and 2 do not fire, and after the few samples
@@ -115,8 +124,7 @@ Defaults
 better slope (ends 0.05 ms off over 40 s are 2.5 ppm), and bridges a congested stretch of tens
 of seconds; a shorter one follows temperature drift better. A crystal drifting even 5 ppm a
 minute (a board warming up) bends the offset by ``d(skew)/dt * W**2 / 12`` = 25 us over a 60 s
-line, far below the link's jitter; at 240 buckets a refit costs about 0.1 ms, four times a
-second.
+line, far below the link's jitter; at 240 buckets a refit costs about 0.1 ms, once a second.
 
 ``DEFAULT_MAX_JUMP_S`` = 1 s. It must exceed every legitimate disagreement of device and receive
 time: USB-serial latency timers (16 ms), WiFi and broker jitter (1-50 ms), scheduling on a loaded

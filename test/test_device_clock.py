@@ -40,6 +40,8 @@ and why they hold:
 instead of the lower bound, no skew estimate, no unwrap) and requires each to fail.
 """
 
+from decimal import Decimal
+from fractions import Fraction
 import math
 import random
 
@@ -338,7 +340,7 @@ def test_a_reboot_inside_a_batch():
 
 
 @pytest.mark.parametrize('value', [math.nan, math.inf, -math.inf, 10 ** 400, -5, True, 1e300,
-                                   2 ** 64, 0.5])
+                                   2 ** 64, 0.5, Fraction(7, 3), Decimal('12.5'), 1j])
 def test_odd_numbers_do_not_crash(value):
     for source in ('device', 'auto'):
         stamper = stamper_for(source=source, wrap_bits=32)
@@ -607,8 +609,8 @@ class MeanStamper(Stamper):
         mean = self._sum / self._n
         out = []
         for t in device_times:
-            stamp = min(int(t * 1000 + mean), receive_ns)
-            stamp = max(stamp, self._last + 1)
+            stamp = max(min(int(t * 1000 + mean), receive_ns), self._last + 1)
+            self.late_stamps += stamp > receive_ns
             self._last = stamp
             out.append(stamp)
         return out
@@ -624,13 +626,19 @@ class RateOneClock(DeviceClock):
 
 
 def test_bounds_have_teeth():
+    # Each broken mapping passes the safety checks (increasing, not after receive) but breaks
+    # the bound that the real one keeps on the same stream.
     stream = simulate(20.0, hz=500, batch=10, skew_ppm=80.0, link='floor', max_delay_ms=30.0)
-    with pytest.raises(AssertionError):
-        check_floor_run(stream, MeanStamper())
+    good = Run(stream, stamper_for())
+    mean = Run(stream, MeanStamper())
+    mean.check_safe()
+    assert max(good.errors_ms(3.0)) <= BOUND_3S_MS < max(mean.errors_ms(3.0))
     skewed = simulate(20.0, hz=200, skew_ppm=-500.0, link='floor', max_delay_ms=10.0)
-    check_floor_run(skewed, stamper_for())
-    with pytest.raises(AssertionError):
-        check_floor_run(skewed, Stamper('auto', RateOneClock()))
+    good = Run(skewed, stamper_for())
+    rate_one = Run(skewed, Stamper('auto', RateOneClock()))
+    rate_one.check_safe()
+    assert max(good.errors_ms(10.0)) <= BOUND_10S_MS < max(rate_one.errors_ms(10.0))
+    assert abs(good.stamper.skew_ppm - (1 / (1 - 500e-6) - 1) * 1e6) <= SKEW_60S_PPM
     wrapped = simulate(15.0, hz=200, uptime_s=(1 << 32) * 1e-6 - 5.0, wrap_bits=32, link='floor')
     stamper = stamper_for(wrap_bits=32)
     check_floor_run(wrapped, stamper)
