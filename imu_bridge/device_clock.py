@@ -69,6 +69,8 @@ cannot be told from jitter: ahead of it, the points above are dropped (no resync
 behind it by less than ``max_jump_s / 4``, stamps are that much early until the window has passed.
 
 A time that is not a finite number (NaN, inf, an int too large for a float) counts as no time.
+A stamp is no finer than the device's tick: a millisecond counter read at random phases of its
+tick adds up to 1 ms of error (at a fixed phase, as when one crystal times both, none).
 
 Where the link quantises receive times on the host's clock (a USB-serial latency timer), the
 lowest delay is the phase of the sample period against that grid, which drifts by the skew

@@ -93,14 +93,15 @@ def simulate(seconds, hz=200.0, batch=1, skew_ppm=0.0, units='us', wrap_bits=0, 
     counter_zero = -uptime_s / rate         # host time at which the first epoch's counter was 0
     first = uptime_s + rng.random() * period
     for epoch, end in enumerate(ends):
-        c = first
         group = []
-        while counter_zero + c / rate < end:
+        k = 0
+        while counter_zero + (first + k * period) / rate < end:
+            c = first + k * period              # not summed: no drift against the ticks
             group.append((c, counter_zero + c / rate))
             if len(group) == batch:
                 msgs.append((group[-1][1], group, epoch))
                 group = []
-            c += period
+            k += 1
         if epoch < len(reboots):
             counter_zero, first = reboots[epoch]
     stream = Stream()
@@ -137,8 +138,8 @@ def simulate(seconds, hz=200.0, batch=1, skew_ppm=0.0, units='us', wrap_bits=0, 
         for c, _ in group:
             n += 1
             ticks = c / unit
-            if units != 's':
-                ticks = int(ticks)
+            if units != 's':    # a counter that ticks on the crystal that times the samples
+                ticks = int(ticks + 1e-6)
             if wrap_bits:
                 ticks %= 1 << wrap_bits
             times.append(None if none_every and n % none_every == 0 else ticks)
