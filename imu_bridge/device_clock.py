@@ -149,19 +149,19 @@ SOURCES = ('receive', 'device', 'auto')
 MAX_RATE_ERROR = 1e-3       # the rate is clamped to 1 +/- 1000 ppm
 MIN_SPAN_S = 2.0            # device time the points must span before a slope is fitted
 BUCKETS_PER_WINDOW = 240
-REFIT_EVERY = 4             # buckets between refits once the window is a third full
 MIN_BUCKET_S = 0.05
-HULL_GAP_S = 2.0           # the hull edge that gives the slope is at least this long
-PRIOR_SKEW = 300e-6        # spread of device rates before any data (typical crystals: tens of ppm)
-SLOPE_NOISE = 2.0          # slope uncertainty = SLOPE_NOISE * floor spread / baseline
-REBASE_S = 0.05            # a point this far below the line discards the points above it
+REFIT_EVERY = 4             # buckets between refits once the window is a third full
+HULL_GAP_S = 2.0            # the hull edge that gives the slope is at least this long
+PRIOR_SKEW = 300e-6         # spread of rates before any data (typical crystals: tens of ppm)
+SLOPE_NOISE = 2.0           # slope uncertainty = SLOPE_NOISE * floor spread / baseline
+REBASE_S = 0.05             # a point this far below the line discards the points above it
 LATE_FRACTION = 0.25        # rule 4: late by more than max_jump_s * LATE_FRACTION
 DELAY_HISTORY = 4096        # samples kept for transport_delay_ms (the last second, at most these)
 
 Number = Union[int, float]
 _BIG = 1e15                 # seconds: beyond this a device time is not a time (and floats lose ns)
-_NEVER = -(1 << 63)
-_first = itemgetter(0)         # "no stamp yet"; below any stamp
+_NEVER = -(1 << 63)         # "no stamp yet": below any stamp
+_first = itemgetter(0)
 
 
 class _NoTime:
