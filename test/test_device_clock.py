@@ -40,6 +40,8 @@ and why they hold:
 instead of the lower bound, no skew estimate, no unwrap) and requires each to fail.
 """
 
+from decimal import Decimal
+from fractions import Fraction
 import math
 import random
 
@@ -91,14 +93,15 @@ def simulate(seconds, hz=200.0, batch=1, skew_ppm=0.0, units='us', wrap_bits=0, 
     counter_zero = -uptime_s / rate         # host time at which the first epoch's counter was 0
     first = uptime_s + rng.random() * period
     for epoch, end in enumerate(ends):
-        c = first
         group = []
-        while counter_zero + c / rate < end:
+        k = 0
+        while counter_zero + (first + k * period) / rate < end:
+            c = first + k * period              # not summed: no drift against the ticks
             group.append((c, counter_zero + c / rate))
             if len(group) == batch:
                 msgs.append((group[-1][1], group, epoch))
                 group = []
-            c += period
+            k += 1
         if epoch < len(reboots):
             counter_zero, first = reboots[epoch]
     stream = Stream()
@@ -135,8 +138,8 @@ def simulate(seconds, hz=200.0, batch=1, skew_ppm=0.0, units='us', wrap_bits=0, 
         for c, _ in group:
             n += 1
             ticks = c / unit
-            if units != 's':
-                ticks = int(ticks)
+            if units != 's':    # a counter that ticks on the crystal that times the samples
+                ticks = int(ticks + 1e-6)
             if wrap_bits:
                 ticks %= 1 << wrap_bits
             times.append(None if none_every and n % none_every == 0 else ticks)
@@ -338,7 +341,7 @@ def test_a_reboot_inside_a_batch():
 
 
 @pytest.mark.parametrize('value', [math.nan, math.inf, -math.inf, 10 ** 400, -5, True, 1e300,
-                                   2 ** 64, 0.5])
+                                   2 ** 64, 0.5, Fraction(7, 3), Decimal('12.5'), 1j])
 def test_odd_numbers_do_not_crash(value):
     for source in ('device', 'auto'):
         stamper = stamper_for(source=source, wrap_bits=32)
@@ -607,8 +610,8 @@ class MeanStamper(Stamper):
         mean = self._sum / self._n
         out = []
         for t in device_times:
-            stamp = min(int(t * 1000 + mean), receive_ns)
-            stamp = max(stamp, self._last + 1)
+            stamp = max(min(int(t * 1000 + mean), receive_ns), self._last + 1)
+            self.late_stamps += stamp > receive_ns
             self._last = stamp
             out.append(stamp)
         return out
@@ -624,13 +627,19 @@ class RateOneClock(DeviceClock):
 
 
 def test_bounds_have_teeth():
+    # Each broken mapping passes the safety checks (increasing, not after receive) but breaks
+    # the bound that the real one keeps on the same stream.
     stream = simulate(20.0, hz=500, batch=10, skew_ppm=80.0, link='floor', max_delay_ms=30.0)
-    with pytest.raises(AssertionError):
-        check_floor_run(stream, MeanStamper())
+    good = Run(stream, stamper_for())
+    mean = Run(stream, MeanStamper())
+    mean.check_safe()
+    assert max(good.errors_ms(3.0)) <= BOUND_3S_MS < max(mean.errors_ms(3.0))
     skewed = simulate(20.0, hz=200, skew_ppm=-500.0, link='floor', max_delay_ms=10.0)
-    check_floor_run(skewed, stamper_for())
-    with pytest.raises(AssertionError):
-        check_floor_run(skewed, Stamper('auto', RateOneClock()))
+    good = Run(skewed, stamper_for())
+    rate_one = Run(skewed, Stamper('auto', RateOneClock()))
+    rate_one.check_safe()
+    assert max(good.errors_ms(10.0)) <= BOUND_10S_MS < max(rate_one.errors_ms(10.0))
+    assert abs(good.stamper.skew_ppm - (1 / (1 - 500e-6) - 1) * 1e6) <= SKEW_60S_PPM
     wrapped = simulate(15.0, hz=200, uptime_s=(1 << 32) * 1e-6 - 5.0, wrap_bits=32, link='floor')
     stamper = stamper_for(wrap_bits=32)
     check_floor_run(wrapped, stamper)
