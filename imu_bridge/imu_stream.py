@@ -33,7 +33,7 @@ class ImuStream:
 
     def __init__(self, imu_pub, imu: ImuMessageBuilder, stamper: Stamper, logger,
                  temp_pub=None, temp: Optional[TemperatureMessageBuilder] = None,
-                 temp_period_ns: int = 0) -> None:
+                 temp_period_ns: int = 0, depth: int = 0) -> None:
         """
         Keep what the stream publishes with.
 
@@ -44,6 +44,8 @@ class ImuStream:
         :param temp_pub: publisher of ``Temperature``, or None.
         :param temp: the ``Temperature`` builder, or None to publish no temperature.
         :param temp_period_ns: least time between two ``Temperature`` stamps (0: every sample).
+        :param depth: the publishers' history depth; a batch larger than it is a burst that a
+            reliable subscriber may not acknowledge in time (warned about once). 0: no warning.
         """
         self.stamper = stamper
         self.published = 0
@@ -55,10 +57,17 @@ class ImuStream:
         self._temp_due_ns = 0
         self._log = logger
         self._resyncs_seen = 0
+        self._depth = depth
+        self._burst_limit = depth or float('inf')
 
     def publish(self, readings: Sequence[ImuReading], receive_ns: int) -> None:
         """Stamp the samples of one message and publish each that gets a stamp."""
         stamper = self.stamper
+        if len(readings) > self._burst_limit:
+            self._burst_limit = float('inf')
+            self._log.warning(f'a batch of {len(readings)} samples is more than qos.depth '
+                              f'{self._depth}: a reliable subscriber may miss samples of '
+                              'a batch; set qos.depth to at least the batch size')
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
         imu_publish, serialized = self._imu_pub.publish, self._imu.serialized
         temp = self._temp

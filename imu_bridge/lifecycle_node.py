@@ -157,7 +157,7 @@ class ImuBridgeNode(LifecycleNode):
             self._temp_pub = self.create_lifecycle_publisher(
                 Temperature, p('temperature_topic'), qos)
         return ImuStream(self._imu_pub, imu, Stamper(source, clock), self.get_logger(),
-                         self._temp_pub, temp, temp_period_ns or 0)
+                         self._temp_pub, temp, temp_period_ns or 0, qos.depth)
 
     # -- transitions --------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -639,7 +639,7 @@ def test_bounds_have_teeth():
     rate_one = Run(skewed, Stamper('auto', RateOneClock()))
     rate_one.check_safe()
     assert max(good.errors_ms(10.0)) <= BOUND_10S_MS < max(rate_one.errors_ms(10.0))
-    assert abs(good.stamper.skew_ppm - (1 / (1 - 500e-6) - 1) * 1e6) <= SKEW_60S_PPM
+    assert abs(good.stamper.skew_ppm - (-500.0)) <= SKEW_60S_PPM
     wrapped = simulate(15.0, hz=200, uptime_s=(1 << 32) * 1e-6 - 5.0, wrap_bits=32, link='floor')
     stamper = stamper_for(wrap_bits=32)
     check_floor_run(wrapped, stamper)

@@ -171,8 +171,9 @@ def test_serial_batches_become_one_message_per_sample(ros, device, make_bridge):
     assert node.hardware.counters.batch_samples >= len(rows)
 
 
-def test_bad_samples_inside_a_batch_and_an_oversized_batch(ros, device, make_bridge):
-    node, sub = start(ros, make_bridge, serial__port=device.link, max_batch_samples=5)
+def test_bad_samples_inside_a_batch_and_an_oversized_batch(ros, device, make_bridge, capfd):
+    node, sub = start(ros, make_bridge, serial__port=device.link, max_batch_samples=5,
+                      qos__depth=2)
     probe(device, sub)
     counters = node.hardware.counters
     good = b'{"accel":{"x":%d},"t":%d}'
@@ -187,6 +188,14 @@ def test_bad_samples_inside_a_batch_and_an_oversized_batch(ros, device, make_bri
     assert wait_until(lambda: len(sub) == 4, 10)
     assert sub.messages[-1].linear_acceleration.x == 7.0
     assert counters.parse_errors['batch_too_large'] == 1
+    # Batches of three samples, more than qos.depth 2: one warning, not one per batch.
+    published = node.published
+    for k in range(2):
+        device.write(b'[' + b','.join([good % (8 + i, 1_030_000 + 10 * k + i)
+                                       for i in range(3)]) + b']\n')
+    assert wait_until(lambda: node.published == published + 6, 10)
+    warned = capfd.readouterr().err.count('more than qos.depth 2')
+    assert warned == 1, f'{warned} warnings about batches larger than qos.depth'
 
 
 # -- time sources and backward time ---------------------------------------------------------------
