@@ -102,7 +102,7 @@ def rows() -> List[Row]:
             Row('stamp', '  skew estimate at the end (/diagnostics)', 'ppm',
                 _stamp(name, 'device', 'skew', 'estimate_ppm'),
                 _stamp(name, 'device', 'skew', 'expected_estimate_ppm'),
-                'simulated, as host s per device s - 1', 'within 5 ppm', _skew_close),
+                'simulated skew (positive: the board runs fast)', 'within 5 ppm', _skew_close),
             Row('stamp', '  samples lost', 'msg', _stamp(name, 'device', 'lost'),
                 _stamp(name, 'receive', 'lost'), receive, '0', _zero),
         ]
