@@ -39,6 +39,8 @@ from .serial_link import SerialLink
 __all__ = ['HardwareInterface', 'InterfaceConfig', 'MqttSettings', 'TransportError']
 
 ReadingSink = Callable[[List[ImuReading], int], None]     # the samples of one message, receive ns
+# In fleet mode: the samples of one message, receive ns, and the device id from the MQTT topic.
+FleetSink = Callable[[List[ImuReading], int, str], None]
 LinkSink = Callable[[bool, str], None]
 TRANSPORTS = ('serial', 'mqtt')
 
@@ -58,11 +60,23 @@ class InterfaceConfig:
     time_limit: int = TIME_LIMIT                 # 2**wrap_bits for a wrapping device counter
     mqtt: MqttSettings = field(default_factory=MqttSettings)
     command_topic: str = 'esp32/imu/cmd'        # MQTT topic for send()
+    fleet_level: int = -1                        # topic level that names the device; -1: one
+
+    @property
+    def fleet(self) -> bool:
+        """Return whether the MQTT topic has a ``+`` level whose text is the device id."""
+        return self.fleet_level >= 0
 
     @property
     def address(self) -> str:
         """Return the device or broker, for log lines and diagnostics."""
         return self.serial_port if self.transport == 'serial' else self.mqtt.address
+
+
+def fleet_level(topic: str) -> int:
+    """Return the index of the one ``+`` level of an MQTT topic filter, or -1 when it has none."""
+    levels = topic.split('/')
+    return levels.index('+') if levels.count('+') == 1 else -1
 
 
 @dataclass
@@ -97,9 +111,15 @@ class _Throttle:
 
 
 class HardwareInterface:
-    """A device behind serial or MQTT; calls ``sink(reading, stamp_ns)`` per good message."""
+    """
+    A device behind serial or MQTT; calls ``sink(readings, stamp_ns)`` per good message.
 
-    def __init__(self, config: InterfaceConfig, sink: ReadingSink, logger,
+    In fleet mode (``config.fleet``) the sink is called as ``sink(readings, stamp_ns, device)``,
+    ``device`` being the text of the topic's ``+`` level; what a device id may be is the sink's
+    business, not the transport's.
+    """
+
+    def __init__(self, config: InterfaceConfig, sink: Union[ReadingSink, FleetSink], logger,
                  on_link: Optional[LinkSink] = None) -> None:
         if config.transport not in TRANSPORTS:
             raise TransportError(f'unknown transport {config.transport!r}; '
@@ -159,17 +179,18 @@ class HardwareInterface:
         self.close_device()
         self.close_mqtt_conn()
 
-    def send(self, text: str) -> None:
+    def send(self, text: str, topic: Optional[str] = None) -> None:
         """
         Send a command to the device: a line on serial, a message on ``command_topic`` on MQTT.
 
+        :param topic: the MQTT topic instead of ``command_topic`` (a device of a fleet).
         :raises TransportError: when the link is down.
         """
         line = text.rstrip('\r\n')
         if self.transport == 'serial':
             self.write(line.encode() + b'\n')
         elif self._mqtt is not None:
-            self._mqtt.publish(self.config.command_topic, line.encode(),
+            self._mqtt.publish(topic or self.config.command_topic, line.encode(),
                                qos=self.config.mqtt.qos)
         else:
             raise TransportError('MQTT is not connected')
@@ -305,21 +326,25 @@ class HardwareInterface:
             self._log.warning(f'dropped a bad message ({kind}: {detail[:120]}); '
                               f'{errors[kind]} so far')
 
-    def publish_imu_data(self, readings: List[ImuReading], stamp_ns: int) -> None:
+    def publish_imu_data(self, readings: List[ImuReading], stamp_ns: int,
+                         device: Optional[str] = None) -> None:
         """Hand the samples of one message to the sink, unless reading has been stopped."""
         with self._gate:
             if self._dispatching:
-                self._sink(readings, stamp_ns)
+                if device is None:
+                    self._sink(readings, stamp_ns)
+                else:
+                    self._sink(readings, stamp_ns, device)
 
-    def _on_line(self, data: bytes, stamp_ns: int) -> None:
+    def _on_line(self, data: bytes, stamp_ns: int, device: Optional[str] = None) -> None:
         counters = self.counters
         counters.received += 1
         counters.last_stamp_ns = stamp_ns
         message = self.parse_data(data)
         if message is not None and message.readings:
-            self.publish_imu_data(message.readings, stamp_ns)
+            self.publish_imu_data(message.readings, stamp_ns, device)
 
-    def _on_payload(self, data: bytes, stamp_ns: int) -> None:
+    def _on_payload(self, data: bytes, stamp_ns: int, topic: str = '') -> None:
         if len(data) > self.config.max_line_bytes:
             self.counters.received += 1
             self.counters.oversize += 1
@@ -327,7 +352,12 @@ class HardwareInterface:
                 self._log.warning(f'dropped an MQTT payload of {len(data)} bytes '
                                   f'(max_line_bytes is {self.config.max_line_bytes})')
             return
-        self._on_line(data, stamp_ns)
+        level = self.config.fleet_level
+        if level < 0:
+            self._on_line(data, stamp_ns)
+            return
+        levels = topic.split('/')
+        self._on_line(data, stamp_ns, levels[level] if level < len(levels) else '')
 
     def _closed(self, detail: str) -> None:
         # A deliberate close is news, not a warning.

@@ -76,6 +76,11 @@ class ImuStream:
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
 
+    @property
+    def publishers(self) -> tuple:
+        """Return the stream's publishers: ``Imu``'s first, then ``Temperature``'s if any."""
+        return tuple(p for p in (self._imu_pub, self._temp_pub) if p is not None)
+
     def time_values(self, now_ns: int) -> Dict[str, str]:
         """Return the diagnostics key-values of the sample time."""
         stamper = self.stamper

@@ -52,7 +52,8 @@ from std_msgs.msg import String
 from .device_clock import DeviceClock, Stamper
 from .diagnostics import Health, status
 from .errors import TransportError
-from .hardware_interface import HardwareInterface, InterfaceConfig, MqttSettings
+from .fleet import Fleet
+from .hardware_interface import fleet_level, HardwareInterface, InterfaceConfig, MqttSettings
 from .imu_stream import ImuStream
 from .messages import covariance, ImuMessageBuilder, TemperatureMessageBuilder
 from .parameters import declare_all, SPECS
@@ -72,6 +73,7 @@ class ImuBridgeNode(LifecycleNode):
         self._imu_pub: Optional[LifecyclePublisher] = None
         self._temp_pub: Optional[LifecyclePublisher] = None
         self._stream: Optional[ImuStream] = None
+        self._fleet: Optional[Fleet] = None
         self._diag_pub = None
         self._diag_timer = None
         self._command_sub = None
@@ -123,17 +125,31 @@ class ImuBridgeNode(LifecycleNode):
             tls_enabled=p('mqtt.tls.enabled'), tls_ca_file=p('mqtt.tls.ca_file'),
             tls_cert_file=p('mqtt.tls.cert_file'), tls_key_file=p('mqtt.tls.key_file'),
             tls_insecure=p('mqtt.tls.insecure'), connect_timeout=p('mqtt.connect_timeout_s'),
-            backoff_min=p('mqtt.reconnect_min_s'), backoff_max=p('mqtt.reconnect_max_s'))
+            backoff_min=p('mqtt.reconnect_min_s'), backoff_max=p('mqtt.reconnect_max_s'),
+            protocol=p('mqtt.protocol'),
+            max_packet_bytes=p('mqtt.max_packet_bytes') or p('max_line_bytes') + 65536)
+        level = fleet_level(mqtt.topic) if p('transport') == 'mqtt' else -1
+        if mqtt.topic.split('/').count('+') > 1:
+            raise TransportError(f'mqtt.topic {mqtt.topic!r} has more than one + level: fleet '
+                                 f'mode takes the device id from exactly one')
+        command_topic = p('mqtt.command_topic')
+        if level >= 0 and command_topic == SPECS['mqtt.command_topic'].default:
+            command_topic = 'esp32/{device}/cmd'
         return InterfaceConfig(
             transport=p('transport'), serial_port=p('serial.port'),
             baud_rate=p('serial.baud_rate'), reconnect_min=p('serial.reconnect_min_s'),
             reconnect_max=p('serial.reconnect_max_s'), max_line_bytes=p('max_line_bytes'),
             max_batch_samples=p('max_batch_samples'), time_field=p('device_time.field'),
             time_limit=1 << (p('device_time.wrap_bits') or 64),
-            mqtt=mqtt, command_topic=p('mqtt.command_topic'))
+            mqtt=mqtt, command_topic=command_topic, fleet_level=level)
 
-    def _make_stream(self, qos: QoSProfile) -> ImuStream:
-        """Create the device's builders, clock and lifecycle publishers from the parameters."""
+    def _make_stream(self, qos: QoSProfile, device: str = '') -> ImuStream:
+        """
+        Create the device's builders, clock and lifecycle publishers from the parameters.
+
+        :param device: the device's ROS name in fleet mode: its topics are under ``<device>/``
+            and ``{device}`` in ``frame_id`` becomes it; empty for the single device.
+        """
         p = self._param
         try:
             accel_cov = covariance(p('linear_acceleration_covariance'),
@@ -142,22 +158,27 @@ class ImuBridgeNode(LifecycleNode):
         except ValueError as exc:
             raise TransportError(f'covariance parameters: {exc}') from None
         frame = p('frame_id')
+        if device:
+            if frame == SPECS['frame_id'].default:
+                frame = '{device}_imu_link'
+            frame = frame.replace('{device}', device)
+        prefix = f'{device}/' if device else ''
         imu = ImuMessageBuilder(frame, p('accel_units'), p('gyro_units'), p('axes'),
                                 accel_cov, gyro_cov)
         source = p('time_source')
         clock = None if source == 'receive' else DeviceClock(
             units=p('device_time.units'), wrap_bits=p('device_time.wrap_bits'),
             window_s=p('device_time.window_s'), max_jump_s=p('device_time.max_jump_s'))
-        self._imu_pub = self.create_lifecycle_publisher(Imu, 'imu_data', qos)
-        temp = temp_period_ns = None
+        imu_pub = self.create_lifecycle_publisher(Imu, prefix + 'imu_data', qos)
+        temp = temp_period_ns = temp_pub = None
         if p('publish_temperature'):
             temp = TemperatureMessageBuilder(frame)
             rate = p('temperature_rate_hz')
             temp_period_ns = int(1e9 / rate) if rate > 0 else 0
-            self._temp_pub = self.create_lifecycle_publisher(
-                Temperature, p('temperature_topic'), qos)
-        return ImuStream(self._imu_pub, imu, Stamper(source, clock), self.get_logger(),
-                         self._temp_pub, temp, temp_period_ns or 0)
+            temp_pub = self.create_lifecycle_publisher(
+                Temperature, prefix + p('temperature_topic'), qos)
+        return ImuStream(imu_pub, imu, Stamper(source, clock), self.get_logger(),
+                         temp_pub, temp, temp_period_ns or 0)
 
     # -- transitions --------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -168,8 +189,18 @@ class ImuBridgeNode(LifecycleNode):
             config = self._interface_config()
             qos = QoSProfile(depth=self._param('qos.depth'),
                              reliability=RELIABILITY[self._param('qos.reliability')])
-            self._stream = self._make_stream(qos)
-            self._hw = HardwareInterface(config, self._stream.publish, self.get_logger())
+            if config.fleet:
+                self._fleet = Fleet(
+                    self, lambda name: self._make_stream(qos, name),
+                    lambda text, topic: self._hw.send(text, topic), self._param('command_topic'),
+                    config.command_topic, self._param('fleet.max_devices'),
+                    self._param('fleet.forget_after_s'))
+                sink = self._fleet.publish
+            else:
+                self._stream = self._make_stream(qos)
+                self._imu_pub, self._temp_pub = (self._stream.publishers + (None,))[:2]
+                sink = self._stream.publish
+            self._hw = HardwareInterface(config, sink, self.get_logger())
             self._hw.connect()
             self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
@@ -195,7 +226,9 @@ class ImuBridgeNode(LifecycleNode):
             return FAILURE
         self._state = 'active'
         self._rate_window = (time.monotonic(), self.published)
-        self.get_logger().info(f'active: publishing {self._imu_pub.topic_name}')
+        topic = self._imu_pub.topic_name if self._imu_pub is not None else \
+            f'<device>/imu_data for {self._hw.config.mqtt.topic}'
+        self.get_logger().info(f'active: publishing {topic}')
         return result
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -241,6 +274,10 @@ class ImuBridgeNode(LifecycleNode):
         stream, self._stream = self._stream, None
         if stream is not None:
             self._published_before += stream.published
+        fleet, self._fleet = self._fleet, None
+        if fleet is not None:
+            self._published_before += fleet.published
+            fleet.close()
         for name, destroy in (('_imu_pub', self.destroy_lifecycle_publisher),
                               ('_temp_pub', self.destroy_lifecycle_publisher),
                               ('_diag_pub', self.destroy_publisher),
@@ -259,8 +296,9 @@ class ImuBridgeNode(LifecycleNode):
     @property
     def published(self) -> int:
         """Return the Imu messages this node has published."""
-        stream = self._stream
-        return self._published_before + (stream.published if stream is not None else 0)
+        stream, fleet = self._stream, self._fleet
+        return self._published_before + (stream.published if stream is not None else 0) + \
+            (fleet.published if fleet is not None else 0)
 
     # -- commands and diagnostics (executor thread) -------------------------------------------
     def _on_command(self, msg: String) -> None:
@@ -291,6 +329,8 @@ class ImuBridgeNode(LifecycleNode):
         now = time.time_ns()
         extra = self._stream.time_values(now) if self._stream is not None else {}
         extra['batch samples'] = str(hw.counters.batch_samples)
+        if self._fleet is not None:
+            extra.update(self._fleet.summary())
         return Health(
             transport=hw.transport, address=hw.config.address, state=self._state,
             connected=hw.link_up, link_detail=hw.link_detail, received=hw.counters.received,
@@ -302,6 +342,9 @@ class ImuBridgeNode(LifecycleNode):
 
     def _publish_diagnostics(self) -> None:
         self._measure_rate()
+        fleet = self._fleet
+        if fleet is not None:
+            fleet.tick(time.time_ns(), self._state == 'active')
         health = self.health()
         if health is None or self._diag_pub is None:
             return
@@ -313,6 +356,11 @@ class ImuBridgeNode(LifecycleNode):
                                p('diagnostics.stale_timeout_s'),
                                p('diagnostics.expected_rate_hz'),
                                p('diagnostics.rate_tolerance'))]
+        if fleet is not None:
+            array.status += fleet.statuses(
+                health, self.get_name(), p('diagnostics.hardware_id'),
+                p('diagnostics.stale_timeout_s'), p('diagnostics.expected_rate_hz'),
+                p('diagnostics.rate_tolerance'), time.time_ns())
         self._diag_pub.publish(array)
 
     @property

@@ -36,7 +36,7 @@ import paho.mqtt.client as mqtt
 
 from .errors import TransportError
 
-PayloadSink = Callable[[bytes, int], None]
+PayloadSink = Callable[[bytes, int, str], None]     # payload, receive ns, topic
 LinkSink = Callable[[bool, str], None]
 
 try:                                      # paho-mqtt >= 2.0
@@ -47,13 +47,36 @@ except ImportError:                       # paho-mqtt 1.6.x
 PAHO_MAJOR = 1 if CallbackAPIVersion is None else 2
 
 
-def new_client(client_id: str, clean_session: bool = True) -> mqtt.Client:
-    """Return an MQTT 3.1.1 client with the 2.x callback signatures under 2.x, as 1.6 has."""
+PROTOCOLS = {'3.1.1': mqtt.MQTTv311, '5': mqtt.MQTTv5}
+
+
+def new_client(client_id: str, clean_session: bool = True,
+               protocol: str = '3.1.1') -> mqtt.Client:
+    """
+    Return an MQTT client with the 2.x callback signatures under 2.x, as 1.6 has.
+
+    MQTT 5 has no clean session flag on the client: it is ``clean_start`` at connect.
+    """
+    kwargs = {'client_id': client_id, 'protocol': PROTOCOLS[protocol]}
+    if protocol != '5':
+        kwargs['clean_session'] = clean_session
     if CallbackAPIVersion is not None:
-        return mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id,
-                           clean_session=clean_session, protocol=mqtt.MQTTv311)
-    return mqtt.Client(client_id=client_id, clean_session=clean_session,
-                       protocol=mqtt.MQTTv311)
+        return mqtt.Client(CallbackAPIVersion.VERSION2, **kwargs)
+    return mqtt.Client(**kwargs)
+
+
+def connect_properties(max_packet_bytes: int):
+    """
+    Return MQTT 5 CONNECT properties that announce the largest packet this client accepts.
+
+    A broker must not send a larger packet to the client (MQTT 5.0, 3.1.2.11.4): it drops the
+    message for this client, so paho never reads its payload into memory.
+    """
+    from paho.mqtt.packettypes import PacketTypes
+    from paho.mqtt.properties import Properties
+    properties = Properties(PacketTypes.CONNECT)
+    properties.MaximumPacketSize = max_packet_bytes
+    return properties
 
 
 @dataclass
@@ -77,6 +100,8 @@ class MqttSettings:
     connect_timeout: float = 5.0
     backoff_min: float = 0.5
     backoff_max: float = 5.0
+    protocol: str = '3.1.1'                     # or '5'
+    max_packet_bytes: int = 0                   # MQTT 5 Maximum Packet Size; 0: none sent
 
     def __repr__(self) -> str:
         return f'MqttSettings(mqtt{"s" if self.tls_enabled else ""}://{self.host}:{self.port}, ' \
@@ -180,7 +205,9 @@ class MqttLink:
                                  'mqtt.username is empty: MQTT sends a password only with a '
                                  'user name')
         context = self._tls_context() if s.tls_enabled else None
-        client = new_client(self.client_id, s.clean_session)
+        if s.protocol not in PROTOCOLS:
+            raise TransportError(f'unknown MQTT protocol {s.protocol!r}; use 3.1.1 or 5')
+        client = new_client(self.client_id, s.clean_session, s.protocol)
         if s.username:
             client.username_pw_set(s.username, s.password or None)
         if context is not None:
@@ -249,7 +276,13 @@ class MqttLink:
         deadline = time.monotonic() + s.connect_timeout
         client.on_log = self._on_first_log
         try:
-            client.connect(s.host, s.port, keepalive=s.keepalive)
+            if s.protocol == '5':
+                client.connect(s.host, s.port, keepalive=s.keepalive,
+                               clean_start=s.clean_session,
+                               properties=connect_properties(s.max_packet_bytes)
+                               if s.max_packet_bytes else None)
+            else:
+                client.connect(s.host, s.port, keepalive=s.keepalive)
         except ssl.SSLCertVerificationError as exc:
             raise self._failed(self._untrusted(exc)) from None
         except (OSError, ValueError) as exc:
@@ -362,7 +395,8 @@ class MqttLink:
             self._first_done.set()
             client.disconnect()       # likewise: no retry behind an early close
             return
-        rc = args[0] if len(args) == 1 else args[1]
+        # 1.6: (rc) or, with MQTT 5, (rc, properties); 2.x: (flags, reason, properties).
+        rc = args[0] if PAHO_MAJOR == 1 else args[1]
         if was_up and _code(rc) != 0 and self._client is not None:
             self._on_link(False, f'lost MQTT broker {self.settings.address}; reconnecting')
 
@@ -375,7 +409,7 @@ class MqttLink:
             return
         stamp = time.time_ns()
         try:
-            self._on_payload(message.payload, stamp)
+            self._on_payload(message.payload, stamp, message.topic)
         except Exception as exc:    # noqa: B902 -- an escaping exception kills paho's thread
             self._log.error(f'dropping MQTT message, handler failed: {exc!r}')
 

@@ -95,7 +95,8 @@ def _wrap_bits(bits: int) -> None:
 
 PARAMETERS: List[Spec] = [
     Spec('transport', 'serial', 'Where the IMU data comes from.', choices=('serial', 'mqtt')),
-    Spec('frame_id', 'imu_link', 'header.frame_id of the published messages.'),
+    Spec('frame_id', 'imu_link', 'header.frame_id of the published messages; {device} becomes '
+         'the device name (fleet mode, where the default is {device}_imu_link).'),
     Spec('autostart', False, 'Configure and activate at start-up (the node stays manageable '
          'with ros2 lifecycle set afterwards).'),
     Spec('accel_units', 'm/s^2', 'Unit of the accel values the device sends; published in m/s^2.',
@@ -160,9 +161,10 @@ PARAMETERS: List[Spec] = [
          float_range=(0.01, 300.0)),
     Spec('mqtt.host', 'localhost', 'MQTT broker host name or address.'),
     Spec('mqtt.port', 1883, 'MQTT broker port.', int_range=(1, 65535)),
-    Spec('mqtt.topic', 'esp32/imu', 'Topic the device publishes its JSON on.'),
+    Spec('mqtt.topic', 'esp32/imu', 'Topic the device publishes its JSON on; one + level '
+         '(esp32/+/imu) is fleet mode, its text being the device id.'),
     Spec('mqtt.command_topic', 'esp32/imu/cmd', 'Topic that commands from command_topic are '
-         'published on.'),
+         'published on; {device} becomes the device id (fleet default esp32/{device}/cmd).'),
     Spec('mqtt.qos', 1, 'Subscription QoS.', int_range=(0, 2)),
     Spec('mqtt.keepalive', 20, 'Keep-alive interval in seconds.', int_range=(1, 65535)),
     Spec('mqtt.clean_session', True, 'Start a clean MQTT session on every connect.'),
@@ -187,6 +189,17 @@ PARAMETERS: List[Spec] = [
     Spec('mqtt.tls.key_file', '', 'Private key of the client certificate.'),
     Spec('mqtt.tls.insecure', False, 'Skip verification of the broker certificate (testing '
          'only: it allows a man in the middle).'),
+    Spec('mqtt.protocol', '3.1.1', 'MQTT protocol version. With 5 the bridge tells the broker '
+         'the largest packet it accepts (mqtt.max_packet_bytes), so that the broker drops larger '
+         'messages instead of sending them.', choices=('3.1.1', '5')),
+    Spec('mqtt.max_packet_bytes', 0, 'MQTT 5 Maximum Packet Size sent in CONNECT; 0: '
+         'max_line_bytes plus 64 KiB for the topic and headers.', int_range=(0, 268435455)),
+    Spec('fleet.max_devices', 64, 'Fleet mode (mqtt.topic with one + level): most devices '
+         'bridged at once; messages of further ids are dropped and counted.',
+         int_range=(1, 10000)),
+    Spec('fleet.forget_after_s', 0.0, 'Fleet mode: remove the publishers of a device silent '
+         'for this long, in seconds; 0 = never (a silent device shows as stale).',
+         float_range=(0.0, 1e6)),
 ]
 
 SPECS: Dict[str, Spec] = {spec.name: spec for spec in PARAMETERS}
