@@ -34,10 +34,10 @@ import tempfile
 import time
 from typing import Dict, List
 
-from . import batch, inproc, recovery, report, report_time, sections, stamp
+from . import batch, fleet, inproc, recovery, report, report_time, sections, stamp
 from .procs import Agent, BenchError, Processes, REPO, RosControl
 
-SECTIONS = ('cost', 'stop', 'serial', 'rclpy', 'mqtt', 'recovery', 'batch', 'stamp')
+SECTIONS = ('cost', 'stop', 'serial', 'rclpy', 'mqtt', 'recovery', 'batch', 'stamp', 'fleet')
 
 
 def _say(text: str) -> None:
@@ -72,6 +72,8 @@ def run_once(plan: sections.Plan, only: List[str], log_dir: Path) -> Dict:
                                            results['errors']),
             'stamp': lambda: stamp.section(plan, procs, ros, subscriber, _say,
                                            results['errors']),
+            # Issue 11: boards into one fleet bridge, and into one bridge each.
+            'fleet': lambda: fleet.section(plan, procs, ros, _say),
         }
         for name in SECTIONS:
             if name not in only:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Sequence
 
 from . import stats
+from .fleet import rows as fleet_rows
 from .recovery import rows as recovery_rows
 
 Getter = Callable[[Dict], Optional[float]]
@@ -191,6 +192,7 @@ def rows() -> List[Row]:
             _get('serial', 'bridge', 'memory', 'messages')),
     ]
     out += recovery_rows(Row, _get)
+    out += fleet_rows(Row, _get)
     return out
 
 
