@@ -15,7 +15,8 @@
 """
 Fleet (issue 11): many boards through one mosquitto into one fleet bridge, or into one each.
 
-The boards are ``fake_esp32 --devices N`` (one MQTT client and one crystal each, 100 Hz, QoS 1),
+The broker runs with ``max_queued_messages 10000`` (see :data:`BROKER_EXTRA`). The boards are
+``fake_esp32 --devices N`` (one MQTT client and one crystal each, 100 Hz, QoS 1),
 in a process of their own, which writes every send to a truth file. A bridge's published count
 per device is read from its ``/diagnostics`` (``<node>: <device>`` in fleet mode, ``<node>: IMU
 link`` for a single bridge) and compared with the samples the boards sent: lossless or not. CPU
@@ -43,6 +44,11 @@ from .streams import Say
 
 RATE_HZ = 100.0
 SECONDS = {'quick': 8.0, 'full': 20.0}
+# One fleet bridge is one subscriber that gets every board's messages: mosquitto's default queue
+# of 1000 QoS 1 messages per client is 0.2 s of 50 boards at 100 Hz, and a bridge that a loaded
+# machine deschedules for longer loses what overflows ("Outgoing messages are being dropped",
+# a notice). The README asks for a larger queue for a fleet bridge; the bench uses that setting.
+BROKER_EXTRA = 'max_queued_messages 10000\nlog_type notice\n'
 
 
 class _Node:
@@ -181,7 +187,7 @@ def section(plan, procs: Processes, ros: RosControl, say: Say) -> Dict:
     """Run the fleet section; return its raw results."""
     seconds = SECONDS.get(plan.name, SECONDS['full'])
     params = dict(plan.bridge_params)
-    broker = Broker(procs)
+    broker = Broker(procs, BROKER_EXTRA)
     diag = _Diagnostics(ros)
     try:
         out = {'fleet50': _run(procs, ros, diag, broker.port, 50, seconds, True, 'f50',

@@ -158,14 +158,14 @@ def free_port() -> int:
 class Broker:
     """A mosquitto of the run's own on a free 127.0.0.1 port, from a written config file."""
 
-    def __init__(self, procs: Processes) -> None:
+    def __init__(self, procs: Processes, extra: str = '') -> None:
         self.port = free_port()
         self.config = (f'listener {self.port} 127.0.0.1\n'
                        'allow_anonymous true\n'
                        'persistence false\n'
                        'log_dest stderr\n'
                        'log_type error\n'
-                       'log_type warning\n')
+                       'log_type warning\n' + extra)
         conf = procs.log_dir / 'mosquitto.conf'
         conf.write_text(self.config)
         binary = shutil.which('mosquitto') or '/usr/sbin/mosquitto'   # sbin: not always in PATH
