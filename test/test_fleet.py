@@ -227,19 +227,25 @@ def test_max_devices_invalid_and_colliding_ids(ros, broker, make_bridge, boards)
     assert len(node._fleet._named_refusals) == 3           # one warning per refused id
 
 
-def test_ten_thousand_made_up_ids_stay_bounded(ros, broker, make_bridge):
-    node = start(ros, broker, make_bridge)
-    publishers_before = len(list(node.publishers))
-    subscriptions_before = len(list(node.subscriptions))
-    flood = MqttPublisher(broker.port, qos=0)
+def test_ten_thousand_made_up_ids_stay_bounded(ros, tmp_path, make_bridge):
+    # QoS 1 and a broker queue that holds the whole flood: every message reaches the bridge,
+    # however slowly a loaded machine lets it read, so the counts below are exact.
+    broker = Mosquitto(tmp_path, extra='max_queued_messages 20000\n').start()
+    flood = None
     try:
+        node = start(ros, broker, make_bridge)
+        publishers_before = len(list(node.publishers))
+        subscriptions_before = len(list(node.subscriptions))
+        flood = MqttPublisher(broker.port, qos=1)
         for i in range(10_000):
-            flood.client.publish(f'esp32/fake{i:05d}/imu', reading_line(i), qos=0)
+            flood.client.publish(f'esp32/fake{i:05d}/imu', reading_line(i), qos=1)
         fleet = node._fleet
         assert wait_until(lambda: len(fleet.devices) + sum(fleet.refused.values()) >= 10_000,
                           60), (len(fleet.devices), fleet.refused)
     finally:
-        flood.close()
+        if flood is not None:
+            flood.close()
+        broker.stop()
     assert len(fleet.devices) == 64
     assert fleet.refused[REFUSED_FULL] == 10_000 - 64
     assert len(list(node.publishers)) == publishers_before + 2 * 64
