@@ -227,11 +227,12 @@ def test_max_devices_invalid_and_colliding_ids(ros, broker, make_bridge, boards)
     assert len(node._fleet._named_refusals) == 3           # one warning per refused id
 
 
+@pytest.mark.mqtt         # its own broker, not the fixture's: marked for the paho 1.6 rerun
 def test_ten_thousand_made_up_ids_stay_bounded(ros, tmp_path, make_bridge):
     # QoS 1 and a broker queue that holds the whole flood: every message reaches the bridge,
     # however slowly a loaded machine lets it read, so the counts below are exact.
     broker = Mosquitto(tmp_path, extra='max_queued_messages 20000\n').start()
-    flood = None
+    flood = node = None
     try:
         node = start(ros, broker, make_bridge)
         publishers_before = len(list(node.publishers))
@@ -242,15 +243,17 @@ def test_ten_thousand_made_up_ids_stay_bounded(ros, tmp_path, make_bridge):
         fleet = node._fleet
         assert wait_until(lambda: len(fleet.devices) + sum(fleet.refused.values()) >= 10_000,
                           60), (len(fleet.devices), fleet.refused)
+        assert len(fleet.devices) == 64
+        assert fleet.refused[REFUSED_FULL] == 10_000 - 64
+        assert len(list(node.publishers)) == publishers_before + 2 * 64
+        assert len(list(node.subscriptions)) == subscriptions_before + 64
+        assert len(fleet._named_refusals) <= NAMED_REFUSALS + 1
     finally:
         if flood is not None:
             flood.close()
+        if node is not None:
+            node.release()                  # before its broker goes: no reconnect warning
         broker.stop()
-    assert len(fleet.devices) == 64
-    assert fleet.refused[REFUSED_FULL] == 10_000 - 64
-    assert len(list(node.publishers)) == publishers_before + 2 * 64
-    assert len(list(node.subscriptions)) == subscriptions_before + 64
-    assert len(fleet._named_refusals) <= NAMED_REFUSALS + 1
 
 
 def test_deactivate_activate_cleanup(ros, broker, make_bridge, boards):
@@ -319,6 +322,7 @@ def _kib(pid: int, key: str) -> int:
     raise KeyError(key)
 
 
+@pytest.mark.mqtt
 @pytest.mark.parametrize('protocol, broker_limit', [('5', ''),
                                                     ('3.1.1', 'message_size_limit 1048576\n')])
 def test_a_100_mb_payload_is_refused_within_20_mb(ros, tmp_path, protocol, broker_limit):
