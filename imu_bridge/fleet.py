@@ -29,7 +29,7 @@ counted only), so that 10,000 made-up ids grow neither memory nor the ROS graph.
 """
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import re
 import threading
 import time
@@ -80,6 +80,7 @@ class Device:
     last_ns: int = 0
     rate_hz: float = 0.0
     rate_window: tuple = (0.0, 0)
+    parse_errors: Counter = field(default_factory=Counter)     # and 'oversize' payloads
 
 
 class Fleet:
@@ -165,6 +166,19 @@ class Fleet:
                               f'counted in diagnostics, not named')
         return None
 
+    def bad(self, device_id: str, kind: str, whole: bool) -> None:
+        """
+        Count a dropped message, or sample of a batch, of a known device.
+
+        Drops of ids without a stream are counted by the bridge's status only: counting them per
+        id would let made-up ids grow memory.
+        """
+        with self._lock:
+            device = self._by_id.get(device_id)
+            if device is not None:
+                device.parse_errors[kind] += 1
+                device.received += whole
+
     # -- the executor thread ------------------------------------------------------------------
     def _on_command(self, msg: String, device_id: str, mqtt_topic: str) -> None:
         try:
@@ -238,12 +252,15 @@ class Fleet:
             extra = stream.time_values(now_ns)
             extra['device id'] = device.device_id
             extra['topic'] = stream.publishers[0].topic_name
+            errors = dict(device.parse_errors)
             health = Health(
                 transport=base.transport, address=base.address, state=base.state,
                 connected=base.connected, link_detail=base.link_detail,
-                received=device.received, published=stream.published, dropped=0,
+                received=device.received,
+                published=stream.published, dropped=sum(errors.values()),
                 bytes_discarded=0, reconnects=base.reconnects, rate_hz=device.rate_hz,
-                age_s=(now_ns - device.last_ns) / 1e9, extra=extra)
+                age_s=(now_ns - device.last_ns) / 1e9,
+                parse_errors={k: v for k, v in errors.items() if k != 'oversize'}, extra=extra)
             out.append(status(health, f'{node_name}: {device.name}',
                               hardware_id or f'{base.transport}:{device.device_id}',
                               stale_timeout, expected_rate, tolerance))

@@ -42,6 +42,7 @@ ReadingSink = Callable[[List[ImuReading], int], None]     # the samples of one m
 # In fleet mode: the samples of one message, receive ns, and the device id from the MQTT topic.
 FleetSink = Callable[[List[ImuReading], int, str], None]
 LinkSink = Callable[[bool, str], None]
+BadSink = Callable[[str, str, bool], None]   # fleet: (device id, kind, whole message) per drop
 TRANSPORTS = ('serial', 'mqtt')
 
 
@@ -120,7 +121,7 @@ class HardwareInterface:
     """
 
     def __init__(self, config: InterfaceConfig, sink: Union[ReadingSink, FleetSink], logger,
-                 on_link: Optional[LinkSink] = None) -> None:
+                 on_link: Optional[LinkSink] = None, on_bad: Optional[BadSink] = None) -> None:
         if config.transport not in TRANSPORTS:
             raise TransportError(f'unknown transport {config.transport!r}; '
                                  f'use one of {", ".join(TRANSPORTS)}')
@@ -132,6 +133,8 @@ class HardwareInterface:
         self._sink = sink
         self._log = logger
         self._on_link_cb = on_link
+        self._on_bad = on_bad               # fleet mode: per-device drop counts
+        self._device: Optional[str] = None  # the device of the message being parsed
         self._throttle = _Throttle()
         self._gate = threading.Lock()     # a publish in progress finishes before stop() returns
         self._dispatching = False
@@ -316,12 +319,14 @@ class HardwareInterface:
         if message.batch:
             self.counters.batch_samples += len(message.readings)
             for kind in message.refused:
-                self._count(kind, 'a sample inside a batch')
+                self._count(kind, 'a sample inside a batch', whole=False)
         return message
 
-    def _count(self, kind: str, detail: str) -> None:
+    def _count(self, kind: str, detail: str, whole: bool = True) -> None:
         errors = self.counters.parse_errors
         errors[kind] += 1
+        if self._on_bad is not None and self._device is not None:
+            self._on_bad(self._device, kind, whole)
         if self._throttle.ready(kind):
             self._log.warning(f'dropped a bad message ({kind}: {detail[:120]}); '
                               f'{errors[kind]} so far')
@@ -340,24 +345,25 @@ class HardwareInterface:
         counters = self.counters
         counters.received += 1
         counters.last_stamp_ns = stamp_ns
+        self._device = device
         message = self.parse_data(data)
         if message is not None and message.readings:
             self.publish_imu_data(message.readings, stamp_ns, device)
 
     def _on_payload(self, data: bytes, stamp_ns: int, topic: str = '') -> None:
+        level = self.config.fleet_level
+        levels = topic.split('/') if level >= 0 else ()
+        device = levels[level] if 0 <= level < len(levels) else ''
         if len(data) > self.config.max_line_bytes:
             self.counters.received += 1
             self.counters.oversize += 1
+            if self._on_bad is not None and level >= 0:
+                self._on_bad(device, 'oversize', True)
             if self._throttle.ready('oversize'):
                 self._log.warning(f'dropped an MQTT payload of {len(data)} bytes '
                                   f'(max_line_bytes is {self.config.max_line_bytes})')
             return
-        level = self.config.fleet_level
-        if level < 0:
-            self._on_line(data, stamp_ns)
-            return
-        levels = topic.split('/')
-        self._on_line(data, stamp_ns, levels[level] if level < len(levels) else '')
+        self._on_line(data, stamp_ns, device if level >= 0 else None)
 
     def _closed(self, detail: str) -> None:
         # A deliberate close is news, not a warning.

@@ -160,6 +160,8 @@ def test_silent_device_stays_and_shows_stale(ros, broker, make_bridge, boards):
     node = start(ros, broker, make_bridge, diagnostics__stale_timeout_s=0.5)
     matched(ros, boards, 'imu01')
     quiet = matched(ros, boards, 'imu02')
+    boards['imu02'].send(b'not json {')                    # counted for imu02, not imu01
+    assert wait_until(lambda: node._fleet.devices['imu02'].parse_errors['not_json'] == 1, 5)
     stop = threading.Event()
 
     def talk():
@@ -183,6 +185,7 @@ def test_silent_device_stays_and_shows_stale(ros, broker, make_bridge, boards):
         stop.set()
         talker.join()
     stale = statuses(diag, f'{NODE}: imu02')[-1]
+    assert stale.level == DiagnosticStatus.WARN
     assert 'no message for' in stale.message
     values = {kv.key: kv.value for kv in stale.values}
     bridge = {kv.key: kv.value for kv in statuses(diag, f'{NODE}: IMU link')[-1].values}
@@ -190,6 +193,10 @@ def test_silent_device_stays_and_shows_stale(ros, broker, make_bridge, boards):
         ('devices', 'fleet.', 'messages refused', 'parse errors', 'batch'))}
     assert values['device id'] == 'imu02' and values['topic'] == '/imu02/imu_data'
     assert int(values['messages published']) >= 2 and values['clock resyncs'] == '0'
+    assert values['parse errors: not_json'] == '1' and values['messages dropped'] == '1'
+    assert int(values['messages received']) == int(values['messages published']) + 1
+    imu01 = {kv.key: kv.value for kv in statuses(diag, f'{NODE}: imu01')[-1].values}
+    assert imu01['messages dropped'] == '0' and 'parse errors: not_json' not in imu01
     assert bridge['devices'] == '2'
     assert '/imu02/imu_data' in {p.topic_name for p in node.publishers}
     boards['imu02'].send(reading_line(5))                  # it comes back on the same topic
