@@ -178,7 +178,7 @@ class ImuBridgeNode(LifecycleNode):
             temp_pub = self.create_lifecycle_publisher(
                 Temperature, prefix + p('temperature_topic'), qos)
         return ImuStream(imu_pub, imu, Stamper(source, clock), self.get_logger(),
-                         temp_pub, temp, temp_period_ns or 0)
+                         temp_pub, temp, temp_period_ns or 0, qos.depth)
 
     # -- transitions --------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -381,6 +381,12 @@ def main(args=None) -> int:
     """
     signals = {signal.SIGINT, signal.SIGTERM}
     signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    # A thread started before this point (numpy's OpenBLAS pool, at the import of sensor_msgs)
+    # does not block them: a signal it takes must only ask for the stop, never raise
+    # KeyboardInterrupt into the shutdown below or kill the process (SIGTERM's default).
+    requested = threading.Event()
+    for signum in signals:
+        signal.signal(signum, lambda *_: requested.set())
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = ImuBridgeNode()
     executor = SingleThreadedExecutor()
@@ -400,9 +406,11 @@ def main(args=None) -> int:
 
     spinner = threading.Thread(target=spin, name='imu-executor')
     spinner.start()
-    while spinner.is_alive():
-        if signal.sigtimedwait(signals, 1.0) is not None:
+    while spinner.is_alive() and not requested.is_set():
+        if signal.sigtimedwait(signals, 0.5) is not None:
             break
+    for signum in signals:      # stopping now: a second Ctrl-C, or launch's own SIGINT, is moot
+        signal.signal(signum, signal.SIG_IGN)
     stop.set()
     wakeup.trigger()
     spinner.join()

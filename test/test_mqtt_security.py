@@ -33,7 +33,7 @@ from types import SimpleNamespace
 from typing import Dict
 
 from harness import (free_port, Mosquitto, MqttPublisher, open_fds, probe_until_received,
-                     reading_line, wait_until)
+                     reading_line, require_programs, wait_until)
 import pytest
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.parameter import parameter_value_to_python
@@ -41,6 +41,7 @@ from sensor_msgs.msg import Imu
 
 
 pytestmark = pytest.mark.mqtt
+require_programs('mosquitto', 'mosquitto_passwd', 'openssl')     # every test here needs all three
 
 NODE = 'hardware_interface'
 USER = 'imu_bridge'

@@ -57,6 +57,8 @@ def test_install_layout(workspace):
     assert (prefix / 'share' / 'imu_bridge' / 'package.xml').is_file()
     for name in ('serial.yaml', 'mqtt.yaml'):
         assert (prefix / 'share' / 'imu_bridge' / 'config' / name).is_file()
+    for name in ('imu_bridge.launch.py', 'two_imus.launch.py'):     # ros2 launch imu_bridge NAME
+        assert (prefix / 'share' / 'imu_bridge' / 'launch' / name).is_file()
 
 
 def run_installed(workspace, env, *ros_args):
@@ -88,7 +90,7 @@ def test_package_xml_parses_and_names_every_import():
     assert package.name == 'imu_bridge' and package.package_format == 3
     assert package.get_build_type() == 'ament_python'
     declared = {d.name for d in package.exec_depends}
-    rosdep_key = {'serial': 'python3-serial', 'paho': 'python3-paho-mqtt'}
+    rosdep_key = {'serial': 'python3-serial', 'paho': 'python3-paho-mqtt', 'yaml': 'python3-yaml'}
     imported = set()
     for path in (REPO / 'imu_bridge').glob('*.py'):
         for node in ast.walk(ast.parse(path.read_text())):
@@ -116,6 +118,12 @@ def expected_skips() -> dict:
     skips = {}
     if importlib.util.find_spec('ament_copyright') is None:
         skips['test.test_copyright'] = 'ament_copyright is not installed'
+    if importlib.util.find_spec('launch_ros') is None:     # the module skips as a whole
+        skips['test.test_launch'] = 'launch_ros is not installed'
+    if os.geteuid() == 0:                                  # permissions do not bind root
+        skips['test.test_calibration_file.test_unreadable_file'] = 'root reads any file'
+        skips['test.test_calibration_file.test_a_read_only_directory'] = \
+            'root writes into any directory'
     return skips
 
 
