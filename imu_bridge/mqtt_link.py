@@ -428,7 +428,8 @@ class MqttLink:
         if code in _UNAVAILABLE:
             return 'refused the connection: the broker says it is unavailable'
         if code in _BAD_PROTOCOL:
-            return 'refused the connection: it does not speak MQTT 3.1.1'
+            return (f'refused the connection: it does not speak MQTT {s.protocol} '
+                    f'(mqtt.protocol)')
         return f'refused the connection ({mqtt.connack_string(rc) if PAHO_MAJOR == 1 else rc})'
 
     def _unreachable(self, exc: Exception) -> str:
