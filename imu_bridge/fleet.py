@@ -115,6 +115,7 @@ class Fleet:
         self._by_name: Dict[str, Device] = {}
         self._named_refusals: Set[str] = set()
         self._published_before = 0          # by devices since forgotten
+        self._active_since_ns = 0           # silence while inactive is ours, not a device's
 
     # -- the transport thread -----------------------------------------------------------------
     def publish(self, readings: Sequence[ImuReading], receive_ns: int, device_id: str) -> None:
@@ -187,8 +188,12 @@ class Fleet:
             self._log.warning(f'command to {device_id!r} not sent: {exc}',
                               throttle_duration_sec=5.0)
 
+    def activated(self, now_ns: int) -> None:
+        """Note that dispatching starts: silence is counted from now, not from before."""
+        self._active_since_ns = now_ns
+
     def tick(self, now_ns: int, active: bool) -> None:
-        """Measure each device's rate and forget those silent for ``forget_after_s``."""
+        """Measure each device's rate and forget those silent for ``forget_after_s`` (active)."""
         now = time.monotonic()
         with self._lock:
             for device in list(self._by_id.values()):
@@ -198,8 +203,8 @@ class Fleet:
                 elif now - then >= 0.5:
                     device.rate_hz = (device.stream.published - count) / (now - then)
                     device.rate_window = (now, device.stream.published)
-                silent_s = (now_ns - device.last_ns) / 1e9
-                if self.forget_after_s > 0 and silent_s > self.forget_after_s:
+                silent_s = (now_ns - max(device.last_ns, self._active_since_ns)) / 1e9
+                if active and self.forget_after_s > 0 and silent_s > self.forget_after_s:
                     self._log.info(f'forgetting device {device.device_id!r}: silent for '
                                    f'{silent_s:.1f} s (fleet.forget_after_s)')
                     self._remove(device)

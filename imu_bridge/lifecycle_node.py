@@ -219,6 +219,8 @@ class ImuBridgeNode(LifecycleNode):
         """Enable the publishers, then start reading (so no first reading meets a closed door)."""
         result = super().on_activate(state)
         try:
+            if self._fleet is not None:
+                self._fleet.activated(time.time_ns())
             self._hw.start()
         except Exception as exc:    # noqa: B902
             self.get_logger().error(f'activate failed: {exc}')

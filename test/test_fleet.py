@@ -301,6 +301,19 @@ def test_single_device_topic_is_unchanged(ros, broker, make_bridge):
         esp32.close()
 
 
+def test_mqtt5_fleet_streams(ros, broker, make_bridge, boards):
+    node = start(ros, broker, make_bridge, mqtt__protocol='5', mqtt__max_packet_bytes=4096)
+    assert broker.wait_log(r'New client connected .* as fleet-bridge \(p5, c1, k20\)')
+    sub = matched(ros, boards, 'imu01')
+    boards['imu01'].send(reading_line(1))
+    boards['imu01'].send(b'{' + b' ' * 8000 + b'}')        # larger than the packet we accept
+    boards['imu01'].send(reading_line(2))
+    assert sub.wait_count(2) and sub.values() == [1.0, 2.0]
+    # The broker dropped it for us: the bridge never read it (it would be a parse error).
+    counters = node.hardware.counters
+    assert not counters.parse_errors and counters.oversize == 0, counters
+
+
 def test_two_plus_levels_are_refused_at_configure(ros, broker, make_bridge):
     make_bridge(**fleet_params(broker, mqtt__topic='+/+/imu'))
     assert not ros.change_state(NODE, 'configure')
