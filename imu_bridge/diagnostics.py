@@ -16,7 +16,8 @@
 The bridge's health as one ``diagnostic_msgs/DiagnosticStatus``, from plain numbers.
 
 Levels: ERROR while the device or broker is lost; WARN while active when no message came for
-longer than the stale timeout or the rate is below the expected rate's tolerance; OK otherwise.
+longer than the stale timeout or the rate is below the expected rate's tolerance, and in any
+state for ``Health.warning`` (an uncalibrated gyro that should be); OK otherwise.
 """
 
 from dataclasses import dataclass, field
@@ -45,6 +46,7 @@ class Health:
     age_s: float                     # since the last message; inf when none yet
     parse_errors: Dict[str, int] = field(default_factory=dict)
     extra: Dict[str, str] = field(default_factory=dict)     # further keys (the sample time)
+    warning: str = ''                # a WARN of its own (the gyro bias), when nothing is worse
 
 
 def evaluate(health: Health, stale_timeout: float, expected_rate: float,
@@ -53,6 +55,8 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
     if not health.connected:
         return ERROR, f'{health.transport} link down: {health.link_detail}'
     if health.state != 'active':
+        if health.warning:
+            return WARN, f'{health.state}: {health.warning}'
         return OK, f'{health.state}: connected, not publishing'
     if health.age_s > stale_timeout:
         age = 'no message yet' if health.age_s == float('inf') \
@@ -60,6 +64,8 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
         return WARN, f'{age} (stale_timeout {stale_timeout:g} s)'
     if expected_rate > 0 and health.rate_hz < expected_rate * (1.0 - tolerance):
         return WARN, f'rate {health.rate_hz:.1f} Hz below the expected {expected_rate:g} Hz'
+    if health.warning:
+        return WARN, health.warning
     return OK, f'publishing at {health.rate_hz:.1f} Hz'
 
 

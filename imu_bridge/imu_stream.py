@@ -19,9 +19,14 @@ The node owns one :class:`ImuStream` for a single board. :meth:`ImuStream.publis
 reader thread for every message: it stamps the message's samples (device clock or receive time,
 see :mod:`imu_bridge.device_clock`), then publishes an ``Imu`` per sample and a ``Temperature``
 within the temperature rate. The publishers are passed in, so this module creates no ROS entity.
+
+Gyro bias: the builder subtracts ``imu.gyro_bias``. While :attr:`ImuStream.calibration` (any object
+with ``add(gyro, accel, t_s)``) or :attr:`ImuStream.tracker` (a
+:class:`~imu_bridge.gyro_bias.BiasTracker`) is set, each sample is also fed to them in SI and
+output axes, before the bias; with neither set, the per-sample cost is one test per message.
 """
 
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence, Tuple
 
 from .device_clock import Stamper
 from .imu_parser import ImuReading
@@ -33,7 +38,8 @@ class ImuStream:
 
     def __init__(self, imu_pub, imu: ImuMessageBuilder, stamper: Stamper, logger,
                  temp_pub=None, temp: Optional[TemperatureMessageBuilder] = None,
-                 temp_period_ns: int = 0) -> None:
+                 temp_period_ns: int = 0,
+                 gyro_bias: Tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         """
         Keep what the stream publishes with.
 
@@ -44,6 +50,7 @@ class ImuStream:
         :param temp_pub: publisher of ``Temperature``, or None.
         :param temp: the ``Temperature`` builder, or None to publish no temperature.
         :param temp_period_ns: least time between two ``Temperature`` stamps (0: every sample).
+        :param gyro_bias: rad/s (output axes) subtracted from every ``angular_velocity``.
         """
         self.stamper = stamper
         self.published = 0
@@ -55,6 +62,11 @@ class ImuStream:
         self._temp_due_ns = 0
         self._log = logger
         self._resyncs_seen = 0
+        imu.gyro_bias = tuple(float(b) for b in gyro_bias)
+        # Set and cleared by the executor thread, read once per message by the reader thread.
+        self.calibration = None
+        self.tracker = None
+        self._tracked = -1          # the tracker version the builder's bias is from
 
     def publish(self, readings: Sequence[ImuReading], receive_ns: int) -> None:
         """Stamp the samples of one message and publish each that gets a stamp."""
@@ -62,9 +74,12 @@ class ImuStream:
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
         imu_publish, serialized = self._imu_pub.publish, self._imu.serialized
         temp = self._temp
+        feeding = self.calibration is not None or self.tracker is not None
         for reading, stamp in zip(readings, stamps):
             if stamp is None:
                 continue
+            if feeding:
+                self._feed(reading, stamp)
             imu_publish(serialized(reading, stamp))
             if temp is not None and reading.temperature is not None \
                     and stamp >= self._temp_due_ns:
@@ -75,6 +90,33 @@ class ImuStream:
             self._resyncs_seen = stamper.resyncs
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
+
+    def set_gyro_bias(self, bias: Tuple[float, float, float]) -> None:
+        """Use ``bias`` (rad/s) from the next sample on; from any thread."""
+        bias = tuple(float(b) for b in bias)
+        tracker = self.tracker
+        if tracker is not None:
+            tracker.set_bias(bias)
+        self._imu.gyro_bias = bias
+
+    @property
+    def gyro_bias(self) -> Tuple[float, float, float]:
+        """Return the bias in use, rad/s (the tracker's while it tracks)."""
+        tracker = self.tracker
+        return tracker.bias if tracker is not None else self._imu.gyro_bias
+
+    def _feed(self, reading: ImuReading, stamp_ns: int) -> None:
+        # Reader thread, only while a calibration runs or the bias is tracked.
+        gyro, accel = self._imu.si(reading)
+        calibration = self.calibration
+        if calibration is not None:
+            calibration.add(gyro, accel, stamp_ns * 1e-9)
+        tracker = self.tracker
+        if tracker is not None:
+            tracker.update(gyro, accel)
+            if tracker.version != self._tracked:
+                self._tracked = tracker.version
+                self._imu.gyro_bias = tracker.bias
 
     def time_values(self, now_ns: int) -> Dict[str, str]:
         """Return the diagnostics key-values of the sample time."""

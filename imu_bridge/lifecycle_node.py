@@ -52,6 +52,7 @@ from std_msgs.msg import String
 from .device_clock import DeviceClock, Stamper
 from .diagnostics import Health, status
 from .errors import TransportError
+from .gyro_bias_node import GyroBiasManager
 from .hardware_interface import HardwareInterface, InterfaceConfig, MqttSettings
 from .imu_stream import ImuStream
 from .messages import covariance, ImuMessageBuilder, TemperatureMessageBuilder
@@ -75,6 +76,7 @@ class ImuBridgeNode(LifecycleNode):
         self._diag_pub = None
         self._diag_timer = None
         self._command_sub = None
+        self._gyro_bias: Optional[GyroBiasManager] = None
         self._state = 'unconfigured'
         self._rate_window = (0.0, 0)         # (monotonic time, published) of the last tick
         self._rate_hz = 0.0
@@ -91,7 +93,7 @@ class ImuBridgeNode(LifecycleNode):
             spec = SPECS.get(param.name)
             if spec is None:
                 continue
-            if self._state != 'unconfigured':
+            if self._state != 'unconfigured' and not spec.live:
                 return SetParametersResult(
                     successful=False,
                     reason=f'{param.name} is read at configure; run cleanup first '
@@ -101,6 +103,8 @@ class ImuBridgeNode(LifecycleNode):
                 return SetParametersResult(successful=False, reason=reason)
         for param in params:
             self._refused.pop(param.name, None)
+            if param.name == 'gyro_bias' and self._gyro_bias is not None:
+                self._gyro_bias.on_parameter(param.value)
         return SetParametersResult(successful=True)
 
     def _param(self, name: str):
@@ -175,6 +179,7 @@ class ImuBridgeNode(LifecycleNode):
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
             self._command_sub = self.create_subscription(
                 String, self._param('command_topic'), self._on_command, 10)
+            self._gyro_bias = GyroBiasManager(self, self._stream)
         except Exception as exc:    # noqa: B902 -- report every failure, leave nothing open
             self.get_logger().error(f'configure failed: {exc}')
             self.release()
@@ -194,6 +199,7 @@ class ImuBridgeNode(LifecycleNode):
             super().on_deactivate(state)
             return FAILURE
         self._state = 'active'
+        self._gyro_bias.on_activate()
         self._rate_window = (time.monotonic(), self.published)
         self.get_logger().info(f'active: publishing {self._imu_pub.topic_name}')
         return result
@@ -201,6 +207,7 @@ class ImuBridgeNode(LifecycleNode):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop reading; no message is published once this returns."""
         try:
+            self._gyro_bias.on_deactivate()
             self._hw.stop()
         except Exception as exc:    # noqa: B902
             # FAILURE would leave it 'active' with dispatching already off: an error instead,
@@ -238,6 +245,9 @@ class ImuBridgeNode(LifecycleNode):
                 hw.close()
             except Exception as exc:    # noqa: B902 -- releasing must go on
                 self.get_logger().error(f'closing the device failed: {exc}')
+        gyro_bias, self._gyro_bias = self._gyro_bias, None
+        if gyro_bias is not None:
+            gyro_bias.destroy()
         stream, self._stream = self._stream, None
         if stream is not None:
             self._published_before += stream.published
@@ -291,6 +301,9 @@ class ImuBridgeNode(LifecycleNode):
         now = time.time_ns()
         extra = self._stream.time_values(now) if self._stream is not None else {}
         extra['batch samples'] = str(hw.counters.batch_samples)
+        gyro_bias = self._gyro_bias
+        if gyro_bias is not None:
+            extra.update(gyro_bias.diagnostic_values(now / 1e9))
         return Health(
             transport=hw.transport, address=hw.config.address, state=self._state,
             connected=hw.link_up, link_detail=hw.link_detail, received=hw.counters.received,
@@ -298,7 +311,8 @@ class ImuBridgeNode(LifecycleNode):
             bytes_discarded=hw.framer.bytes_discarded, reconnects=hw.reconnects,
             rate_hz=self._rate_hz,
             age_s=(now - last) / 1e9 if last else float('inf'),
-            parse_errors=dict(hw.counters.parse_errors), extra=extra)
+            parse_errors=dict(hw.counters.parse_errors), extra=extra,
+            warning=gyro_bias.warning() if gyro_bias is not None else '')
 
     def _publish_diagnostics(self) -> None:
         self._measure_rate()

@@ -109,10 +109,23 @@ class ImuMessageBuilder:
         self._accel_map = tuple((i, s * a) for i, s in mapping)
         self._gyro_map = tuple((i, s * g) for i, s in mapping)
         self._cdr, self._offsets = _cdr_template(msg)
+        # Subtracted from every published angular_velocity (rad/s, output axes). Replaced whole
+        # from any thread (one assignment), read once per message: no lock.
+        self.gyro_bias: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def si(self, reading: ImuReading) -> Tuple[Tuple[float, float, float],
+                                               Tuple[float, float, float]]:
+        """Return ``(gyro, accel)`` of ``reading`` in SI and output axes, before the bias."""
+        (ax, sx), (ay, sy), (az, sz) = self._gyro_map
+        v = reading.gyro
+        gyro = (v[ax] * sx, v[ay] * sy, v[az] * sz)
+        (ax, sx), (ay, sy), (az, sz) = self._accel_map
+        v = reading.accel
+        return gyro, (v[ax] * sx, v[ay] * sy, v[az] * sz)
 
     def fill(self, reading: ImuReading, stamp_ns: int) -> Imu:
         """
-        Put ``reading`` (device units and axes) and its receive time into the message.
+        Put ``reading`` (device units and axes) and its stamp into the message, less the bias.
 
         :return: the (shared) message, ready to publish.
         """
@@ -123,8 +136,9 @@ class ImuMessageBuilder:
         out.x, out.y, out.z = v[ax] * sx, v[ay] * sy, v[az] * sz
         (ax, sx), (ay, sy), (az, sz) = self._gyro_map
         v = reading.gyro
+        bx, by, bz = self.gyro_bias
         out = self._gyro
-        out.x, out.y, out.z = v[ax] * sx, v[ay] * sy, v[az] * sz
+        out.x, out.y, out.z = v[ax] * sx - bx, v[ay] * sy - by, v[az] * sz - bz
         return self.msg
 
     def serialized(self, reading: ImuReading, stamp_ns: int) -> bytes:
@@ -137,7 +151,8 @@ class ImuMessageBuilder:
         pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
         (ax, sx), (ay, sy), (az, sz) = self._gyro_map
         v = reading.gyro
-        pack_vector(buf, gyro_at, v[ax] * sx, v[ay] * sy, v[az] * sz)
+        bx, by, bz = self.gyro_bias
+        pack_vector(buf, gyro_at, v[ax] * sx - bx, v[ay] * sy - by, v[az] * sz - bz)
         (ax, sx), (ay, sy), (az, sz) = self._accel_map
         v = reading.accel
         pack_vector(buf, accel_at, v[ax] * sx, v[ay] * sy, v[az] * sz)

@@ -15,22 +15,27 @@
 """
 The node's parameters: one table that declares, validates and documents them.
 
-Every parameter is read at configure. Its descriptor carries a description, the type, a range where
+Every parameter is read at configure, except those marked ``live`` (``gyro_bias``), which apply at
+once in any state. Its descriptor carries a description, the type, a range where
 one exists and the allowed choices, so ``ros2 param describe`` explains it; the README's table is
 checked against this one by a test.
 """
 
 from dataclasses import dataclass
+import math
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
 from .device_clock import DEFAULT_MAX_JUMP_S, DEFAULT_WINDOW_S, SOURCES, UNITS
+from .gyro_bias import CALIBRATION_ACCEL_TOLERANCE, CALIBRATION_DURATION_S
+from .gyro_bias import CALIBRATION_MAX_GYRO_STDDEV, TRACK_ALPHA
 from .imu_parser import DEFAULT_MAX_BATCH_SAMPLES
 from .messages import ACCEL_SCALE, covariance, GYRO_SCALE, parse_axes
 
 CONFIGURE_NOTE = 'read at configure; changes are refused unless the node is unconfigured'
+LIVE_NOTE = 'applied at once, in any state'
 
 
 @dataclass(frozen=True)
@@ -45,6 +50,7 @@ class Spec:
     choices: Tuple[str, ...] = ()
     secret: bool = False
     validate: Optional[Callable[[Any], None]] = None     # raises ValueError with the reason
+    live: bool = False                                   # settable in any state, applied at once
 
     def descriptor(self) -> ParameterDescriptor:
         """Return the ROS descriptor for this parameter."""
@@ -52,7 +58,8 @@ class Spec:
         if self.choices:
             text += f' One of: {", ".join(self.choices)}.'
         desc = ParameterDescriptor(name=self.name, description=text,
-                                   additional_constraints=CONFIGURE_NOTE)
+                                   additional_constraints=LIVE_NOTE if self.live
+                                   else CONFIGURE_NOTE)
         if self.int_range:
             desc.integer_range = [IntegerRange(from_value=self.int_range[0],
                                                to_value=self.int_range[1], step=1)]
@@ -88,6 +95,11 @@ def _stddev3(values) -> None:
     covariance([0.0] * 9, values)
 
 
+def _vector3(values) -> None:
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f'needs 3 finite values (x, y, z), got {list(values)}')
+
+
 def _wrap_bits(bits: int) -> None:
     if 0 < bits < 8:
         raise ValueError(f'must be 0 (no wrap) or 8..64, not {bits}')
@@ -113,6 +125,25 @@ PARAMETERS: List[Spec] = [
          'angular_velocity in (rad/s)^2; all zeros means unknown.', validate=_covariance9),
     Spec('angular_velocity_stddev', [0.0] * 3, 'Standard deviations of x, y, z in rad/s; '
          'when set, the covariance diagonal is their squares.', validate=_stddev3),
+    Spec('gyro_bias', [0.0] * 3, 'Gyro bias in rad/s (x, y, z, published axes) subtracted from '
+         'every angular_velocity; set by ~/calibrate, applied at once in any state.',
+         validate=_vector3, live=True),
+    Spec('calibration.duration_s', CALIBRATION_DURATION_S, 'How long ~/calibrate collects '
+         'samples, in seconds.', float_range=(0.1, 600.0)),
+    Spec('calibration.max_gyro_stddev', CALIBRATION_MAX_GYRO_STDDEV, 'Largest gyro standard '
+         'deviation per axis, in rad/s, of a board that counts as still.',
+         float_range=(1e-6, 10.0)),
+    Spec('calibration.accel_tolerance', CALIBRATION_ACCEL_TOLERANCE, 'Largest distance of the '
+         'mean acceleration norm from standard gravity, in m/s^2, of a board that counts as '
+         'still.', float_range=(0.001, 9.0)),
+    Spec('calibration.file', '', 'YAML file the bias is written to after a calibration '
+         '(atomically) and read at configure; empty: not persisted.'),
+    Spec('calibration.on_activate', False, 'Calibrate at each activate (the board must be '
+         'still); publishing goes on meanwhile with the bias held so far.'),
+    Spec('calibration.track_when_still', False, 'Follow a slowly changing bias while the board '
+         'is still (imu_complementary_filter\'s rules); never while it moves.'),
+    Spec('calibration.track_alpha', TRACK_ALPHA, 'Share of each still sample\'s difference taken '
+         'into the tracked bias; time constant 1 / (alpha * rate).', float_range=(1e-6, 1.0)),
     Spec('publish_temperature', True, 'Publish the Temp field as sensor_msgs/Temperature.'),
     Spec('temperature_topic', 'temperature', 'Topic of the sensor_msgs/Temperature messages.'),
     Spec('temperature_rate_hz', 10.0, 'Most Temperature messages per second (each with the stamp '

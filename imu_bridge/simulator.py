@@ -204,7 +204,8 @@ class Board:
     rest, gravity on +z; ``rotate`` (rad/s, a body-frame vector, with ``'still'``) a constant
     rotation from that rest pose: the gyro reads it and gravity turns in the body frame. On top,
     ``gyro_bias`` (rad/s) and white noise (standard deviations ``gyro_noise`` rad/s,
-    ``accel_noise`` m/s^2) from a seeded RNG. ``seq=True`` puts the sample's sequence number in
+    ``accel_noise`` m/s^2) from a seeded RNG; ``gyro_drift`` (rad/s per second) moves the bias
+    from ``gyro_bias`` at a constant rate since power-on (a warming board). ``seq=True`` puts the sample's sequence number in
     ``accel.x`` (an integer) for matching messages. ``crystal=None`` sends no device time.
     """
 
@@ -212,7 +213,7 @@ class Board:
                  motion: str = 'wobble', rotate: Vector = (0.0, 0.0, 0.0),
                  gyro_bias: Vector = (0.0, 0.0, 0.0), gyro_noise: float = 0.0,
                  accel_noise: float = 0.0, seq: bool = False, temperature: bool = True,
-                 seed: int = 1) -> None:
+                 seed: int = 1, gyro_drift: Vector = (0.0, 0.0, 0.0)) -> None:
         if motion not in ('wobble', 'still'):
             raise ValueError(f"motion must be 'wobble' or 'still', not {motion!r}")
         rate = math.sqrt(sum(w * w for w in rotate))
@@ -225,6 +226,7 @@ class Board:
         self.motion = motion
         self.rotate = tuple(float(w) for w in rotate)
         self.gyro_bias = tuple(float(b) for b in gyro_bias)
+        self.gyro_drift = tuple(float(d) for d in gyro_drift)
         self.gyro_noise = float(gyro_noise)
         self.accel_noise = float(accel_noise)
         self.seq = seq
@@ -232,7 +234,7 @@ class Board:
         self.seed = seed
         self._rate = rate
         self._axis = tuple(w / rate for w in rotate) if rate else (0.0, 0.0, 1.0)
-        self._plain = (motion == 'wobble' and not any(self.gyro_bias)
+        self._plain = (motion == 'wobble' and not any(self.gyro_bias) and not any(gyro_drift)
                        and not gyro_noise and not accel_noise)
         self.start(0)
 
@@ -246,20 +248,22 @@ class Board:
     def reading(self, true_ns: int, seq: int = 0) -> dict:
         """Return the sample object taken at host time ``true_ns`` (JSON-ready, finite)."""
         elapsed = (true_ns - self.start_ns) * 1e-9
+        bias = self.gyro_bias
+        if any(self.gyro_drift):
+            bias = tuple(b + d * elapsed for b, d in zip(bias, self.gyro_drift))
         if self.motion == 'wobble':
             obj = sample(elapsed)
             if not self._plain:
                 obj['accel'] = self._vector(obj['accel'].values(), self.accel_noise,
                                             (0.0, 0.0, 0.0))
-                obj['gyro'] = self._vector(obj['gyro'].values(), self.gyro_noise,
-                                           self.gyro_bias)
+                obj['gyro'] = self._vector(obj['gyro'].values(), self.gyro_noise, bias)
         else:
             gravity: Vector = (0.0, 0.0, GRAVITY)
             if self._rate:
                 # The body turned by rate * elapsed; gravity, fixed in the world, turns back.
                 gravity = _rotate(gravity, self._axis, -self._rate * elapsed)
             obj = {'accel': self._vector(gravity, self.accel_noise, (0.0, 0.0, 0.0)),
-                   'gyro': self._vector(self.rotate, self.gyro_noise, self.gyro_bias)}
+                   'gyro': self._vector(self.rotate, self.gyro_noise, bias)}
             if self.temperature:
                 obj['Temp'] = round(41.0 + 0.5 * math.sin(elapsed / 600), 2)
         if not self.temperature:
@@ -813,6 +817,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help='rotate at this body-frame rate in rad/s from rest (implies --still)')
     g.add_argument('--gyro-bias', type=_vector_arg, default=(0.0, 0.0, 0.0), metavar='X,Y,Z',
                    help='gyro bias in rad/s')
+    g.add_argument('--gyro-drift', type=_vector_arg, default=(0.0, 0.0, 0.0), metavar='X,Y,Z',
+                   help='the gyro bias changes by this much per second, in rad/s/s')
     g.add_argument('--gyro-noise', type=float, default=0.0, metavar='STD',
                    help='gyro white noise standard deviation in rad/s')
     g.add_argument('--accel-noise', type=float, default=0.0, metavar='STD',
@@ -844,7 +850,8 @@ def schedules_from_args(args: argparse.Namespace) -> List[Schedule]:
         board = Board(crystal, args.time_field or 't',
                       'still' if args.still or args.rotate else 'wobble',
                       args.rotate or (0.0, 0.0, 0.0), args.gyro_bias, args.gyro_noise,
-                      args.accel_noise, args.seq, seed=args.seed * 1000 + i)
+                      args.accel_noise, args.seq, seed=args.seed * 1000 + i,
+                      gyro_drift=args.gyro_drift)
         out.append(Schedule(board, args.rate, seconds=args.seconds, batch=args.batch,
                             batch_form=args.batch_form, bunch_ms=args.bunch_ms,
                             delay_ms=args.delay_ms, faults=args.faults,

@@ -1,0 +1,306 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The ROS side of the gyro bias: ``~/calibrate``, ``~/gyro_bias``, the file and the diagnostics.
+
+The node creates one :class:`GyroBiasManager` at configure, for its stream, and destroys it at
+cleanup and shutdown. The estimation is pure (:mod:`imu_bridge.gyro_bias`), the subtraction and
+the feeding per sample are the stream's (:class:`~imu_bridge.imu_stream.ImuStream`); this module
+decides when, and tells the world.
+
+Threads. Everything here runs on the executor thread except :meth:`CalibrationWindow.add`, which
+the reader thread calls for every sample while a calibration collects. ``~/calibrate`` is an
+``async`` callback: rclpy runs it as a task, which awaits an rclpy ``Future`` that the node's timer
+completes once the window is over, so the executor goes on serving other services, parameters and
+diagnostics for the whole window (rclpy/executors.py: a pending task is resumed at the start of
+each wait, between the callbacks that become ready).
+"""
+
+import threading
+import time
+from typing import Dict, Optional, Tuple
+
+from geometry_msgs.msg import Vector3Stamped
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from std_srvs.srv import Trigger
+
+from .calibration_file import CalibrationFileError, read_calibration, StoredCalibration
+from .calibration_file import write_calibration
+from .gyro_bias import BiasTracker, Calibration, CalibrationResult
+
+Vector = Tuple[float, float, float]
+POLL_PERIOD_S = 0.1             # how soon a finished window is answered
+TRACK_PUBLISH_PERIOD_S = 1.0    # ~/gyro_bias at most this often while tracking
+BIAS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class CalibrationWindow:
+    """
+    A :class:`Calibration` shared by the reader thread (``add``) and the executor (``finish``).
+
+    The lock is taken only while a calibration runs (the stream feeds nothing otherwise), and
+    makes the hand-over exact: once :meth:`finish` has judged the window, no sample changes it.
+    """
+
+    def __init__(self, calibration: Calibration) -> None:
+        self._calibration = calibration
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def add(self, gyro: Vector, accel: Vector, t_s: float) -> None:
+        """Count one sample (reader thread)."""
+        with self._lock:
+            if not self._closed:
+                self._calibration.add(gyro, accel, t_s)
+
+    def finish(self, now_s: float) -> Optional[CalibrationResult]:
+        """Return the verdict once the window is over at ``now_s``, else None (executor)."""
+        with self._lock:
+            if self._closed or not self._calibration.done(now_s):
+                return None
+            self._closed = True
+            return self._calibration.result()
+
+    def close(self) -> None:
+        """Count no more samples."""
+        with self._lock:
+            self._closed = True
+
+
+class GyroBiasManager:
+    """Calibrate on request or at activate, persist, track, publish and report the gyro bias."""
+
+    def __init__(self, node, stream) -> None:
+        """
+        Read the ``calibration.*`` parameters and the file, and create the ROS entities.
+
+        :param node: the bridge node (parameters, logger, entities).
+        :param stream: the :class:`~imu_bridge.imu_stream.ImuStream` whose bias this is.
+        """
+        self._node = node
+        self._stream = stream
+        self._log = node.get_logger()
+        p = node.get_parameter
+        self._duration = p('calibration.duration_s').value
+        self._max_stddev = p('calibration.max_gyro_stddev').value
+        self._tolerance = p('calibration.accel_tolerance').value
+        self._path = p('calibration.file').value
+        self._on_activate = p('calibration.on_activate').value
+        self._frame_id = p('frame_id').value
+        self._active = False
+        self._auto = False                       # the running window is on_activate's
+        self._window: Optional[CalibrationWindow] = None
+        self._request: Optional[Future] = None   # a ~/calibrate caller waits on it
+        self._setting = False                    # our own set_parameters, not the user's
+        bias = tuple(p('gyro_bias').value)
+        self.source = 'from parameter' if any(bias) else 'no'
+        self.calibrated_at: Optional[float] = None
+        stored = self._read_file()
+        if stored is not None:
+            bias, self.source, self.calibrated_at = stored.gyro_bias, 'from file', \
+                stored.calibrated_at
+            self._set_parameter(bias)
+        tracker = None
+        if p('calibration.track_when_still').value:
+            tracker = BiasTracker(bias, p('calibration.track_alpha').value)
+        stream.tracker = tracker
+        stream.set_gyro_bias(bias)
+        self._tracker = tracker
+        self._published_version = tracker.version if tracker else 0
+        self._published_at = 0.0
+        self._pub = node.create_publisher(Vector3Stamped, '~/gyro_bias', BIAS_QOS)
+        self._service = node.create_service(Trigger, '~/calibrate', self._on_calibrate)
+        self._timer = node.create_timer(POLL_PERIOD_S, self._tick)
+        self._publish()
+
+    # -- the bias ---------------------------------------------------------------------------
+    @property
+    def bias(self) -> Vector:
+        """Return the bias in use, rad/s."""
+        return self._stream.gyro_bias
+
+    def _read_file(self) -> Optional[StoredCalibration]:
+        if not self._path:
+            return None
+        try:
+            stored = read_calibration(self._path)
+        except CalibrationFileError as exc:
+            self._log.warning(f'{exc}; going on with gyro_bias')
+            return None
+        if stored is not None and stored.frame_id and stored.frame_id != self._frame_id:
+            self._log.warning(f'calibration file {self._path} is for frame {stored.frame_id}, '
+                              f'this node publishes {self._frame_id}; using it anyway')
+        return stored
+
+    def _set_parameter(self, bias: Vector) -> None:
+        self._setting = True
+        try:
+            self._node.set_parameters([Parameter('gyro_bias', Parameter.Type.DOUBLE_ARRAY,
+                                                 [float(b) for b in bias])])
+        finally:
+            self._setting = False
+
+    def on_parameter(self, bias) -> None:
+        """Apply a ``gyro_bias`` the user set (executor thread, already validated)."""
+        if self._setting:
+            return
+        self._stream.set_gyro_bias(tuple(bias))
+        self.source = 'from parameter' if any(bias) else 'no'
+        self.calibrated_at = None
+        self._publish()
+
+    def _publish(self) -> None:
+        msg = Vector3Stamped()
+        msg.header.stamp = self._node.get_clock().now().to_msg()
+        msg.header.frame_id = self._frame_id
+        msg.vector.x, msg.vector.y, msg.vector.z = self.bias
+        self._pub.publish(msg)
+        self._published_at = time.monotonic()
+        if self._tracker is not None:
+            self._published_version = self._tracker.version
+
+    # -- calibration ------------------------------------------------------------------------
+    async def _on_calibrate(self, request: Trigger.Request,
+                            response: Trigger.Response) -> Trigger.Response:
+        done = Future()
+        reason = self._start(done)
+        if reason:
+            response.success, response.message = False, f'refused: {reason}'
+            return response
+        response.success, response.message = await done
+        return response
+
+    def _start(self, request: Optional[Future] = None) -> str:
+        """Start a window; return why not, or ''."""
+        if not self._active:
+            return 'not active: a calibration needs samples (activate the node first)'
+        if self._window is not None:
+            return 'a calibration is already running'
+        window = CalibrationWindow(Calibration(self._duration, self._max_stddev,
+                                               self._tolerance, start_s=time.time()))
+        self._window, self._request, self._auto = window, request, request is None
+        self._stream.calibration = window
+        self._log.info(f'calibrating the gyro bias: keep the board still for '
+                       f'{self._duration:g} s')
+        return ''
+
+    def _tick(self) -> None:
+        window = self._window
+        if window is not None:
+            result = window.finish(time.time())
+            if result is not None:
+                self._finish(result, self._end_window())
+        tracker = self._tracker
+        if tracker is not None and tracker.version != self._published_version and \
+                time.monotonic() - self._published_at >= TRACK_PUBLISH_PERIOD_S:
+            self._publish()
+
+    def _end_window(self) -> Optional[Future]:
+        window, self._window = self._window, None
+        if window is not None:
+            window.close()
+        self._stream.calibration = None
+        request, self._request = self._request, None
+        return request
+
+    def _finish(self, result: CalibrationResult, request: Optional[Future]) -> None:
+        auto = self._auto
+        message = result.describe()
+        if result.ok:
+            self._stream.set_gyro_bias(result.bias)
+            self.source, self.calibrated_at = 'yes', time.time()
+            self._set_parameter(result.bias)
+            message += self._save(result)
+            self._publish()
+            self._log.info(message)
+        else:
+            self._log.warning(f'calibration {message}')
+        if request is not None:
+            request.set_result((result.ok, message))
+        if auto and not result.ok and self._active:
+            self._start()           # on_activate: until it succeeds
+
+    def _save(self, result: CalibrationResult) -> str:
+        if not self._path:
+            return ''
+        stored = StoredCalibration(result.bias, self.calibrated_at, result.samples,
+                                   result.stddev, self._frame_id)
+        try:
+            write_calibration(self._path, stored)
+        except CalibrationFileError as exc:
+            self._log.warning(str(exc))
+            return f'; not saved: {exc}'
+        return f'; saved to {self._path}'
+
+    def _abort(self, reason: str) -> None:
+        request = self._request
+        self._end_window()
+        if request is not None and not request.done():
+            request.set_result((False, f'refused: {reason}'))
+
+    # -- lifecycle --------------------------------------------------------------------------
+    def on_activate(self) -> None:
+        """Allow calibrations; start one when ``calibration.on_activate`` asks."""
+        self._active = True
+        if self._on_activate:
+            self._start()
+
+    def on_deactivate(self) -> None:
+        """End a running calibration (refused: no more samples come)."""
+        self._active = False
+        if self._window is not None:
+            self._abort('the node was deactivated')
+
+    def destroy(self) -> None:
+        """Release the entities; a waiting caller is answered."""
+        self._active = False
+        pending = self._request is not None
+        self._abort('the node is being cleaned up')
+        self._stream.tracker = None
+        node = self._node
+        node.destroy_timer(self._timer)
+        node.destroy_publisher(self._pub)
+        if not pending:
+            # A caller's task still has to send its answer through this service: it goes with
+            # the node (only a shutdown or an error can end an active calibration this way).
+            node.destroy_service(self._service)
+
+    # -- diagnostics ------------------------------------------------------------------------
+    def diagnostic_values(self, now_s: float) -> Dict[str, str]:
+        """Return the diagnostics key-values of the gyro bias."""
+        if self.source in ('yes', 'from file'):
+            age = 'unknown' if self.calibrated_at is None \
+                else f'{max(now_s - self.calibrated_at, 0.0):.0f}'
+        else:
+            age = 'never'
+        values = {
+            'gyro bias (rad/s)': ' '.join(f'{b:+.5f}' for b in self.bias),
+            'calibrated': self.source,
+            'calibration age (s)': age,
+        }
+        if self._window is not None:
+            values['calibrating'] = 'yes'
+        return values
+
+    def warning(self) -> str:
+        """Return why the bias deserves a WARN, or ''."""
+        if self.source == 'no' and (self._on_activate or self._tracker is not None):
+            asked = 'calibration.on_activate' if self._on_activate \
+                else 'calibration.track_when_still'
+            return f'gyro not calibrated ({asked} is set)'
+        return ''
