@@ -25,7 +25,9 @@ the reader thread calls for every sample while a calibration collects. ``~/calib
 ``async`` callback: rclpy runs it as a task, which awaits an rclpy ``Future`` that the node's timer
 completes once the window is over, so the executor goes on serving other services, parameters and
 diagnostics for the whole window (rclpy/executors.py: a pending task is resumed at the start of
-each wait, between the callbacks that become ready).
+each wait, between the callbacks that become ready). The service has a reentrant callback group
+of its own: a task holds its group until it ends, and in the node's default (mutually exclusive)
+group it would hold back the timer that ends it, and every other callback, for the whole window.
 """
 
 import threading
@@ -33,6 +35,7 @@ import time
 from typing import Dict, Optional, Tuple
 
 from geometry_msgs.msg import Vector3Stamped
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -124,7 +127,8 @@ class GyroBiasManager:
         self._published_version = tracker.version if tracker else 0
         self._published_at = 0.0
         self._pub = node.create_publisher(Vector3Stamped, '~/gyro_bias', BIAS_QOS)
-        self._service = node.create_service(Trigger, '~/calibrate', self._on_calibrate)
+        self._service = node.create_service(Trigger, '~/calibrate', self._on_calibrate,
+                                            callback_group=ReentrantCallbackGroup())
         self._timer = node.create_timer(POLL_PERIOD_S, self._tick)
         self._publish()
 

@@ -1,0 +1,352 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Gyro bias through the node: ``~/calibrate``, ``gyro_bias``, the file, tracking, the topic.
+
+A simulated board (``imu_bridge.simulator``) plays on a pty in real time, still or turning about
+a level axis, with a known bias and noise; what is checked is what a real subscriber receives on
+``imu_data``, ``~/gyro_bias`` and ``/diagnostics`` and what the services answer.
+"""
+
+import math
+import statistics
+import subprocess
+import threading
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
+from harness import bridge_command, end_process, REPO, wait_until
+from imu_bridge.calibration_file import read_calibration
+from imu_bridge.gyro_bias_node import BIAS_QOS
+from imu_bridge.simulator import Board, Player, Schedule
+import pytest
+from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import GetParameters
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu
+from std_srvs.srv import Trigger
+
+NODE = 'hardware_interface'
+BIAS = (0.021, -0.013, 0.0072)          # rad/s, a few hundredths as MEMS gyros have
+GYRO_NOISE = 0.002                      # rad/s
+ACCEL_NOISE = 0.02                      # m/s^2
+RATE = 100.0
+
+
+def still_board(bias=BIAS, **kwargs) -> Board:
+    return Board(None, motion='still', gyro_bias=bias, gyro_noise=GYRO_NOISE,
+                 accel_noise=ACCEL_NOISE, **kwargs)
+
+
+class Playing:
+    """A board that plays on the pty until stopped (a context manager)."""
+
+    def __init__(self, device, board: Board, seconds: float = 0.0) -> None:
+        self.player = Player(Schedule(board, RATE, seconds=seconds), device)
+
+    def __enter__(self) -> 'Playing':
+        self.player.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.player.stop()
+        assert self.player.error is None, self.player.error
+
+    def join(self, timeout: float = 30.0) -> None:
+        assert self.player.join(timeout), 'the simulated board did not finish'
+
+
+def calibrate_client(ros):
+    """
+    Make the ``~/calibrate`` client before the lifecycle ones, so it is matched when they are.
+
+    A calibration must not be asked for twice, so its answer must not be lost to discovery
+    (see ``RosHarness._lifecycle_ready``).
+    """
+    ros._client_for(Trigger, f'/{NODE}/calibrate')
+
+
+def call(ros, srv_type, name: str, request, timeout: float = 30.0):
+    """Call a service of the node; return a future (answered on the harness's executor)."""
+    client = ros._client_for(srv_type, name)
+    assert client.wait_for_service(timeout_sec=10.0), f'{name} did not appear'
+    future = client.call_async(request)
+    done = threading.Event()
+    future.add_done_callback(lambda _: done.set())
+    return future, done
+
+
+def calibrate(ros, timeout: float = 30.0) -> Trigger.Response:
+    future, done = call(ros, Trigger, f'/{NODE}/calibrate', Trigger.Request())
+    assert done.wait(timeout), '~/calibrate did not answer'
+    return future.result()
+
+
+def get_bias_parameter(ros, timeout: float = 15.0):
+    request = GetParameters.Request(names=['gyro_bias'])
+    response = ros._call(GetParameters, f'/{NODE}/get_parameters', request, timeout,
+                         repeat=True)
+    value = response.values[0]
+    assert value.type == ParameterType.PARAMETER_DOUBLE_ARRAY
+    return tuple(value.double_array_value)
+
+
+def bias_topic(ros):
+    """Subscribe to ``~/gyro_bias`` as a late joiner does (transient local, depth 1)."""
+    return ros.subscribe(Vector3Stamped, f'/{NODE}/gyro_bias', BIAS_QOS)
+
+
+def last_vector(collector):
+    v = collector.messages[-1].vector
+    return (v.x, v.y, v.z)
+
+
+def our_status(collector):
+    """Return the latest status of the node on /diagnostics, or None."""
+    for array in reversed(collector.messages):
+        for status in array.status:
+            if status.name.startswith(f'{NODE}:'):
+                return status
+    return None
+
+
+def values_of(status: DiagnosticStatus):
+    return {kv.key: kv.value for kv in status.values}
+
+
+def start(ros, make_bridge, device, **params):
+    node = make_bridge(serial__port=device.link, **params)
+    calibrate_client(ros)
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    return node
+
+
+def parse_response_bias(message: str):
+    """Read ``gyro bias x +0.02100 y ... rad/s from N samples (stddev a b c rad/s)``."""
+    words = message.split()
+    bias = tuple(float(words[words.index(axis) + 1]) for axis in ('x', 'y', 'z'))
+    samples = int(words[words.index('from') + 1])
+    at = words.index('(stddev')
+    stddev = tuple(float(w) for w in words[at + 1:at + 4])
+    return bias, samples, stddev
+
+
+def close(a, b, tolerance: float) -> bool:
+    return all(abs(x - y) <= tolerance for x, y in zip(a, b))
+
+
+# -- calibrate ------------------------------------------------------------------------------
+def test_a_still_board_is_calibrated_and_imu_data_is_bias_free(ros, device, make_bridge):
+    start(ros, make_bridge, device, calibration__duration_s=3.0)
+    sub = ros.subscribe(Imu, 'imu_data')
+    with Playing(device, still_board()):
+        assert wait_until(lambda: len(sub) > 10, 10), 'no imu_data'
+        assert abs(statistics.fmean(m.angular_velocity.x for m in sub.messages) - BIAS[0]) \
+            < 0.005, 'before the calibration the bias is published'
+        response = calibrate(ros)
+        assert response.success, response.message
+        bias, n_cal, stddev_cal = parse_response_bias(response.message)
+        assert close(bias, BIAS, 0.001), response.message
+        assert get_bias_parameter(ros) == pytest.approx(bias, abs=1e-5)
+        sub.clear()
+        # 2 s of samples, every one published after the bias was set.
+        assert wait_until(lambda: len(sub) >= 2 * RATE + 10, 15)
+    for axis, name in enumerate('xyz'):
+        # The first few may have been published before the bias was set, and be in flight.
+        rates = [getattr(m.angular_velocity, name) for m in sub.messages[10:10 + int(2 * RATE)]]
+        mean = statistics.fmean(rates)
+        # The standard error of the mean of (sample - estimated bias): the window's own noise
+        # and the estimate's, which came from n_cal samples of the same noise.
+        se = math.sqrt(statistics.variance(rates) / len(rates) + stddev_cal[axis] ** 2 / n_cal)
+        assert abs(mean) <= 3 * se, f'{name}: mean {mean:.2e} rad/s, 3 SE {3 * se:.2e}'
+
+
+def test_a_moving_board_is_refused_and_the_bias_stays(ros, device, make_bridge):
+    start(ros, make_bridge, device, calibration__duration_s=2.0, gyro_bias=[0.01, 0.0, 0.0])
+    topic = bias_topic(ros)
+    assert wait_until(lambda: len(topic), 10)
+    # Turning about a level axis: gravity turns in the body frame.
+    with Playing(device, still_board(rotate=(0.4, 0.0, 0.0))):
+        response = calibrate(ros)
+    assert not response.success
+    assert response.message.startswith('refused: moving'), response.message
+    assert get_bias_parameter(ros) == (0.01, 0.0, 0.0)
+    assert last_vector(topic) == (0.01, 0.0, 0.0) and len(topic) == 1
+
+
+def test_calibrate_while_inactive_is_refused_with_a_reason(ros, device, make_bridge):
+    make_bridge(serial__port=device.link)
+    calibrate_client(ros)
+    assert ros.change_state(NODE, 'configure')
+    response = calibrate(ros)
+    assert not response.success
+    assert 'not active' in response.message, response.message
+
+
+def test_services_and_diagnostics_answer_while_a_calibration_runs(ros, device, make_bridge):
+    start(ros, make_bridge, device, calibration__duration_s=6.0)
+    diagnostics = ros.subscribe(DiagnosticArray, '/diagnostics')
+    with Playing(device, still_board()):
+        future, done = call(ros, Trigger, f'/{NODE}/calibrate', Trigger.Request())
+        assert wait_until(lambda: (our_status(diagnostics) is not None and values_of(
+            our_status(diagnostics)).get('calibrating') == 'yes'), 10), \
+            '/diagnostics did not report the running calibration'
+        assert ros.get_state(NODE) == 'active'
+        assert get_bias_parameter(ros) == (0.0, 0.0, 0.0)
+        assert not done.is_set(), 'the calibration ended before the other calls were answered'
+        assert done.wait(30)
+    assert future.result().success, future.result().message
+
+
+# -- the file -------------------------------------------------------------------------------
+def test_the_file_is_written_and_read_at_the_next_configure(ros, device, make_bridge, tmp_path):
+    path = tmp_path / 'calib' / 'gyro.yaml'
+    path.parent.mkdir()
+    node = start(ros, make_bridge, device, calibration__duration_s=2.0,
+                 calibration__file=str(path))
+    with Playing(device, still_board()):
+        response = calibrate(ros)
+    assert response.success and str(path) in response.message, response.message
+    stored = read_calibration(path)
+    assert close(stored.gyro_bias, BIAS, 0.001) and stored.samples > 100
+    assert stored.frame_id == 'imu_link' and stored.calibrated_at is not None
+    assert ros.change_state(NODE, 'deactivate') and ros.change_state(NODE, 'cleanup')
+    node.set_parameters([Parameter('gyro_bias', value=[0.0, 0.0, 0.0])])
+    assert ros.change_state(NODE, 'configure')
+    assert get_bias_parameter(ros) == pytest.approx(stored.gyro_bias, abs=1e-12)
+    values = values_of(_status(node))
+    assert values['calibrated'] == 'from file'
+    assert values['calibration age (s)'] != 'never'
+
+
+def _status(node) -> DiagnosticStatus:
+    from imu_bridge.diagnostics import status
+    return status(node.health(), 'x', 'x', 1.0, 0.0, 0.2)
+
+
+def test_the_file_survives_a_process_restart(ros, device, tmp_path):
+    path = tmp_path / 'gyro.yaml'
+    args = ('-p', f'serial.port:={device.link}', '-p', f'calibration.file:={path}',
+            '-p', 'calibration.duration_s:=2.0')
+    outputs = []
+    calibrate_client(ros)
+    for run in range(2):
+        proc = subprocess.Popen(bridge_command(*args), env=ros.env, cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            assert ros.change_state(NODE, 'configure', timeout=30)
+            if run == 0:
+                assert ros.change_state(NODE, 'activate')
+                with Playing(device, still_board()):
+                    response = calibrate(ros)
+                assert response.success, response.message
+                found, _, _ = parse_response_bias(response.message)
+            else:
+                topic = bias_topic(ros)
+                assert wait_until(lambda: len(topic), 10), 'no ~/gyro_bias'
+                assert last_vector(topic) == pytest.approx(found, abs=1e-5)
+                assert get_bias_parameter(ros) == pytest.approx(found, abs=1e-5)
+        finally:
+            outputs.append(end_process(proc))
+    assert close(read_calibration(path).gyro_bias, BIAS, 0.001), outputs
+
+
+def test_a_corrupt_file_gives_one_warning_and_configure_goes_on(ros, device, tmp_path):
+    path = tmp_path / 'gyro.yaml'
+    path.write_text('gyro_bias: [1, 2\n  - what\n')
+    proc = subprocess.Popen(
+        bridge_command('-p', f'serial.port:={device.link}', '-p', f'calibration.file:={path}',
+                       '-p', 'gyro_bias:=[0.01, 0.02, 0.03]'),
+        env=ros.env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert ros.change_state(NODE, 'configure', timeout=30)
+        topic = bias_topic(ros)
+        assert wait_until(lambda: len(topic), 10), 'no ~/gyro_bias'
+        assert last_vector(topic) == (0.01, 0.02, 0.03)
+    finally:
+        out = end_process(proc)
+    warnings = [line for line in out.splitlines() if 'WARN' in line and str(path) in line]
+    assert len(warnings) == 1, out
+
+
+# -- on activate, tracking, the parameter ---------------------------------------------------
+def test_calibration_on_activate_and_the_warn_until_then(ros, device, make_bridge):
+    node = make_bridge(serial__port=device.link, calibration__on_activate=True,
+                       calibration__duration_s=1.5)
+    calibrate_client(ros)
+    topic = bias_topic(ros)
+    diagnostics = ros.subscribe(DiagnosticArray, '/diagnostics')
+    assert ros.change_state(NODE, 'configure')
+    assert wait_until(lambda: our_status(diagnostics) is not None, 10)
+    status = our_status(diagnostics)
+    assert status.level == DiagnosticStatus.WARN and 'not calibrated' in status.message
+    values = values_of(status)
+    assert values['calibrated'] == 'no' and values['calibration age (s)'] == 'never'
+    assert values['gyro bias (rad/s)'] == '+0.00000 +0.00000 +0.00000'
+    sub = ros.subscribe(Imu, 'imu_data')
+    with Playing(device, still_board()):
+        assert ros.change_state(NODE, 'activate')
+        assert wait_until(lambda: len(topic) and close(last_vector(topic), BIAS, 0.001), 15), \
+            'on_activate did not calibrate'
+        assert len(sub) > 0, 'publishing did not go on while calibrating'
+    assert wait_until(lambda: values_of(our_status(diagnostics))['calibrated'] == 'yes', 5)
+    status = our_status(diagnostics)
+    assert 'not calibrated' not in status.message
+    assert get_bias_parameter(ros) == pytest.approx(last_vector(topic), abs=1e-5)
+    assert values_of(_status(node))['calibration age (s)'] != 'never'
+
+
+def test_tracking_follows_a_drift_while_still_and_holds_while_moving(ros, device, make_bridge):
+    # alpha 0.02 at 100 Hz: a time constant of 0.5 s, a lag of drift * 0.5 s.
+    node = start(ros, make_bridge, device, calibration__track_when_still=True,
+                 calibration__track_alpha=0.02)
+    topic = bias_topic(ros)
+    sub = ros.subscribe(Imu, 'imu_data')
+    drift = (0.0, 0.0, 0.01)                # rad/s per second
+    with Playing(device, still_board(bias=(0.01, 0.0, 0.0), gyro_drift=drift), 5.0) as play:
+        play.join()
+    assert wait_until(lambda: close(node._stream.gyro_bias, (0.01, 0.0, 0.05), 0.01), 5), \
+        node._stream.gyro_bias
+    assert wait_until(lambda: close(last_vector(topic), node._stream.gyro_bias, 0.005), 5)
+    assert len(topic) >= 3, 'the tracked bias was not published as it changed'
+    count = len(sub)
+    assert wait_until(lambda: not wait_until(lambda: len(sub) > count, 0.3), 5)
+    held = node._stream.gyro_bias
+    moving = Board(None, motion='still', rotate=(0.5, 0.0, 0.0), gyro_bias=held,
+                   gyro_noise=GYRO_NOISE, accel_noise=ACCEL_NOISE)
+    received = len(sub)
+    with Playing(device, moving, 2.0) as play:
+        play.join()
+    assert wait_until(lambda: len(sub) >= received + 150, 10)
+    assert node._stream.gyro_bias == held
+
+
+def test_gyro_bias_is_applied_while_active(ros, device, make_bridge):
+    node = start(ros, make_bridge, device)
+    topic = bias_topic(ros)
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert wait_until(lambda: len(topic), 10)
+    result = node.set_parameters([Parameter('gyro_bias', value=list(BIAS))])[0]
+    assert result.successful, result.reason
+    assert wait_until(lambda: len(topic) >= 2, 5)
+    assert last_vector(topic) == BIAS
+    with Playing(device, still_board()):
+        assert wait_until(lambda: len(sub) >= 50, 10)
+    for name in 'xyz':
+        assert abs(statistics.fmean(getattr(m.angular_velocity, name) for m in sub.messages)) \
+            < 0.002
+    assert values_of(_status(node))['calibrated'] == 'from parameter'
+    refused = node.set_parameters([Parameter('gyro_bias', value=[0.0, math.nan, 0.0])])[0]
+    assert not refused.successful and 'finite' in refused.reason
