@@ -141,9 +141,10 @@ PARAMETERS: List[Spec] = [
     Spec('calibration.on_activate', False, 'Calibrate at each activate (the board must be '
          'still); publishing goes on meanwhile with the bias held so far.'),
     Spec('calibration.track_when_still', False, 'Follow a slowly changing bias while the board '
-         'is still (imu_complementary_filter\'s rules); never while it moves.'),
-    Spec('calibration.track_alpha', TRACK_ALPHA, 'Share of each still sample\'s difference taken '
-         'into the tracked bias; time constant 1 / (alpha * rate).', float_range=(1e-6, 1.0)),
+         'is still (the rules of imu_complementary_filter); never while it moves.'),
+    Spec('calibration.track_alpha', TRACK_ALPHA, 'Share of the difference of each still sample '
+         'taken into the tracked bias; time constant 1 / (alpha * rate).',
+         float_range=(1e-6, 1.0)),
     Spec('publish_temperature', True, 'Publish the Temp field as sensor_msgs/Temperature.'),
     Spec('temperature_topic', 'temperature', 'Topic of the sensor_msgs/Temperature messages.'),
     Spec('temperature_rate_hz', 10.0, 'Most Temperature messages per second (each with the stamp '

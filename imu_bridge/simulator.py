@@ -205,8 +205,9 @@ class Board:
     rotation from that rest pose: the gyro reads it and gravity turns in the body frame. On top,
     ``gyro_bias`` (rad/s) and white noise (standard deviations ``gyro_noise`` rad/s,
     ``accel_noise`` m/s^2) from a seeded RNG; ``gyro_drift`` (rad/s per second) moves the bias
-    from ``gyro_bias`` at a constant rate since power-on (a warming board). ``seq=True`` puts the sample's sequence number in
-    ``accel.x`` (an integer) for matching messages. ``crystal=None`` sends no device time.
+    from ``gyro_bias`` at a constant rate since power-on (a warming board). ``seq=True`` puts the
+    sample's sequence number in ``accel.x`` (an integer) for matching messages. ``crystal=None``
+    sends no device time.
     """
 
     def __init__(self, crystal: Optional[Crystal] = None, time_field: str = 't',
