@@ -27,7 +27,7 @@ import logging
 import time
 from typing import Callable, Dict, List
 
-from . import stats, wire
+from . import inproc_bias, stats, wire
 from .procs import Agent, BenchError, Processes, RosControl
 from .streams import Say
 
@@ -127,8 +127,9 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
                     loads(text)
                     publish(prebuilt)
 
+        bias = inproc_bias.cases(stream, on_line, stamp) if stream is not None else {}
         main = _turns({'bridge': bridge, 'floor': floor, 'bridge_read': bridge_read,
-                       'floor_read': floor_read}, rounds, batch)
+                       'floor_read': floor_read, **bias}, rounds, batch)
         reading = parse_reading(LINES[0])
         builder = ImuMessageBuilder('imu_link')
         life_pub = getattr(node, '_imu_pub', None) or floor_pub

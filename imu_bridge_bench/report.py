@@ -96,6 +96,9 @@ def rows() -> List[Row]:
         Row('cost', 'cost per read of 1 line: framer + the above', 'us',
             _get('cost', 'main', 'bridge_read', 'us'), _get('cost', 'main', 'floor_read', 'us'),
             'split + json.loads + publish(prebuilt)'),
+        Row('cost', 'cost per message, still board: gyro bias correction + tracking on', 'us',
+            _get('cost', 'main', 'bias_on', 'us'), _get('cost', 'main', 'bias_off', 'us'),
+            'same lines, bias and tracking off', '<= 1.1 x off', _ratio_at_most(1.1)),
     ]
     out += [Row('cost', f'  piece: {name}', 'us', _get('cost', 'pieces', name, 'us'))
             for name in PIECES]

@@ -29,12 +29,18 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 from harness import bridge_command, end_process, REPO, wait_until
 from imu_bridge.calibration_file import read_calibration
+from imu_bridge.device_clock import Stamper
+from imu_bridge.gyro_bias import BiasTracker
 from imu_bridge.gyro_bias_node import BIAS_QOS
+from imu_bridge.imu_parser import ImuReading
+from imu_bridge.imu_stream import ImuStream
+from imu_bridge.messages import ImuMessageBuilder
 from imu_bridge.simulator import Board, Player, Schedule
 import pytest
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import GetParameters
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
@@ -350,3 +356,50 @@ def test_gyro_bias_is_applied_while_active(ros, device, make_bridge):
     assert values_of(_status(node))['calibrated'] == 'from parameter'
     refused = node.set_parameters([Parameter('gyro_bias', value=[0.0, math.nan, 0.0])])[0]
     assert not refused.successful and 'finite' in refused.reason
+
+
+# -- the per-sample part, without ROS transport ---------------------------------------------
+class _Publisher:
+    def __init__(self) -> None:
+        self.sent = []
+
+    def publish(self, data) -> None:
+        self.sent.append(deserialize_message(data, Imu))
+
+
+class _Window:
+    def __init__(self) -> None:
+        self.samples = []
+
+    def add(self, gyro, accel, t_s) -> None:
+        self.samples.append((gyro, accel, t_s))
+
+
+def test_the_stream_feeds_si_values_and_publishes_them_less_the_bias():
+    builder = ImuMessageBuilder('imu_link', accel_units='g', gyro_units='deg/s',
+                                axes=['y', 'x', '-z'])
+    pub = _Publisher()
+    stream = ImuStream(pub, builder, Stamper('receive', None), None, gyro_bias=BIAS)
+    window = _Window()
+    stream.calibration = window
+    reading = ImuReading((0.0, 0.0, -1.0), (10.0, 20.0, 30.0), None)
+    stream.publish([reading], 5_000_000_000)
+    d = math.pi / 180
+    gyro, accel, t_s = window.samples[0]
+    assert gyro == pytest.approx((20 * d, 10 * d, -30 * d))       # after units and axes
+    assert accel == pytest.approx((0.0, 0.0, 9.80665)) and t_s == 5.0
+    out = pub.sent[0].angular_velocity
+    assert (out.x, out.y, out.z) == pytest.approx(tuple(g - b for g, b in zip(gyro, BIAS)))
+    assert deserialize_message(builder.serialized(reading, 1), Imu).angular_velocity == \
+        builder.fill(reading, 1).angular_velocity
+
+
+def test_the_tracked_bias_reaches_the_builder():
+    builder = ImuMessageBuilder('imu_link')
+    stream = ImuStream(_Publisher(), builder, Stamper('receive', None), None)
+    stream.tracker = BiasTracker((0.0, 0.0, 0.0), alpha=0.5)
+    still = ImuReading((0.0, 0.0, 9.80665), (0.01, 0.0, 0.0), None)
+    stream.publish([still, still, still], 1)
+    assert builder.gyro_bias == stream.gyro_bias and 0.0 < builder.gyro_bias[0] < 0.01
+    stream.set_gyro_bias((0.1, 0.2, 0.3))
+    assert builder.gyro_bias == stream.gyro_bias == (0.1, 0.2, 0.3)
