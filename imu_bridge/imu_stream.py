@@ -66,7 +66,6 @@ class ImuStream:
         # Set and cleared by the executor thread, read once per message by the reader thread.
         self.calibration = None
         self.tracker = None
-        self._tracked = -1          # the tracker version the builder's bias is from
 
     def publish(self, readings: Sequence[ImuReading], receive_ns: int) -> None:
         """Stamp the samples of one message and publish each that gets a stamp."""
@@ -78,9 +77,7 @@ class ImuStream:
         for reading, stamp in zip(readings, stamps):
             if stamp is None:
                 continue
-            if feeding:
-                self._feed(reading, stamp)
-            imu_publish(serialized(reading, stamp))
+            imu_publish(self._feed(reading, stamp) if feeding else serialized(reading, stamp))
             if temp is not None and reading.temperature is not None \
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
@@ -105,18 +102,21 @@ class ImuStream:
         tracker = self.tracker
         return tracker.bias if tracker is not None else self._imu.gyro_bias
 
-    def _feed(self, reading: ImuReading, stamp_ns: int) -> None:
-        # Reader thread, only while a calibration runs or the bias is tracked.
-        gyro, accel = self._imu.si(reading)
+    def _feed(self, reading: ImuReading, stamp_ns: int) -> bytes:
+        # Reader thread, only while a calibration runs or the bias is tracked: feed the SI
+        # values, then serialize them (converted once), less the bias as it is now.
+        imu = self._imu
+        gyro, accel = imu.si(reading)
         calibration = self.calibration
         if calibration is not None:
             calibration.add(gyro, accel, stamp_ns * 1e-9)
         tracker = self.tracker
         if tracker is not None:
+            # Steady samples move the bias and a set_bias is taken up here: either way the
+            # builder gets it (reading one property costs less than comparing versions).
             tracker.update(gyro, accel)
-            if tracker.version != self._tracked:
-                self._tracked = tracker.version
-                self._imu.gyro_bias = tracker.bias
+            imu.gyro_bias = tracker.bias
+        return imu.serialized_si(gyro, accel, stamp_ns)
 
     def time_values(self, now_ns: int) -> Dict[str, str]:
         """Return the diagnostics key-values of the sample time."""

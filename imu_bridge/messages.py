@@ -159,6 +159,17 @@ class ImuMessageBuilder:
         return bytes(buf)
 
 
+    def serialized_si(self, gyro: Tuple[float, float, float], accel: Tuple[float, float, float],
+                      stamp_ns: int) -> bytes:
+        """Return the CDR bytes for vectors :meth:`si` gave (the bias is subtracted here)."""
+        buf, (stamp_at, gyro_at, accel_at, pack_stamp, pack_vector) = self._cdr, self._offsets
+        pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
+        bx, by, bz = self.gyro_bias
+        pack_vector(buf, gyro_at, gyro[0] - bx, gyro[1] - by, gyro[2] - bz)
+        pack_vector(buf, accel_at, *accel)
+        return bytes(buf)
+
+
 def _cdr_template(msg: Imu):
     """
     Serialize ``msg`` once and find where its stamp and vectors sit in the bytes.

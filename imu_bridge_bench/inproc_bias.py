@@ -72,4 +72,4 @@ def cases(stream, on_line: Callable[[bytes, int], None], stamp: int) -> Dict[str
             stream.tracker = None
             stream.set_gyro_bias((0.0, 0.0, 0.0))
 
-    return {'bias_off': bias_off, 'bias_on': bias_on}
+    return {'bias_on': bias_on, 'bias_off': bias_off}
