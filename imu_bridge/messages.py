@@ -158,7 +158,6 @@ class ImuMessageBuilder:
         pack_vector(buf, accel_at, v[ax] * sx, v[ay] * sy, v[az] * sz)
         return bytes(buf)
 
-
     def serialized_si(self, gyro: Tuple[float, float, float], accel: Tuple[float, float, float],
                       stamp_ns: int) -> bytes:
         """Return the CDR bytes for vectors :meth:`si` gave (the bias is subtracted here)."""
