@@ -403,3 +403,13 @@ def test_the_tracked_bias_reaches_the_builder():
     assert builder.gyro_bias == stream.gyro_bias and 0.0 < builder.gyro_bias[0] < 0.01
     stream.set_gyro_bias((0.1, 0.2, 0.3))
     assert builder.gyro_bias == stream.gyro_bias == (0.1, 0.2, 0.3)
+
+
+def test_the_simulator_drifts_its_bias_from_the_command_line():
+    from imu_bridge.simulator import build_parser, schedules_from_args
+    args = build_parser().parse_args(['--still', '--gyro-bias', '0.01,0,0',
+                                      '--gyro-drift', '0,0,0.002'])
+    board = schedules_from_args(args)[0].board
+    board.start(0)
+    gyro = board.reading(5_000_000_000)['gyro']
+    assert (gyro['x'], gyro['y'], gyro['z']) == pytest.approx((0.01, 0.0, 0.01))
