@@ -211,6 +211,8 @@ def test_services_and_diagnostics_answer_while_a_calibration_runs(ros, device, m
             '/diagnostics did not report the running calibration'
         assert ros.get_state(NODE) == 'active'
         assert get_bias_parameter(ros) == (0.0, 0.0, 0.0)
+        second = calibrate(ros)
+        assert not second.success and 'already running' in second.message, second.message
         assert not done.is_set(), 'the calibration ended before the other calls were answered'
         assert done.wait(30)
     assert future.result().success, future.result().message
