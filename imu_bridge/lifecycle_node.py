@@ -53,6 +53,7 @@ from .device_clock import DeviceClock, Stamper
 from .diagnostics import Health, status
 from .errors import TransportError
 from .fleet import Fleet
+from .gyro_bias_node import GyroBiasManager
 from .hardware_interface import fleet_level, HardwareInterface, InterfaceConfig, MqttSettings
 from .imu_stream import ImuStream
 from .messages import covariance, ImuMessageBuilder, TemperatureMessageBuilder
@@ -77,6 +78,7 @@ class ImuBridgeNode(LifecycleNode):
         self._diag_pub = None
         self._diag_timer = None
         self._command_sub = None
+        self._gyro_bias: Optional[GyroBiasManager] = None
         self._state = 'unconfigured'
         self._rate_window = (0.0, 0)         # (monotonic time, published) of the last tick
         self._rate_hz = 0.0
@@ -93,7 +95,7 @@ class ImuBridgeNode(LifecycleNode):
             spec = SPECS.get(param.name)
             if spec is None:
                 continue
-            if self._state != 'unconfigured':
+            if self._state != 'unconfigured' and not spec.live:
                 return SetParametersResult(
                     successful=False,
                     reason=f'{param.name} is read at configure; run cleanup first '
@@ -103,6 +105,8 @@ class ImuBridgeNode(LifecycleNode):
                 return SetParametersResult(successful=False, reason=reason)
         for param in params:
             self._refused.pop(param.name, None)
+            if param.name == 'gyro_bias' and self._gyro_bias is not None:
+                self._gyro_bias.on_parameter(param.value)
         return SetParametersResult(successful=True)
 
     def _param(self, name: str):
@@ -207,6 +211,8 @@ class ImuBridgeNode(LifecycleNode):
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
             self._command_sub = self.create_subscription(
                 String, self._param('command_topic'), self._on_command, 10)
+            if self._stream is not None:      # fleet mode: no per-device calibration (yet)
+                self._gyro_bias = GyroBiasManager(self, self._stream)
         except Exception as exc:    # noqa: B902 -- report every failure, leave nothing open
             self.get_logger().error(f'configure failed: {exc}')
             self.release()
@@ -228,6 +234,8 @@ class ImuBridgeNode(LifecycleNode):
             super().on_deactivate(state)
             return FAILURE
         self._state = 'active'
+        if self._gyro_bias is not None:
+            self._gyro_bias.on_activate()
         self._rate_window = (time.monotonic(), self.published)
         topic = self._imu_pub.topic_name if self._imu_pub is not None else \
             f'<device>/imu_data for {self._hw.config.mqtt.topic}'
@@ -237,6 +245,8 @@ class ImuBridgeNode(LifecycleNode):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop reading; no message is published once this returns."""
         try:
+            if self._gyro_bias is not None:
+                self._gyro_bias.on_deactivate()
             self._hw.stop()
         except Exception as exc:    # noqa: B902
             # FAILURE would leave it 'active' with dispatching already off: an error instead,
@@ -274,6 +284,9 @@ class ImuBridgeNode(LifecycleNode):
                 hw.close()
             except Exception as exc:    # noqa: B902 -- releasing must go on
                 self.get_logger().error(f'closing the device failed: {exc}')
+        gyro_bias, self._gyro_bias = self._gyro_bias, None
+        if gyro_bias is not None:
+            gyro_bias.destroy()
         stream, self._stream = self._stream, None
         if stream is not None:
             self._published_before += stream.published
@@ -334,6 +347,9 @@ class ImuBridgeNode(LifecycleNode):
         extra['batch samples'] = str(hw.counters.batch_samples)
         if self._fleet is not None:
             extra.update(self._fleet.summary())
+        gyro_bias = self._gyro_bias
+        if gyro_bias is not None:
+            extra.update(gyro_bias.diagnostic_values(now / 1e9))
         return Health(
             transport=hw.transport, address=hw.config.address, state=self._state,
             connected=hw.link_up, link_detail=hw.link_detail, received=hw.counters.received,
@@ -341,7 +357,8 @@ class ImuBridgeNode(LifecycleNode):
             bytes_discarded=hw.framer.bytes_discarded, reconnects=hw.reconnects,
             rate_hz=self._rate_hz,
             age_s=(now - last) / 1e9 if last else float('inf'),
-            parse_errors=dict(hw.counters.parse_errors), extra=extra)
+            parse_errors=dict(hw.counters.parse_errors), extra=extra,
+            warning=gyro_bias.warning() if gyro_bias is not None else '')
 
     def _publish_diagnostics(self) -> None:
         self._measure_rate()
