@@ -179,6 +179,8 @@ def test_colcon_test_runs_the_suite(workspace):
     assert set(skipped) == set(skips), f'skipped {sorted(skipped)}, expected {sorted(skips)}'
     for name, words in skips.items():
         assert words in skipped[name], f'{name} skipped for another reason: {skipped[name]}'
+    # A skipif test is collected and then skipped; a module that skips whole is not collected.
     ran = {name for name, (outcome, _) in results.items() if outcome == 'passed'}
-    assert ran == expected, f'collected, not run: {sorted(expected - ran)}; run, not ' \
-                            f'collected: {sorted(ran - expected)}'
+    assert expected - set(skipped) == ran, \
+        f'collected, not run: {sorted(expected - set(skipped) - ran)}; run, not collected: ' \
+        f'{sorted(ran - expected)}'
