@@ -45,13 +45,16 @@ def _turns(cases: Dict[str, Callable[[int], None]], rounds: int, batch: int) -> 
     Run every case ``rounds`` times in turn; return per-message microseconds.
 
     ``us`` is the median over the rounds, ``best_us`` the fastest round: on a shared machine the
-    least disturbed round is the better estimate of what the code itself costs.
+    least disturbed round is the better estimate of what the code itself costs. Every other round
+    runs the cases in reverse order, so that no case always follows the same one (a case that
+    leaves the DDS writer busy slows the next).
     """
     samples: Dict[str, List[float]] = {name: [] for name in cases}
-    for name, function in cases.items():          # warm-up
+    order = list(cases.items())
+    for name, function in order:                  # warm-up
         function(batch // 4)
-    for _ in range(rounds):
-        for name, function in cases.items():
+    for round_ in range(rounds):
+        for name, function in (order if round_ % 2 == 0 else order[::-1]):
             samples[name].append(_per_message(function, batch))
     return {name: {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
             for name, values in samples.items()}
