@@ -22,6 +22,7 @@ against the floor ``json.loads`` of the same line + ``publish()`` of a message b
 in batches taken in turn, so that drift on this shared machine hits both alike.
 """
 
+import contextlib
 import json
 import logging
 import time
@@ -60,16 +61,18 @@ def _turns(cases: Dict[str, Callable[[int], None]], rounds: int, batch: int) -> 
             for name, values in samples.items()}
 
 
-def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
-                     params: Dict[str, str]) -> Dict:
+@contextlib.contextmanager
+def active_bridge(ros: RosControl, name: str, params: Dict[str, str]):
     """
-    Measure the bridge's per-message path against its floor, and the pieces of it.
+    Bring an in-process bridge on a bench pty to active, beside a plain floor publisher.
+
+    Both publish on ``imu_data`` and are matched by the measuring subscriber before this yields;
+    everything is shut down and closed afterwards.
 
     :param params: bridge parameters (``--bridge-param``), values in ROS's YAML syntax.
+    :return: (the yield) the node and the floor publisher.
     """
-    from imu_bridge.imu_parser import parse_reading
     from imu_bridge.lifecycle_node import ImuBridgeNode
-    from imu_bridge.messages import ImuMessageBuilder
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -79,12 +82,11 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
     device = wire.PtyWire()
     overrides = [Parameter('serial.port', value=device.path)]
     overrides += [Parameter(key, value=yaml.safe_load(value)) for key, value in params.items()]
-    node = ImuBridgeNode('imu_bench_inproc', context=ros.context, parameter_overrides=overrides)
+    node = ImuBridgeNode(name, context=ros.context, parameter_overrides=overrides)
     try:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS or \
                 node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
             raise BenchError('the in-process bridge did not become active')
-        hw = node.hardware
         floor_pub = node.create_publisher(
             Imu, 'imu_data', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         deadline = time.monotonic() + 15.0
@@ -93,6 +95,26 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
                 raise BenchError('the measuring subscriber did not match the in-process bridge')
             time.sleep(0.05)
         time.sleep(0.5)            # let the lifecycle publisher match too
+        yield node, floor_pub
+    finally:
+        node.trigger_shutdown()
+        node.destroy_node()
+        device.close()
+
+
+def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
+                     params: Dict[str, str]) -> Dict:
+    """
+    Measure the bridge's per-message path against its floor, and the pieces of it.
+
+    :param params: bridge parameters (``--bridge-param``), values in ROS's YAML syntax.
+    """
+    from imu_bridge.imu_parser import parse_reading
+    from imu_bridge.messages import ImuMessageBuilder
+    from sensor_msgs.msg import Imu
+
+    with active_bridge(ros, 'imu_bench_inproc', params) as (node, floor_pub):
+        hw = node.hardware
         prebuilt = Imu()
         prebuilt.header.frame_id = 'imu_link'
         loads, publish = json.loads, floor_pub.publish
@@ -156,10 +178,6 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
             f'{main["floor"]["us"]:.1f} us ({path})')
         return {'path': path, 'main': main, 'pieces': parts,
                 'published': getattr(node, 'published', None)}
-    finally:
-        node.trigger_shutdown()
-        node.destroy_node()
-        device.close()
 
 
 def stop_read(procs: Processes, stops: int, say: Say) -> Dict:

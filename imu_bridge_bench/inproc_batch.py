@@ -32,6 +32,7 @@ import time
 from typing import Callable, Dict, List, Tuple
 
 from . import stats, wire
+from .inproc import active_bridge
 from .procs import BenchError, RosControl
 from .streams import Say
 
@@ -77,34 +78,13 @@ def batch_cost(ros: RosControl, rounds: int, samples: int, say: Say,
     :return: per case the median and fastest per-sample microseconds; ``not_measured`` the
         batch sizes this bridge does not take, and why.
     """
-    from imu_bridge.lifecycle_node import ImuBridgeNode
-    from rclpy.lifecycle import TransitionCallbackReturn
-    from rclpy.parameter import Parameter
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
-    import yaml
-    device = wire.PtyWire()
-    overrides = [Parameter('serial.port', value=device.path)]
-    overrides += [Parameter(key, value=yaml.safe_load(value)) for key, value in params.items()]
-    node = ImuBridgeNode('imu_bench_batch_cost', context=ros.context,
-                         parameter_overrides=overrides)
-    try:
-        if node.trigger_configure() != TransitionCallbackReturn.SUCCESS or \
-                node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-            raise BenchError('the in-process bridge did not become active')
+    with active_bridge(ros, 'imu_bench_batch_cost', params) as (node, floor_pub):
         hw = node.hardware
         on_line = getattr(hw, '_on_line', None)
         if on_line is None:
             raise BenchError('HardwareInterface._on_line not found: the per-message path moved')
-        floor_pub = node.create_publisher(
-            Imu, 'imu_data', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-        deadline = time.monotonic() + 15.0
-        while floor_pub.get_subscription_count() < 1 or node.count_subscribers('imu_data') < 1:
-            if time.monotonic() > deadline:
-                raise BenchError('the measuring subscriber did not match the in-process bridge')
-            time.sleep(0.05)
-        time.sleep(0.5)            # let the lifecycle publisher match too
         prebuilt = Imu()
         prebuilt.header.frame_id = 'imu_link'
         loads, publish = json.loads, floor_pub.publish
@@ -164,7 +144,3 @@ def batch_cost(ros: RosControl, rounds: int, samples: int, say: Say,
         if any(shortfall.values()):
             say(f'per-sample cost: samples not published during the rounds: {shortfall}')
         return out
-    finally:
-        node.trigger_shutdown()
-        node.destroy_node()
-        device.close()
