@@ -29,7 +29,6 @@ the same run, so that they do not share the CPU.
 
 from collections import Counter
 import json
-import os
 from pathlib import Path
 import signal
 import subprocess
@@ -39,7 +38,7 @@ import time
 from typing import Dict, List
 
 from . import stats
-from .procs import _end_group, BenchError, Broker, Processes, REPO, RosControl
+from .procs import _end_group, BenchError, Broker, Processes, REPO, RosControl, start_bridge
 from .streams import Say
 
 RATE_HZ = 100.0
@@ -61,11 +60,7 @@ class _Node:
                 '-p', 'autostart:=true']
         for key, value in params.items():
             args += ['-p', f'{key}:={value}']
-        with procs.log(name) as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, '-m', 'imu_bridge.lifecycle_node', '--ros-args', *args],
-                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-                env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
+        self.proc = start_bridge(procs, name, args)
         procs.add(self)
         self.name = name
         self.pid = self.proc.pid

@@ -269,6 +269,15 @@ class RosControl:
         return '<bench rclpy context>'
 
 
+def start_bridge(procs: 'Processes', name: str, ros_args: List[str]) -> subprocess.Popen:
+    """Start ``python -m imu_bridge.lifecycle_node --ros-args ...`` in a session of its own."""
+    with procs.log(name) as log:
+        return subprocess.Popen(
+            [sys.executable, '-m', 'imu_bridge.lifecycle_node', '--ros-args', *ros_args],
+            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
+            env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
+
+
 class Bridge:
     """The real node, ``python -m imu_bridge.lifecycle_node``, driven through its services."""
 
@@ -282,11 +291,7 @@ class Bridge:
             if isinstance(value, bool):
                 value = 'true' if value else 'false'
             args += ['-p', f'{key}:={value}']
-        with procs.log(name) as log:
-            self.proc = subprocess.Popen(
-                [sys.executable, '-m', 'imu_bridge.lifecycle_node', '--ros-args', *args],
-                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-                env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
+        self.proc = start_bridge(procs, name, args)
         procs.add(self)
         self._procs = procs
         self.pid = self.proc.pid
