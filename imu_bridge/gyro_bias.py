@@ -348,19 +348,21 @@ class BiasTracker:
         # | |a| - g | <= t compared as squares, to spare a square root per sample.
         self._norm2_low = max(gravity - accel_threshold, 0.0) ** 2
         self._norm2_high = (gravity + accel_threshold) ** 2
-        self._bias = _vector('bias', bias)
-        self._previous = (math.inf, math.inf, math.inf)
+        # The state is kept in scalars, not tuples: step() runs for every published sample
+        # while tracking is on, and builds no object (the bench's <= 1.1 x cost figure).
+        self.bias_x, self.bias_y, self.bias_z = _vector('bias', bias)
+        self._px = self._py = self._pz = math.inf         # the previous sample's gyro
         self._version = 0
-        # set_bias from any thread: (request number, bias), taken up by the next update.
+        # set_bias from any thread: (request number, bias), taken up by the next step.
         self._numbers = itertools.count(1)
-        self._request = (0, self._bias)
+        self._request = (0, (self.bias_x, self.bias_y, self.bias_z))
         self._taken = 0
 
     @property
     def bias(self) -> Vector:
         """Return the current bias, rad/s per axis (one set by :meth:`set_bias` at once)."""
         number, bias = self._request
-        return bias if number != self._taken else self._bias
+        return bias if number != self._taken else (self.bias_x, self.bias_y, self.bias_z)
 
     @property
     def version(self) -> int:
@@ -387,7 +389,7 @@ class BiasTracker:
 
     def forget_previous(self) -> None:
         """Forget the previous sample (after a gap: a reconnect, lost messages); feeding thread."""
-        self._previous = (math.inf, math.inf, math.inf)
+        self._px = self._py = self._pz = math.inf
 
     def update(self, gyro: Vector, accel: Vector) -> bool:
         """
@@ -398,31 +400,38 @@ class BiasTracker:
         :return: whether the sample was steady, so the bias took ``alpha`` of its difference
             (False: the board moves, the bias is unchanged).
         """
+        return self.step(gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2])
+
+    def step(self, gx: float, gy: float, gz: float, ax: float, ay: float, az: float) -> bool:
+        """
+        Do what :meth:`update` does, for one sample given as six numbers.
+
+        Afterwards ``bias_x``, ``bias_y`` and ``bias_z`` hold the bias to subtract from this
+        sample (a :meth:`set_bias` is taken up first). The feeding thread's per-sample call.
+        """
         if self._request[0] != self._taken:
             self._take_request()
-        gx, gy, gz = gyro
-        px, py, pz = self._previous
-        self._previous = (gx, gy, gz)
-        ax, ay, az = accel
+        px, py, pz = self._px, self._py, self._pz
+        self._px, self._py, self._pz = gx, gy, gz
         # Each test is written so that NaN fails it (a comparison with NaN is False).
         if not self._norm2_low <= ax * ax + ay * ay + az * az <= self._norm2_high:
             return False
         d = self.delta_threshold
         if not (-d <= gx - px <= d and -d <= gy - py <= d and -d <= gz - pz <= d):
             return False
-        bx, by, bz = self._bias
+        bx, by, bz = self.bias_x, self.bias_y, self.bias_z
         ex, ey, ez = gx - bx, gy - by, gz - bz
         w = self.angular_threshold
         if not (-w <= ex <= w and -w <= ey <= w and -w <= ez <= w):
             return False
         a = self.alpha
-        self._bias = (bx + a * ex, by + a * ey, bz + a * ez)
+        self.bias_x, self.bias_y, self.bias_z = bx + a * ex, by + a * ey, bz + a * ez
         self._version += 1
         return True
 
     def _take_request(self) -> None:
         number, bias = self._request
-        self._bias = bias
+        self.bias_x, self.bias_y, self.bias_z = bias
         self._taken = number
         self._version += 1
 

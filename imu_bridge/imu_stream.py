@@ -20,10 +20,10 @@ reader thread for every message: it stamps the message's samples (device clock o
 see :mod:`imu_bridge.device_clock`), then publishes an ``Imu`` per sample and a ``Temperature``
 within the temperature rate. The publishers are passed in, so this module creates no ROS entity.
 
-Gyro bias: the builder subtracts ``imu.gyro_bias``. While :attr:`ImuStream.calibration` (any object
-with ``add(gyro, accel, t_s)``) or :attr:`ImuStream.tracker` (a
-:class:`~imu_bridge.gyro_bias.BiasTracker`) is set, each sample is also fed to them in SI and
-output axes, before the bias; with neither set, the per-sample cost is one test per message.
+Gyro bias: the builder subtracts ``imu.gyro_bias``, or, while :attr:`ImuStream.tracker` (a
+:class:`~imu_bridge.gyro_bias.BiasTracker`) is set, the bias the tracker holds after it took the
+sample. While :attr:`ImuStream.calibration` (any object with ``add(gyro, accel, t_s)``) is set,
+each sample is also fed to it in SI and output axes, before the bias.
 """
 
 from typing import Dict, Optional, Sequence, Tuple
@@ -69,7 +69,7 @@ class ImuStream:
         imu.gyro_bias = tuple(float(b) for b in gyro_bias)
         # Set and cleared by the executor thread, read once per message by the reader thread.
         self.calibration = None
-        self.tracker = None
+        self._tracker = None
 
     def publish(self, readings: Sequence[ImuReading], receive_ns: int) -> None:
         """Stamp the samples of one message and publish each that gets a stamp."""
@@ -82,11 +82,14 @@ class ImuStream:
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
         imu_publish, serialized = self._imu_pub.publish, self._imu.serialized
         temp = self._temp
-        feeding = self.calibration is not None or self.tracker is not None
+        calibration, tracker = self.calibration, self.tracker
         for reading, stamp in zip(readings, stamps):
             if stamp is None:
                 continue
-            imu_publish(self._feed(reading, stamp) if feeding else serialized(reading, stamp))
+            if calibration is None:
+                imu_publish(serialized(reading, stamp, tracker))
+            else:
+                imu_publish(self._feed(reading, stamp, calibration, tracker))
             if temp is not None and reading.temperature is not None \
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
@@ -102,6 +105,18 @@ class ImuStream:
         """Return the stream's publishers: ``Imu``'s first, then ``Temperature``'s if any."""
         return tuple(p for p in (self._imu_pub, self._temp_pub) if p is not None)
 
+    @property
+    def tracker(self):
+        """Return the :class:`~imu_bridge.gyro_bias.BiasTracker` that follows the bias, or None."""
+        return self._tracker
+
+    @tracker.setter
+    def tracker(self, tracker) -> None:
+        # When tracking ends, the bias it reached stays in use.
+        old, self._tracker = self._tracker, tracker
+        if old is not None and tracker is None:
+            self._imu.gyro_bias = old.bias
+
     def set_gyro_bias(self, bias: Tuple[float, float, float]) -> None:
         """Use ``bias`` (rad/s) from the next sample on; from any thread."""
         bias = tuple(float(b) for b in bias)
@@ -116,21 +131,16 @@ class ImuStream:
         tracker = self.tracker
         return tracker.bias if tracker is not None else self._imu.gyro_bias
 
-    def _feed(self, reading: ImuReading, stamp_ns: int) -> bytes:
-        # Reader thread, only while a calibration runs or the bias is tracked: feed the SI
+    def _feed(self, reading: ImuReading, stamp_ns: int, calibration, tracker) -> bytes:
+        # Reader thread, only while a calibration runs: feed it (and the tracker) the SI
         # values, then serialize them (converted once), less the bias as it is now.
         imu = self._imu
         gyro, accel = imu.si(reading)
-        calibration = self.calibration
-        if calibration is not None:
-            calibration.add(gyro, accel, stamp_ns * 1e-9)
-        tracker = self.tracker
-        if tracker is not None:
-            # Steady samples move the bias and a set_bias is taken up here: either way the
-            # builder gets it (reading one property costs less than comparing versions).
-            tracker.update(gyro, accel)
-            imu.gyro_bias = tracker.bias
-        return imu.serialized_si(gyro, accel, stamp_ns)
+        calibration.add(gyro, accel, stamp_ns * 1e-9)
+        if tracker is None:
+            return imu.serialized_si(gyro, accel, stamp_ns, imu.gyro_bias)
+        tracker.update(gyro, accel)
+        return imu.serialized_si(gyro, accel, stamp_ns, tracker.bias)
 
     def time_values(self, now_ns: int) -> Dict[str, str]:
         """Return the diagnostics key-values of the sample time."""

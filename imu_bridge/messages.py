@@ -141,29 +141,40 @@ class ImuMessageBuilder:
         out.x, out.y, out.z = v[ax] * sx - bx, v[ay] * sy - by, v[az] * sz - bz
         return self.msg
 
-    def serialized(self, reading: ImuReading, stamp_ns: int) -> bytes:
+    def serialized(self, reading: ImuReading, stamp_ns: int, tracker=None) -> bytes:
         """
         Return the CDR bytes of the message :meth:`fill` would give, for ``publish(bytes)``.
 
         A test checks that these bytes deserialize to exactly what :meth:`fill` builds.
+
+        :param tracker: None, or a :class:`~imu_bridge.gyro_bias.BiasTracker` that follows the
+            bias: it takes the sample (SI, output axes) through ``step``, and the bias it then
+            holds is subtracted instead of :attr:`gyro_bias`. Six numbers are passed, not
+            vectors, so tracking builds no object per sample.
         """
         buf, (stamp_at, gyro_at, accel_at, pack_stamp, pack_vector) = self._cdr, self._offsets
         pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
-        (ax, sx), (ay, sy), (az, sz) = self._gyro_map
+        (i, si), (j, sj), (k, sk) = self._gyro_map
         v = reading.gyro
-        bx, by, bz = self.gyro_bias
-        pack_vector(buf, gyro_at, v[ax] * sx - bx, v[ay] * sy - by, v[az] * sz - bz)
-        (ax, sx), (ay, sy), (az, sz) = self._accel_map
+        gx, gy, gz = v[i] * si, v[j] * sj, v[k] * sk
+        (i, si), (j, sj), (k, sk) = self._accel_map
         v = reading.accel
-        pack_vector(buf, accel_at, v[ax] * sx, v[ay] * sy, v[az] * sz)
+        ax, ay, az = v[i] * si, v[j] * sj, v[k] * sk
+        if tracker is None:
+            bx, by, bz = self.gyro_bias
+        else:
+            tracker.step(gx, gy, gz, ax, ay, az)
+            bx, by, bz = tracker.bias_x, tracker.bias_y, tracker.bias_z
+        pack_vector(buf, gyro_at, gx - bx, gy - by, gz - bz)
+        pack_vector(buf, accel_at, ax, ay, az)
         return bytes(buf)
 
     def serialized_si(self, gyro: Tuple[float, float, float], accel: Tuple[float, float, float],
-                      stamp_ns: int) -> bytes:
-        """Return the CDR bytes for vectors :meth:`si` gave (the bias is subtracted here)."""
+                      stamp_ns: int, bias: Tuple[float, float, float]) -> bytes:
+        """Return the CDR bytes for vectors :meth:`si` gave, less ``bias`` (rad/s)."""
         buf, (stamp_at, gyro_at, accel_at, pack_stamp, pack_vector) = self._cdr, self._offsets
         pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
-        bx, by, bz = self.gyro_bias
+        bx, by, bz = bias
         pack_vector(buf, gyro_at, gyro[0] - bx, gyro[1] - by, gyro[2] - bz)
         pack_vector(buf, accel_at, *accel)
         return bytes(buf)

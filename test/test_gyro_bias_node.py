@@ -396,15 +396,30 @@ def test_the_stream_feeds_si_values_and_publishes_them_less_the_bias():
         builder.fill(reading, 1).angular_velocity
 
 
-def test_the_tracked_bias_reaches_the_builder():
-    builder = ImuMessageBuilder('imu_link')
-    stream = ImuStream(_Publisher(), builder, Stamper('receive', None), None)
+def test_each_sample_is_published_less_the_bias_tracked_up_to_it():
+    pub = _Publisher()
+    builder = ImuMessageBuilder('imu_link', gyro_units='deg/s', axes=('y', 'x', '-z'))
+    stream = ImuStream(pub, builder, Stamper('receive', None), None)
     stream.tracker = BiasTracker((0.0, 0.0, 0.0), alpha=0.5)
-    still = ImuReading((0.0, 0.0, 9.80665), (0.01, 0.0, 0.0), None)
+    d = math.pi / 180
+    still = ImuReading((0.0, 0.0, -9.80665), (0.0, 0.5, 0.0), None)     # 0.5 deg/s on x out
     stream.publish([still, still, still], 1)
-    assert builder.gyro_bias == stream.gyro_bias and 0.0 < builder.gyro_bias[0] < 0.01
+    # First sample: no previous one, not steady; then the bias halves the gap each time.
+    got = [m.angular_velocity.x for m in pub.sent]
+    assert got == pytest.approx([0.5 * d, 0.25 * d, 0.125 * d])
+    assert stream.gyro_bias == pytest.approx((0.375 * d, 0.0, 0.0))
+    assert all(m.angular_velocity.y == m.angular_velocity.z == 0.0 for m in pub.sent)
+    assert all(m.linear_acceleration.z == pytest.approx(9.80665) for m in pub.sent)
     stream.set_gyro_bias((0.1, 0.2, 0.3))
-    assert builder.gyro_bias == stream.gyro_bias == (0.1, 0.2, 0.3)
+    assert stream.gyro_bias == (0.1, 0.2, 0.3)
+    moving = ImuReading((0.0, 0.0, -9.80665), (90.0, 0.0, 0.0), None)  # not steady: held
+    stream.publish([moving], 2)
+    out = pub.sent[-1].angular_velocity
+    assert (out.x, out.y, out.z) == pytest.approx((-0.1, 90 * d - 0.2, -0.3))
+    stream.tracker = None            # tracking ends: the bias it held stays in use
+    stream.publish([moving], 3)
+    assert pub.sent[-1].angular_velocity == pub.sent[-2].angular_velocity
+    assert stream.gyro_bias == (0.1, 0.2, 0.3)
 
 
 def test_the_simulator_drifts_its_bias_from_the_command_line():
@@ -415,3 +430,4 @@ def test_the_simulator_drifts_its_bias_from_the_command_line():
     board.start(0)
     gyro = board.reading(5_000_000_000)['gyro']
     assert (gyro['x'], gyro['y'], gyro['z']) == pytest.approx((0.01, 0.0, 0.01))
+
