@@ -388,7 +388,12 @@ class BiasTracker:
         self._request = (next(self._numbers), _vector('bias', bias))
 
     def forget_previous(self) -> None:
-        """Forget the previous sample (after a gap: a reconnect, lost messages); feeding thread."""
+        """
+        Forget the previous sample (after a gap: a reconnect, lost messages).
+
+        Meant for the feeding thread; from another thread, a sample being judged at that moment
+        may still be compared with the old one, or the next one with none (then not steady).
+        """
         self._px = self._py = self._pz = math.inf
 
     def update(self, gyro: Vector, accel: Vector) -> bool:

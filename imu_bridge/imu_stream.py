@@ -117,6 +117,17 @@ class ImuStream:
         if old is not None and tracker is None:
             self._imu.gyro_bias = old.bias
 
+    def link_changed(self, up: bool, detail: str = '') -> None:
+        """
+        Hear that the link went down or came back (the transport's thread, or a close).
+
+        A link that comes back leaves a gap in the gyro's signal: the tracker, which compares
+        each sample with the one before, forgets the one from before the gap.
+        """
+        tracker = self._tracker
+        if up and tracker is not None:
+            tracker.forget_previous()
+
     def set_gyro_bias(self, bias: Tuple[float, float, float]) -> None:
         """Use ``bias`` (rad/s) from the next sample on; from any thread."""
         bias = tuple(float(b) for b in bias)

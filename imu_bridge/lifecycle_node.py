@@ -199,12 +199,12 @@ class ImuBridgeNode(LifecycleNode):
                     lambda text, topic: self._hw.send(text, topic), self._param('command_topic'),
                     config.command_topic, self._param('fleet.max_devices'),
                     self._param('fleet.forget_after_s'))
-                sink = self._fleet.publish
+                sink, on_link = self._fleet.publish, None
             else:
                 self._stream = self._make_stream(qos)
                 self._imu_pub, self._temp_pub = (self._stream.publishers + (None,))[:2]
-                sink = self._stream.publish
-            self._hw = HardwareInterface(config, sink, self.get_logger(),
+                sink, on_link = self._stream.publish, self._stream.link_changed
+            self._hw = HardwareInterface(config, sink, self.get_logger(), on_link=on_link,
                                          on_bad=self._fleet.bad if self._fleet else None)
             self._hw.connect()
             self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)

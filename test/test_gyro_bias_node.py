@@ -431,3 +431,20 @@ def test_the_simulator_drifts_its_bias_from_the_command_line():
     gyro = board.reading(5_000_000_000)['gyro']
     assert (gyro['x'], gyro['y'], gyro['z']) == pytest.approx((0.01, 0.0, 0.01))
 
+
+def test_a_link_that_comes_back_is_a_gap_for_the_tracker():
+    pub = _Publisher()
+    stream = ImuStream(pub, ImuMessageBuilder('imu_link'), Stamper('receive', None), None)
+    stream.tracker = BiasTracker((0.0, 0.0, 0.0), alpha=0.5)
+    still = ImuReading((0.0, 0.0, 9.80665), (0.01, 0.0, 0.0), None)
+    stream.publish([still, still], 1)
+    after_two = stream.gyro_bias
+    assert after_two[0] == pytest.approx(0.005)
+    stream.link_changed(False, 'lost')
+    stream.publish([still], 2)                 # no gap seen yet: steady, the bias moves
+    assert stream.gyro_bias[0] == pytest.approx(0.0075)
+    stream.link_changed(True, 'back')
+    stream.publish([still], 3)                 # the first sample after the gap is never steady
+    assert stream.gyro_bias[0] == pytest.approx(0.0075)
+    stream.publish([still], 4)
+    assert stream.gyro_bias[0] == pytest.approx(0.00875)
