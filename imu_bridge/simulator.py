@@ -627,12 +627,21 @@ class Player:
     ``blocking=False`` drops what does not fit, as a UART does. On MQTT each message is one
     publish. ``keep=False`` keeps no ``record`` (long runs); ``on_sent(send, written_ns)`` is
     called after each write, from the player's thread.
+
+    ``spin_s``: the last part of each wait is spent polling the clock (yielding to other threads)
+    instead of sleeping. A sleep here wakes 0.1-0.5 ms late (more on a loaded machine), which
+    adds to the link delay the schedule models; measurements of stamp accuracy use 0.001 s, at
+    the price of up to that much CPU per send. 0: sleep only.
     """
 
     def __init__(self, schedules: Union[Schedule, Sequence[Schedule]],
                  device: Union[Device, Mapping[str, Device]], *, blocking: bool = True,
                  write_timeout: float = 5.0, keep: bool = True,
-                 on_sent: Optional[Callable[[Send, int], None]] = None) -> None:
+                 on_sent: Optional[Callable[[Send, int], None]] = None,
+                 spin_s: float = 0.0) -> None:
+        if not 0.0 <= spin_s <= 0.1:
+            raise ValueError(f'spin_s must be within 0..0.1 s, not {spin_s}')
+        self._spin_ns = int(spin_s * 1e9)
         self.schedules = [schedules] if isinstance(schedules, Schedule) else list(schedules)
         self._devices = device if isinstance(device, Mapping) else None
         self._device = None if isinstance(device, Mapping) else device
@@ -688,9 +697,13 @@ class Player:
         try:
             for send in sends:
                 now = time.time_ns()
-                while now < send.at_ns:               # never before the time; wake on stop
-                    if self._stop.wait((send.at_ns - now) * 1e-9):
+                wake = send.at_ns - self._spin_ns
+                while now < wake:                     # wake on stop
+                    if self._stop.wait((wake - now) * 1e-9):
                         return
+                    now = time.time_ns()
+                while now < send.at_ns:               # never before the time
+                    time.sleep(0)
                     now = time.time_ns()
                 if self._stop.is_set():
                     return

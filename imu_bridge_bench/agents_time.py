@@ -17,9 +17,12 @@ The devices of the sample-time figures (issue 9), as roles of :mod:`imu_bridge_b
 
 * ``sim-pty-writer`` and ``sim-mqtt-writer``: the simulator's own board (:mod:`imu_bridge.
   simulator`: crystal with skew, offset and wrap, batches, latency-timer bunching, per-message
-  delay, reboots), played by its ``Player`` on a pty or through paho. It keeps the true time of
+  delay, reboots), played by its ``Player`` on a pty or to the broker. It keeps the true time of
   every sample it sent. Commands ``setup`` (the crystal), ``probe``, ``play``, ``wait``,
-  ``truth``, ``halt``.
+  ``truth``, ``halt``. The player is punctual (``spin_s``) and the MQTT board writes each
+  PUBLISH from the player's thread on a raw socket (:class:`WireDevice`), as an ESP32's C client
+  does from its task: the link delay measured is the one the schedule models plus the broker's,
+  not the 0.2-0.5 ms a sleeping thread and paho's hand-over to its network thread would add.
 * ``mqtt-batch-writer``: the raw-socket MQTT device of the throughput search, sending
   ``set_batch`` samples per payload (1: a plain object), each with its own device time ``t``;
   otherwise the commands of every writer (``stream``, ``wait``, ``probe``).
@@ -31,13 +34,36 @@ import os
 import time
 from typing import Dict, List, Optional, Tuple
 
-from imu_bridge.simulator import (Board, Crystal, encode, MqttDevice, Player, PtyDevice,
-                                  Schedule)
+from imu_bridge.simulator import Board, Crystal, encode, Player, PtyDevice, Schedule
 
 from . import stats, wire
 from .agents import MqttWriter
 
 PROBE_TIMEOUT = 2.0
+SPIN_S = 0.001            # Player.spin_s: a wake-up here is 0.1-0.5 ms late, a poll 0.05 ms
+
+
+class WireDevice:
+    """The simulated board's MQTT client: one PUBLISH per message, written by the caller."""
+
+    framed = True
+
+    def __init__(self, port: int, topic: str, qos: int) -> None:
+        self.wire = wire.MqttWire('127.0.0.1', port, topic, qos,
+                                  f'bench-sim-device-{os.getpid()}')
+        self._written = 0
+
+    def try_write(self, payload: bytes) -> bool:
+        self.wire.write(self.wire.packet(payload.rstrip(b'\n')), PROBE_TIMEOUT)
+        self._written += 1
+        return True
+
+    def flush(self, timeout: float) -> bool:
+        """Wait for the broker to acknowledge every message written (QoS 1)."""
+        return not self.wire.qos or self.wire.wait_acked(self._written, timeout)
+
+    def close(self) -> None:
+        self.wire.close()
 
 
 class SimWriter:
@@ -95,7 +121,8 @@ class SimWriter:
                             bunch_ms=bunch_ms, delay_ms=delay_ms, framed=self.device.framed,
                             reboot_after_s=reboot_after_s, reboot_silence_s=reboot_silence_s,
                             seed=seed)
-        self.player = Player(schedule, self.device, blocking=True, write_timeout=5.0, keep=True)
+        self.player = Player(schedule, self.device, blocking=True, write_timeout=5.0, keep=True,
+                             spin_s=SPIN_S)
         self.player.start(start)
         return {'start_ns': start}
 
@@ -106,7 +133,7 @@ class SimWriter:
             raise RuntimeError('nothing is playing')
         if not player.join(timeout):
             raise RuntimeError('the play did not end in time')
-        if isinstance(self.device, MqttDevice):
+        if isinstance(self.device, WireDevice):
             self.device.flush(10.0)
         else:
             self.device.drain(5.0)
@@ -162,12 +189,7 @@ def _sim_pty_writer(args) -> SimWriter:
 
 
 def _sim_mqtt_writer(args) -> SimWriter:
-    device = MqttDevice('127.0.0.1', args.port, args.topic, args.qos,
-                        f'bench-sim-device-{os.getpid()}')
-    if not device.wait_connected(10.0):
-        device.close()
-        raise RuntimeError('the simulated board got no CONNACK')
-    return SimWriter(device)
+    return SimWriter(WireDevice(args.port, args.topic, args.qos))
 
 
 class BatchMqttWriter(MqttWriter):

@@ -344,10 +344,13 @@ def reader(device):
     {'rate_hz': 200, 'count': 300},
     {'rate_hz': 500, 'count': 1000, 'batch': 10, 'bunch_ms': 16},
     {'rate_hz': 500, 'count': 600, 'batch': 4, 'batch_form': 'object', 'delay_ms': 20},
-], ids=['200 Hz lines', '500 Hz batches bunched', 'delayed objects'])
+    {'rate_hz': 500, 'count': 600, 'batch': 4, 'delay_ms': 20, 'spin_s': 0.001},
+], ids=['200 Hz lines', '500 Hz batches bunched', 'delayed objects', 'punctual player'])
 def test_a_pty_round_trip_keeps_the_truth_of_every_sample(device, reader, kwargs):
     board = Board(Crystal(skew_ppm=35, offset_s=10), seq=True)
-    player = Player(Schedule(board, **kwargs), device)
+    kwargs = dict(kwargs)
+    spin_s = kwargs.pop('spin_s', 0.0)
+    player = Player(Schedule(board, **kwargs), device, spin_s=spin_s)
     start = player.start()
     assert wait_until(lambda: not player.running, 30)
     assert player.join(5) and player.error is None
@@ -366,6 +369,12 @@ def test_a_pty_round_trip_keeps_the_truth_of_every_sample(device, reader, kwargs
             assert reading['t'] == Crystal(35, 10, epoch_ns=start).ticks(truth[seq])
     assert seqs == list(range(count))
     assert [s.seq for s in player.samples()] == seqs
+
+
+@pytest.mark.parametrize('spin_s', [-0.001, 0.2, math.nan])
+def test_a_player_refuses_a_spin_outside_0_to_100_ms(device, spin_s):
+    with pytest.raises(ValueError, match='spin_s'):
+        Player(Schedule(Board(), 100), device, spin_s=spin_s)
 
 
 def test_stop_ends_an_endless_player_at_once(device, reader):
