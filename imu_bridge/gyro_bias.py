@@ -348,21 +348,25 @@ class BiasTracker:
         # | |a| - g | <= t compared as squares, to spare a square root per sample.
         self._norm2_low = max(gravity - accel_threshold, 0.0) ** 2
         self._norm2_high = (gravity + accel_threshold) ** 2
-        # The state is kept in scalars, not tuples: step() runs for every published sample
-        # while tracking is on, and builds no object (the bench's <= 1.1 x cost figure).
+        # step() runs for every published sample while tracking is on, right after a DDS
+        # publish has left the CPU's caches and branch predictors cold for the interpreter:
+        # there, each bytecode costs several times what it costs in a tight loop, so step()
+        # is written in few of them (the bench's <= 1.1 x cost figure).
         self.bias_x, self.bias_y, self.bias_z = _vector('bias', bias)
-        self._px = self._py = self._pz = math.inf         # the previous sample's gyro
+        self._previous = (math.inf, math.inf, math.inf)    # the previous sample's gyro
         self._version = 0
-        # set_bias from any thread: (request number, bias), taken up by the next step.
+        # set_bias from any thread: a new (number, bias) tuple, taken up by the next step,
+        # which remembers the tuple it took.
         self._numbers = itertools.count(1)
         self._request = (0, (self.bias_x, self.bias_y, self.bias_z))
-        self._taken = 0
+        self._taken = self._request
 
     @property
     def bias(self) -> Vector:
         """Return the current bias, rad/s per axis (one set by :meth:`set_bias` at once)."""
-        number, bias = self._request
-        return bias if number != self._taken else (self.bias_x, self.bias_y, self.bias_z)
+        request = self._request
+        return request[1] if request is not self._taken \
+            else (self.bias_x, self.bias_y, self.bias_z)
 
     @property
     def version(self) -> int:
@@ -394,7 +398,7 @@ class BiasTracker:
         Meant for the feeding thread; from another thread, a sample being judged at that moment
         may still be compared with the old one, or the next one with none (then not steady).
         """
-        self._px = self._py = self._pz = math.inf
+        self._previous = (math.inf, math.inf, math.inf)
 
     def update(self, gyro: Vector, accel: Vector) -> bool:
         """
@@ -414,30 +418,29 @@ class BiasTracker:
         Afterwards ``bias_x``, ``bias_y`` and ``bias_z`` hold the bias to subtract from this
         sample (a :meth:`set_bias` is taken up first). The feeding thread's per-sample call.
         """
-        if self._request[0] != self._taken:
-            self._take_request()
-        px, py, pz = self._px, self._py, self._pz
-        self._px, self._py, self._pz = gx, gy, gz
-        # Each test is written so that NaN fails it (a comparison with NaN is False).
-        if not self._norm2_low <= ax * ax + ay * ay + az * az <= self._norm2_high:
-            return False
+        request = self._request
+        if request is not self._taken:
+            self._take(request)
+        px, py, pz = self._previous
+        self._previous = gx, gy, gz
         d = self.delta_threshold
-        if not (-d <= gx - px <= d and -d <= gy - py <= d and -d <= gz - pz <= d):
+        # Each test is written so that NaN fails it (a comparison with NaN is False).
+        if not (self._norm2_low <= ax * ax + ay * ay + az * az <= self._norm2_high
+                and abs(gx - px) <= d and abs(gy - py) <= d and abs(gz - pz) <= d):
             return False
         bx, by, bz = self.bias_x, self.bias_y, self.bias_z
         ex, ey, ez = gx - bx, gy - by, gz - bz
         w = self.angular_threshold
-        if not (-w <= ex <= w and -w <= ey <= w and -w <= ez <= w):
+        if not (abs(ex) <= w and abs(ey) <= w and abs(ez) <= w):
             return False
         a = self.alpha
         self.bias_x, self.bias_y, self.bias_z = bx + a * ex, by + a * ey, bz + a * ez
         self._version += 1
         return True
 
-    def _take_request(self) -> None:
-        number, bias = self._request
-        self.bias_x, self.bias_y, self.bias_z = bias
-        self._taken = number
+    def _take(self, request: tuple) -> None:
+        self.bias_x, self.bias_y, self.bias_z = request[1]
+        self._taken = request
         self._version += 1
 
 
