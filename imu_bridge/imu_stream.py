@@ -82,7 +82,7 @@ class ImuStream:
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
         imu_publish, serialized = self._imu_pub.publish, self._imu.serialized
         temp = self._temp
-        calibration, tracker = self.calibration, self.tracker
+        calibration, tracker = self.calibration, self._tracker
         for reading, stamp in zip(readings, stamps):
             if stamp is None:
                 continue
