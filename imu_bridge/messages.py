@@ -150,7 +150,7 @@ class ImuMessageBuilder:
         :param tracker: None, or a :class:`~imu_bridge.gyro_bias.BiasTracker` that follows the
             bias: it takes the sample (SI, output axes) through ``step``, and the bias it then
             holds is subtracted instead of :attr:`gyro_bias`. Six numbers are passed, not
-            vectors, so tracking builds no object per sample.
+            vectors: tracking runs for every sample, and each object and call costs there.
         """
         buf, (stamp_at, gyro_at, accel_at, pack_stamp, pack_vector) = self._cdr, self._offsets
         pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
