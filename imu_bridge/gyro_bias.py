@@ -34,12 +34,11 @@ only one that changes its state; any thread may read its ``bias`` and ``version`
 to the feeding thread in one assignment, so no lock is taken per sample and no change is lost.
 """
 
-import itertools
 import math
 from typing import NamedTuple, Optional, Tuple
 
 Vector = Tuple[float, float, float]
-STANDARD_GRAVITY = 9.80665      # m/s^2; also in messages.py, which imports ROS and so is not used
+STANDARD_GRAVITY = 9.80665      # m/s^2 per g (messages.py and simulator.py use this one)
 AXES = ('x', 'y', 'z')
 
 # Defaults of the calibration.* parameters. Sensor figures are datasheet noise densities; the
@@ -201,39 +200,13 @@ class Calibration:
         self._n = n
         k = 1.0 / n
         mean, m2 = self._mean, self._m2
-        gx, gy, gz = gyro
-        ax, ay, az = accel
-        # Unrolled: a loop over six axes costs twice as much in CPython.
-        m = mean[0]
-        d = gx - m
-        m += d * k
-        mean[0] = m
-        m2[0] += d * (gx - m)
-        m = mean[1]
-        d = gy - m
-        m += d * k
-        mean[1] = m
-        m2[1] += d * (gy - m)
-        m = mean[2]
-        d = gz - m
-        m += d * k
-        mean[2] = m
-        m2[2] += d * (gz - m)
-        m = mean[3]
-        d = ax - m
-        m += d * k
-        mean[3] = m
-        m2[3] += d * (ax - m)
-        m = mean[4]
-        d = ay - m
-        m += d * k
-        mean[4] = m
-        m2[4] += d * (ay - m)
-        m = mean[5]
-        d = az - m
-        m += d * k
-        mean[5] = m
-        m2[5] += d * (az - m)
+        # Runs only inside a calibration window: a plain loop (an unrolled one is 0.4 us faster).
+        for i, x in enumerate((*gyro, *accel)):
+            m = mean[i]
+            d = x - m
+            m += d * k
+            mean[i] = m
+            m2[i] += d * (x - m)
         return True
 
     def done(self, t_s: float) -> bool:
@@ -341,10 +314,8 @@ class BiasTracker:
                             ('angular_threshold', angular_threshold), ('gravity', gravity)):
             _positive(name, value)
         self.alpha = alpha
-        self.accel_threshold = accel_threshold
         self.delta_threshold = delta_threshold
         self.angular_threshold = angular_threshold
-        self.gravity = gravity
         # | |a| - g | <= t compared as squares, to spare a square root per sample.
         self._norm2_low = max(gravity - accel_threshold, 0.0) ** 2
         self._norm2_high = (gravity + accel_threshold) ** 2
@@ -355,17 +326,15 @@ class BiasTracker:
         self.bias_x, self.bias_y, self.bias_z = _vector('bias', bias)
         self._previous = (math.inf, math.inf, math.inf)    # the previous sample's gyro
         self._version = 0
-        # set_bias from any thread: a new (number, bias) tuple, taken up by the next step,
-        # which remembers the tuple it took.
-        self._numbers = itertools.count(1)
-        self._request = (0, (self.bias_x, self.bias_y, self.bias_z))
-        self._taken = self._request
+        # set_bias from any thread: a new bias tuple, taken up by the next step, which
+        # remembers the tuple it took (by identity: each set_bias makes a new one).
+        self._request = self._taken = (self.bias_x, self.bias_y, self.bias_z)
 
     @property
     def bias(self) -> Vector:
         """Return the current bias, rad/s per axis (one set by :meth:`set_bias` at once)."""
         request = self._request
-        return request[1] if request is not self._taken \
+        return request if request is not self._taken \
             else (self.bias_x, self.bias_y, self.bias_z)
 
     @property
@@ -389,7 +358,7 @@ class BiasTracker:
         :param bias: rad/s per axis.
         :raises ValueError: unless it is three finite numbers.
         """
-        self._request = (next(self._numbers), _vector('bias', bias))
+        self._request = _vector('bias', bias)        # a new tuple: step sees it by identity
 
     def forget_previous(self) -> None:
         """
@@ -439,7 +408,7 @@ class BiasTracker:
         return True
 
     def _take(self, request: tuple) -> None:
-        self.bias_x, self.bias_y, self.bias_z = request[1]
+        self.bias_x, self.bias_y, self.bias_z = request
         self._taken = request
         self._version += 1
 

@@ -55,7 +55,6 @@ class ImuStream:
         :param gyro_bias: rad/s (output axes) subtracted from every ``angular_velocity``.
         """
         self.stamper = stamper
-        self.published = 0
         self._imu_pub = imu_pub
         self._imu = imu
         self._temp_pub = temp_pub
@@ -66,10 +65,10 @@ class ImuStream:
         self._resyncs_seen = 0
         self._depth = depth
         self._burst_limit = depth or float('inf')
-        imu.gyro_bias = tuple(float(b) for b in gyro_bias)
         # Set and cleared by the executor thread, read once per message by the reader thread.
         self.calibration = None
         self._tracker = None
+        self.set_gyro_bias(gyro_bias)
 
     def publish(self, readings: Sequence[ImuReading], receive_ns: int) -> None:
         """Stamp the samples of one message and publish each that gets a stamp."""
@@ -94,11 +93,15 @@ class ImuStream:
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
                 self._temp_pub.publish(temp.fill(reading.temperature, stamp))
-            self.published += 1
         if stamper.resyncs != self._resyncs_seen:
             self._resyncs_seen = stamper.resyncs
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
+
+    @property
+    def published(self) -> int:
+        """Return how many ``Imu`` messages the stream published: one per sample stamped."""
+        return self.stamper.samples
 
     @property
     def publishers(self) -> tuple:
@@ -143,15 +146,12 @@ class ImuStream:
         return tracker.bias if tracker is not None else self._imu.gyro_bias
 
     def _feed(self, reading: ImuReading, stamp_ns: int, calibration, tracker) -> bytes:
-        # Reader thread, only while a calibration runs: feed it (and the tracker) the SI
-        # values, then serialize them (converted once), less the bias as it is now.
+        # Reader thread, only while a calibration runs (a few seconds): feed it the SI values,
+        # then serialize as always (the builder converts them again, and feeds the tracker).
         imu = self._imu
         gyro, accel = imu.si(reading)
         calibration.add(gyro, accel, stamp_ns * 1e-9)
-        if tracker is None:
-            return imu.serialized_si(gyro, accel, stamp_ns, imu.gyro_bias)
-        tracker.update(gyro, accel)
-        return imu.serialized_si(gyro, accel, stamp_ns, tracker.bias)
+        return imu.serialized(reading, stamp_ns, tracker)
 
     def time_values(self, now_ns: int) -> Dict[str, str]:
         """Return the diagnostics key-values of the sample time."""

@@ -33,9 +33,9 @@ from typing import List, Sequence, Tuple
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu, Temperature
 
+from .gyro_bias import STANDARD_GRAVITY
 from .imu_parser import ImuReading
 
-STANDARD_GRAVITY = 9.80665                  # m/s^2 per g
 ACCEL_SCALE = {'m/s^2': 1.0, 'g': STANDARD_GRAVITY}
 GYRO_SCALE = {'rad/s': 1.0, 'deg/s': math.pi / 180.0}
 AxisMap = Tuple[Tuple[int, float], Tuple[int, float], Tuple[int, float]]
@@ -167,16 +167,6 @@ class ImuMessageBuilder:
             bx, by, bz = tracker.bias_x, tracker.bias_y, tracker.bias_z
         pack_vector(buf, gyro_at, gx - bx, gy - by, gz - bz)
         pack_vector(buf, accel_at, ax, ay, az)
-        return bytes(buf)
-
-    def serialized_si(self, gyro: Tuple[float, float, float], accel: Tuple[float, float, float],
-                      stamp_ns: int, bias: Tuple[float, float, float]) -> bytes:
-        """Return the CDR bytes for vectors :meth:`si` gave, less ``bias`` (rad/s)."""
-        buf, (stamp_at, gyro_at, accel_at, pack_stamp, pack_vector) = self._cdr, self._offsets
-        pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
-        bx, by, bz = bias
-        pack_vector(buf, gyro_at, gyro[0] - bx, gyro[1] - by, gyro[2] - bz)
-        pack_vector(buf, accel_at, *accel)
         return bytes(buf)
 
 

@@ -58,8 +58,10 @@ import tty
 from typing import (Callable, Dict, IO, Iterable, Iterator, List, Mapping, NamedTuple, Optional,
                     Sequence, Tuple, Union)
 
+from .gyro_bias import STANDARD_GRAVITY
+
 UNIT_NS = {'us': 1_000, 'ms': 1_000_000, 's': 1_000_000_000}
-GRAVITY = 9.80665
+GRAVITY = STANDARD_GRAVITY
 BATCH_FORMS = ('array', 'object')
 Vector = Tuple[float, float, float]
 
