@@ -118,17 +118,29 @@ class Fleet:
         self._active_since_ns = 0           # silence while inactive is ours, not a device's
 
     # -- the transport thread -----------------------------------------------------------------
-    def publish(self, readings: Sequence[ImuReading], receive_ns: int, device_id: str) -> None:
-        """Publish one message's samples on its device's stream, creating it if need be."""
+    def publish(self, readings: Sequence[ImuReading], receive_ns: int, device_id: str,
+                refused: Sequence[str] = ()) -> None:
+        """
+        Take one message of a device: count it and what was refused of it, publish its samples.
+
+        A device's stream is created by its first message with samples. Drops of ids without a
+        stream are counted by the bridge's status only: counting them per id would let made-up
+        ids grow memory.
+        """
         with self._lock:
             device = self._by_id.get(device_id)
             if device is None:
+                if not readings:
+                    return
                 device = self._admit(device_id)
                 if device is None:
                     return
             device.received += 1
-            device.last_ns = receive_ns
-            device.stream.publish(readings, receive_ns)
+            for kind in refused:
+                device.parse_errors[kind] += 1
+            if readings:
+                device.last_ns = receive_ns
+                device.stream.publish(readings, receive_ns)
 
     def _admit(self, device_id: str) -> Optional[Device]:
         name = ros_name(device_id)
@@ -166,19 +178,6 @@ class Fleet:
             self._log.warning(f'{NAMED_REFUSALS} device ids refused so far; further ones are '
                               f'counted in diagnostics, not named')
         return None
-
-    def bad(self, device_id: str, kind: str, whole: bool) -> None:
-        """
-        Count a dropped message, or sample of a batch, of a known device.
-
-        Drops of ids without a stream are counted by the bridge's status only: counting them per
-        id would let made-up ids grow memory.
-        """
-        with self._lock:
-            device = self._by_id.get(device_id)
-            if device is not None:
-                device.parse_errors[kind] += 1
-                device.received += whole
 
     # -- the executor thread ------------------------------------------------------------------
     def _on_command(self, msg: String, device_id: str, mqtt_topic: str) -> None:

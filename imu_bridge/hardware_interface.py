@@ -27,7 +27,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 import threading
 import time
-from typing import Callable, Dict, List, Optional, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 from .errors import TransportError
 from .framer import DEFAULT_MAX_LINE_BYTES, LineFramer
@@ -39,10 +39,10 @@ from .serial_link import SerialLink
 __all__ = ['HardwareInterface', 'InterfaceConfig', 'MqttSettings', 'TransportError']
 
 ReadingSink = Callable[[List[ImuReading], int], None]     # the samples of one message, receive ns
-# In fleet mode: the samples of one message, receive ns, and the device id from the MQTT topic.
-FleetSink = Callable[[List[ImuReading], int, str], None]
+# In fleet mode, once per message: its usable samples (maybe none), receive ns, the device id
+# from the MQTT topic, and the kinds of what was refused (the whole message or samples of it).
+FleetSink = Callable[[Sequence[ImuReading], int, str, Sequence[str]], None]
 LinkSink = Callable[[bool, str], None]
-BadSink = Callable[[str, str, bool], None]   # fleet: (device id, kind, whole message) per drop
 TRANSPORTS = ('serial', 'mqtt')
 
 
@@ -115,13 +115,14 @@ class HardwareInterface:
     """
     A device behind serial or MQTT; calls ``sink(readings, stamp_ns)`` per good message.
 
-    In fleet mode (``config.fleet``) the sink is called as ``sink(readings, stamp_ns, device)``,
-    ``device`` being the text of the topic's ``+`` level; what a device id may be is the sink's
+    In fleet mode (``config.fleet``) the sink is called for every message, usable or not, as
+    ``sink(readings, stamp_ns, device, refused)``, ``device`` being the text of the topic's ``+``
+    level and ``refused`` the kinds of what was dropped; what a device id may be is the sink's
     business, not the transport's.
     """
 
     def __init__(self, config: InterfaceConfig, sink: Union[ReadingSink, FleetSink], logger,
-                 on_link: Optional[LinkSink] = None, on_bad: Optional[BadSink] = None) -> None:
+                 on_link: Optional[LinkSink] = None) -> None:
         if config.transport not in TRANSPORTS:
             raise TransportError(f'unknown transport {config.transport!r}; '
                                  f'use one of {", ".join(TRANSPORTS)}')
@@ -133,8 +134,6 @@ class HardwareInterface:
         self._sink = sink
         self._log = logger
         self._on_link_cb = on_link
-        self._on_bad = on_bad               # fleet mode: per-device drop counts
-        self._device: Optional[str] = None  # the device of the message being parsed
         self._throttle = _Throttle()
         self._gate = threading.Lock()     # a publish in progress finishes before stop() returns
         self._dispatching = False
@@ -309,61 +308,64 @@ class HardwareInterface:
 
         :return: the message's good samples, or None when the whole message was dropped.
         """
+        return self._parse(text)[0]
+
+    def _parse(self, text: Union[bytes, str]) -> Tuple[Optional[Message], Sequence[str]]:
+        # The message (None: dropped whole) and the kinds of what was refused, all counted.
         config = self.config
         try:
             message = parse_message(text, config.time_field, config.max_batch_samples,
                                     config.time_limit)
         except ParseError as exc:
             self._count(exc.kind, exc.detail)
-            return None
+            return None, (exc.kind,)
         if message.batch:
             self.counters.batch_samples += len(message.readings)
             for kind in message.refused:
-                self._count(kind, 'a sample inside a batch', whole=False)
-        return message
+                self._count(kind, 'a sample inside a batch')
+        return message, message.refused
 
-    def _count(self, kind: str, detail: str, whole: bool = True) -> None:
+    def _count(self, kind: str, detail: str) -> None:
         errors = self.counters.parse_errors
         errors[kind] += 1
-        if self._on_bad is not None and self._device is not None:
-            self._on_bad(self._device, kind, whole)
         if self._throttle.ready(kind):
             self._log.warning(f'dropped a bad message ({kind}: {detail[:120]}); '
                               f'{errors[kind]} so far')
 
-    def publish_imu_data(self, readings: List[ImuReading], stamp_ns: int,
-                         device: Optional[str] = None) -> None:
-        """Hand the samples of one message to the sink, unless reading has been stopped."""
+    def publish_imu_data(self, readings: Sequence[ImuReading], stamp_ns: int,
+                         device: Optional[str] = None, refused: Sequence[str] = ()) -> None:
+        """Hand one message to the sink, unless reading has been stopped."""
         with self._gate:
             if self._dispatching:
                 if device is None:
                     self._sink(readings, stamp_ns)
                 else:
-                    self._sink(readings, stamp_ns, device)
+                    self._sink(readings, stamp_ns, device, refused)
 
     def _on_line(self, data: bytes, stamp_ns: int, device: Optional[str] = None) -> None:
         counters = self.counters
         counters.received += 1
         counters.last_stamp_ns = stamp_ns
-        self._device = device
-        message = self.parse_data(data)
-        if message is not None and message.readings:
-            self.publish_imu_data(message.readings, stamp_ns, device)
+        message, refused = self._parse(data)
+        readings = message.readings if message is not None else ()
+        if device is not None:          # fleet: every message of a device, for its counts
+            self.publish_imu_data(readings, stamp_ns, device, refused)
+        elif readings:
+            self.publish_imu_data(readings, stamp_ns)
 
-    def _on_payload(self, data: bytes, stamp_ns: int, topic: str = '') -> None:
+    def _on_payload(self, data: bytes, stamp_ns: int, topic: str) -> None:
         level = self.config.fleet_level
-        levels = topic.split('/') if level >= 0 else ()
-        device = levels[level] if 0 <= level < len(levels) else ''
+        device = topic.split('/')[level] if level >= 0 else None
         if len(data) > self.config.max_line_bytes:
             self.counters.received += 1
             self.counters.oversize += 1
-            if self._on_bad is not None and level >= 0:
-                self._on_bad(device, 'oversize', True)
+            if device is not None:
+                self.publish_imu_data((), stamp_ns, device, ('oversize',))
             if self._throttle.ready('oversize'):
                 self._log.warning(f'dropped an MQTT payload of {len(data)} bytes '
                                   f'(max_line_bytes is {self.config.max_line_bytes})')
             return
-        self._on_line(data, stamp_ns, device if level >= 0 else None)
+        self._on_line(data, stamp_ns, device)
 
     def _closed(self, detail: str) -> None:
         # A deliberate close is news, not a warning.

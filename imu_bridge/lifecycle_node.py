@@ -204,8 +204,7 @@ class ImuBridgeNode(LifecycleNode):
                 self._stream = self._make_stream(qos)
                 self._imu_pub, self._temp_pub = (self._stream.publishers + (None,))[:2]
                 sink, on_link = self._stream.publish, self._stream.link_changed
-            self._hw = HardwareInterface(config, sink, self.get_logger(), on_link=on_link,
-                                         on_bad=self._fleet.bad if self._fleet else None)
+            self._hw = HardwareInterface(config, sink, self.get_logger(), on_link=on_link)
             self._hw.connect()
             self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)

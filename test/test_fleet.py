@@ -155,6 +155,20 @@ def statuses(diag, name):
     return [s for m in diag.messages for s in m.status if s.name == name]
 
 
+def test_every_message_of_a_device_is_counted_once(ros, broker, make_bridge, boards):
+    node = start(ros, broker, make_bridge)
+    sub = matched(ros, boards, 'imu01')
+    device = node._fleet.devices['imu01']
+    before = device.received
+    boards['imu01'].send(b'[{"accel": "x"}]')     # a batch whose every sample is refused
+    assert wait_until(lambda: device.parse_errors['wrong_type'] == 1, 5)
+    boards['imu01'].send(b'not json {')            # refused whole
+    boards['imu01'].send(reading_line(5))          # published
+    assert wait_until(lambda: 5.0 in sub.values(), 5)
+    assert device.received == before + 3
+    assert device.parse_errors['not_json'] == 1
+
+
 def test_silent_device_stays_and_shows_stale(ros, broker, make_bridge, boards):
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     node = start(ros, broker, make_bridge, diagnostics__stale_timeout_s=0.5)
