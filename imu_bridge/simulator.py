@@ -96,23 +96,6 @@ def encode_batch(readings: Sequence[dict], form: str = 'array') -> bytes:
     raise ValueError(f'batch form must be one of {BATCH_FORMS}, not {form!r}')
 
 
-def with_faults(lines: Iterator[bytes], rng: random.Random,
-                probability: float) -> Iterator[bytes]:
-    """Yield the lines, some broken the way serial links break them."""
-    for line in lines:
-        roll = rng.random()
-        if roll >= probability:
-            yield line
-        elif roll < probability / 3:                  # noise before the line
-            yield b'\x00\xffgarbage ' + line
-        elif roll < 2 * probability / 3:              # broken JSON
-            yield line[:len(line) // 2] + b'#' + line[len(line) // 2:]
-        else:                                         # fragments, written one by one
-            cut = rng.randrange(1, len(line))
-            yield line[:cut]
-            yield line[cut:]
-
-
 class Crystal:
     """
     A board's free-running counter: device time from true (host) time.
@@ -338,8 +321,9 @@ class Schedule:
     (``reboot_after_s``, then every ``reboot_every_s``) loses the batch in progress, takes no
     samples for ``reboot_silence_s`` and restarts the crystal at zero.
 
-    The link then acts on messages, in this order: ``faults`` (share of messages broken as
-    :func:`with_faults` does; ``framed`` links such as MQTT lose every faulted message), a random
+    The link then acts on messages, in this order: ``faults`` (share of messages broken as a
+    serial link breaks them: noise before a line, a corrupted line, a line written in two
+    fragments; ``framed`` links such as MQTT lose every faulted message), a random
     delay of 0..``delay_ms`` per message that keeps their order (WiFi, a broker), and
     ``bunch_ms``: a USB-serial latency timer that holds bytes and writes them together at the
     next multiple of ``bunch_ms`` after the start. The run ends after ``seconds`` or ``count``
@@ -727,34 +711,6 @@ class Player:
             device.write(send.payload, self.write_timeout)
         else:
             device.try_write(send.payload)
-
-
-def run(write: Callable[[bytes], bool], rate: float, seconds: float, faults: float,
-        seed: int) -> int:
-    """Send readings at ``rate`` Hz for ``seconds`` (0 = until a signal); return lines sent."""
-    rng = random.Random(seed)
-    period = 1.0 / rate
-    start = time.monotonic()
-    sent = 0
-
-    def lines() -> Iterator[bytes]:
-        while True:
-            yield encode(sample(time.monotonic() - start))
-
-    next_at = start
-    for piece in with_faults(lines(), rng, faults):
-        if seconds and time.monotonic() - start >= seconds:
-            break
-        write(piece)
-        if piece.endswith(b'\n'):
-            sent += 1
-            next_at += period
-            delay = next_at - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                next_at = time.monotonic()
-    return sent
 
 
 def _floats(text: str, count: Optional[int] = None) -> List[float]:

@@ -182,6 +182,7 @@ def section(plan, procs: Processes, ros: RosControl, say: Say) -> Dict:
     """Run the fleet section; return its raw results."""
     seconds = SECONDS.get(plan.name, SECONDS['full'])
     params = dict(plan.bridge_params)
+    mark = procs.mark()
     broker = Broker(procs, BROKER_EXTRA)
     diag = _Diagnostics(ros)
     try:
@@ -193,6 +194,7 @@ def section(plan, procs: Processes, ros: RosControl, say: Say) -> Dict:
                                 params, say)}
     finally:
         diag.close()
+        procs.close(mark)                   # the broker too: it is this section's
     f, s = out['fleet20'], out['single20']
     out['rss_ratio'] = f['rss_bytes'] / s['rss_bytes']
     out['cpu_ratio'] = f['cpu_share'] / s['cpu_share'] if s['cpu_share'] else None

@@ -21,27 +21,18 @@ that the tracker takes its longest branch (every sample is steady: the bias move
 gets a new one); they run in turn with the other cases, so drift hits them alike.
 """
 
-import json
-import random
 from typing import Callable, Dict, List
 
 from imu_bridge.gyro_bias import BiasTracker
+from imu_bridge.simulator import Board, encode
 
 BIAS = (0.021, -0.013, 0.0072)
 
 
 def still_lines(count: int = 64, seed: int = 1) -> List[bytes]:
-    """Return device lines of a still board: gravity on z, the gyro at ``BIAS``, small noise."""
-    rng = random.Random(seed)
-    lines = []
-    for _ in range(count):
-        accel = {'x': rng.gauss(0.0, 0.02), 'y': rng.gauss(0.0, 0.02),
-                 'z': 9.80665 + rng.gauss(0.0, 0.02)}
-        gyro = {k: b + rng.gauss(0.0, 0.002) for k, b in zip('xyz', BIAS)}
-        lines.append(json.dumps({'accel': {k: round(v, 6) for k, v in accel.items()},
-                                 'gyro': {k: round(v, 6) for k, v in gyro.items()},
-                                 'Temp': 41.0}, separators=(',', ':')).encode())
-    return lines
+    """Return device lines of the simulator's still board: gravity on z, the gyro at ``BIAS``."""
+    board = Board(motion='still', gyro_bias=BIAS, gyro_noise=0.002, accel_noise=0.02, seed=seed)
+    return [encode(board.reading(0))[:-1] for _ in range(count)]
 
 
 def cases(stream, on_line: Callable[[bytes, int], None], stamp: int) -> Dict[str, Callable]:

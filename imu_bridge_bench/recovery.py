@@ -120,10 +120,11 @@ def serial_replug(plan, procs: Processes, ros: RosControl, subscriber: Agent, sa
         current[0].try_write(wire.line(seq) + b'\n')
 
     name = 'bridge-replug'
-    bridge = _start_bridge(procs, ros, plan, name, **{'serial.port': link})
     log = procs.log_dir / f'{name}.log'
     times: List[float] = []
+    bridge = None
     try:
+        bridge = _start_bridge(procs, ros, plan, name, **{'serial.port': link})
         _probe(subscriber, send)
         for round_ in range(ROUNDS[plan.name]):
             lost = _log_count(log, ' lost (')
@@ -136,7 +137,8 @@ def serial_replug(plan, procs: Processes, ros: RosControl, subscriber: Agent, sa
             arrived = _first_arrival(subscriber, 10 ** 9 + round_ * 10 ** 6, send)
             times.append((arrived - plugged) / 1e9)
     finally:
-        bridge.close()
+        if bridge is not None:
+            bridge.close()
         current[0].close()
     result = {'replug_to_data_ms': _summary(times), 'unplugged_s': list(UNPLUGGED_S)}
     say(f'serial replug -> data again: p50 {result["replug_to_data_ms"]["p50"]:.0f} ms, max '
