@@ -56,6 +56,12 @@ def wait_until(predicate: Callable[[], object], timeout: float = 5.0,
         time.sleep(interval)
 
 
+def quiet(collector, seconds: float) -> bool:
+    """Tell whether nothing reached ``collector`` for ``seconds`` (for ``wait_until``)."""
+    count = len(collector)
+    return not wait_until(lambda: len(collector) > count, seconds)
+
+
 def require_programs(*names: str) -> List[str]:
     """
     Return the paths of the programs ``names``; skip the calling test or module if one is missing.

@@ -159,9 +159,9 @@ CORRUPT = [
     ('newer format', b'format: 2\ngyro_bias: [0, 0, 0]\n', 'format 2'),
     ('format bool', b'format: true\ngyro_bias: [0, 0, 0]\n', 'format True'),
     ('not utf-8', b'gyro_bias: [0, 0, 0]\nframe_id: \xff\xfe\n', 'not UTF-8'),
-    ('binary', bytes(range(256)), 'not'),
+    ('binary', bytes(range(256)), 'not UTF-8'),
     ('python tag', b'gyro_bias: !!python/object/apply:os.system [echo hi]\n', 'not valid YAML'),
-    ('deep', b'[' * 20000 + b']' * 20000, ''),
+    ('deep', b'[' * 20000 + b']' * 20000, 'nesting depth'),
 ]
 
 

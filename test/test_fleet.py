@@ -363,6 +363,7 @@ def test_a_100_mb_payload_is_refused_within_20_mb(ros, tmp_path, protocol, broke
     broker = Mosquitto(tmp_path, extra=broker_limit).start()
     proc = None
     esp32 = None
+    out = ''
     try:
         proc = subprocess.Popen(
             bridge_command('-p', 'transport:=mqtt', '-p', 'mqtt.host:=127.0.0.1',
@@ -386,9 +387,11 @@ def test_a_100_mb_payload_is_refused_within_20_mb(ros, tmp_path, protocol, broke
         assert peak - before <= 20 * 1024, (before, peak)
         assert proc.poll() is None
     finally:
-        if esp32 is not None:
-            esp32.close()
-        if proc is not None:
-            out = end_process(proc)
-            assert 'dropped an MQTT payload' not in out, out[-2000:]
-        broker.stop()
+        try:
+            if esp32 is not None:
+                esp32.close()
+            if proc is not None:
+                out = end_process(proc)
+        finally:
+            broker.stop()
+    assert 'dropped an MQTT payload' not in out, out[-2000:]

@@ -27,7 +27,7 @@ import threading
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
-from harness import bridge_command, end_process, REPO, wait_until
+from harness import bridge_command, end_process, quiet, REPO, wait_until
 from imu_bridge.calibration_file import read_calibration
 from imu_bridge.device_clock import Stamper
 from imu_bridge.gyro_bias import BiasTracker
@@ -329,8 +329,7 @@ def test_tracking_follows_a_drift_while_still_and_holds_while_moving(ros, device
         node._stream.gyro_bias
     assert wait_until(lambda: close(last_vector(topic), node._stream.gyro_bias, 0.005), 5)
     assert len(topic) >= 3, 'the tracked bias was not published as it changed'
-    count = len(sub)
-    assert wait_until(lambda: not wait_until(lambda: len(sub) > count, 0.3), 5)
+    assert wait_until(lambda: quiet(sub, 0.3), 5)
     held = node._stream.gyro_bias
     moving = Board(None, motion='still', rotate=(0.5, 0.0, 0.0), gyro_bias=held,
                    gyro_noise=GYRO_NOISE, accel_noise=ACCEL_NOISE)

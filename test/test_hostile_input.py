@@ -80,16 +80,19 @@ def serial_bridge(ros, device, make_bridge):
 
 
 @pytest.fixture
-def mqtt_bridge(ros, broker, make_bridge):
+def mqtt_bridge(request, ros, broker, make_bridge):
+    """Yield an active, settled MQTT bridge (node, sub, send); indirect param: max_line_bytes."""
     node = make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port,
-                       max_line_bytes=MAX_LINE)
+                       max_line_bytes=getattr(request, 'param', MAX_LINE))
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     esp32 = MqttPublisher(broker.port)
-    assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
-    settled(node, sub)
-    yield node, sub, esp32.send
-    esp32.close()
+    try:
+        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
+        settled(node, sub)
+        yield node, sub, esp32.send
+    finally:
+        esp32.close()
 
 
 def check_stream_goes_on(node, sub, send, cases, frame=lambda b: b):
@@ -191,23 +194,14 @@ def test_serial_burst_of_bad_lines_is_warned_about_once_per_kind(serial_bridge, 
     check_throttled(node, sub, capfd, burst, bad, 1)
 
 
-def test_mqtt_burst_of_bad_payloads_is_warned_about_once_per_kind(ros, broker, make_bridge,
-                                                                  capfd):
-    node = make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port,
-                       max_line_bytes=1024)
-    sub = ros.subscribe(Imu, 'imu_data')
-    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
-    esp32 = MqttPublisher(broker.port)
-    try:
-        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
-        settled(node, sub)
-        bad = {'empty': b'', 'not_object': b'"accel"', 'oversize': b'{"x":"' + b'7' * 2048 + b'"}'}
+@pytest.mark.parametrize('mqtt_bridge', [1024], indirect=True)
+def test_mqtt_burst_of_bad_payloads_is_warned_about_once_per_kind(mqtt_bridge, capfd):
+    node, sub, send = mqtt_bridge
+    bad = {'empty': b'', 'not_object': b'"accel"', 'oversize': b'{"x":"' + b'7' * 2048 + b'"}'}
 
-        def burst():
-            for _ in range(BURST):
-                for payload in bad.values():
-                    esp32.send(payload, wait=False)
-            esp32.send(reading_line(1))          # QoS 1, in order: after every bad one
-        check_throttled(node, sub, capfd, burst, bad, 1)
-    finally:
-        esp32.close()
+    def burst():
+        for _ in range(BURST):
+            for payload in bad.values():
+                send(payload, wait=False)
+        send(reading_line(1))          # QoS 1, in order: after every bad one
+    check_throttled(node, sub, capfd, burst, bad, 1)

@@ -64,6 +64,21 @@ def test_every_parameter_is_described(ros, make_bridge):
     ('axes', ['x', 'y'], 'axes needs 3 entries'),
     ('linear_acceleration_stddev', [0.1, -0.1, 0.1], 'must not be negative'),
     ('mqtt.port', 'eighty', 'type'),
+    # vectors and non-finite values
+    ('axes', ['x', 'x', 'z'], 'exactly once'),
+    ('axes', ['x', 'y', 'w'], 'is not one of'),
+    ('axes', ['x', '--y', 'z'], 'is not one of'),
+    ('axes', ['x', 'y', 'z', 'x'], 'axes needs 3 entries'),
+    ('linear_acceleration_covariance', [0.0] * 8, 'needs 9 values'),
+    ('angular_velocity_covariance', [0.0] * 10, 'needs 9 values'),
+    ('linear_acceleration_stddev', [0.1, 0.1], 'need 3 values'),
+    ('angular_velocity_stddev', [0.1] * 4, 'need 3 values'),
+    ('linear_acceleration_covariance', [float('nan')] + [0.0] * 8, 'must be finite'),
+    ('angular_velocity_covariance', [0.0] * 4 + [float('inf')] + [0.0] * 4, 'must be finite'),
+    ('angular_velocity_stddev', [0.1, float('-inf'), 0.1], 'must be finite'),
+    ('linear_acceleration_covariance', [-0.1] + [0.0] * 8, 'must not be negative'),
+    ('diagnostics.stale_timeout_s', float('nan'), 'diagnostics.stale_timeout_s'),
+    ('temperature_rate_hz', float('inf'), 'temperature_rate_hz'),
 ])
 def test_bad_runtime_values_are_refused_with_a_reason(ros, make_bridge, name, value, reason):
     node = make_bridge()
@@ -93,31 +108,6 @@ def test_every_choice_and_range_is_enforced(ros, make_bridge, name, value):
     result = set_remote(ros, name, value)
     assert not result.successful, f'{name} = {value!r} was accepted'
     assert name in result.reason or 'range' in result.reason, result.reason
-    assert node.get_parameter(name).value == before
-
-
-@pytest.mark.parametrize('name, value, reason', [
-    ('axes', ['x', 'x', 'z'], 'exactly once'),
-    ('axes', ['x', 'y', 'w'], 'is not one of'),
-    ('axes', ['x', '--y', 'z'], 'is not one of'),
-    ('axes', ['x', 'y', 'z', 'x'], 'axes needs 3 entries'),
-    ('linear_acceleration_covariance', [0.0] * 8, 'needs 9 values'),
-    ('angular_velocity_covariance', [0.0] * 10, 'needs 9 values'),
-    ('linear_acceleration_stddev', [0.1, 0.1], 'need 3 values'),
-    ('angular_velocity_stddev', [0.1] * 4, 'need 3 values'),
-    ('linear_acceleration_covariance', [float('nan')] + [0.0] * 8, 'must be finite'),
-    ('angular_velocity_covariance', [0.0] * 4 + [float('inf')] + [0.0] * 4, 'must be finite'),
-    ('angular_velocity_stddev', [0.1, float('-inf'), 0.1], 'must be finite'),
-    ('linear_acceleration_covariance', [-0.1] + [0.0] * 8, 'must not be negative'),
-    ('diagnostics.stale_timeout_s', float('nan'), 'diagnostics.stale_timeout_s'),
-    ('temperature_rate_hz', float('inf'), 'temperature_rate_hz'),
-])
-def test_bad_vectors_and_non_finite_values_are_refused(ros, make_bridge, name, value, reason):
-    node = make_bridge()
-    before = node.get_parameter(name).value
-    result = set_remote(ros, name, value)
-    assert not result.successful
-    assert reason in result.reason, result.reason
     assert node.get_parameter(name).value == before
 
 

@@ -76,6 +76,15 @@ def test_valid(text, expected):
     (b'[' * 100_000, 'too_deep'),
     (b'{"a":' + b'{"b":' * 50_000 + b'1' + b'}' * 50_001, 'too_deep'),
     (b'{"accel":{"x":\x001}}', 'not_json'),
+    # the device time
+    (b'{"t":-1}', 'bad_time'),
+    (b'{"t":18446744073709551616}', 'bad_time'),      # 2**64
+    (b'{"t":12.5}', 'wrong_type'),                    # a counter is an integer
+    (b'{"t":1e6}', 'wrong_type'),
+    (b'{"t":"123"}', 'wrong_type'),
+    (b'{"t":true}', 'wrong_type'),
+    (b'{"t":[1]}', 'wrong_type'),
+    (b'{"t":NaN}', 'wrong_type'),
 ])
 def test_refused(text, kind):
     with pytest.raises(ParseError) as info:
@@ -89,22 +98,6 @@ def test_device_time_is_kept_in_its_units():
     assert parse_reading(b'{"ts":7}', time_field='ts').device_time == 7
     assert parse_reading(b'{"ts":7}').device_time is None
     assert parse_reading(SEED_LINE).device_time is None
-
-
-@pytest.mark.parametrize('text, kind', [
-    (b'{"t":-1}', 'bad_time'),
-    (b'{"t":18446744073709551616}', 'bad_time'),      # 2**64
-    (b'{"t":12.5}', 'wrong_type'),                    # a counter is an integer
-    (b'{"t":1e6}', 'wrong_type'),
-    (b'{"t":"123"}', 'wrong_type'),
-    (b'{"t":true}', 'wrong_type'),
-    (b'{"t":[1]}', 'wrong_type'),
-    (b'{"t":NaN}', 'wrong_type'),
-])
-def test_bad_device_time(text, kind):
-    with pytest.raises(ParseError) as info:
-        parse_reading(text)
-    assert info.value.kind == kind
 
 
 def test_device_time_beyond_a_wrapping_counter_is_refused():

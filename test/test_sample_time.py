@@ -25,7 +25,7 @@ strictly increasing stamps, no sample lost to a wrap, a reboot or a batch, and t
 import itertools
 import statistics
 
-from harness import probe_until_received, wait_until
+from harness import probe_until_received, quiet, wait_until
 from imu_bridge.simulator import Board, Crystal, MqttDevice, Player, Schedule
 import pytest
 from rclpy.parameter import Parameter
@@ -65,9 +65,7 @@ def probe(device, sub, t0: int = 900_000) -> None:
     times = itertools.count(t0, 1000)
     assert probe_until_received(
         lambda: device.write(b'{"accel":{"x":-1},"t":%d}\n' % next(times)), sub)
-    assert wait_until(lambda: len(sub) >= 1, 2)
-    count = len(sub)
-    assert not wait_until(lambda: len(sub) > count, 0.3)    # the last probe has landed
+    assert wait_until(lambda: quiet(sub, 0.3), 5)           # the last probe has landed
     sub.clear()
 
 

@@ -32,7 +32,7 @@ import sys
 import threading
 import time
 
-from harness import REPO, wait_until
+from harness import end_process, REPO, wait_until
 from hypothesis import given, settings, strategies as st
 from imu_bridge.simulator import (
     Board, build_parser, Crystal, encode, GRAVITY, main, merge, MqttDevice, Player, sample,
@@ -428,9 +428,11 @@ class Subscriber:
 @pytest.fixture
 def subscriber(broker):
     sub = Subscriber(broker.port, 'esp32/+/imu')
-    assert sub.subscribed.wait(10)
-    yield sub
-    sub.close()
+    try:
+        assert sub.subscribed.wait(10)
+        yield sub
+    finally:
+        sub.close()
 
 
 def test_a_fleet_round_trip_through_mosquitto(broker, subscriber):
@@ -479,12 +481,6 @@ def simulator(*args: str) -> subprocess.Popen:
                             text=True)
 
 
-def end(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.kill()
-    proc.communicate(timeout=10)
-
-
 def read_truth(path: Path) -> list:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
@@ -512,7 +508,7 @@ def test_the_command_line_on_a_pty_writes_its_truth(tmp_path):
     finally:
         if pty_reader is not None:
             pty_reader.close()
-        end(proc)
+        end_process(proc, signal.SIGKILL)
     truth = read_truth(truth_file)
     assert len(truth) == 40 and all(len(line['samples']) == 5 for line in truth)
     assert all(line['written_ns'] >= line['at_ns'] >= line['samples'][-1][1] for line in truth)
@@ -532,7 +528,7 @@ def test_the_command_line_plays_a_fleet_on_mqtt(broker, subscriber, tmp_path):
         assert proc.wait(30) == 0, proc.stderr.read()
         assert wait_until(lambda: len(subscriber.messages) >= 150, 10)
     finally:
-        out, err = proc.communicate(timeout=10)
+        out = end_process(proc)
     assert re.findall(r'imu0\d publishing on \S+ topic (\S+) \(skew ([-+]\d+) ppm\)', out) == [
         ('esp32/imu01/imu', '-20'), ('esp32/imu02/imu', '+0'), ('esp32/imu03/imu', '+30')]
     truth = read_truth(truth_file)
@@ -557,7 +553,7 @@ def test_sigterm_ends_an_endless_run_and_removes_the_link(tmp_path):
     finally:
         if pty_reader is not None:
             pty_reader.close()
-        end(proc)
+        end_process(proc, signal.SIGKILL)
     assert not os.path.lexists(link)
 
 
