@@ -38,9 +38,16 @@ is ``(x, y = h - x)`` in seconds from the first sample of the epoch, and the lin
   except that the points within ``min(span / 3, 2 s)`` of the mean are left out of the hull, so
   the edge is never a short one between two close points whose delays happen to differ. Early on
   that slope is still uncertain (few points near the floor), so it is weighed against the prior
-  rate by their uncertainties: the prior (1, or the last estimate) counts as +/- 300 ppm, the fit
-  as ``2 * spread / baseline``, where ``spread`` is how far the second-lowest point of each outer
-  third lies above the line (a measure of how sparse points near the floor are). The rate is
+  rate (1, or the last estimate) by their uncertainties. The fit counts as
+  ``2 * spread / baseline``, where ``spread`` is how far the second-lowest point of each outer
+  third lies above the line (a measure of how sparse points near the floor are); on the bench's
+  MQTT link that estimate matched the slope's real error (RMS ratio 0.6-1.4 over 1,100 refits).
+  The prior is two spreads in one (:func:`_weigh_against_prior`): +/- 50 ppm for 4 boards in 5
+  (an ESP32's 40 MHz crystal must be within 10 ppm for its radio, a few tens with temperature
+  and ageing) and +/- 300 ppm for any board. A noisy fit a few tens of ppm off is thus held near
+  the prior, while a fit hundreds of ppm off is followed as soon as it is clear. Once the prior
+  is the board's own last estimate (after a resync, a rebase or a silence), it counts as +/- 300
+  ppm alone: that estimate may come from an epoch too short to know it to tens of ppm. The rate is
   clamped to 1 +/- 1000 ppm and ``a`` is set so that the line is below every point.
 * Between refits a sample costs O(1): a point below the line lowers ``a`` at once, so the line
   stays below every point seen and a mapped time is never later than its receive time. A point
@@ -56,9 +63,16 @@ is ``(x, y = h - x)`` in seconds from the first sample of the epoch, and the lin
 Why the gap and the prior, measured on simulated links like those of the tests (MQTT at 500 Hz in
 batches of 10, 0-30 ms random delays, 20 runs of 60 s each): with Zhang's edge alone the error
 after the first 3 s reached 3.7 ms; with the gap it stayed under 2.7 ms, but at 80 ppm its p99
-was above 1 ms in 5 runs of 20; with the prior too, at 80 ppm, p99 <= 0.94 ms and the maximum
-<= 1.6 ms in all 20. At +/-500 ppm the prior costs some early accuracy (maximum after 3 s up to
-2.6 ms); after 60 s the skew is within 3.7 ppm in every case.
+was above 1 ms in 5 runs of 20. With a single +/- 300 ppm prior too, at 80 ppm, p99 <= 0.94 ms
+and the maximum <= 1.6 ms in all 20; with the two-spread prior, p99 <= 0.79 ms and the maximum
+<= 0.98 ms (at -50 ppm: 0.51 and 1.15 ms). Replayed on receive times recorded on the bench's
+MQTT link (12 runs, 4 of them by the bridge itself, 8 by a bare paho client; the machine's own
+floor of 0.2-0.5 ms included), the two-spread prior took the p99 after the first 3 s from
+0.81-1.16 ms to 0.63-0.91 ms. What it costs is early accuracy on a crystal hundreds of ppm off:
+at +/-500 ppm on the same simulated link the maximum after 3 s is up to 2.2 / 3.9 ms (fast /
+slow crystal; 2.1 / 2.6 ms with the single prior). A slow crystal fares worse because a lagging
+rate puts the line below the points, where no new point corrects it. After 60 s the skew is
+within 3.8 ppm in every case.
 
 Wrapping counters (``wrap_bits`` > 0) are unwrapped by a modular difference to the last accepted
 sample. When the wrap period is long (more than ``4 * max_jump_s``) the difference is taken
@@ -138,6 +152,7 @@ WiFi reconnect), and ``max_jump_s / 4`` = 0.25 s (rule 4) stays below that.
 
 from bisect import bisect_left, bisect_right
 from collections import deque
+import math
 from operator import itemgetter
 from typing import List, Optional, Sequence, Union
 
@@ -152,7 +167,9 @@ BUCKETS_PER_WINDOW = 240
 MIN_BUCKET_S = 0.05
 REFIT_EVERY = 4             # buckets between refits once the window is a third full
 HULL_GAP_S = 2.0            # the hull edge that gives the slope is at least this long
-PRIOR_SKEW = 300e-6         # spread of rates before any data (typical crystals: tens of ppm)
+PRIOR_SKEW = 300e-6         # spread of rates before any data, for any board ...
+TYPICAL_SKEW = 50e-6        # ... and for most (an ESP32's crystal: within 10 ppm, tens with age)
+TYPICAL_SHARE = 0.8         # the share of boards that the typical spread is for
 SLOPE_NOISE = 2.0           # slope uncertainty = SLOPE_NOISE * floor spread / baseline
 REBASE_S = 0.05             # a point this far below the line discards the points above it
 LATE_FRACTION = 0.25        # rule 4: late by more than max_jump_s * LATE_FRACTION
@@ -210,6 +227,7 @@ class DeviceClock:
         self.invalid = 0
         self.last_resync_reason = ''
         self._prior_s = 0.0
+        self._typical_share = TYPICAL_SHARE     # 0 once the prior is this board's own estimate
         self._clear()
 
     # -- what diagnostics read ------------------------------------------------------------------
@@ -250,10 +268,15 @@ class DeviceClock:
         :param reason: a sentence for the log, e.g. why the device is thought to have rebooted.
         """
         if self._fitted:
-            self._prior_s = self._s
+            self._keep_rate()
         self.resyncs += 1
         self.last_resync_reason = reason
         self._clear()
+
+    def _keep_rate(self) -> None:
+        """Make the rate estimated so far the prior of the fits to come, with the wide spread."""
+        self._prior_s = self._s
+        self._typical_share = 0.0       # it may come from a short epoch: no typical spread
 
     def _clear(self) -> None:
         self._origin_raw: Optional[Number] = None   # raw device time of the epoch's first sample
@@ -392,7 +415,7 @@ class DeviceClock:
     def _rebase(self, x: float, y: float, q: float) -> None:
         """Drop the points above a far lower new one: they were not at the floor."""
         if self._fitted:
-            self._prior_s = self._s
+            self._keep_rate()
         self._buckets.clear()
         self._bucket_k = int(x / self._bucket_s)
         self._bx = x
@@ -451,7 +474,7 @@ class DeviceClock:
         while buckets and buckets[0][0] < oldest:
             buckets.popleft()
         if not buckets and self._fitted:
-            self._prior_s = self._s         # a silence longer than the window: keep the rate
+            self._keep_rate()               # a silence longer than the window
         self._bucket_k = k
         self._bx = x
         self._by = y
@@ -474,8 +497,7 @@ class DeviceClock:
             # Weigh the fitted slope against the prior by their uncertainties: early on, with
             # few points near the floor, a fitted slope can be off by hundreds of ppm.
             noise = _slope_noise(points, s, span)
-            prior = self._prior_s
-            s = prior + (s - prior) * PRIOR_SKEW ** 2 / (PRIOR_SKEW ** 2 + noise ** 2)
+            s = _weigh_against_prior(s, noise, self._prior_s, self._typical_share)
             if s > MAX_RATE_ERROR:
                 s = MAX_RATE_ERROR
             elif s < -MAX_RATE_ERROR:
@@ -483,6 +505,30 @@ class DeviceClock:
             self._fitted = True
         self._s = s
         self._a = min([py - s * px for px, py in points])
+
+
+def _weigh_against_prior(fit: float, noise: float, prior: float,
+                         typical_share: float = TYPICAL_SHARE) -> float:
+    """
+    Return the slope given a fitted ``fit`` +/- ``noise`` and the ``prior`` slope.
+
+    The prior is a mixture of two normal spreads around ``prior``: most boards' crystals are
+    within tens of ppm (``TYPICAL_SKEW``, a share ``typical_share`` of boards), any board within
+    hundreds (``PRIOR_SKEW``). The result is the posterior mean: each part pulls the fit towards
+    the prior by its weight ``p**2 / (p**2 + noise**2)``, and the parts count by how likely each
+    makes the fit. A fit far outside the typical spread (a crystal 500 ppm off) is thus left to
+    the wide part, while a noisy early fit near the prior is held close to it. With
+    ``typical_share`` 0 only the wide spread is left: the prior is then the rate of an epoch
+    before, which may have been too short to be known to tens of ppm.
+    """
+    d = fit - prior
+    pulled = total = 0.0
+    for spread, share in ((TYPICAL_SKEW, typical_share), (PRIOR_SKEW, 1.0 - typical_share)):
+        v = spread * spread + noise * noise
+        likely = share * math.exp(-0.5 * d * d / v) / math.sqrt(v)
+        pulled += likely * d * spread * spread / v
+        total += likely
+    return prior + pulled / total if total > 0.0 else fit
 
 
 def _slope_noise(points: List[tuple], s: float, span: float) -> float:

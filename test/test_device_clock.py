@@ -25,8 +25,11 @@ and why they hold:
   bucket (< 0.33 ms) of the floor at those near-floor points, at both ends of the window and
   around its middle; a straight line that close to the floor at its ends and its middle is off
   by at most about 3 EPS' at the newest end, 4 EPS' while the span is short, plus the pull of the
-  rate prior early on. Hence, from 3 s after an epoch's first sample (the start, or a reboot's
-  first sample): |error| <= BOUND_3S_MS = 1.5 ms; from 10 s: <= BOUND_10S_MS = 0.75 ms.
+  rate prior early on. That pull is largest for a crystal hundreds of ppm slow, which the prior's
+  typical +/- 50 ppm part holds back for its first seconds (1.5 ms at 3.5 s seen at -495 ppm, 1.3
+  ms with a single +/- 300 ppm prior). Hence, from 3 s after an epoch's first sample (the start,
+  or a reboot's first sample): |error| <= BOUND_3S_MS = 2.0 ms; from 10 s: <= BOUND_10S_MS =
+  0.75 ms.
 * ``bunch`` link (USB-serial latency timer, 16 ms): the delay floor is a sawtooth of the beat of
   16 ms against the sample period (1 ms for 200 Hz) that drifts with the skew, so after 3 s the
   error is within that quantum plus the USB jitter: <= 1.2 ms.
@@ -46,15 +49,15 @@ import math
 import random
 
 from hypothesis import assume, given, settings, strategies as st
-from imu_bridge.device_clock import (DEFAULT_MAX_JUMP_S, DEFAULT_WINDOW_S, DeviceClock,
-                                     MIN_SPAN_S, Stamper)
+from imu_bridge.device_clock import (_weigh_against_prior, DEFAULT_MAX_JUMP_S, DEFAULT_WINDOW_S,
+                                     DeviceClock, MIN_SPAN_S, Stamper)
 import pytest
 
 HOST0_NS = 1_700_000_000_000_000_000
 UNIT_S = {'us': 1e-6, 'ms': 1e-3, 's': 1.0}
 LATENCY_TIMER_S = 0.016
 EPS_MS = 0.2                # the near-floor delay of the floor link
-BOUND_3S_MS = 1.5
+BOUND_3S_MS = 2.0
 BOUND_10S_MS = 0.75
 BOUND_BUNCH_MS = 1.2
 DT_P99_MS = 0.2
@@ -466,6 +469,25 @@ def test_mqtt_500hz_batches_of_10_with_random_30ms_delays(seed):
     assert max(run.errors_ms(3.0)) <= 3.0
     assert p99(run.dt_errors_ms(3.0)) <= DT_P99_MS
     assert abs(stamper.skew_ppm - 80.0) <= SKEW_60S_PPM
+
+
+# -- the prior a fitted slope is weighed against ------------------------------------------------
+@given(st.floats(-2e-3, 2e-3), st.floats(1e-7, 1e-2), st.floats(-1e-3, 1e-3))
+def test_the_prior_only_pulls_a_fit_towards_itself(fit, noise, prior):
+    slope = _weigh_against_prior(fit, noise, prior)
+    assert min(fit, prior) - 1e-15 <= slope <= max(fit, prior) + 1e-15
+
+
+def test_a_noisy_fit_near_the_prior_is_held_and_a_clear_far_one_followed():
+    # 100 ppm off +/- 60 ppm, as fits were 10-30 s into the bench's MQTT runs: held nearer the
+    # prior than a single 300 ppm spread would (96 ppm)
+    assert abs(_weigh_against_prior(100e-6, 60e-6, 0.0)) < 60e-6
+    # 500 ppm off +/- 50 ppm (a poor crystal): followed nearly all the way
+    assert _weigh_against_prior(500e-6, 50e-6, 0.0) > 450e-6
+    assert _weigh_against_prior(-500e-6, 50e-6, 20e-6) < -450e-6
+    # a precise fit is followed wherever the prior is
+    assert _weigh_against_prior(80e-6, 2e-6, 0.0) == pytest.approx(80e-6, rel=0.01)
+    assert _weigh_against_prior(-900e-6, 1e-6, 0.0) == pytest.approx(-900e-6, rel=0.001)
 
 
 # -- properties over simulated boards -----------------------------------------------------------
