@@ -277,6 +277,12 @@ def _run(ctx: _Context, scenario: Scenario, mode: str, seconds: float) -> Dict:
         writer.call('setup', skew_ppm=scenario.skew_ppm, offset_s=offset,
                     wrap_bits=scenario.wrap_bits)
         rig = Rig(writer, ctx.subscriber, ctx.say)        # probes until the DDS match
+        if scenario.transport == 'mqtt':
+            # The first message after the bridge subscribes waits in mosquitto for the bridge's
+            # delayed ACK of the SUBACK (Nagle's algorithm: 20-40 ms here), a delay of the
+            # bench's sequence, not of the link: one more probe crosses at the link's own delay,
+            # so that the play starts, as a board's stream goes on, from a clock already seen.
+            rig.probe()
         ctx.subscriber.call('arm', base=0, count=1 << 40, record=True)
         ctx.diag.clear()
         writer.call('play', rate_hz=scenario.rate_hz, seconds=seconds, batch=scenario.batch,
