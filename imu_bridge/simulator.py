@@ -487,11 +487,12 @@ class PtyDevice:
     def try_write(self, data: bytes) -> bool:
         """Write without blocking; a full buffer loses the data, as a UART would."""
         try:
-            os.write(self.master, data)
-            return True
+            if os.write(self.master, data) == len(data):
+                return True
         except BlockingIOError:
-            self.overruns += 1
-            return False
+            pass
+        self.overruns += 1              # a part of the line may be in: the bridge drops it
+        return False
 
     def write(self, data: bytes, timeout: float = 5.0) -> None:
         """
@@ -612,7 +613,8 @@ class Player:
     up to ``write_timeout`` for a reader (a stalled bridge ends the run with ``error`` set);
     ``blocking=False`` drops what does not fit, as a UART does. On MQTT each message is one
     publish. ``keep=False`` keeps no ``record`` (long runs); ``on_sent(send, written_ns)`` is
-    called after each write, from the player's thread.
+    called after each write, from the player's thread. ``record``, ``on_sent`` and the truth hold
+    only what the device took: a message it refused (full) is counted in ``dropped_messages``.
 
     ``spin_s``: the last part of each wait is spent polling the clock (yielding to other threads)
     instead of sleeping. A sleep here wakes 0.1-0.5 ms late (more on a loaded machine), which
@@ -639,6 +641,7 @@ class Player:
         self.error: Optional[BaseException] = None
         self.start_ns: Optional[int] = None
         self.sent_messages = 0
+        self.dropped_messages = 0       # not taken by a full device (blocking=False, or MQTT)
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
 
@@ -693,24 +696,34 @@ class Player:
                     now = time.time_ns()
                 if self._stop.is_set():
                     return
-                self._write(send)
-                self.sent_messages += len(send.messages)
+                written = self._write(send)
+                taken = len(written.messages) if written is not None else 0
+                self.sent_messages += taken
+                self.dropped_messages += len(send.messages) - taken
+                if written is None:
+                    continue
                 if self.keep:
-                    self.record.append(Sent(send, now))
+                    self.record.append(Sent(written, now))
                 if self.on_sent is not None:
-                    self.on_sent(send, now)
+                    self.on_sent(written, now)
         except Exception as exc:                      # noqa: B902 kept for the caller
             self.error = exc
 
-    def _write(self, send: Send) -> None:
+    def _write(self, send: Send) -> Optional[Send]:
+        """Write one send; return what of it the device took (None: none of it)."""
         device = self._device if self._devices is None else self._devices[send.device]
         if device.framed:
+            taken = []
             for message in send.messages:
-                device.try_write(message.payload)
-        elif self.blocking:
+                if device.try_write(message.payload):
+                    taken.append(message)
+            if len(taken) == len(send.messages):
+                return send
+            return _make_send(send.at_ns, send.device, taken) if taken else None
+        if self.blocking:
             device.write(send.payload, self.write_timeout)
-        else:
-            device.try_write(send.payload)
+            return send
+        return send if device.try_write(send.payload) else None
 
 
 def _floats(text: str, count: Optional[int] = None) -> List[float]:

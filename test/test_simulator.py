@@ -401,6 +401,42 @@ def test_a_uart_player_drops_what_does_not_fit(device):
     player.start()
     assert player.join(30) and player.error is None
     assert device.overruns > 0
+    # what did not fit is not in the truth: only the messages the pty took are
+    assert player.dropped_messages == device.overruns
+    assert player.sent_messages + player.dropped_messages == 200
+    assert len(player.samples()) == 100 * player.sent_messages
+
+
+class Choosy:
+    """A framed device (one message per write, as MQTT) that refuses every third message."""
+
+    framed = True
+
+    def __init__(self) -> None:
+        self.taken = []
+        self._calls = 0
+
+    def try_write(self, payload: bytes) -> bool:
+        self._calls += 1
+        if self._calls % 3 == 0:
+            return False
+        self.taken.append(payload)
+        return True
+
+
+def test_messages_a_framed_device_refuses_are_not_in_the_truth():
+    device = Choosy()
+    seen = []
+    player = Player(Schedule(Board(seq=True), 2000, count=60, batch=2, bunch_ms=5), device,
+                    on_sent=lambda send, _: seen.extend(send.samples))
+    player.start()
+    assert player.join(10) and player.error is None
+    assert player.sent_messages == len(device.taken) == 20
+    assert player.dropped_messages == 10
+    taken = [reading['accel']['x'] for payload in device.taken
+             for reading in payload_samples(payload)]
+    assert [s.seq for s in player.samples()] == taken == [s.seq for s in seen]
+    assert len(player.truth()) == 40
 
 
 # -- the player on a real mosquitto, several boards ------------------------------------------
