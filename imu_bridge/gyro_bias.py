@@ -32,6 +32,10 @@ A :class:`Calibration` belongs to one thread. A :class:`BiasTracker` is fed by o
 only one that changes its state; any thread may read its ``bias`` and ``version`` or call
 :meth:`BiasTracker.set_bias` (e.g. a parameter change on the executor), which hands the new bias
 to the feeding thread in one assignment, so no lock is taken per sample and no change is lost.
+The three axes of the bias are three attributes, written by one statement of the feeding thread
+but not at once: another thread's ``bias`` may mix the axes of two consecutive steady samples
+(which differ by at most ``alpha * angular_threshold`` per axis); one tuple instead would cost
+the per-sample path a new tuple per steady sample.
 """
 
 import math
