@@ -23,10 +23,11 @@ The device format::
 
     {"accel":{"x":0.037,"y":-1.164,"z":9.775},"gyro":{"x":-0.024,"y":-0.014,"z":-0.001},"Temp":41.01}
 
-Missing vectors or axes read as 0.0; a missing ``Temp`` reads as ``None``. A sample may carry its
-device time (a non-negative integer under ``time_field``, ``t`` by default), and a message may be a
-batch of samples: a JSON array of sample objects, or ``{"samples": [...]}``. See
-``docs/protocol.md``.
+A missing axis, or a missing one of the two vectors, reads as 0.0; an object with neither
+``accel`` nor ``gyro`` is no sample (``no_imu_data``); a missing ``Temp`` reads as ``None``.
+A sample may carry its device time (a non-negative integer under ``time_field``, ``t`` by
+default), and a message may be a batch of samples: a JSON array of sample objects, or
+``{"samples": [...]}``. See ``docs/protocol.md``.
 """
 
 import json
@@ -87,8 +88,7 @@ def _number(value: object, where: str) -> float:
     raise ParseError('wrong_type', f'{where} must be a number, not {type(value).__name__}')
 
 
-def _vector(obj: dict, key: str) -> Vector:
-    value = obj.get(key)
+def _vector(value: object, key: str) -> Vector:
     if value is None:
         return _ZERO
     if type(value) is not dict:
@@ -116,9 +116,14 @@ def _device_time(value: object, field: str, limit: int) -> int:
 def _sample(obj: object, time_field: str, time_limit: int) -> ImuReading:
     if type(obj) is not dict:
         raise ParseError('not_object', f'a JSON {type(obj).__name__}, not an object')
+    accel = obj.get('accel')
+    gyro = obj.get('gyro')
+    if accel is None and gyro is None:
+        # Not a sample: all zeros would be free fall, which a filter would believe.
+        raise ParseError('no_imu_data', 'neither accel nor gyro')
     temp = obj.get('Temp')
     stamp = obj.get(time_field)
-    return ImuReading(_vector(obj, 'accel'), _vector(obj, 'gyro'),
+    return ImuReading(_vector(accel, 'accel'), _vector(gyro, 'gyro'),
                       None if temp is None else _number(temp, 'Temp'),
                       None if stamp is None else _device_time(stamp, time_field, time_limit))
 
@@ -146,7 +151,7 @@ def parse_reading(text: Union[bytes, str], time_field: str = 't',
     :param text: the JSON object, as bytes (UTF-8) or str.
     :param time_field: the key of the device time.
     :param time_limit: device times must be below this (``2**wrap_bits`` for a wrapping counter).
-    :return: the reading; absent fields are 0.0 (``temperature`` and ``device_time`` None).
+    :return: the reading; absent axes are 0.0 (``temperature`` and ``device_time`` None).
     :raises ParseError: for anything that is not such an object.
     """
     return _sample(_decode_text(text), time_field, time_limit)

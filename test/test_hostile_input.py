@@ -36,7 +36,9 @@ CASES = [
     ('number as a string', b'{"accel":{"x":"0.5","y":0,"z":9.8}}', 'wrong_type'),
     ('accel is a list', b'{"accel":[0.1,0.2,9.8]}', 'wrong_type'),
     ('accel is a number', b'{"accel":9.8}', 'wrong_type'),
-    ('Temp is an object', b'{"Temp":{"c":40}}', 'wrong_type'),
+    ('Temp is an object', b'{"accel":{},"Temp":{"c":40}}', 'wrong_type'),
+    ('an empty object', b'{}', 'no_imu_data'),
+    ('neither accel nor gyro', b'{"x":0,"y":0,"z":0}', 'no_imu_data'),
     ('NUL inside', b'{"accel":{"x":\x001}}', 'not_json'),
     ('deeply nested', b'{"a":' + b'[' * 100_000 + b']' * 100_000 + b'}', 'too_deep'),
 ]

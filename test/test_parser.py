@@ -25,7 +25,6 @@ def test_seed_message():
 
 
 @pytest.mark.parametrize('text, expected', [
-    (b'{}', ImuReading((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
     (b'{"accel":{"x":1}}', ImuReading((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
     (b'{"gyro":{"z":-2},"Temp":20}', ImuReading((0.0, 0.0, 0.0), (0.0, 0.0, -2.0), 20.0)),
     ('{"accel":{"x":1,"y":2,"z":3}}', ImuReading((1.0, 2.0, 3.0), (0.0, 0.0, 0.0), None)),
@@ -62,29 +61,34 @@ def test_valid(text, expected):
     (b'{"accel":[1,2,3]}', 'wrong_type'),
     (b'{"accel":5}', 'wrong_type'),
     (b'{"gyro":"fast"}', 'wrong_type'),
-    (b'{"Temp":"hot"}', 'wrong_type'),
-    (b'{"Temp":true}', 'wrong_type'),
+    (b'{"gyro":{},"Temp":"hot"}', 'wrong_type'),
+    (b'{"gyro":{},"Temp":true}', 'wrong_type'),
     (b'{"accel":{"x":NaN}}', 'not_finite'),
     (b'{"accel":{"x":Infinity}}', 'not_finite'),
     (b'{"accel":{"x":-Infinity}}', 'not_finite'),
     (b'{"accel":{"x":1e400}}', 'not_finite'),
     (b'{"accel":{"x":-1e400}}', 'not_finite'),
     (b'{"accel":{"x":1' + b'0' * 400 + b'}}', 'not_finite'),
-    (b'{"Temp":NaN}', 'not_finite'),
+    (b'{"accel":{},"Temp":NaN}', 'not_finite'),
+    # neither vector: no sample, not a zero one (which reads as free fall)
+    (b'{}', 'no_imu_data'),
+    (b'{"x":0,"y":0,"z":0}', 'no_imu_data'),
+    (b'{"accel":null,"gyro":null,"Temp":20}', 'no_imu_data'),
+    (b'{"Temp":20,"t":5}', 'no_imu_data'),
     (b'{"a":"\xff"}', 'encoding'),
     (b'\xc3\x28', 'encoding'),
     (b'[' * 100_000, 'too_deep'),
     (b'{"a":' + b'{"b":' * 50_000 + b'1' + b'}' * 50_001, 'too_deep'),
     (b'{"accel":{"x":\x001}}', 'not_json'),
     # the device time
-    (b'{"t":-1}', 'bad_time'),
-    (b'{"t":18446744073709551616}', 'bad_time'),      # 2**64
-    (b'{"t":12.5}', 'wrong_type'),                    # a counter is an integer
-    (b'{"t":1e6}', 'wrong_type'),
-    (b'{"t":"123"}', 'wrong_type'),
-    (b'{"t":true}', 'wrong_type'),
-    (b'{"t":[1]}', 'wrong_type'),
-    (b'{"t":NaN}', 'wrong_type'),
+    (b'{"accel":{},"t":-1}', 'bad_time'),
+    (b'{"accel":{},"t":18446744073709551616}', 'bad_time'),      # 2**64
+    (b'{"accel":{},"t":12.5}', 'wrong_type'),                    # a counter is an integer
+    (b'{"accel":{},"t":1e6}', 'wrong_type'),
+    (b'{"accel":{},"t":"123"}', 'wrong_type'),
+    (b'{"accel":{},"t":true}', 'wrong_type'),
+    (b'{"accel":{},"t":[1]}', 'wrong_type'),
+    (b'{"accel":{},"t":NaN}', 'wrong_type'),
 ])
 def test_refused(text, kind):
     with pytest.raises(ParseError) as info:
@@ -95,15 +99,15 @@ def test_refused(text, kind):
 # -- device time and batches ---------------------------------------------------------------------
 def test_device_time_is_kept_in_its_units():
     assert parse_reading(b'{"accel":{"x":1},"t":4294967295}').device_time == 4294967295
-    assert parse_reading(b'{"ts":7}', time_field='ts').device_time == 7
-    assert parse_reading(b'{"ts":7}').device_time is None
+    assert parse_reading(b'{"gyro":{},"ts":7}', time_field='ts').device_time == 7
+    assert parse_reading(b'{"gyro":{},"ts":7}').device_time is None
     assert parse_reading(SEED_LINE).device_time is None
 
 
 def test_device_time_beyond_a_wrapping_counter_is_refused():
-    assert parse_reading(b'{"t":255}', time_limit=256).device_time == 255
+    assert parse_reading(b'{"accel":{},"t":255}', time_limit=256).device_time == 255
     with pytest.raises(ParseError) as info:
-        parse_reading(b'{"t":256}', time_limit=256)
+        parse_reading(b'{"accel":{},"t":256}', time_limit=256)
     assert info.value.kind == 'bad_time'
 
 
@@ -124,11 +128,12 @@ def test_batches_keep_their_order(text):
 
 
 def test_bad_samples_in_a_batch_are_refused_alone():
-    message = parse_message(b'[{"t":1},{"accel":{"x":"no"}},7,{"gyro":{"z":NaN}},'
-                            b'{"t":-3},[{"t":4}],{"samples":[{"t":4}]},{"t":5}]')
+    message = parse_message(b'[{"gyro":{},"t":1},{"accel":{"x":"no"}},7,{"gyro":{"z":NaN}},'
+                            b'{"gyro":{},"t":-3},[{"t":4}],{"samples":[{"t":4}]},{"t":6},'
+                            b'{"gyro":{},"t":5}]')
     assert [r.device_time for r in message.readings] == [1, 5]
     assert message.refused == ['wrong_type', 'not_object', 'not_finite', 'bad_time',
-                               'not_object', 'wrong_type']
+                               'not_object', 'wrong_type', 'no_imu_data']
 
 
 @pytest.mark.parametrize('text, kind', [
@@ -146,7 +151,7 @@ def test_refused_messages(text, kind):
 
 
 def test_batch_limit_is_a_parameter():
-    batch = b'[' + b','.join([b'{}'] * 5) + b']'
+    batch = b'[' + b','.join([b'{"accel":{}}'] * 5) + b']'
     assert len(parse_message(batch, max_samples=5).readings) == 5
     with pytest.raises(ParseError):
         parse_message(batch, max_samples=4)

@@ -97,7 +97,7 @@ def test_the_documents_capture_check_reports_each_bad_line(tmp_path):
                        '{"t":-1}\n'
                        '[{"accel":{"x":"a"}}]\n'
                        '{"gyro":{"x":NaN}}\n'
-                       '{"samples":[{"t":1},{"t":2}]}\n'
+                       '{"samples":[{"gyro":{},"t":1},{"gyro":{},"t":2}]}\n'
                        '{"accel":{"x":1}#,"t":5}\n')
     script = re.match(r"python3 -c '(.*)' \S+ < \S+\n$", command, re.S).group(1)
     result = subprocess.run([sys.executable, '-c', script, str(DOCS / 'imu_message.schema.json')],
@@ -116,7 +116,7 @@ def test_the_bad_messages_the_document_names_are_refused():
 
 
 @pytest.mark.parametrize('message', [
-    {},
+    {'accel': {}},
     {'accel': {'x': 1}},
     {'accel': None, 'gyro': {'x': None}, 'Temp': None},
     {'accel': {'x': -1.5e299, 'w': 'ignored'}, 'extra': [1, 'two']},
@@ -126,7 +126,7 @@ def test_the_bad_messages_the_document_names_are_refused():
     [SAMPLE],
     [SAMPLE] * 100,
     {'samples': [SAMPLE] * 100, 'id': 'imu01'},
-    [{}, {'gyro': {'z': 0.5}}],
+    [{'accel': {}}, {'gyro': {'z': 0.5}}],
 ], ids=repr)
 def test_the_schema_accepts(message):
     VALIDATOR.validate(message)
@@ -136,6 +136,10 @@ def test_the_schema_accepts(message):
     '{"accel":{"x":"0.5"}}',                      # a string as a number
     '{"gyro":{"y":true}}',                        # a boolean as a number
     '{"Temp":"41"}',
+    '{}',                                         # neither accel nor gyro: no sample
+    '{"x":0,"y":0,"z":0}',
+    '{"accel":null,"gyro":null,"Temp":20}',
+    '[{"accel":{}},{"t":5}]',
     '{"accel":[0,0,9.8]}',                        # a vector as an array
     '{"accel":5}',
     '{"accel":{"x":1e400}}',                      # out of range (inf once parsed)

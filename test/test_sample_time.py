@@ -178,7 +178,8 @@ def test_bad_samples_inside_a_batch_and_an_oversized_batch(ros, device, make_bri
     counters = node.hardware.counters
     good = b'{"accel":{"x":%d},"t":%d}'
     device.write(b'[' + b','.join([good % (1, 1001000), b'{"accel":{"x":"bad"},"t":1002000}',
-                                   good % (3, 1003000), b'{"t":-1}', good % (5, 1005000)])
+                                   good % (3, 1003000), b'{"accel":{},"t":-1}',
+                                   good % (5, 1005000)])
                  + b']\n')
     assert wait_until(lambda: len(sub) == 3, 10)
     assert [m.linear_acceleration.x for m in sub.messages] == [1.0, 3.0, 5.0]
