@@ -13,34 +13,113 @@
 # limitations under the License.
 
 """
-Reassemble newline-terminated JSON messages from a byte stream.
+Reassemble JSON messages from a byte stream, by brace depth.
 
-The framer knows nothing of ROS or of JSON beyond its brackets; it only decides which bytes form
-one message. It is fed whatever a read returned and yields complete candidate lines: an object
-``{...}``, or a batch ``[{...},...]``.
+The framer knows nothing of ROS, and of JSON only its brackets and strings; it decides which
+bytes form one message. It is fed whatever a read returned and yields each complete message as
+soon as its brackets balance: an object ``{...}``, or a batch ``[{...},...]``, whether it came
+on one line, pretty-printed over many, or run together with the next one on the same line.
 """
 
-from typing import List
+import re
+from typing import Dict, List, Optional, Tuple
 
 DEFAULT_MAX_LINE_BYTES = 65536
-_STRIP = b' \t\r\n\x00\x0b\x0c'
+_WHITE = b' \t\r\n\x00\x0b\x0c'
+_AFTER_WHITE = re.compile(rb'[ \t\r\n\x00\x0b\x0c]*')
+_START = re.compile(rb'[{\[]')
+_CLOSERS = re.compile(rb'[}\]]')
+
+
+def _balanced(depth: int) -> bytes:
+    # The scanner's common case, for the `re` engine: one bracketed value nested at most `depth`
+    # deep, its strings complete and on one line, no line inside it that starts with a bracket.
+    # Wherever this matches, LineFramer._scan ends the message at the same byte (the property
+    # tests hold the two together); where it does not, the scanner decides.
+    # Returned without its opening bracket: a batch's white space after '[' is not matched.
+    other = rb'[^{}\[\]"\n]++|\n(?![{\[])'
+    string = rb'"(?:[^"\\\n]++|\\[^\n])*+"'
+    inside = rb'(?:' + other + rb'|' + string + rb')*+[}\]]'
+    for _ in range(depth - 1):
+        inside = rb'(?:' + other + rb'|' + string + rb'|[{\[]' + inside + rb')*+[}\]]'
+    return inside
+
+
+FAST_DEPTH = 6
+_INSIDE = _balanced(FAST_DEPTH)
+_VALUE = re.compile(rb'[{\[]' + _INSIDE)     # a message from its first bracket
+_BATCH = re.compile(_INSIDE)                 # a batch from its first '{' (after '[' and space)
+_RETRY_BYTES = 4096     # a held message longer than this is scanned, not matched again per read
+
+
+# The commonest reads of all are one whole line, ``{...}\n``, and the first part of one. What
+# the framer must do with such a read depends only on its skeleton (its brackets, quotes,
+# backslashes and newlines), which one firmware repeats line after line: the verdict per
+# skeleton is kept, so such a read costs a translate and a lookup instead of a match.
+_NOT_SKELETON = bytes(b for b in range(256) if b not in b'{}[]"\\\n')
+_OTHER, _ONE_LINE, _OPEN = 0, 1, 2
+_SKELETONS: Dict[bytes, int] = {}
+_SKELETONS_KEPT = 256            # skeletons remembered (each at most _SKELETON_BYTES long)
+_SKELETON_BYTES = 512
+
+
+def _skeleton_kind(skeleton: bytes) -> int:
+    """
+    Tell what a read that starts with ``{`` is, from its skeleton.
+
+    :return: ``_ONE_LINE`` when it is one message that ends right before its only newline,
+        ``_OPEN`` when it is the start of one message, still open, with no newline, and
+        ``_OTHER`` for anything else (the general path decides).
+    """
+    if b'\\' in skeleton:
+        return _OTHER                # an escape needs the byte it escapes
+    newlines = skeleton.count(b'\n')
+    if newlines > 1 or newlines == 1 and skeleton[-1:] != b'\n':
+        return _OTHER
+    depth = 0
+    in_string = False
+    last = len(skeleton) - 1 - newlines
+    for i in range(last + 1):
+        byte = skeleton[i]
+        if byte == 0x22:
+            in_string = not in_string
+        elif in_string:
+            continue
+        elif byte == 0x7b or byte == 0x5b:
+            depth += 1
+        else:
+            depth -= 1
+            if depth == 0:
+                return _ONE_LINE if newlines and i == last else _OTHER
+    return _OTHER if newlines else _OPEN
+
+
+def _visible(data: bytes) -> int:
+    """Return how many bytes of ``data`` are not white space (what garbage counts)."""
+    return len(data.translate(None, _WHITE))
 
 
 class LineFramer:
     r"""
-    Split a byte stream into JSON message lines, keeping what is not complete yet.
+    Split a byte stream into JSON messages, keeping what is not complete yet.
 
-    Rules, in order:
+    Rules:
 
-    * the stream is cut at ``\n``; the last piece, without a newline yet, waits for more data;
-    * a message starts at the first ``{`` of a line, or at a ``[`` that only white space
-      separates from that ``{`` (a batch); anything before it is dropped (counted as discarded);
-      a log line such as ``[  123][I] boot`` is therefore garbage, not a batch;
-    * a line that has the start but not yet the matching last ``}`` (``]`` for a batch) is kept
-      and completed by the next line(s), as a device may break one message over several lines;
-    * what follows the last ``}`` (``]``) of a line is dropped (counted);
-    * nothing held may exceed ``max_line_bytes``: past it the held bytes are dropped, the
-      overflow is counted and the rest of that line, up to the next newline, is skipped.
+    * a message starts at a ``{``, or at a ``[`` that only white space separates from a ``{``
+      (a batch; the white space is left out of the message); anything else between messages is
+      garbage, dropped and counted (``bytes_discarded``, white space not counted); a log line
+      such as ``[  123][I] boot`` is garbage, not a batch;
+    * a message ends where its brackets balance, ``{`` and ``[`` against ``}`` and ``]``,
+      outside strings (``"..."`` with ``\`` escapes); newlines inside it are kept, so a
+      pretty-printed message frames whole, and a second message on the same line is a message
+      of its own;
+    * a message that cannot be complete is cut and dropped (counted in ``truncated``): a string
+      that reaches a newline (JSON strings hold none), or a line that starts with ``{`` or ``[``
+      while a message is open, unless JSON expects a value there (after ``:``, ``[`` or a
+      ``,`` inside an array). A board that resets mid-message therefore costs that message only;
+      indented (pretty-printed) output never starts an inner line with a bracket;
+    * nothing held may exceed ``max_line_bytes``: a longer message is dropped (counted in
+      ``overflows``) up to its end, as the rules above find it.
 
     The result depends only on the bytes, never on how they were cut into reads.
     """
@@ -51,92 +130,192 @@ class LineFramer:
         self.max_line_bytes = max_line_bytes
         self.bytes_discarded = 0
         self.overflows = 0
-        self._tail = bytearray()      # bytes after the last newline
-        self._held = b''              # complete lines (newline kept) of an object lacking its '}'
-        self._skipping = False        # an overflow: drop everything up to the next newline
+        self.truncated = 0
+        self._held = bytearray()   # the open message, from its first bracket
+        self._bracket = False      # the last read ended in a '[' (and white space): a batch?
+        # The scan of the open message, once the fast match could not end it: the offset in
+        # _held up to which it was scanned, its open brackets, whether inside a string,
+        # after a '\', the last byte that was not white space. None: only matched so far.
+        self._scan: Optional[list] = None
+        self._dropping = False     # the open message overflowed: scanned to its end, not kept
 
     @property
     def buffered(self) -> int:
         """Return how many bytes the framer holds right now."""
-        return len(self._tail) + len(self._held)
+        return len(self._held) + self._bracket
 
     def reset(self) -> None:
         """Forget any partial message (e.g. after the device was reopened)."""
-        self.bytes_discarded += self.buffered
-        self._tail.clear()
-        self._held = b''
-        self._skipping = False
+        self.bytes_discarded += _visible(bytes(self._held)) + self._bracket
+        self._held.clear()
+        self._bracket = False
+        self._scan = None
+        self._dropping = False
 
     def feed(self, data: bytes) -> List[bytes]:
         """
-        Add the bytes of one read and return the complete message lines they finish.
+        Add the bytes of one read and return the complete messages they finish.
 
         :param data: bytes as read from the device, cut anywhere.
-        :return: complete lines, each ``{...}`` or ``[...]``.
+        :return: complete messages, each ``{...}`` or ``[{...}...]``, in order.
         """
-        if b'\n' not in data:
-            self._append_tail(data)
-            return []
-        pieces = data.split(b'\n')
-        last = pieces.pop()
         out: List[bytes] = []
-        first = pieces[0]
-        if self._skipping:
-            self.bytes_discarded += len(first)
-            self._skipping = False
-            pieces[0] = b''
-        elif self._tail:
-            self._append_tail(first)
-            if self._skipping:          # that piece overflowed; its newline ends the skip
-                self._skipping = False
-                pieces[0] = b''
+        if self._bracket:
+            data = data[_AFTER_WHITE.match(data).end():]
+            if not data:
+                return out
+            self._bracket = False
+            if data[0] == 0x7b:             # '{': a batch after all
+                data = b'[' + data
             else:
-                pieces[0] = bytes(self._tail)
-            self._tail.clear()
-        for line in pieces:
-            self._line(line, out)
-        self._append_tail(last)
+                self.bytes_discarded += 1
+        elif self._scan is not None:
+            data = self._continue(data, out)
+        elif self._held:
+            if len(self._held) + len(data) > _RETRY_BYTES or not _CLOSERS.search(data):
+                self._scan = [0, [], False, False, 0]
+                data = self._continue(data, out)
+            else:                            # short and may end here: match it again, whole
+                data = bytes(self._held) + data
+                self._held.clear()
+        self._frame(data, out)
         return out
 
-    def _append_tail(self, data: bytes) -> None:
-        if self._skipping:
-            self.bytes_discarded += len(data)
-            return
-        if len(self._tail) + len(self._held) + len(data) > self.max_line_bytes:
-            self.overflows += 1
-            self.bytes_discarded += len(self._tail) + len(self._held) + len(data)
-            self._tail.clear()
-            self._held = b''
-            self._skipping = True
-            return
-        self._tail += data
-
-    def _line(self, line: bytes, out: List[bytes]) -> None:
-        if self._held:
-            line = self._held + line
-            self._held = b''
-        if len(line) > self.max_line_bytes:
-            self.overflows += 1
-            self.bytes_discarded += len(line)
-            return
-        start = line.find(b'{')
-        if start < 0:
-            self.bytes_discarded += len(line.strip(_STRIP))
-            return
-        close = b'}'
-        if start:
-            bracket = line.rfind(b'[', 0, start)
-            if bracket >= 0 and not line[bracket + 1:start].strip(_STRIP):
-                start, close = bracket, b']'
-        end = line.rfind(close)
-        if end < start:
-            self.bytes_discarded += len(line[:start].strip(_STRIP))
-            held = line[start:] + b'\n'
-            if len(held) > self.max_line_bytes:
-                self.overflows += 1
-                self.bytes_discarded += len(held)
+    def _frame(self, buf: bytes, out: List[bytes]) -> None:
+        """Frame ``buf`` from the start, with no message open."""
+        size = len(buf)
+        limit = self.max_line_bytes
+        if buf[:1] == b'{':                  # one whole line, or the start of one?
+            skeleton = buf.translate(None, _NOT_SKELETON)
+            kind = _SKELETONS.get(skeleton)
+            if kind is None:
+                kind = _skeleton_kind(skeleton)
+                if len(skeleton) <= _SKELETON_BYTES and len(_SKELETONS) < _SKELETONS_KEPT:
+                    _SKELETONS[skeleton] = kind
+            if kind == _ONE_LINE:
+                end = size - 2 if buf[-2:-1] == b'\r' else size - 1
+                if buf[end - 1:end] in b'}]' and end <= limit:
+                    out.append(buf[:end])
+                    return
+            elif kind == _OPEN and size <= min(_RETRY_BYTES, limit):
+                self._held += buf
+                return
+        pos = 0
+        while pos < size:
+            found = _START.search(buf, pos)
+            if found is None:
+                self.bytes_discarded += _visible(buf[pos:])
+                return
+            start = found.start()
+            if start > pos:
+                self.bytes_discarded += _visible(buf[pos:start])
+            if buf[start] == 0x5b:          # '[': a batch only when a '{' follows its white space
+                brace = _AFTER_WHITE.match(buf, start + 1).end()
+                if brace == size:
+                    self._bracket = True
+                    return
+                if buf[brace] != 0x7b:
+                    self.bytes_discarded += 1
+                    pos = start + 1
+                    continue
+                match = _BATCH.match(buf, brace)
             else:
-                self._held = held
-            return
-        self.bytes_discarded += len(line[:start].strip(_STRIP)) + len(line[end + 1:].strip(_STRIP))
-        out.append(line[start:end + 1])
+                brace = start
+                match = _VALUE.match(buf, start)
+            if match is not None:
+                end = match.end()
+                message = buf[start:end] if brace == start else b'[' + buf[brace:end]
+                if len(message) > limit:
+                    self.overflows += 1
+                    self.bytes_discarded += _visible(message)
+                else:
+                    out.append(message)
+                pos = end
+                continue
+            # Not ended by the fast match: incomplete, or a case for the scanner. Hold the rest
+            # (a batch from its '['); scan it unless it is short and may still be matched.
+            if brace > start:
+                self._held += b'['
+            self._held += buf[brace:]
+            if buf.find(b'\n', brace) < 0 and len(self._held) <= min(_RETRY_BYTES, limit):
+                return
+            self._scan = [0, [], False, False, 0]
+            buf = self._continue(b'', out)
+            pos = 0
+            size = len(buf)
+
+    def _continue(self, data: bytes, out: List[bytes]) -> bytes:
+        """Scan the open message on with ``data``; return the bytes after its end, if it ends."""
+        held = self._held
+        held += data
+        end = self._scan_held()
+        if end is None:
+            if self._dropping or len(held) > self.max_line_bytes:
+                if not self._dropping:
+                    self.overflows += 1
+                    self._dropping = True
+                keep = self._scan[0]         # a newline whose next byte is not here yet
+                self.bytes_discarded += _visible(bytes(held[:keep]))
+                del held[:keep]
+                self._scan[0] = 0
+            return b''
+        kind, at = end
+        message = bytes(held[:at])
+        rest = bytes(held[at:])
+        held.clear()
+        self._scan = None
+        dropping, self._dropping = self._dropping, False
+        if dropping or len(message) > self.max_line_bytes:
+            if not dropping:
+                self.overflows += 1
+            self.bytes_discarded += _visible(message)
+        elif kind == 'cut':
+            self.truncated += 1
+            self.bytes_discarded += _visible(message)
+        else:
+            out.append(message)
+        return rest
+
+    def _scan_held(self) -> Optional[Tuple[str, int]]:
+        """
+        Scan the open message on from where the last scan stopped.
+
+        :return: ``('end', n)`` when its first ``n`` bytes are the message, ``('cut', n)`` when
+            they are a message that cannot be complete, or None when it goes on past the held
+            bytes.
+        """
+        held = self._held
+        scan = self._scan
+        i, open_, in_string, escaped, last = scan
+        size = len(held)
+        while i < size:
+            byte = held[i]
+            if byte == 0x0a:                 # '\n'
+                if in_string:
+                    return 'cut', i
+                if i + 1 == size:            # what follows the newline decides: wait for it
+                    break
+                after = held[i + 1]
+                if (after == 0x7b or after == 0x5b) and not (
+                        last == 0x3a or last == 0x5b or last == 0x2c and open_[-1] == 0x5b):
+                    return 'cut', i + 1      # not after ':', '[', or ',' in an array
+            elif in_string:
+                if escaped:
+                    escaped = False
+                elif byte == 0x5c:           # '\\'
+                    escaped = True
+                elif byte == 0x22:           # '"'
+                    in_string = False
+            elif byte == 0x22:
+                in_string = True
+            elif byte == 0x7b or byte == 0x5b:
+                open_.append(byte)
+            elif byte == 0x7d or byte == 0x5d:
+                open_.pop()
+                if not open_:
+                    return 'end', i + 1
+            if byte not in _WHITE:
+                last = byte
+            i += 1
+        scan[:] = [i, open_, in_string, escaped, last]
+        return None

@@ -205,8 +205,8 @@ class HardwareInterface:
 
     @property
     def dropped(self) -> int:
-        """Return the messages dropped: unparsable, oversize, or overflowing the framer."""
-        return self.counters.dropped + self.framer.overflows
+        """Return the messages dropped: unparsable, oversize, overflowing or cut in the framer."""
+        return self.counters.dropped + self.framer.overflows + self.framer.truncated
 
     # -- the seed's serial surface --------------------------------------------------------------
     def open_device(self, path: str, baud: int) -> bool:

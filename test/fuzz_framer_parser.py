@@ -26,8 +26,9 @@ One fuzz input is a header, read lengths and the byte stream (see :func:`decode_
 stream goes through :class:`LineFramer` with a small limit taken from the header and with the
 default limit, once in one read and once cut into the reads; every line it yields, and the stream
 itself when it fits in one MQTT payload (the MQTT path has no framer), goes through
-:func:`parse_reading`. A broken invariant raises :class:`FuzzViolation`, which libFuzzer reports
-with the input that caused it.
+:func:`parse_message`, which is what the bridge runs, and is held to an independent reference of
+every outcome (samples, batches, refused samples, every error kind). A broken invariant raises
+:class:`FuzzViolation`, which libFuzzer reports with the input that caused it.
 
 libFuzzer ends its process with ``exit()``, which skips Python's exit handlers, so this script
 runs it in a child process and reads its output. After a finding it restarts the child with that
@@ -57,7 +58,10 @@ MAX_STREAM = 3 * DEFAULT_LIMIT   # an amplified stream is cut to this (overflow,
 MAX_READS = 4096                 # past this many reads the rest of the stream is one read
 SKIP_ENV = 'IMU_FUZZ_SKIP'       # signatures the child ignores (already found)
 PARSE_KINDS = frozenset({'encoding', 'too_deep', 'empty', 'not_json', 'not_object',
-                         'wrong_type', 'not_finite'})
+                         'wrong_type', 'not_finite', 'bad_time', 'batch_too_large',
+                         'no_imu_data'})
+MAX_BATCH = 100                  # imu_parser.DEFAULT_MAX_BATCH_SAMPLES, checked at start
+WHITE = b' \t\r\n\x00\x0b\x0c'         # what the framer takes for white space
 
 DEVICE_LINE = (b'{"accel":{"x":0.037,"y":-1.164,"z":9.775},'
                b'"gyro":{"x":-0.024,"y":-0.014,"z":-0.001},"Temp":41.01}')
@@ -157,7 +161,7 @@ class Checker:
     def __init__(self, framer: ModuleType, parser: ModuleType, skip: Sequence[str] = (),
                  only: Optional[str] = None) -> None:
         self.LineFramer = framer.LineFramer
-        self.parse_reading = parser.parse_reading
+        self.parse_message = parser.parse_message
         self.ParseError = parser.ParseError
         self.ImuReading = parser.ImuReading
         self.skip = frozenset(skip)
@@ -209,21 +213,26 @@ class Checker:
                 self.fail('over-limit', f'{where}: holds {framer.buffered} bytes after read '
                           f'{number}')
             for line in got:
-                if type(line) is not bytes or not line.startswith(b'{') \
-                        or not line.endswith(b'}'):
+                if type(line) is not bytes or line[:1] not in (b'{', b'[') \
+                        or line[-1:] not in (b'}', b']'):
                     self.fail('bad-line', f'{where}: yielded {show(line)}')
                 elif len(line) > limit:
                     self.fail('line-too-long', f'{where}: yielded {len(line)} bytes')
             out.extend(got)
-        # A line is the bytes of the stream from a '{' to a '}': in order, never invented.
+        # A line is the bytes of the stream from a '{' to its closer, in order, never invented;
+        # a batch's '[' may be followed in the stream by white space, which the line leaves out.
         stream = b''.join(reads)
         pos = 0
         for line in out:
-            at = stream.find(line, pos) if type(line) is bytes else -1
-            if at < 0:
+            found = None
+            if type(line) is bytes:
+                pattern = re.escape(line) if line[:1] != b'[' else \
+                    rb'\[[' + re.escape(WHITE) + rb']*' + re.escape(line[1:])
+                found = re.compile(pattern).search(stream, pos)
+            if found is None:
                 self.fail('not-in-stream', f'{where}: yielded {show(line)}, not next in stream')
                 break
-            pos = at + len(line)
+            pos = found.end()
         return out
 
     def check_reset(self, limit: int, reads: Sequence[bytes], at: int) -> None:
@@ -266,7 +275,7 @@ class Checker:
             self.fail('str-bytes-differ', f'{show(payload)}: {as_bytes} as bytes, {as_str} as str')
         if as_bytes is None:
             return
-        verdict, expected = reference_reading(text)
+        verdict, expected = reference_message(text)
         outcome, value = as_bytes
         if outcome == 'ok' and verdict == 'invalid':
             self.fail('accepted-invalid', f'{show(payload)} gave {value}; it must be refused')
@@ -277,9 +286,9 @@ class Checker:
             self.fail('refused-valid', f'{show(payload)} refused as {value}; it reads {expected}')
 
     def parse_one(self, payload: object) -> Optional[Tuple[str, object]]:
-        """Return ('ok', reading) or ('error', kind), or None after an ignored violation."""
+        """Return ('ok', (samples, refused)) or ('error', kind), or None after a violation."""
         try:
-            reading = self.parse_reading(payload)
+            message = self.parse_message(payload)
         except self.ParseError as exc:
             kind = getattr(exc, 'kind', None)
             if type(kind) is not str or kind not in PARSE_KINDS:
@@ -289,32 +298,35 @@ class Checker:
             self.fail(f'parser-raised:{type(exc).__name__}',
                       f'{show(payload)} raised {show(exc, 300)}')
             return None
-        if not self.reading_ok(reading):
-            self.fail('bad-reading', f'{show(payload)} gave {show(reading, 300)}')
-            return None
-        accel, gyro, temperature = reading
-        return ('ok', tuple(accel) + tuple(gyro) + (temperature,))
+        readings, refused = message.readings, message.refused
+        for reading in readings:
+            if not self.reading_ok(reading):
+                self.fail('bad-reading', f'{show(payload)} gave {show(reading, 300)}')
+                return None
+        for kind in refused:
+            if type(kind) is not str or kind not in PARSE_KINDS:
+                self.fail('unknown-kind', f'{show(payload)}: refused sample kind {kind!r}')
+        if not readings and not message.batch:
+            self.fail('bad-reading', f'{show(payload)} gave no sample and no error')
+        samples = tuple(tuple(r.accel) + tuple(r.gyro) + (r.temperature, r.device_time)
+                        for r in readings)
+        return ('ok', (samples, len(refused)))
 
     def reading_ok(self, reading: object) -> bool:
-        """Tell whether a reading has six finite floats and a finite float or None as Temp."""
+        """Tell whether a reading has six finite floats, Temp and a device time or None."""
         if type(reading) is not self.ImuReading:
             return False
-        accel, gyro, temperature = reading
+        accel, gyro, temperature, device_time = reading
         for vector in (accel, gyro):
             if type(vector) is not tuple or len(vector) != 3:
                 return False
             if not all(type(v) is float and math.isfinite(v) for v in vector):
                 return False
+        if device_time is not None and (type(device_time) is not int
+                                        or not 0 <= device_time < 1 << 64):
+            return False
         return temperature is None or (type(temperature) is float
                                        and math.isfinite(temperature))
-
-
-class _Refused(Exception):
-    pass
-
-
-def _refuse(name: str) -> None:
-    raise _Refused(name)
 
 
 def _reference_number(value: object) -> Tuple[str, Optional[float]]:
@@ -325,21 +337,48 @@ def _reference_number(value: object) -> Tuple[str, Optional[float]]:
     return ('invalid', None)    # bool, str, list, dict
 
 
-def reference_reading(text: str) -> Tuple[str, Optional[tuple]]:
+def reference_message(text: str) -> Tuple[str, Optional[tuple]]:
     """
-    Say independently what a message must give: ('valid', values), ('invalid', None) or unsure.
+    Say independently what a message must give: ('valid', result), ('invalid', None) or unsure.
 
-    The values are the six axes then Temp, as parse_reading's reading flattened. Written apart
-    from the parser, on purpose; json.loads here may hit the recursion limit too: unsure then.
+    The result is what :meth:`Checker.parse_one` makes of parse_message's: the samples, each
+    the six axes, Temp and the device time, and how many samples of a batch were refused.
+    Written apart from the parser, on purpose; json.loads here may hit the recursion limit
+    too: unsure then. NaN and Infinity refuse a lone sample, and only their sample in a batch.
     """
     try:
-        obj = json.loads(text, parse_constant=_refuse)
-    except _Refused:
-        return ('invalid', None)
+        obj = json.loads(text)
     except (ValueError, RecursionError):
         return ('unsure', None)
+    if type(obj) is dict and 'samples' in obj:
+        obj = obj['samples']
+        if type(obj) is not list:
+            return ('invalid', None)
+    elif type(obj) is not list:
+        verdict, values = reference_sample(obj)
+        return (verdict, ((values,), 0) if verdict == 'valid' else None)
+    if not obj or len(obj) > MAX_BATCH:
+        return ('invalid', None)
+    samples = []
+    refused = 0
+    for item in obj:
+        verdict, values = ('invalid', None) if type(item) is dict and 'samples' in item \
+            else reference_sample(item)
+        if verdict == 'unsure':
+            return ('unsure', None)
+        if verdict == 'valid':
+            samples.append(values)
+        else:
+            refused += 1
+    return ('valid', (tuple(samples), refused))
+
+
+def reference_sample(obj: object) -> Tuple[str, Optional[tuple]]:
+    """Say what one decoded sample must give: ('valid', values), ('invalid', None) or unsure."""
     if type(obj) is not dict:
         return ('invalid', None)
+    if obj.get('accel') is None and obj.get('gyro') is None:
+        return ('invalid', None)        # no IMU data: never an all-zero sample
     verdict = 'valid'
     values: List[Optional[float]] = []
     for key in ('accel', 'gyro'):
@@ -362,6 +401,10 @@ def reference_reading(text: str) -> Tuple[str, Optional[tuple]]:
         return ('invalid', None)
     verdict = 'unsure' if state == 'unsure' else verdict
     values.append(number)
+    stamp = obj.get('t')
+    if stamp is not None and not (type(stamp) is int and 0 <= stamp < 1 << 64):
+        return ('invalid', None)
+    values.append(stamp)
     return (verdict, tuple(values) if verdict == 'valid' else None)
 
 
@@ -378,6 +421,9 @@ def import_targets(instrument: bool) -> Tuple[ModuleType, ModuleType]:
     if framer.DEFAULT_MAX_LINE_BYTES != DEFAULT_LIMIT:
         raise SystemExit(f'fuzz: DEFAULT_MAX_LINE_BYTES is now {framer.DEFAULT_MAX_LINE_BYTES}; '
                          f'update DEFAULT_LIMIT in {__file__}')
+    if imu_parser.DEFAULT_MAX_BATCH_SAMPLES != MAX_BATCH:
+        raise SystemExit(f'fuzz: DEFAULT_MAX_BATCH_SAMPLES is now '
+                         f'{imu_parser.DEFAULT_MAX_BATCH_SAMPLES}; update MAX_BATCH in {__file__}')
     return framer, imu_parser
 
 
@@ -398,6 +444,14 @@ def seeds() -> Dict[str, bytes]:
                              lengths=[9, 20], reset=True),
         'numbers': encode_case(b'{"accel":{"x":-0.0,"y":1e-3,"z":12345678901234567890},'
                                b'"Temp":1.7976931348623157e308}\n'),
+        'pretty': encode_case(b'{\r\n  "accel": {\r\n    "x": 0.1,\r\n    "y": 0.2\r\n  },\r\n'
+                              b'  "gyro": {"x": 0, "y": 0, "z": 0},\r\n  "t": 12\r\n}\r\n',
+                              lengths=[7, 1, 13]),
+        'run-together': encode_case(DEVICE_LINE + DEVICE_LINE + b'\n', lengths=[50]),
+        'batches': encode_case(b'[{"accel":{"x":1},"t":1},{"gyro":{"z":2},"t":2}]\n'
+                               b'[ \n{"accel":{}}, {"Temp":3}, 5]\n'
+                               b'{"samples":[{"accel":{"y":1}}]}\n[  12][I] boot\n'),
+        'no-imu-data': encode_case(b'{"x":0,"y":0,"z":0}\n{"Temp":20,"t":5}\n{"accel":null}\n'),
     }
     broken = {
         'nan': b'{"accel":{"x":NaN}}\n{"gyro":{"y":Infinity}}\n{"Temp":-Infinity}\n',

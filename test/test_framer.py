@@ -14,9 +14,17 @@
 
 """The reassembly buffer: table-driven cases, then properties over any cut of the stream."""
 
+import json
+
 from hypothesis import given, settings, strategies as st
 from imu_bridge.framer import LineFramer
 import pytest
+
+# What ArduinoJson's serializeJsonPretty prints for one sample.
+PRETTY = (b'{\r\n  "accel": {\r\n    "x": 0.037,\r\n    "y": -1.164,\r\n    "z": 9.775\r\n  },\r\n'
+          b'  "gyro": {\r\n    "x": -0.024,\r\n    "y": -0.014,\r\n    "z": -0.001\r\n  },\r\n'
+          b'  "Temp": 41.01\r\n}\r\n')
+DEEP = b'{"a":' * 20 + b'1' + b'}' * 20
 
 CASES = [
     ('one line', [b'{"a":1}\n'], [b'{"a":1}']),
@@ -27,12 +35,12 @@ CASES = [
     ('CRLF', [b'{"a":1}\r\n{"b":2}\r\n'], [b'{"a":1}', b'{"b":2}']),
     ('line without } kept', [b'{"a":\n', b'1}\n'], [b'{"a":\n1}']),
     ('late } in next read', [b'{"a":1', b'}\n'], [b'{"a":1}']),
-    ('no newline yet', [b'{"a":1}'], []),
+    ('no newline needed', [b'{"a":1}'], [b'{"a":1}']),
     ('blank lines', [b'\n\n  \n{"a":1}\n'], [b'{"a":1}']),
     ('only garbage', [b'hello world\n'], []),
     ('nested braces', [b'{"a":{"b":{"c":1}}}\n'], [b'{"a":{"b":{"c":1}}}']),
     ('a batch', [b'[{"a":1},{"b":2}]\n'], [b'[{"a":1},{"b":2}]']),
-    ('a batch with spaces', [b'noise [ \t{"a":1} ] tail\n'], [b'[ \t{"a":1} ]']),
+    ('a batch with spaces', [b'noise [ \t{"a":1} ] tail\n'], [b'[{"a":1} ]']),
     ('a batch in fragments', [b'[{"a"', b':1},', b'{"b":2}]\n'], [b'[{"a":1},{"b":2}]']),
     ('a batch over two lines', [b'[{"a":1},\n', b'{"b":2}]\n'], [b'[{"a":1},\n{"b":2}]']),
     ('a batch lacking ] kept', [b'[{"a":1}\n', b']\n'], [b'[{"a":1}\n]']),
@@ -40,6 +48,19 @@ CASES = [
     ('brackets before an object', [b'[W] x {"a":1}\n'], [b'{"a":1}']),
     ('an object holding an array', [b'{"samples":[{"a":1}]}\n'], [b'{"samples":[{"a":1}]}']),
     ('an empty batch is garbage', [b'[]\n{"a":1}\n'], [b'{"a":1}']),
+    ('pretty-printed', [PRETTY], [PRETTY.rstrip()]),
+    ('pretty-printed, a line per read', PRETTY.splitlines(keepends=True), [PRETTY.rstrip()]),
+    ('run together', [b'{"a":1}{"b":{"c":2}}{"d":3}\n'],
+     [b'{"a":1}', b'{"b":{"c":2}}', b'{"d":3}']),
+    ('run together, cut between', [b'{"a":1}{"b"', b':2}'], [b'{"a":1}', b'{"b":2}']),
+    ('braces in a string', [b'{"s":"}{]["}\n'], [b'{"s":"}{]["}']),
+    ('an escaped quote', [b'{"s":"a\\"}"}\n'], [b'{"s":"a\\"}"}']),
+    ('an escaped backslash', [b'{"s":"a\\\\"}{"b":2}\n'], [b'{"s":"a\\\\"}', b'{"b":2}']),
+    ('deeper than the fast match', [DEEP + b'\n'], [DEEP]),
+    ('a reset mid-message', [b'{"accel":{"x":1,\n{"a":1}\n'], [b'{"a":1}']),
+    ('a newline inside a string', [b'{"s":"ab\n{"a":1}\n'], [b'{"a":1}']),
+    ('a batch, one sample per line', [b'[\n{"a":1},\n{"b":2}\n]\n'],
+     [b'[{"a":1},\n{"b":2}\n]']),
 ]
 
 
@@ -74,6 +95,22 @@ def test_overlong_complete_line_is_dropped():
     assert framer.overflows == 1
 
 
+def test_cut_messages_are_counted_apart_from_garbage():
+    framer = LineFramer()
+    assert framer.feed(b'{"accel":{"x":1,\n{"a":1}\n{"s":"x\n') == [b'{"a":1}']
+    assert framer.truncated == 2
+    assert framer.overflows == 0
+
+
+def test_an_overflow_is_dropped_to_its_end_then_framing_goes_on():
+    framer = LineFramer(max_line_bytes=32)
+    big = b'{"a":[' + b'1,' * 40 + b'1]}'
+    assert framer.feed(big[:20]) == []
+    assert framer.feed(big[20:] + b'{"b":2}') == [b'{"b":2}']
+    assert framer.overflows == 1
+    assert framer.buffered == 0
+
+
 def test_reset_forgets_partial_message():
     framer = LineFramer()
     framer.feed(b'{"a":')
@@ -103,22 +140,71 @@ def feed_all(framer, stream, cuts):
     return out
 
 
+# Any JSON object, with strings that hold brackets, quotes, backslashes and non-ASCII text,
+# printed compact, pretty (json.dumps's indent) or with ArduinoJson's CRLF.
+texts = st.text(st.sampled_from('ab{}[]":,\\ \t/é'), max_size=6)
+values = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | texts,
+                      lambda inner: st.lists(inner, max_size=3)
+                      | st.dictionaries(texts, inner, max_size=3), max_leaves=12)
+objects = st.dictionaries(texts, values, max_size=4)
+printed = st.builds(lambda obj, indent, crlf: json.dumps(obj, indent=indent).encode()
+                    .replace(b'\n', b'\r\n' if crlf else b'\n'),
+                    objects, st.sampled_from([None, 0, 2, 4]), st.booleans())
+# Between messages: nothing (run together), a newline, or garbage without brackets.
+separators = st.one_of(st.just(b''), st.just(b'\n'), st.just(b'\r\n'), garbage.filter(
+    lambda b: b'[' not in b and b'"' not in b))
+pieces = st.one_of(pieces, printed, printed.map(lambda m: m[:len(m) // 2]))
+
+
+def feed_cut(framer, stream, cuts):
+    got = []
+    start = 0
+    for point in sorted(set(cuts)) + [len(stream)]:
+        got += framer.feed(stream[start:point])
+        assert framer.buffered <= framer.max_line_bytes
+        start = point
+    return got
+
+
+def counters(framer):
+    return framer.overflows, framer.truncated, framer.bytes_discarded
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.lists(pieces, max_size=30), st.data(), st.sampled_from([16, 64, 65536]))
 def test_any_cut_gives_the_same_messages(parts, data, limit):
+    # One read goes mostly through the fast match, a byte per read through the scanner: the
+    # two must agree on every message and every counter.
     stream = b''.join(parts)
     cuts = data.draw(st.lists(st.integers(0, len(stream)), max_size=20))
     whole = LineFramer(limit)
     expected = whole.feed(stream)
     cut = LineFramer(limit)
-    got = []
-    start = 0
-    for point in sorted(set(cuts)) + [len(stream)]:
-        got += cut.feed(stream[start:point])
-        assert cut.buffered <= limit
-        start = point
-    assert got == expected
-    assert cut.overflows == whole.overflows
+    assert feed_cut(cut, stream, cuts) == expected
+    assert counters(cut) == counters(whole)
+    bytewise = LineFramer(limit)
+    assert feed_cut(bytewise, stream, range(len(stream))) == expected
+    assert counters(bytewise) == counters(whole)
+    # A read per line, as a tty in canonical mode gives: whole lines take the skeleton path.
+    per_line = LineFramer(limit)
+    ends = [i + 1 for i, byte in enumerate(stream) if byte == 0x0a]
+    assert feed_cut(per_line, stream, ends) == expected
+    assert counters(per_line) == counters(whole)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(printed, min_size=1, max_size=8), st.lists(separators, max_size=8), st.data())
+def test_nested_pretty_and_run_together_messages_frame_whole(msgs, seps, data):
+    parts = []
+    for i, msg in enumerate(msgs):
+        parts += [seps[i] if i < len(seps) else b'', msg]
+    stream = b''.join(parts)
+    cuts = data.draw(st.lists(st.integers(0, len(stream)), max_size=30))
+    framer = LineFramer()
+    got = feed_cut(framer, stream, cuts)
+    assert got == msgs
+    assert [json.loads(m) for m in got] == [json.loads(m) for m in msgs]
+    assert (framer.overflows, framer.truncated) == (0, 0)
 
 
 def survive_garbage_and_cuts(msgs, noise, data):
@@ -150,7 +236,6 @@ def test_never_raises_and_stays_bounded(reads):
     framer = LineFramer(max_line_bytes=128)
     for data in reads:
         for line in framer.feed(data):
-            assert (line.startswith(b'{') and line.endswith(b'}')
-                    or line.startswith(b'[') and line.endswith(b']'))
+            assert line[:1] in (b'{', b'[') and line[-1:] in (b'}', b']')
             assert len(line) <= 128
         assert framer.buffered <= 128

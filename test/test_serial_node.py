@@ -14,6 +14,7 @@
 
 """The bridge over a real pty, driven through its lifecycle services, read by a subscriber."""
 
+import json
 import os
 import termios
 import time
@@ -62,15 +63,43 @@ def test_seed_message_arrives_with_exact_values(active, device):
 def test_split_at_every_byte_position(active, device):
     node, sub = active
     line = SEED_LINE + b'\n'
-    for cut in range(1, len(line)):
+    for cut in range(1, len(SEED_LINE)):
         device.write(line[:cut])
         # Let the bridge read the first part on its own, so the cut really crosses two reads.
         assert wait_until(lambda: node.hardware.framer.buffered >= cut, 2)
         device.write(line[cut:])
         assert sub.wait_count(cut), f'message cut at byte {cut} did not arrive'
-    assert len(sub) == len(line) - 1
+    assert len(sub) == len(SEED_LINE) - 1
     assert all(m.linear_acceleration.z == 9.775 and m.angular_velocity.x == -0.024
                for m in sub.messages)
+
+
+def pretty(i: int) -> bytes:
+    """Return reading_line(i) as ArduinoJson's serializeJsonPretty prints it (CRLF, indent 2)."""
+    return json.dumps(json.loads(reading_line(i)), indent=2).encode().replace(b'\n', b'\r\n')
+
+
+def test_a_pretty_printed_stream_arrives_complete_and_exact(active, device):
+    node, sub = active
+    stream = b''.join(pretty(i) + b'\r\n' for i in range(1, 31))
+    for at in range(0, len(stream), 7):          # the board's UART hands over a few bytes at once
+        device.write(stream[at:at + 7])
+    assert sub.wait_count(30)
+    assert sub.values() == [float(i) for i in range(1, 31)]
+    assert all((m.linear_acceleration.y, m.linear_acceleration.z, m.angular_velocity.x,
+                m.angular_velocity.y, m.angular_velocity.z) == (0.5, 9.8, 0.1, 0.2, 0.3)
+               for m in sub.messages)
+    assert node.hardware.dropped == 0 and node.hardware.framer.bytes_discarded == 0
+
+
+def test_a_run_together_stream_arrives_complete_and_exact(active, device):
+    node, sub = active
+    device.write(b''.join(reading_line(i) for i in range(1, 21)) + b'\n')   # no println between
+    device.write(b'[' + b','.join(reading_line(i) for i in range(21, 24)) + b']'
+                 + reading_line(24) + pretty(25) + b'\n')
+    assert sub.wait_count(25)
+    assert sub.values() == [float(i) for i in range(1, 26)]
+    assert node.hardware.dropped == 0 and node.hardware.framer.bytes_discarded == 0
 
 
 def test_two_messages_in_one_write_garbage_and_late_brace(active, device):
