@@ -15,7 +15,6 @@
 """colcon builds the package the way a ROS user does, and the installed executable starts."""
 
 import ast
-import importlib.util
 import os
 from pathlib import Path
 import shutil
@@ -106,25 +105,9 @@ def test_package_xml_parses_and_names_every_import():
 
 
 NESTED_MARKERS = 'not packaging and not slow'    # minus this module: it would test itself again
-
-
-def expected_skips() -> dict:
-    """
-    Return what may be skipped in the nested run here: test id -> words of the reason.
-
-    A test that starts skipping without being named here fails the packaging test, so that a
-    skip is a decision, not an accident.
-    """
-    skips = {}
-    if importlib.util.find_spec('ament_copyright') is None:
-        skips['test.test_copyright'] = 'ament_copyright is not installed'
-    if importlib.util.find_spec('launch_ros') is None:     # the module skips as a whole
-        skips['test.test_launch'] = 'launch_ros is not installed'
-    if os.geteuid() == 0:                                  # permissions do not bind root
-        skips['test.test_calibration_file.test_unreadable_file'] = 'root reads any file'
-        skips['test.test_calibration_file.test_a_read_only_directory'] = \
-            'root writes into any directory'
-    return skips
+# What the nested run executes: enough to show that colcon's pytest imports the package and
+# runs ROS tests against it, not the whole suite again (the outer run has just done that).
+NESTED_RUN = ['test/test_parser.py', 'test/test_serial_node.py']
 
 
 def junit_id(nodeid: str) -> str:
@@ -133,13 +116,18 @@ def junit_id(nodeid: str) -> str:
     return '.'.join([path[:-len('.py')].replace('/', '.'), *names])
 
 
-def collected(src: Path) -> set:
+def collected(src: Path, *paths: str) -> set:
     """Return the ids that pytest collects in ``src`` with the nested run's markers."""
     result = subprocess.run([sys.executable, '-m', 'pytest', '--collect-only', '-q',
-                             '-p', 'no:cacheprovider', '-m', NESTED_MARKERS],
+                             '-p', 'no:cacheprovider', '-m', NESTED_MARKERS, *paths],
                             cwd=src, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
-    return {junit_id(line.strip()) for line in result.stdout.splitlines() if '::' in line}
+    return node_ids(result.stdout)
+
+
+def node_ids(output: str) -> set:
+    """Return the test ids that ``pytest --collect-only -q`` printed."""
+    return {line.strip() for line in output.splitlines() if line.startswith('test/')}
 
 
 def junit_results(path: Path, prefix: str) -> dict:
@@ -157,30 +145,39 @@ def junit_results(path: Path, prefix: str) -> dict:
     return results
 
 
-def test_colcon_test_runs_the_suite(workspace):
+def test_colcon_test_collects_the_suite_and_runs_it(workspace):
     """
-    ``colcon test`` runs exactly the tests that pytest collects, and they pass.
+    ``colcon test`` collects exactly the tests that pytest collects, and runs them.
 
-    The expected set is derived, not pinned as a number: the same tree is collected in the same
-    environment, so a test added by anyone is expected at once. Skips are pinned by name and
-    reason (:func:`expected_skips`).
+    The suite is not run a second time here: colcon collects all of it (``--collect-only``,
+    compared id for id with pytest's own collection of the same tree), then runs a part of it
+    that needs the installed package and ROS, and each of those must pass.
     """
     ws = workspace.parent
-    expected = collected(ws / 'src' / 'imu_bridge')
+    src = ws / 'src' / 'imu_bridge'
+    expected = collected(src)
     assert len(expected) > 50, sorted(expected)      # the collection itself found the suite
     result = colcon(ws, 'test', '--packages-select', 'imu_bridge', '--event-handlers',
-                    'console_cohesion-', '--pytest-args', '-m', NESTED_MARKERS, timeout=900)
+                    'console_direct+', '--pytest-args', '--collect-only', '-q',
+                    '-m', NESTED_MARKERS)
+    assert result.returncode == 0, result.stdout + result.stderr
+    seen = node_ids(result.stdout)
+    assert seen == expected, f'pytest only: {sorted(expected - seen)}; ' \
+        f'colcon only: {sorted(seen - expected)}'
+
+    wanted = {junit_id(name) for name in collected(src, *NESTED_RUN)}
+    result = colcon(ws, 'test', '--packages-select', 'imu_bridge', '--event-handlers',
+                    'console_cohesion-', '--pytest-args', '-m', NESTED_MARKERS, *NESTED_RUN)
     assert result.returncode == 0, result.stdout + result.stderr
     results = junit_results(ws / 'build' / 'imu_bridge' / 'pytest.xml', 'imu_bridge')
-    failed = {name: text for name, (outcome, text) in results.items() if outcome == 'failed'}
+    outcomes = {name: outcome for name, (outcome, _) in results.items()}
+    failed = {name: text for name, (outcome, text) in results.items() if outcome != 'passed'}
     assert not failed, '\n'.join(f'{name}: {text[:2000]}' for name, text in failed.items())
-    skipped = {name: text for name, (outcome, text) in results.items() if outcome == 'skipped'}
-    skips = expected_skips()
-    assert set(skipped) == set(skips), f'skipped {sorted(skipped)}, expected {sorted(skips)}'
-    for name, words in skips.items():
-        assert words in skipped[name], f'{name} skipped for another reason: {skipped[name]}'
-    # A skipif test is collected and then skipped; a module that skips whole is not collected.
-    ran = {name for name, (outcome, _) in results.items() if outcome == 'passed'}
-    assert expected - set(skipped) == ran, \
-        f'collected, not run: {sorted(expected - set(skipped) - ran)}; run, not collected: ' \
-        f'{sorted(ran - expected)}'
+    assert set(outcomes) == wanted, sorted(set(outcomes) ^ wanted)
+
+
+def test_the_bench_is_not_installed(workspace):
+    """The benchmark is a tool of this repository, not part of the product a user installs."""
+    found = [str(path) for path in workspace.rglob('*') if 'imu_bridge_bench' in path.name]
+    assert not found, found
+    assert (workspace / 'imu_bridge' / 'lib').is_dir()      # the install itself is there
