@@ -466,6 +466,9 @@ class Sent(NamedTuple):
     written_ns: int
 
 
+_DRAIN_QUIET_S = 0.1     # how long "the reader took everything" must hold before the end
+
+
 class PtyDevice:
     """The device end of a pseudo-terminal; the bridge opens ``path`` (or the link)."""
 
@@ -521,13 +524,33 @@ class PtyDevice:
         return struct.unpack('i', raw)[0]
 
     def drain(self, timeout: float = 2.0) -> bool:
-        """Wait until the reader has taken everything written; return whether it did."""
+        """
+        Wait until the reader has taken everything written; return whether it did.
+
+        A reader that is still taking bytes is waited for however slow it is: only ``timeout``
+        seconds in which it takes none end the wait (nobody reads, or the reader stalled).
+        The count the kernel gives covers the line discipline's buffer only, not the bytes a
+        kernel worker has yet to move into it, so "all taken" must hold for a quiet moment:
+        closing the device end too early hangs the reader up and its last lines are lost.
+        """
+        left = self.unread()
         deadline = time.monotonic() + timeout
-        while self.unread():
-            if time.monotonic() > deadline:
-                return False
+        quiet_until = None
+        while True:
+            now = time.monotonic()
+            if left:
+                quiet_until = None
+                if now > deadline:
+                    return False
+            elif quiet_until is None:
+                quiet_until = now + _DRAIN_QUIET_S
+            elif now >= quiet_until:
+                return True
             time.sleep(0.01)
-        return True
+            now_left = self.unread()
+            if now_left < left:
+                deadline = time.monotonic() + timeout
+            left = now_left
 
     def read_line(self, timeout: float = 5.0) -> bytes:
         """

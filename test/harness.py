@@ -248,6 +248,41 @@ def probe_until_received(send: Callable[[], None], collector: Collector,
     return False
 
 
+def settle(collector: Collector, published: Optional[Callable[[], int]] = None,
+           send_marker: Optional[Callable[[bytes], None]] = None, timeout: float = 5.0) -> bool:
+    """
+    Wait until every probe on its way has arrived, then clear the collector.
+
+    A probe sent just before one was received may still be in flight: taken later for a
+    message the test counts, it would fail the test now and then. Settling waits for a
+    condition, never a fixed time: ``published`` (the bridge's count of what it published on
+    the collector's topic, for a bridge in this process) equals what arrived, or a marker line
+    (``reading_line(-2)``) sent with ``send_marker`` after the probes has arrived: a stream
+    keeps its order, so all before it came first.
+    """
+    if published is not None:
+        done = wait_until(lambda: published() == len(collector), timeout)
+    else:
+        send_marker(reading_line(-2))
+        done = wait_until(lambda: -2.0 in collector.values(), timeout)
+    collector.clear()
+    return done
+
+
+def probe_and_settle(send: Callable[[bytes], None], collector: Collector,
+                     published: Optional[Callable[[], int]] = None,
+                     timeout: float = 10.0) -> bool:
+    """
+    Probe with ``reading_line(-1)`` until the collector hears the bridge, then :func:`settle`.
+
+    :param send: sends one reading line to the board (adding the framing it needs).
+    :return: whether the stream was heard and settled; the collector is left empty.
+    """
+    if not probe_until_received(lambda: send(reading_line(-1)), collector, timeout):
+        return False
+    return settle(collector, published, send)
+
+
 class Mosquitto:
     """A mosquitto broker of the test's own, on a free loopback port."""
 

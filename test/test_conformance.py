@@ -17,7 +17,7 @@
 import math
 import time
 
-from harness import probe_until_received, reading_line, SEED_LINE, wait_until
+from harness import probe_and_settle, probe_until_received, reading_line, SEED_LINE, wait_until
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, Temperature
@@ -29,11 +29,7 @@ def activate(ros, device, make_bridge, **params):
     node = make_bridge(serial__port=device.link, **params)
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
-    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
-    # Every probe that went out has come in before the slate is cleared: a late one would be
-    # taken for the message a test sends next.
-    assert wait_until(lambda: node.published == len(sub), 5)
-    sub.clear()
+    assert probe_and_settle(lambda line: device.write(line + b'\n'), sub, lambda: node.published)
     return node, sub
 
 

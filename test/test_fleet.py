@@ -19,8 +19,8 @@ import sys
 import threading
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from harness import (bridge_command, end_process, Mosquitto, MqttPublisher,
-                     probe_until_received, reading_line, wait_until)
+from harness import (bridge_command, end_process, Mosquitto, MqttPublisher, probe_and_settle,
+                     probe_until_received, reading_line, settle, wait_until)
 from imu_bridge.fleet import NAMED_REFUSALS, REFUSED_COLLISION, REFUSED_FULL, \
     REFUSED_INVALID, ros_name
 import pytest
@@ -71,12 +71,7 @@ def start(ros, broker, make_bridge, **params):
 def matched(ros, boards, device, name=None):
     """Subscribe to ``<name>/imu_data`` and probe until the stream is matched; clear probes."""
     sub = ros.subscribe(Imu, f'{name or device}/imu_data')
-    assert probe_until_received(lambda: boards[device].send(reading_line(-1)), sub), device
-    # A probe may still be on its way: wait until the subscriber saw every one sent so far.
-    assert wait_until(lambda: sub.messages and sub.values().count(-1.0) == len(sub), 2)
-    boards[device].send(reading_line(-2))
-    assert wait_until(lambda: -2.0 in sub.values(), 5)
-    sub.clear()
+    assert probe_and_settle(boards[device].send, sub), device
     return sub
 
 
@@ -105,6 +100,7 @@ def test_several_devices_each_complete_on_its_own_topic_and_frame(ros, broker, m
         assert stamps == sorted(stamps)
         assert probe_until_received(lambda: boards[d].send(reading_line(-3)), temps[d]), d
         assert temps[d].messages[0].header.frame_id == f'{d}_imu_link'
+        assert settle(subs[d], send_marker=boards[d].send), d   # the probes went to imu_data too
     topics = {p.topic_name for p in node.publishers}
     assert {f'/{d}/imu_data' for d in ids} | {f'/{d}/temperature' for d in ids} <= topics
     assert '/imu_data' not in topics

@@ -16,7 +16,7 @@
 
 import time
 
-from harness import MqttPublisher, probe_until_received, reading_line, wait_until
+from harness import MqttPublisher, probe_and_settle, reading_line, wait_until
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -66,18 +66,12 @@ def delta(before: dict, after: dict) -> dict:
             if after.get(k, 0) != before.get(k, 0)}
 
 
-def settled(node, sub) -> None:
-    """Wait until everything published has been received, so that a clear() loses nothing late."""
-    assert wait_until(lambda: node.published == len(sub), 5), (node.published, len(sub))
-
-
 @pytest.fixture
 def serial_bridge(ros, device, make_bridge):
     node = make_bridge(serial__port=device.link, max_line_bytes=MAX_LINE)
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
-    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
-    settled(node, sub)
+    assert probe_and_settle(lambda line: device.write(line + b'\n'), sub, lambda: node.published)
     return node, sub, lambda data: device.write(data, timeout=20)
 
 
@@ -90,8 +84,7 @@ def mqtt_bridge(request, ros, broker, make_bridge):
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     esp32 = MqttPublisher(broker.port)
     try:
-        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
-        settled(node, sub)
+        assert probe_and_settle(esp32.send, sub, lambda: node.published)
         yield node, sub, esp32.send
     finally:
         esp32.close()

@@ -18,7 +18,8 @@ import re
 import socket
 import threading
 
-from harness import MqttPublisher, probe_until_received, reading_line, SEED_LINE, wait_until
+from harness import (MqttPublisher, probe_and_settle, probe_until_received, reading_line,
+                     SEED_LINE, wait_until)
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -56,9 +57,7 @@ def test_configure_connects_activate_subscribes_cleanup_disconnects(ros, broker,
 
         assert ros.change_state(NODE, 'activate')
         assert broker.wait_log(r'bridge-under-test 1 esp32/imu')      # SUBSCRIBE, QoS 1
-        assert probe_until_received(lambda: esp32.send(reading_line(-1)), sub)
-        assert wait_until(lambda: node.published == len(sub), 5)    # no probe still on its way
-        sub.clear()
+        assert probe_and_settle(esp32.send, sub, lambda: node.published)
         esp32.send(SEED_LINE)
         assert sub.wait_count(1)
         msg = sub.messages[0]

@@ -19,7 +19,7 @@ import os
 import termios
 import time
 
-from harness import open_fds, probe_until_received, reading_line, SEED_LINE, wait_until
+from harness import open_fds, probe_and_settle, reading_line, SEED_LINE, wait_until
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -36,9 +36,7 @@ def active(ros, device, make_bridge):
     assert ros.change_state(NODE, 'configure')
     assert ros.change_state(NODE, 'activate')
     assert ros.get_state(NODE) == 'active'
-    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
-    assert wait_until(lambda: node.published == len(sub), 2)
-    sub.clear()
+    assert probe_and_settle(lambda line: device.write(line + b'\n'), sub, lambda: node.published)
     return node, sub
 
 
