@@ -14,6 +14,7 @@
 
 """Fixtures: each test gets its own ROS domain, pty device and broker, and ends them all."""
 
+import itertools
 import os
 import random
 
@@ -43,10 +44,16 @@ def pytest_configure(config):
     config.addinivalue_line('markers', 'slow: long-running (soak, many rounds)')
 
 
+# Domains are dealt in turn from a random start, not drawn for each test: two draws collide one
+# time in a hundred, and then a process that the last test is still ending (a bridge going
+# down, its DDS participant still announced) would reach into the next one.
+_DOMAINS = itertools.count(random.randrange(100))
+
+
 @pytest.fixture(autouse=True)
 def ros_domain(monkeypatch) -> int:
     """Give each test a ROS domain of its own, for its contexts and the processes it starts."""
-    domain = random.randint(1, 100)
+    domain = 1 + next(_DOMAINS) % 100
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     return domain
 

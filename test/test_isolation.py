@@ -19,6 +19,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 
 def test_discovery_is_limited_to_localhost_in_the_test_and_its_children(ros_domain):
     assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
@@ -35,3 +37,13 @@ def test_the_harness_context_uses_the_tests_domain(ros, ros_domain):
     assert ros.domain_id == ros_domain
     assert ros.context.get_domain_id() == ros_domain
     assert ros.env['ROS_DOMAIN_ID'] == str(ros_domain)
+
+
+_domains_seen = []
+
+
+@pytest.mark.parametrize('turn', range(30))
+def test_tests_that_follow_each_other_never_share_a_domain(ros_domain, turn):
+    # Thirty random draws from 100 would collide nearly always; dealt in turn, never.
+    assert ros_domain not in _domains_seen, _domains_seen
+    _domains_seen.append(ros_domain)
