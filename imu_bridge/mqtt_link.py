@@ -163,7 +163,10 @@ def _as_lost_connection(call, *args):
 _BAD_PROTOCOL = (1, 132)
 _BAD_CLIENT_ID = (2, 133)
 _UNAVAILABLE = (3, 136)
-_BAD_CREDENTIALS = (4, 5, 134, 135)
+_BAD_CREDENTIALS = (4, 134)
+# "Not authorised": the credentials, or any other rule of the broker's, such as the client ids it
+# allows (mosquitto's clientid_prefixes answers this, not "identifier rejected").
+_NOT_AUTHORISED = (5, 135)
 # OpenSSL verify codes that mean "the CA that signed it is not among the ones we trust".
 _UNKNOWN_ISSUER = (2, 18, 19, 20, 21)
 _NAME_MISMATCH = (62, 64)
@@ -416,12 +419,16 @@ class MqttLink:
     # -- what went wrong, in words a user can act on -----------------------------------------
     def _refusal(self, code: int, rc) -> str:
         s = self.settings
-        if code in _BAD_CREDENTIALS and s.username:
+        client_id = (f'or it does not allow the client id {self.client_id!r} (set another '
+                     f'mqtt.client_id)')
+        if code in _BAD_CREDENTIALS + _NOT_AUTHORISED and s.username:
             return (f'refused the credentials of user {s.username!r} (wrong user name or '
-                    f'password; check mqtt.username and mqtt.password or mqtt.password_file)')
-        if code in _BAD_CREDENTIALS:
+                    f'password; check mqtt.username and mqtt.password or mqtt.password_file'
+                    + (f'), {client_id}' if code in _NOT_AUTHORISED else ')'))
+        if code in _BAD_CREDENTIALS + _NOT_AUTHORISED:
             return ('refused an anonymous connection: it wants a user name and password '
-                    '(set mqtt.username and mqtt.password_file)')
+                    '(set mqtt.username and mqtt.password_file)'
+                    + (f', {client_id}' if code in _NOT_AUTHORISED else ''))
         if code in _BAD_CLIENT_ID:
             return (f'refused the client id {self.client_id!r} (set another mqtt.client_id, '
                     f'or leave it empty for a unique one)')

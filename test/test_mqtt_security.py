@@ -312,6 +312,18 @@ def test_password_without_a_user_name(ros, secure_broker, make_bridge, capfd):
     assert 'mqtt.username is empty' in line
 
 
+def test_a_client_id_the_broker_does_not_allow_is_named(ros, make_bridge, capfd, tmp_path):
+    # mosquitto answers a client id outside clientid_prefixes with "not authorised", the code
+    # it gives for credentials too: the line must name the client id, not only a password.
+    broker = Mosquitto(tmp_path, extra='clientid_prefixes robot-\n').start()
+    try:
+        make_bridge(**bridge_params(broker.port))
+        line = refused(ros, capfd)
+    finally:
+        broker.stop()
+    assert "client id 'bridge-under-test'" in line and 'mqtt.client_id' in line, line
+
+
 # -- TLS -------------------------------------------------------------------------------------
 def test_tls_with_the_brokers_ca(ros, secure_broker, make_bridge, capfd, pki):
     port = secure_broker.ports['tls']
