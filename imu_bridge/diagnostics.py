@@ -28,6 +28,30 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
 
+class RateMeter:
+    """Messages per second, from a running count read at each diagnostics tick."""
+
+    MIN_WINDOW_S = 0.5        # a shorter window between two readings keeps the last rate
+
+    def __init__(self) -> None:
+        self.rate_hz = 0.0
+        self._then = 0.0
+        self._count = 0
+
+    def restart(self, now: float, count: int) -> None:
+        """Count from here: ``now`` (monotonic seconds) and the count at that moment."""
+        self._then, self._count = now, count
+
+    def tick(self, now: float, count: int, running: bool = True) -> float:
+        """Return the rate since the last window; 0 while not ``running`` (not active)."""
+        if not running:
+            self.rate_hz = 0.0
+        elif now - self._then >= self.MIN_WINDOW_S:
+            self.rate_hz = (count - self._count) / (now - self._then)
+            self.restart(now, count)
+        return self.rate_hz
+
+
 @dataclass
 class Health:
     """What the node knows at one moment."""

@@ -38,7 +38,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Set
 from diagnostic_msgs.msg import DiagnosticStatus
 from std_msgs.msg import String
 
-from .diagnostics import Health, status
+from .diagnostics import Health, RateMeter, status
 from .errors import TransportError
 from .imu_parser import ImuReading
 from .imu_stream import ImuStream
@@ -78,8 +78,7 @@ class Device:
     command_sub: object
     received: int = 0
     last_ns: int = 0
-    rate_hz: float = 0.0
-    rate_window: tuple = (0.0, 0)
+    rate: RateMeter = field(default_factory=RateMeter)
     parse_errors: Counter = field(default_factory=Counter)     # and 'oversize' payloads
 
 
@@ -160,7 +159,8 @@ class Fleet:
         sub = self._node.create_subscription(
             String, f'{name}/{self._command_topic}',
             lambda msg: self._on_command(msg, device_id, mqtt_topic), 10)
-        device = Device(device_id, name, stream, sub, rate_window=(time.monotonic(), 0))
+        device = Device(device_id, name, stream, sub)
+        device.rate.restart(time.monotonic(), 0)
         self._by_id[device_id] = self._by_name[name] = device
         self._log.info(f'new device {device_id!r}: publishing {stream.publishers[0].topic_name}')
         return device
@@ -196,12 +196,7 @@ class Fleet:
         now = time.monotonic()
         with self._lock:
             for device in list(self._by_id.values()):
-                then, count = device.rate_window
-                if not active:
-                    device.rate_hz = 0.0
-                elif now - then >= 0.5:
-                    device.rate_hz = (device.stream.published - count) / (now - then)
-                    device.rate_window = (now, device.stream.published)
+                device.rate.tick(now, device.stream.published, active)
                 silent_s = (now_ns - max(device.last_ns, self._active_since_ns)) / 1e9
                 if active and self.forget_after_s > 0 and silent_s > self.forget_after_s:
                     self._log.info(f'forgetting device {device.device_id!r}: silent for '
@@ -262,7 +257,7 @@ class Fleet:
                 connected=base.connected, link_detail=base.link_detail,
                 received=device.received,
                 published=stream.published, dropped=sum(errors.values()),
-                bytes_discarded=0, reconnects=base.reconnects, rate_hz=device.rate_hz,
+                bytes_discarded=0, reconnects=base.reconnects, rate_hz=device.rate.rate_hz,
                 age_s=(now_ns - device.last_ns) / 1e9,
                 parse_errors={k: v for k, v in errors.items() if k != 'oversize'}, extra=extra)
             out.append(status(health, f'{node_name}: {device.name}',

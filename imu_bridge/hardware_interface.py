@@ -34,7 +34,7 @@ from .framer import DEFAULT_MAX_LINE_BYTES, LineFramer
 from .imu_parser import (DEFAULT_MAX_BATCH_SAMPLES, ImuReading, Message, parse_message,
                          ParseError, TIME_LIMIT)
 from .mqtt_link import MqttLink, MqttSettings
-from .serial_link import SerialLink
+from .serial_link import RECONNECT_MAX_S, RECONNECT_MIN_S, SerialLink
 
 __all__ = ['HardwareInterface', 'InterfaceConfig', 'MqttSettings', 'TransportError']
 
@@ -53,8 +53,8 @@ class InterfaceConfig:
     transport: str = 'serial'
     serial_port: str = '/dev/ttyUSB0'
     baud_rate: int = 115200
-    reconnect_min: float = 0.1
-    reconnect_max: float = 2.0
+    reconnect_min: float = RECONNECT_MIN_S
+    reconnect_max: float = RECONNECT_MAX_S
     max_line_bytes: int = DEFAULT_MAX_LINE_BYTES
     max_batch_samples: int = DEFAULT_MAX_BATCH_SAMPLES
     time_field: str = 't'

@@ -31,33 +31,30 @@ raises, logs one line and returns FAILURE (rclpy would otherwise swallow the exc
 ERROR without a word).
 """
 
-import signal
 import sys
-import threading
 import time
 from typing import List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.lifecycle.publisher import LifecyclePublisher
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import Imu, Temperature
 from std_msgs.msg import String
 
+from .config import ConfigError, interface_config, stream_config
 from .device_clock import DeviceClock, Stamper
-from .diagnostics import Health, status
+from .diagnostics import Health, RateMeter, status
 from .errors import TransportError
 from .fleet import Fleet
 from .gyro_bias_node import GyroBiasManager
-from .hardware_interface import fleet_level, HardwareInterface, InterfaceConfig, MqttSettings
+from .hardware_interface import HardwareInterface
 from .imu_stream import ImuStream
-from .messages import covariance, ImuMessageBuilder, TemperatureMessageBuilder
+from .messages import ImuMessageBuilder, TemperatureMessageBuilder
 from .parameters import declare_all, SPECS
+from .process import run_node
 
 NODE_NAME = 'hardware_interface'
 SUCCESS = TransitionCallbackReturn.SUCCESS
@@ -80,8 +77,7 @@ class ImuBridgeNode(LifecycleNode):
         self._command_sub = None
         self._gyro_bias: Optional[GyroBiasManager] = None
         self._state = 'unconfigured'
-        self._rate_window = (0.0, 0)         # (monotonic time, published) of the last tick
-        self._rate_hz = 0.0
+        self._rate = RateMeter()
         self._published_before = 0           # by the streams of earlier configures
         super().__init__(node_name, **kwargs)
         self._refused = declare_all(self)
@@ -112,85 +108,27 @@ class ImuBridgeNode(LifecycleNode):
     def _param(self, name: str):
         return self.get_parameter(name).value
 
-    def _interface_config(self) -> InterfaceConfig:
-        p = self._param
-        password = p('mqtt.password')
-        if not password and p('mqtt.password_file'):
-            try:
-                with open(p('mqtt.password_file'), encoding='utf-8') as stream:
-                    password = stream.readline().rstrip('\r\n')
-            except OSError as exc:
-                raise TransportError(f'cannot read mqtt.password_file '
-                                     f'{p("mqtt.password_file")}: {exc.strerror}') from None
-        mqtt = MqttSettings(
-            host=p('mqtt.host'), port=p('mqtt.port'), topic=p('mqtt.topic'), qos=p('mqtt.qos'),
-            keepalive=p('mqtt.keepalive'), clean_session=p('mqtt.clean_session'),
-            client_id=p('mqtt.client_id'), username=p('mqtt.username'), password=password,
-            tls_enabled=p('mqtt.tls.enabled'), tls_ca_file=p('mqtt.tls.ca_file'),
-            tls_cert_file=p('mqtt.tls.cert_file'), tls_key_file=p('mqtt.tls.key_file'),
-            tls_insecure=p('mqtt.tls.insecure'), connect_timeout=p('mqtt.connect_timeout_s'),
-            backoff_min=p('mqtt.reconnect_min_s'), backoff_max=p('mqtt.reconnect_max_s'),
-            protocol=p('mqtt.protocol'),
-            max_packet_bytes=p('mqtt.max_packet_bytes') or p('max_line_bytes') + 65536)
-        level = fleet_level(mqtt.topic) if p('transport') == 'mqtt' else -1
-        if mqtt.topic.split('/').count('+') > 1:
-            raise TransportError(f'mqtt.topic {mqtt.topic!r} has more than one + level: fleet '
-                                 f'mode takes the device id from exactly one')
-        command_topic = p('mqtt.command_topic')
-        if level >= 0 and command_topic == SPECS['mqtt.command_topic'].default:
-            command_topic = 'esp32/{device}/cmd'
-        return InterfaceConfig(
-            transport=p('transport'), serial_port=p('serial.port'),
-            baud_rate=p('serial.baud_rate'), reconnect_min=p('serial.reconnect_min_s'),
-            reconnect_max=p('serial.reconnect_max_s'), max_line_bytes=p('max_line_bytes'),
-            max_batch_samples=p('max_batch_samples'), time_field=p('device_time.field'),
-            time_limit=1 << (p('device_time.wrap_bits') or 64),
-            mqtt=mqtt, command_topic=command_topic, fleet_level=level)
-
     def _make_stream(self, qos: QoSProfile, device: str = '') -> ImuStream:
-        """
-        Create the device's builders, clock and lifecycle publishers from the parameters.
-
-        :param device: the device's ROS name in fleet mode: its topics are under ``<device>/``
-            and ``{device}`` in ``frame_id`` becomes it; empty for the single device.
-        """
-        p = self._param
-        try:
-            accel_cov = covariance(p('linear_acceleration_covariance'),
-                                   p('linear_acceleration_stddev'))
-            gyro_cov = covariance(p('angular_velocity_covariance'), p('angular_velocity_stddev'))
-        except ValueError as exc:
-            raise TransportError(f'covariance parameters: {exc}') from None
-        frame = p('frame_id')
-        if device:
-            if frame == SPECS['frame_id'].default:
-                frame = '{device}_imu_link'
-            frame = frame.replace('{device}', device)
-        prefix = f'{device}/' if device else ''
-        imu = ImuMessageBuilder(frame, p('accel_units'), p('gyro_units'), p('axes'),
-                                accel_cov, gyro_cov)
-        source = p('time_source')
-        clock = None if source == 'receive' else DeviceClock(
-            units=p('device_time.units'), wrap_bits=p('device_time.wrap_bits'),
-            window_s=p('device_time.window_s'), max_jump_s=p('device_time.max_jump_s'))
-        imu_pub = self.create_lifecycle_publisher(Imu, prefix + 'imu_data', qos)
-        temp = temp_period_ns = temp_pub = None
-        if p('publish_temperature'):
-            temp = TemperatureMessageBuilder(frame)
-            rate = p('temperature_rate_hz')
-            temp_period_ns = int(1e9 / rate) if rate > 0 else 0
-            temp_pub = self.create_lifecycle_publisher(
-                Temperature, prefix + p('temperature_topic'), qos)
-        return ImuStream(imu_pub, imu, Stamper(source, clock), self.get_logger(),
-                         temp_pub, temp, temp_period_ns or 0, qos.depth)
+        """Create one device's builders, clock and lifecycle publishers (see stream_config)."""
+        c = stream_config(self._param, device)
+        imu = ImuMessageBuilder(c.frame_id, c.accel_units, c.gyro_units, c.axes,
+                                c.accel_covariance, c.gyro_covariance)
+        clock = DeviceClock(**c.clock) if c.clock is not None else None
+        imu_pub = self.create_lifecycle_publisher(Imu, c.imu_topic, qos)
+        temp = temp_pub = None
+        if c.temperature_topic is not None:
+            temp = TemperatureMessageBuilder(c.frame_id)
+            temp_pub = self.create_lifecycle_publisher(Temperature, c.temperature_topic, qos)
+        return ImuStream(imu_pub, imu, Stamper(c.time_source, clock), self.get_logger(),
+                         temp_pub, temp, c.temperature_period_ns, qos.depth)
 
     # -- transitions --------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Read parameters, create the publishers and open the device or broker connection."""
         try:
             if self._refused:
-                raise TransportError('; '.join(self._refused.values()))
-            config = self._interface_config()
+                raise ConfigError('; '.join(self._refused.values()))
+            config = interface_config(self._param)
             qos = QoSProfile(depth=self._param('qos.depth'),
                              reliability=RELIABILITY[self._param('qos.reliability')])
             if config.fleet:
@@ -235,7 +173,7 @@ class ImuBridgeNode(LifecycleNode):
         self._state = 'active'
         if self._gyro_bias is not None:
             self._gyro_bias.on_activate()
-        self._rate_window = (time.monotonic(), self.published)
+        self._rate.restart(time.monotonic(), self.published)
         topic = self._imu_pub.topic_name if self._imu_pub is not None else \
             f'<device>/imu_data for {self._hw.config.mqtt.topic}'
         self.get_logger().info(f'active: publishing {topic}')
@@ -258,22 +196,30 @@ class ImuBridgeNode(LifecycleNode):
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Close the device or broker connection and destroy the publishers."""
-        self.release()
+        if not self._released('cleanup'):
+            return TransitionCallbackReturn.ERROR      # on_error releases what is left
         self._state = 'unconfigured'
         return super().on_cleanup(state)
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Release everything, from whichever state."""
-        self.release()
+        released = self._released('shutdown')
         self._state = 'finalized'
-        return super().on_shutdown(state)
+        return super().on_shutdown(state) if released else FAILURE
 
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Release everything and go back to unconfigured."""
         self.get_logger().error(f'error while {state.label}: releasing the device')
-        self.release()
         self._state = 'unconfigured'
-        return SUCCESS
+        return SUCCESS if self._released('error processing') else FAILURE
+
+    def _released(self, transition: str) -> bool:
+        try:
+            self.release()
+        except Exception as exc:    # noqa: B902 -- one line, and a result, never a traceback
+            self.get_logger().error(f'{transition} failed: {exc}')
+            return False
+        return True
 
     def release(self) -> None:
         """Stop and close whatever is open, and destroy the publishers; safe in any state."""
@@ -325,16 +271,6 @@ class ImuBridgeNode(LifecycleNode):
         except TransportError as exc:
             self.get_logger().warning(f'command not sent: {exc}', throttle_duration_sec=5.0)
 
-    def _measure_rate(self) -> None:
-        # Once per diagnostics tick: messages published since the last tick, per second.
-        now = time.monotonic()
-        then, count = self._rate_window
-        if self._state != 'active':
-            self._rate_hz = 0.0
-        elif now - then >= 0.5:
-            self._rate_hz = (self.published - count) / (now - then)
-            self._rate_window = (now, self.published)
-
     def health(self) -> Optional[Health]:
         """Return the bridge's health now, or None while unconfigured."""
         hw = self._hw
@@ -354,13 +290,13 @@ class ImuBridgeNode(LifecycleNode):
             connected=hw.link_up, link_detail=hw.link_detail, received=hw.counters.received,
             published=self.published, dropped=hw.dropped,
             bytes_discarded=hw.framer.bytes_discarded, reconnects=hw.reconnects,
-            rate_hz=self._rate_hz,
+            rate_hz=self._rate.rate_hz,
             age_s=(now - last) / 1e9 if last else float('inf'),
             parse_errors=dict(hw.counters.parse_errors), extra=extra,
             warning=gyro_bias.warning() if gyro_bias is not None else '')
 
     def _publish_diagnostics(self) -> None:
-        self._measure_rate()
+        self._rate.tick(time.monotonic(), self.published, self._state == 'active')
         fleet = self._fleet
         if fleet is not None:
             fleet.tick(time.time_ns(), self._state == 'active')
@@ -388,55 +324,14 @@ class ImuBridgeNode(LifecycleNode):
         return self._hw
 
 
+def _autostart(node: ImuBridgeNode) -> None:
+    if node.get_parameter('autostart').value and node.trigger_configure() == SUCCESS:
+        node.trigger_activate()
+
+
 def main(args=None) -> int:
-    """
-    Run the node until SIGINT or SIGTERM, then release the device and exit 0.
-
-    rclpy's own signal handlers are off: SIGTERM has been seen to leave a process stuck in
-    ``rcl_wait``. Instead both signals are blocked in every thread (DDS's included, which inherit
-    the mask) and the main thread takes them with ``sigtimedwait``, while the executor spins on a
-    thread of its own; a signal then stops the spin, and the device is released before exit.
-    """
-    signals = {signal.SIGINT, signal.SIGTERM}
-    signal.pthread_sigmask(signal.SIG_BLOCK, signals)
-    # A thread started before this point (numpy's OpenBLAS pool, at the import of sensor_msgs)
-    # does not block them: a signal it takes must only ask for the stop, never raise
-    # KeyboardInterrupt into the shutdown below or kill the process (SIGTERM's default).
-    requested = threading.Event()
-    for signum in signals:
-        signal.signal(signum, lambda *_: requested.set())
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = ImuBridgeNode()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    if node.get_parameter('autostart').value:
-        if node.trigger_configure() == SUCCESS:
-            node.trigger_activate()
-    stop = threading.Event()
-    wakeup = node.create_guard_condition(lambda: None)   # ends a spin_once at once
-
-    def spin() -> None:
-        try:
-            while not stop.is_set():
-                executor.spin_once(timeout_sec=1.0)
-        except ExternalShutdownException:
-            pass
-
-    spinner = threading.Thread(target=spin, name='imu-executor')
-    spinner.start()
-    while spinner.is_alive() and not requested.is_set():
-        if signal.sigtimedwait(signals, 0.5) is not None:
-            break
-    for signum in signals:      # stopping now: a second Ctrl-C, or launch's own SIGINT, is moot
-        signal.signal(signum, signal.SIG_IGN)
-    stop.set()
-    wakeup.trigger()
-    spinner.join()
-    node.get_logger().info('stopping: releasing the device')
-    node.destroy_node()
-    executor.shutdown()
-    rclpy.try_shutdown()
-    return 0
+    """Run the node until SIGINT or SIGTERM (see :mod:`imu_bridge.process`), then exit 0."""
+    return run_node(ImuBridgeNode, args, _autostart)
 
 
 if __name__ == '__main__':

@@ -26,66 +26,14 @@ only the stamp and six numbers change: :meth:`ImuMessageBuilder.serialized` seri
 message once and then patches those bytes in place, for ``publish(bytes)``.
 """
 
-import math
 import struct
-from typing import List, Sequence, Tuple
+from typing import Sequence, Tuple
 
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu, Temperature
 
-from .gyro_bias import STANDARD_GRAVITY
+from .config import ACCEL_SCALE, GYRO_SCALE, parse_axes
 from .imu_parser import ImuReading
-
-ACCEL_SCALE = {'m/s^2': 1.0, 'g': STANDARD_GRAVITY}
-GYRO_SCALE = {'rad/s': 1.0, 'deg/s': math.pi / 180.0}
-AxisMap = Tuple[Tuple[int, float], Tuple[int, float], Tuple[int, float]]
-
-
-def parse_axes(axes: Sequence[str]) -> AxisMap:
-    """
-    Turn e.g. ``['x', '-y', '-z']`` into ``((0, 1.0), (1, -1.0), (2, -1.0))``.
-
-    Output axis i is the device axis named at position i, with its sign.
-
-    :raises ValueError: unless it names each of x, y, z once, each optionally signed.
-    """
-    if len(axes) != 3:
-        raise ValueError(f'axes needs 3 entries, got {len(axes)}')
-    out = []
-    for entry in axes:
-        text = entry.strip().lower()
-        sign = -1.0 if text.startswith('-') else 1.0
-        name = text.lstrip('+-')
-        if name not in ('x', 'y', 'z') or len(text) - len(name) > 1:
-            raise ValueError(f'axes entry {entry!r} is not one of x, y, z, -x, -y, -z')
-        out.append(('xyz'.index(name), sign))
-    if sorted(index for index, _ in out) != [0, 1, 2]:
-        raise ValueError(f'axes {list(axes)} must name each of x, y, z exactly once')
-    return tuple(out)
-
-
-def covariance(matrix: Sequence[float], stddev: Sequence[float]) -> List[float]:
-    """
-    Return the row-major 3x3 covariance from 9 values or from 3 standard deviations.
-
-    All zeros means "unknown" (REP-145). Standard deviations, when any is non-zero, give the
-    diagonal (their squares) and may not be combined with a non-zero matrix.
-
-    :raises ValueError: for a wrong length, a negative variance or both forms at once.
-    """
-    if len(matrix) != 9:
-        raise ValueError(f'a covariance needs 9 values (row-major 3x3), got {len(matrix)}')
-    if len(stddev) != 3:
-        raise ValueError(f'standard deviations need 3 values (x, y, z), got {len(stddev)}')
-    if any(not math.isfinite(v) for v in list(matrix) + list(stddev)):
-        raise ValueError('covariance values must be finite')
-    if any(v < 0 for v in stddev) or any(matrix[i] < 0 for i in (0, 4, 8)):
-        raise ValueError('variances and standard deviations must not be negative')
-    if any(stddev):
-        if any(matrix):
-            raise ValueError('give either the covariance matrix or the standard deviations')
-        return [stddev[0] ** 2, 0.0, 0.0, 0.0, stddev[1] ** 2, 0.0, 0.0, 0.0, stddev[2] ** 2]
-    return [float(v) for v in matrix]
 
 
 class ImuMessageBuilder:

@@ -99,7 +99,7 @@ class MqttSettings:
     tls_insecure: bool = False
     connect_timeout: float = 5.0
     backoff_min: float = 0.5
-    backoff_max: float = 5.0
+    backoff_max: float = 2.0
     protocol: str = '3.1.1'                     # or '5'
     max_packet_bytes: int = 0                   # MQTT 5 Maximum Packet Size; 0: none sent
 

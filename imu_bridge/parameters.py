@@ -25,14 +25,19 @@ from dataclasses import dataclass
 import math
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-
+from .config import (ACCEL_SCALE, covariance, FRAME_ID, GYRO_SCALE, mqtt_protocol, MQTT_PROTOCOLS,
+                     parse_axes)
 from .device_clock import DEFAULT_MAX_JUMP_S, DEFAULT_WINDOW_S, SOURCES, UNITS
+from .framer import DEFAULT_MAX_LINE_BYTES
 from .gyro_bias import CALIBRATION_ACCEL_TOLERANCE, CALIBRATION_DURATION_S
 from .gyro_bias import CALIBRATION_MAX_GYRO_STDDEV, TRACK_ALPHA
+from .hardware_interface import InterfaceConfig
 from .imu_parser import DEFAULT_MAX_BATCH_SAMPLES
-from .messages import ACCEL_SCALE, covariance, GYRO_SCALE, parse_axes
+from .mqtt_link import MqttSettings
+
+# Each default has one home: the configuration the pure modules take. The table names them.
+_IF = InterfaceConfig
+_MQ = MqttSettings
 
 CONFIGURE_NOTE = 'read at configure; changes are refused unless the node is unconfigured'
 LIVE_NOTE = 'applied at once, in any state'
@@ -51,15 +56,19 @@ class Spec:
     secret: bool = False
     validate: Optional[Callable[[Any], None]] = None     # raises ValueError with the reason
     live: bool = False                                   # settable in any state, applied at once
+    normalize: Optional[Callable[[Any], Any]] = None     # takes other types too: e.g. 5 -> '5'
 
-    def descriptor(self) -> ParameterDescriptor:
+    def descriptor(self):
         """Return the ROS descriptor for this parameter."""
+        # ROS is imported here, not above: the table itself is plain data, read without ROS.
+        from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
         text = self.description
         if self.choices:
             text += f' One of: {", ".join(self.choices)}.'
         desc = ParameterDescriptor(name=self.name, description=text,
                                    additional_constraints=LIVE_NOTE if self.live
-                                   else CONFIGURE_NOTE)
+                                   else CONFIGURE_NOTE,
+                                   dynamic_typing=self.normalize is not None)
         if self.int_range:
             desc.integer_range = [IntegerRange(from_value=self.int_range[0],
                                                to_value=self.int_range[1], step=1)]
@@ -71,6 +80,8 @@ class Spec:
 
     def check(self, value: Any) -> Optional[str]:
         """Return why ``value`` is refused, or None; ranges are also enforced by rclpy."""
+        if self.normalize is not None:
+            value = self.normalize(value)
         if self.choices and value not in self.choices:
             return f'{self.name} must be one of {", ".join(self.choices)}, not {value!r}'
         if self.int_range and not self.int_range[0] <= value <= self.int_range[1]:
@@ -107,7 +118,7 @@ def _wrap_bits(bits: int) -> None:
 
 PARAMETERS: List[Spec] = [
     Spec('transport', 'serial', 'Where the IMU data comes from.', choices=('serial', 'mqtt')),
-    Spec('frame_id', 'imu_link', 'header.frame_id of the published messages; {device} becomes '
+    Spec('frame_id', FRAME_ID, 'header.frame_id of the published messages; {device} becomes '
          'the device name (fleet mode, where the default is {device}_imu_link).'),
     Spec('autostart', False, 'Configure and activate at start-up (the node stays manageable '
          'with ros2 lifecycle set afterwards).'),
@@ -116,7 +127,8 @@ PARAMETERS: List[Spec] = [
     Spec('gyro_units', 'rad/s', 'Unit of the gyro values the device sends; published in rad/s.',
          choices=tuple(GYRO_SCALE)),
     Spec('axes', ['x', 'y', 'z'], 'Device axis for each published x, y, z, with a sign, for a '
-         'rotated mounting (e.g. [x, -y, -z] for upside down); applied to accel and gyro.',
+         'rotated mounting (e.g. [+x, -y, -z] for upside down); applied to accel and gyro. In a '
+         'parameter file write each with its sign: a bare y is read as a boolean.',
          validate=parse_axes),
     Spec('linear_acceleration_covariance', [0.0] * 9, 'Row-major 3x3 covariance of '
          'linear_acceleration in (m/s^2)^2; all zeros means unknown.', validate=_covariance9),
@@ -170,7 +182,7 @@ PARAMETERS: List[Spec] = [
          'the device time field mapped to ROS time (samples without it are dropped); auto = '
          'device time for samples that carry it, receive time otherwise.',
          choices=SOURCES),
-    Spec('device_time.field', 't', 'JSON key of the device time in each sample.'),
+    Spec('device_time.field', _IF.time_field, 'JSON key of the device time in each sample.'),
     Spec('device_time.units', 'us', 'Unit of the device time.', choices=tuple(UNITS)),
     Spec('device_time.wrap_bits', 0, 'Bits of the device counter: 0 = it never wraps; 32 for '
          'Arduino micros()/millis().', int_range=(0, 64), validate=_wrap_bits),
@@ -182,24 +194,26 @@ PARAMETERS: List[Spec] = [
          'dropped.', float_range=(0.01, 3600.0)),
     Spec('max_batch_samples', DEFAULT_MAX_BATCH_SAMPLES, 'Most samples in one batch message; a '
          'longer batch is dropped whole and counted.', int_range=(1, 10000)),
-    Spec('max_line_bytes', 65536, 'Longest message accepted; longer lines or payloads are '
-         'dropped and counted, which bounds memory.', int_range=(64, 16 * 1024 * 1024)),
-    Spec('serial.port', '/dev/ttyUSB0', 'Serial device path (a stable /dev/serial/by-id/... '
+    Spec('max_line_bytes', DEFAULT_MAX_LINE_BYTES, 'Longest message accepted; longer lines or '
+         'payloads are dropped and counted, which bounds memory.',
+         int_range=(64, 16 * 1024 * 1024)),
+    Spec('serial.port', _IF.serial_port, 'Serial device path (a stable /dev/serial/by-id/... '
          'link survives re-enumeration).'),
-    Spec('serial.baud_rate', 115200, 'Serial speed in baud.', int_range=(50, 4000000)),
-    Spec('serial.reconnect_min_s', 0.1, 'First wait before reopening a lost device, in '
-         'seconds; doubles up to serial.reconnect_max_s.', float_range=(0.01, 60.0)),
-    Spec('serial.reconnect_max_s', 2.0, 'Longest wait between reopen attempts, in seconds.',
+    Spec('serial.baud_rate', _IF.baud_rate, 'Serial speed in baud.', int_range=(50, 4000000)),
+    Spec('serial.reconnect_min_s', _IF.reconnect_min, 'First wait before reopening a lost '
+         'device, in seconds; doubles up to serial.reconnect_max_s.', float_range=(0.01, 60.0)),
+    Spec('serial.reconnect_max_s', _IF.reconnect_max, 'Longest wait between reopen attempts, in '
+         'seconds.',
          float_range=(0.01, 300.0)),
-    Spec('mqtt.host', 'localhost', 'MQTT broker host name or address.'),
-    Spec('mqtt.port', 1883, 'MQTT broker port.', int_range=(1, 65535)),
-    Spec('mqtt.topic', 'esp32/imu', 'Topic the device publishes its JSON on; one + level '
+    Spec('mqtt.host', _MQ.host, 'MQTT broker host name or address.'),
+    Spec('mqtt.port', _MQ.port, 'MQTT broker port.', int_range=(1, 65535)),
+    Spec('mqtt.topic', _MQ.topic, 'Topic the device publishes its JSON on; one + level '
          '(esp32/+/imu) is fleet mode, its text being the device id.'),
-    Spec('mqtt.command_topic', 'esp32/imu/cmd', 'Topic that commands from command_topic are '
+    Spec('mqtt.command_topic', _IF.command_topic, 'Topic that commands from command_topic are '
          'published on; {device} becomes the device id (fleet default esp32/{device}/cmd).'),
-    Spec('mqtt.qos', 1, 'Subscription QoS.', int_range=(0, 2)),
-    Spec('mqtt.keepalive', 20, 'Keep-alive interval in seconds.', int_range=(1, 65535)),
-    Spec('mqtt.clean_session', True, 'Start a clean MQTT session on every connect.'),
+    Spec('mqtt.qos', _MQ.qos, 'Subscription QoS.', int_range=(0, 2)),
+    Spec('mqtt.keepalive', _MQ.keepalive, 'Keep-alive interval in seconds.', int_range=(1, 65535)),
+    Spec('mqtt.clean_session', _MQ.clean_session, 'Start a clean MQTT session on every connect.'),
     Spec('mqtt.client_id', '', 'MQTT client id; empty means unique per process (a fixed id '
          'makes two bridges kick each other off the broker).'),
     Spec('mqtt.username', '', 'Broker user name; empty for anonymous.'),
@@ -207,12 +221,13 @@ PARAMETERS: List[Spec] = [
          'mqtt.password_file). Never logged.', secret=True),
     Spec('mqtt.password_file', '', 'File whose first line is the broker password; used when '
          'mqtt.password is empty.'),
-    Spec('mqtt.connect_timeout_s', 5.0, 'How long configure waits for the broker to accept '
-         'the connection, in seconds.', float_range=(0.1, 120.0)),
-    Spec('mqtt.reconnect_min_s', 0.5, 'First wait before reconnecting to a lost broker, in '
-         'seconds; doubles up to mqtt.reconnect_max_s.', float_range=(0.1, 60.0)),
-    Spec('mqtt.reconnect_max_s', 2.0, 'Longest wait between reconnect attempts, in seconds; '
-         'after a long outage data flows again within about this long of the broker return.',
+    Spec('mqtt.connect_timeout_s', _MQ.connect_timeout, 'How long configure waits for the broker '
+         'to accept the connection, in seconds.', float_range=(0.1, 120.0)),
+    Spec('mqtt.reconnect_min_s', _MQ.backoff_min, 'First wait before reconnecting to a lost '
+         'broker, in seconds; doubles up to mqtt.reconnect_max_s.', float_range=(0.1, 60.0)),
+    Spec('mqtt.reconnect_max_s', _MQ.backoff_max, 'Longest wait between reconnect attempts, in '
+         'seconds; after a long outage data flows again within about this long of the broker '
+         'return.',
          float_range=(0.1, 300.0)),
     Spec('mqtt.tls.enabled', False, 'Connect with TLS (mqtts).'),
     Spec('mqtt.tls.ca_file', '', 'CA certificate(s) that signed the broker certificate; empty '
@@ -221,9 +236,11 @@ PARAMETERS: List[Spec] = [
     Spec('mqtt.tls.key_file', '', 'Private key of the client certificate.'),
     Spec('mqtt.tls.insecure', False, 'Skip verification of the broker certificate (testing '
          'only: it allows a man in the middle).'),
-    Spec('mqtt.protocol', '3.1.1', 'MQTT protocol version. With 5 the bridge tells the broker '
-         'the largest packet it accepts (mqtt.max_packet_bytes), so that the broker drops larger '
-         'messages instead of sending them.', choices=('3.1.1', '5')),
+    Spec('mqtt.protocol', _MQ.protocol, 'MQTT protocol version (5 may be written as a '
+         'number). With 5 the bridge tells the broker the largest packet it accepts '
+         '(mqtt.max_packet_bytes), so that the broker drops larger messages instead of sending '
+         'them.', choices=MQTT_PROTOCOLS,
+         normalize=lambda value: mqtt_protocol(value) or value),
     Spec('mqtt.max_packet_bytes', 0, 'MQTT 5 Maximum Packet Size sent in CONNECT; 0: '
          'max_line_bytes plus 64 KiB for the topic and headers.', int_range=(0, 268435455)),
     Spec('fleet.max_devices', 64, 'Fleet mode (mqtt.topic with one + level): most devices '
@@ -247,6 +264,7 @@ def declare_all(node) -> Dict[str, str]:
 
     :return: parameter name -> reason, for the overrides that were refused.
     """
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     refused: Dict[str, str] = {}
     for spec in PARAMETERS:
         descriptor = spec.descriptor()

@@ -40,14 +40,16 @@ LinkSink = Callable[[bool, str], None]
 
 PATH_POLL_S = 0.05      # how often the device path is looked at while waiting to reopen
 WRITE_TIMEOUT_S = 2.0   # a device that stops reading must not hold the port lock for ever
+RECONNECT_MIN_S = 0.1    # first wait before reopening a lost device; doubles up to the max
+RECONNECT_MAX_S = 2.0
 
 
 class SerialLink:
     """One serial device: open/close, a stoppable reader thread, and writes."""
 
     def __init__(self, port: str, baud_rate: int, framer: LineFramer, on_line: LineSink,
-                 on_link: LinkSink, logger, backoff_min: float = 0.1,
-                 backoff_max: float = 2.0) -> None:
+                 on_link: LinkSink, logger, backoff_min: float = RECONNECT_MIN_S,
+                 backoff_max: float = RECONNECT_MAX_S) -> None:
         self.port = port
         self.baud_rate = baud_rate
         self.framer = framer

@@ -19,6 +19,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from harness import probe_until_received, reading_line, wait_until
+from imu_bridge.diagnostics import RateMeter
 from imu_bridge.simulator import PtyDevice
 import pytest
 from sensor_msgs.msg import Imu
@@ -215,3 +216,12 @@ def test_broker_lost_is_an_error(ros, broker, make_bridge, diag):
     back = wait_status(diag, lambda status: values_of(status)['connected'] == 'true', 15,
                        'connected again')
     assert back.level == DiagnosticStatus.WARN and 'no message' in back.message, back.message
+
+
+def test_the_rate_meter_measures_windows_of_half_a_second_or_more():
+    meter = RateMeter()
+    meter.restart(10.0, 0)
+    assert meter.tick(10.2, 50) == 0.0              # too short a window: no rate yet
+    assert meter.tick(11.0, 100) == 100.0
+    assert meter.tick(11.1, 500) == 100.0           # the window restarted at 11.0
+    assert meter.tick(12.0, 300, running=False) == 0.0

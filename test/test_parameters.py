@@ -18,12 +18,13 @@ from pathlib import Path
 import signal
 import subprocess
 
-from harness import bridge_command, end_process, REPO
+from harness import bridge_command, end_process, probe_until_received, reading_line, REPO
 from imu_bridge.parameters import markdown_table, PARAMETERS
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType
 from rcl_interfaces.srv import DescribeParameters, SetParameters
 from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu
 
 NODE = 'hardware_interface'
 
@@ -159,3 +160,29 @@ def test_config_files_use_declared_names_and_wildcard_node():
                     yield f'{prefix}{key}'
         names = set(flatten(data['/**']['ros__parameters']))
         assert names <= {spec.name for spec in PARAMETERS}, names
+
+
+@pytest.mark.parametrize('axes', ['[+y, -x, +z]', "['y', '-x', 'z']"])
+def test_yaml_forms_users_write_start_and_apply(ros, device, tmp_path, axes):
+    """
+    A board turned 90 degrees, and MQTT 5 written as a number, from a real parameter file.
+
+    ROS's YAML reads a bare ``y`` as a boolean (``[y, -x, z]`` does not even start the node),
+    so the README writes axes signed, which needs no quotes; quoted names work as well.
+    """
+    params = tmp_path / 'board.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    transport: serial\n'
+                      f'    serial:\n      port: {device.link}\n'
+                      f'    axes: {axes}\n    mqtt:\n      protocol: 5\n')
+    sub = ros.subscribe(Imu, 'imu_data')
+    proc = subprocess.Popen(bridge_command('--params-file', str(params)), env=ros.env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert ros.change_state(NODE, 'configure', timeout=30)
+        assert ros.change_state(NODE, 'activate')
+        assert probe_until_received(lambda: device.write(reading_line(7) + b'\n'), sub)
+    finally:
+        out = end_process(proc, signal.SIGTERM)
+    assert proc.returncode == 0, out
+    accel = sub.messages[0].linear_acceleration
+    assert (accel.x, accel.y, accel.z) == (0.5, -7.0, 9.8), out

@@ -1,0 +1,199 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Parameters to configuration: what the node's parameters mean, with no ROS here.
+
+The node hands a getter (parameter name -> value) to :func:`interface_config` and
+:func:`stream_config` and builds its ROS objects from what they return. A parameter set that
+cannot configure the bridge raises :class:`ConfigError`, naming the parameter.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Any, Callable, List, Optional, Sequence, Tuple
+
+from .gyro_bias import STANDARD_GRAVITY
+from .hardware_interface import fleet_level, InterfaceConfig, MqttSettings
+
+Getter = Callable[[str], Any]
+AxisMap = Tuple[Tuple[int, float], Tuple[int, float], Tuple[int, float]]
+
+ACCEL_SCALE = {'m/s^2': 1.0, 'g': STANDARD_GRAVITY}
+GYRO_SCALE = {'rad/s': 1.0, 'deg/s': math.pi / 180.0}
+FRAME_ID = 'imu_link'
+FLEET_FRAME_ID = '{device}_imu_link'            # frame_id's default, in fleet mode
+FLEET_COMMAND_TOPIC = 'esp32/{device}/cmd'      # mqtt.command_topic's default, in fleet mode
+MQTT_PROTOCOLS = ('3.1.1', '5')
+
+
+class ConfigError(ValueError):
+    """The parameters cannot configure the bridge; the message names the parameter."""
+
+
+def parse_axes(axes: Sequence[str]) -> AxisMap:
+    """
+    Turn e.g. ``['x', '-y', '-z']`` into ``((0, 1.0), (1, -1.0), (2, -1.0))``.
+
+    Output axis i is the device axis named at position i, with its sign. ``+y`` is ``y``: the
+    signed form needs no quotes in a ROS parameter file, where a bare ``y`` reads as a boolean.
+
+    :raises ValueError: unless it names each of x, y, z once, each optionally signed.
+    """
+    if len(axes) != 3:
+        raise ValueError(f'axes needs 3 entries, got {len(axes)}')
+    out = []
+    for entry in axes:
+        text = entry.strip().lower()
+        sign = -1.0 if text.startswith('-') else 1.0
+        name = text.lstrip('+-')
+        if name not in ('x', 'y', 'z') or len(text) - len(name) > 1:
+            raise ValueError(f'axes entry {entry!r} is not one of x, y, z, -x, -y, -z')
+        out.append(('xyz'.index(name), sign))
+    if sorted(index for index, _ in out) != [0, 1, 2]:
+        raise ValueError(f'axes {list(axes)} must name each of x, y, z exactly once')
+    return tuple(out)
+
+
+def covariance(matrix: Sequence[float], stddev: Sequence[float]) -> List[float]:
+    """
+    Return the row-major 3x3 covariance from 9 values or from 3 standard deviations.
+
+    All zeros means "unknown" (REP-145). Standard deviations, when any is non-zero, give the
+    diagonal (their squares) and may not be combined with a non-zero matrix.
+
+    :raises ValueError: for a wrong length, a negative variance or both forms at once.
+    """
+    if len(matrix) != 9:
+        raise ValueError(f'a covariance needs 9 values (row-major 3x3), got {len(matrix)}')
+    if len(stddev) != 3:
+        raise ValueError(f'standard deviations need 3 values (x, y, z), got {len(stddev)}')
+    if any(not math.isfinite(v) for v in list(matrix) + list(stddev)):
+        raise ValueError('covariance values must be finite')
+    if any(v < 0 for v in stddev) or any(matrix[i] < 0 for i in (0, 4, 8)):
+        raise ValueError('variances and standard deviations must not be negative')
+    if any(stddev):
+        if any(matrix):
+            raise ValueError('give either the covariance matrix or the standard deviations')
+        return [stddev[0] ** 2, 0.0, 0.0, 0.0, stddev[1] ** 2, 0.0, 0.0, 0.0, stddev[2] ** 2]
+    return [float(v) for v in matrix]
+
+
+def mqtt_protocol(value: object) -> Optional[str]:
+    """Return ``mqtt.protocol`` as text (``5`` written as a YAML number is ``'5'``), or None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        value = str(value)
+    elif isinstance(value, float) and value.is_integer():
+        value = str(int(value))
+    return value if value in MQTT_PROTOCOLS else None
+
+
+def read_password(p: Getter) -> str:
+    """Return ``mqtt.password``, else the first line of ``mqtt.password_file``, else ''."""
+    password, path = p('mqtt.password'), p('mqtt.password_file')
+    if password or not path:
+        return password
+    try:
+        with open(path, encoding='utf-8') as stream:
+            return stream.readline().rstrip('\r\n')
+    except OSError as exc:
+        raise ConfigError(f'cannot read mqtt.password_file {path}: {exc.strerror}') from None
+
+
+def interface_config(p: Getter) -> InterfaceConfig:
+    """Return what the hardware interface needs, from the parameters."""
+    topic = p('mqtt.topic')
+    if topic.split('/').count('+') > 1:
+        raise ConfigError(f'mqtt.topic {topic!r} has more than one + level: fleet mode takes '
+                          f'the device id from exactly one')
+    protocol = mqtt_protocol(p('mqtt.protocol'))
+    if protocol is None:
+        raise ConfigError(f'mqtt.protocol must be one of {", ".join(MQTT_PROTOCOLS)}, '
+                          f'not {p("mqtt.protocol")!r}')
+    mqtt = MqttSettings(
+        host=p('mqtt.host'), port=p('mqtt.port'), topic=topic, qos=p('mqtt.qos'),
+        keepalive=p('mqtt.keepalive'), clean_session=p('mqtt.clean_session'),
+        client_id=p('mqtt.client_id'), username=p('mqtt.username'), password=read_password(p),
+        tls_enabled=p('mqtt.tls.enabled'), tls_ca_file=p('mqtt.tls.ca_file'),
+        tls_cert_file=p('mqtt.tls.cert_file'), tls_key_file=p('mqtt.tls.key_file'),
+        tls_insecure=p('mqtt.tls.insecure'), connect_timeout=p('mqtt.connect_timeout_s'),
+        backoff_min=p('mqtt.reconnect_min_s'), backoff_max=p('mqtt.reconnect_max_s'),
+        protocol=protocol,
+        max_packet_bytes=p('mqtt.max_packet_bytes') or p('max_line_bytes') + 65536)
+    level = fleet_level(topic) if p('transport') == 'mqtt' else -1
+    command_topic = p('mqtt.command_topic')
+    if level >= 0 and command_topic == InterfaceConfig.command_topic:
+        command_topic = FLEET_COMMAND_TOPIC
+    return InterfaceConfig(
+        transport=p('transport'), serial_port=p('serial.port'),
+        baud_rate=p('serial.baud_rate'), reconnect_min=p('serial.reconnect_min_s'),
+        reconnect_max=p('serial.reconnect_max_s'), max_line_bytes=p('max_line_bytes'),
+        max_batch_samples=p('max_batch_samples'), time_field=p('device_time.field'),
+        time_limit=1 << (p('device_time.wrap_bits') or 64),
+        mqtt=mqtt, command_topic=command_topic, fleet_level=level)
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """One device's stream: its topics, frame, units, axes, covariances and clock."""
+
+    imu_topic: str
+    frame_id: str
+    accel_units: str
+    gyro_units: str
+    axes: Sequence[str]
+    accel_covariance: List[float]
+    gyro_covariance: List[float]
+    time_source: str
+    clock: Optional[dict]                 # DeviceClock's keyword arguments; None: receive time
+    temperature_topic: Optional[str]      # None: no Temperature messages
+    temperature_period_ns: int            # 0: one per sample
+
+
+def stream_config(p: Getter, device: str = '') -> StreamConfig:
+    """
+    Return one device's stream configuration.
+
+    :param device: the device's ROS name in fleet mode: its topics are under ``<device>/`` and
+        ``{device}`` in ``frame_id`` becomes it; empty for the single device.
+    """
+    try:
+        accel_cov = covariance(p('linear_acceleration_covariance'),
+                               p('linear_acceleration_stddev'))
+        gyro_cov = covariance(p('angular_velocity_covariance'), p('angular_velocity_stddev'))
+    except ValueError as exc:
+        raise ConfigError(f'covariance parameters: {exc}') from None
+    try:
+        parse_axes(p('axes'))
+    except ValueError as exc:
+        raise ConfigError(f'axes: {exc}') from None
+    frame = p('frame_id')
+    if device:
+        if frame == FRAME_ID:
+            frame = FLEET_FRAME_ID
+        frame = frame.replace('{device}', device)
+    prefix = f'{device}/' if device else ''
+    source = p('time_source')
+    clock = None if source == 'receive' else {
+        'units': p('device_time.units'), 'wrap_bits': p('device_time.wrap_bits'),
+        'window_s': p('device_time.window_s'), 'max_jump_s': p('device_time.max_jump_s')}
+    rate = p('temperature_rate_hz')
+    return StreamConfig(
+        imu_topic=prefix + 'imu_data', frame_id=frame, accel_units=p('accel_units'),
+        gyro_units=p('gyro_units'), axes=list(p('axes')), accel_covariance=accel_cov,
+        gyro_covariance=gyro_cov, time_source=source, clock=clock,
+        temperature_topic=prefix + p('temperature_topic') if p('publish_temperature') else None,
+        temperature_period_ns=int(1e9 / rate) if rate > 0 else 0)

@@ -1,0 +1,80 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Run one node as a process: until SIGINT or SIGTERM, then release everything and exit 0.
+
+rclpy's own signal handlers are off: SIGTERM has been seen to leave a process stuck in
+``rcl_wait``. Instead both signals are blocked in every thread (DDS's included, which inherit the
+mask) and the main thread takes them with ``sigtimedwait``, while the executor spins on a thread
+of its own; a signal then stops the spin, and the node is destroyed (its device released)
+before exit.
+"""
+
+import signal
+import threading
+from typing import Callable, Optional
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+
+def run_node(make_node: Callable[[], Node], args=None,
+             start: Optional[Callable[[Node], None]] = None) -> int:
+    """
+    Create the node, run ``start`` on it (e.g. autostart's transitions), spin until a signal.
+
+    :return: the process's exit status, 0 after a signal.
+    """
+    signals = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    # A thread started before this point (numpy's OpenBLAS pool, at the import of sensor_msgs)
+    # does not block them: a signal it takes must only ask for the stop, never raise
+    # KeyboardInterrupt into the shutdown below or kill the process (SIGTERM's default).
+    requested = threading.Event()
+    for signum in signals:
+        signal.signal(signum, lambda *_: requested.set())
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = make_node()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    if start is not None:
+        start(node)
+    stop = threading.Event()
+    wakeup = node.create_guard_condition(lambda: None)   # ends a spin_once at once
+
+    def spin() -> None:
+        try:
+            while not stop.is_set():
+                executor.spin_once(timeout_sec=1.0)
+        except ExternalShutdownException:
+            pass
+
+    spinner = threading.Thread(target=spin, name='imu-executor')
+    spinner.start()
+    while spinner.is_alive() and not requested.is_set():
+        if signal.sigtimedwait(signals, 0.5) is not None:
+            break
+    for signum in signals:      # stopping now: a second Ctrl-C, or launch's own SIGINT, is moot
+        signal.signal(signum, signal.SIG_IGN)
+    stop.set()
+    wakeup.trigger()
+    spinner.join()
+    node.get_logger().info('stopping: releasing the device')
+    node.destroy_node()
+    executor.shutdown()
+    rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,127 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Parameters to configuration, with plain values: no ROS, no node."""
+
+import dataclasses
+import subprocess
+import sys
+
+from harness import REPO
+from hypothesis import given, strategies as st
+from imu_bridge.config import (ConfigError, covariance, FLEET_COMMAND_TOPIC, interface_config,
+                               mqtt_protocol, parse_axes, stream_config)
+from imu_bridge.hardware_interface import InterfaceConfig
+from imu_bridge.mqtt_link import MqttSettings
+from imu_bridge.parameters import SPECS
+import pytest
+
+
+def getter(**overrides):
+    """Return a parameter getter: the declared defaults, with ``a__b`` meaning ``a.b``."""
+    values = {name: spec.default for name, spec in SPECS.items()}
+    for key, value in overrides.items():
+        name = key.replace('__', '.')
+        assert name in values, name
+        values[name] = value
+    return values.__getitem__
+
+
+def test_configuration_and_the_parameter_table_need_no_ros():
+    script = ('import sys, imu_bridge.config, imu_bridge.parameters; '
+              'print(sorted(m for m in sys.modules if m.split(".")[0] in '
+              '("rclpy", "rcl_interfaces", "sensor_msgs")))')
+    out = subprocess.run([sys.executable, '-c', script], cwd=REPO, capture_output=True,
+                         text=True, timeout=60, check=True).stdout
+    assert out.strip() == '[]'
+
+
+def test_the_defaults_are_the_configurations_defaults():
+    # One home per default: the parameters, untouched, give the configuration's own defaults.
+    config = interface_config(getter())
+    expected = InterfaceConfig(time_limit=1 << 64)
+    mqtt = dataclasses.replace(MqttSettings(), max_packet_bytes=SPECS['max_line_bytes'].default
+                               + 65536)
+    assert dataclasses.replace(config, mqtt=mqtt) == dataclasses.replace(expected, mqtt=mqtt)
+    assert config.mqtt == mqtt
+    assert (config.mqtt.backoff_min, config.mqtt.backoff_max) == (0.5, 2.0)
+
+
+def test_fleet_topic_rules():
+    config = interface_config(getter(transport='mqtt', mqtt__topic='esp32/+/imu'))
+    assert config.fleet_level == 1 and config.command_topic == FLEET_COMMAND_TOPIC
+    config = interface_config(getter(transport='mqtt', mqtt__topic='esp32/+/imu',
+                                     mqtt__command_topic='cmd/{device}'))
+    assert config.command_topic == 'cmd/{device}'
+    assert interface_config(getter(mqtt__topic='esp32/+/imu')).fleet_level == -1   # serial
+    with pytest.raises(ConfigError, match='more than one \\+ level'):
+        interface_config(getter(transport='mqtt', mqtt__topic='+/+/imu'))
+
+
+def test_password_file(tmp_path):
+    secret = tmp_path / 'password'
+    secret.write_text('s3cret\r\nsecond line\n')
+    assert interface_config(getter(mqtt__password_file=str(secret))).mqtt.password == 's3cret'
+    assert interface_config(getter(mqtt__password='given',
+                                   mqtt__password_file=str(secret))).mqtt.password == 'given'
+    with pytest.raises(ConfigError, match='cannot read mqtt.password_file .*missing'):
+        interface_config(getter(mqtt__password_file=str(tmp_path / 'missing')))
+
+
+@pytest.mark.parametrize('value, text', [('5', '5'), (5, '5'), (5.0, '5'), ('3.1.1', '3.1.1'),
+                                         (3, None), ('3.1', None), (True, None), ('', None)])
+def test_mqtt_protocol_may_be_a_number(value, text):
+    assert mqtt_protocol(value) == text
+    if text is None:
+        with pytest.raises(ConfigError, match='mqtt.protocol'):
+            interface_config(getter(mqtt__protocol=value))
+    else:
+        assert interface_config(getter(mqtt__protocol=value)).mqtt.protocol == text
+        assert SPECS['mqtt.protocol'].check(value) is None
+
+
+def test_stream_config_for_one_device_and_for_a_fleet_device():
+    one = stream_config(getter())
+    assert (one.imu_topic, one.frame_id, one.temperature_topic) == \
+        ('imu_data', 'imu_link', 'temperature')
+    assert one.clock is not None and one.temperature_period_ns == int(1e9 / 10.0)
+    fleet = stream_config(getter(), 'imu01')
+    assert (fleet.imu_topic, fleet.frame_id, fleet.temperature_topic) == \
+        ('imu01/imu_data', 'imu01_imu_link', 'imu01/temperature')
+    custom = stream_config(getter(frame_id='base/{device}', time_source='receive',
+                                  publish_temperature=False, temperature_rate_hz=0.0), 'imu02')
+    assert (custom.frame_id, custom.clock, custom.temperature_topic) == ('base/imu02', None, None)
+
+
+def test_bad_covariances_and_axes_are_configuration_errors():
+    with pytest.raises(ConfigError, match='covariance parameters'):
+        stream_config(getter(linear_acceleration_stddev=[0.1, 0.1, 0.1],
+                             linear_acceleration_covariance=[1.0] + [0.0] * 8))
+    with pytest.raises(ConfigError, match='axes'):
+        stream_config(getter(axes=['x', 'x', 'z']))
+
+
+@given(st.permutations([0, 1, 2]),
+       st.lists(st.sampled_from(['', '+', '-']), min_size=3, max_size=3))
+def test_axes_signed_or_not(order, signs):
+    axes = [sign + 'xyz'[i] for sign, i in zip(signs, order)]
+    assert parse_axes(axes) == tuple((i, -1.0 if sign == '-' else 1.0)
+                                     for sign, i in zip(signs, order))
+
+
+@given(st.lists(st.floats(0.0, 1e3), min_size=3, max_size=3))
+def test_stddevs_give_the_diagonal(stddev):
+    matrix = covariance([0.0] * 9, stddev)
+    assert [matrix[0], matrix[4], matrix[8]] == [v * v for v in stddev]
+    assert sum(matrix) == pytest.approx(sum(v * v for v in stddev))
