@@ -25,7 +25,7 @@ import math
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 from .gyro_bias import STANDARD_GRAVITY
-from .hardware_interface import fleet_level, InterfaceConfig, MqttSettings
+from .hardware_interface import InterfaceConfig, MqttSettings
 
 Getter = Callable[[str], Any]
 AxisMap = Tuple[Tuple[int, float], Tuple[int, float], Tuple[int, float]]
@@ -36,6 +36,12 @@ FRAME_ID = 'imu_link'
 FLEET_FRAME_ID = '{device}_imu_link'            # frame_id's default, in fleet mode
 FLEET_COMMAND_TOPIC = 'esp32/{device}/cmd'      # mqtt.command_topic's default, in fleet mode
 MQTT_PROTOCOLS = ('3.1.1', '5')
+
+
+def fleet_level(topic: str) -> int:
+    """Return the index of the one ``+`` level of an MQTT topic filter, or -1 when it has none."""
+    levels = topic.split('/')
+    return levels.index('+') if levels.count('+') == 1 else -1
 
 
 class ConfigError(ValueError):

@@ -87,7 +87,7 @@ class Fleet:
 
     def __init__(self, node, make_stream: Callable[[str], ImuStream],
                  send: Callable[[str, str], None], command_topic: str, mqtt_command_topic: str,
-                 max_devices: int, forget_after_s: float) -> None:
+                 max_devices: int, forget_after_s: float, level: int) -> None:
         """
         Keep what a new device needs.
 
@@ -98,7 +98,9 @@ class Fleet:
         :param mqtt_command_topic: the MQTT topic of commands, ``{device}`` = the device id.
         :param max_devices: most devices (publishers) at once.
         :param forget_after_s: silence after which a device is removed; 0: never.
+        :param level: the level of the MQTT topic whose text is the device id.
         """
+        self.level = level
         self.max_devices = max_devices
         self.forget_after_s = forget_after_s
         self.refused: Counter = Counter()
@@ -117,15 +119,18 @@ class Fleet:
         self._active_since_ns = 0           # silence while inactive is ours, not a device's
 
     # -- the transport thread -----------------------------------------------------------------
-    def publish(self, readings: Sequence[ImuReading], receive_ns: int, device_id: str,
+    def publish(self, readings: Sequence[ImuReading], receive_ns: int, topic: str,
                 refused: Sequence[str] = ()) -> None:
         """
         Take one message of a device: count it and what was refused of it, publish its samples.
+
+        The device is the text of the topic's ``level``.
 
         A device's stream is created by its first message with samples. Drops of ids without a
         stream are counted by the bridge's status only: counting them per id would let made-up
         ids grow memory.
         """
+        device_id = topic.split('/')[self.level]
         with self._lock:
             device = self._by_id.get(device_id)
             if device is None:

@@ -24,7 +24,7 @@ is anything with ``debug/info/warning/error`` methods.
 """
 
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import threading
 import time
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
@@ -35,6 +35,7 @@ from .imu_parser import (DEFAULT_MAX_BATCH_SAMPLES, ImuReading, Message, parse_m
                          ParseError, TIME_LIMIT)
 from .mqtt_link import MqttLink, MqttSettings
 from .serial_link import RECONNECT_MAX_S, RECONNECT_MIN_S, SerialLink
+from .transport import CLOSED, Transport
 
 __all__ = ['HardwareInterface', 'InterfaceConfig', 'MqttSettings', 'TransportError']
 
@@ -74,12 +75,6 @@ class InterfaceConfig:
         return self.serial_port if self.transport == 'serial' else self.mqtt.address
 
 
-def fleet_level(topic: str) -> int:
-    """Return the index of the one ``+`` level of an MQTT topic filter, or -1 when it has none."""
-    levels = topic.split('/')
-    return levels.index('+') if levels.count('+') == 1 else -1
-
-
 @dataclass
 class Counters:
     """What came in and what happened to it."""
@@ -94,6 +89,23 @@ class Counters:
     def dropped(self) -> int:
         """Return the messages, and samples inside batches, that were not usable."""
         return sum(self.parse_errors.values()) + self.oversize
+
+
+@dataclass(frozen=True)
+class LinkHealth:
+    """One consistent reading of the interface's link and counters, for diagnostics."""
+
+    transport: str
+    address: str
+    connected: bool
+    detail: str
+    received: int
+    dropped: int
+    bytes_discarded: int
+    reconnects: int
+    parse_errors: Dict[str, int]
+    batch_samples: int
+    last_stamp_ns: int
 
 
 class _Throttle:
@@ -116,9 +128,9 @@ class HardwareInterface:
     A device behind serial or MQTT; calls ``sink(readings, stamp_ns)`` per good message.
 
     In fleet mode (``config.fleet``) the sink is called for every message, usable or not, as
-    ``sink(readings, stamp_ns, device, refused)``, ``device`` being the text of the topic's ``+``
-    level and ``refused`` the kinds of what was dropped; what a device id may be is the sink's
-    business, not the transport's.
+    ``sink(readings, stamp_ns, topic, refused)``, ``refused`` being the kinds of what was
+    dropped; which device a topic names is the fleet's business (``fleet.py``), not the
+    transport's.
     """
 
     def __init__(self, config: InterfaceConfig, sink: Union[ReadingSink, FleetSink], logger,
@@ -137,8 +149,7 @@ class HardwareInterface:
         self._throttle = _Throttle()
         self._gate = threading.Lock()     # a publish in progress finishes before stop() returns
         self._dispatching = False
-        self._serial: Optional[SerialLink] = None
-        self._mqtt: Optional[MqttLink] = None
+        self._link: Optional[Transport] = None
 
     # -- transport-neutral surface used by the lifecycle node ---------------------------------
     @property
@@ -152,34 +163,39 @@ class HardwareInterface:
 
         :raises TransportError: with a reason a human can act on; nothing is left open.
         """
-        if self.transport == 'serial':
-            if not self.open_device(self.config.serial_port, self.config.baud_rate):
-                raise TransportError(self.link_detail)
-        else:
-            self.mqtt_configure()
-            self.mqtt_connect()
+        self.close()
+        link = self._new_link()
+        link.open()                 # raises, with nothing left open
+        self._link = link
+
+    def _new_link(self) -> Transport:
+        c = self.config
+        if c.transport == 'serial':
+            return SerialLink(c.serial_port, c.baud_rate, self.framer, self._on_line,
+                              self._on_link, self._log, c.reconnect_min, c.reconnect_max)
+        return MqttLink(c.mqtt, self._on_payload, self._on_link, self._log)
 
     def start(self) -> None:
         """Start delivering readings to the sink (activate)."""
-        if self.transport == 'serial':
-            self.start_read()
-        else:
-            self.mqtt_reader()
+        if self._link is None:
+            raise TransportError(f'{self.config.address} is not open')
+        self._dispatching = True
+        self._link.start()
 
     def stop(self) -> None:
         """Stop delivering readings; when this returns no sink call is running or will run."""
         with self._gate:
             self._dispatching = False
-        if self._serial is not None:
-            self._serial.stop()
-        if self._mqtt is not None:
-            self._mqtt.unsubscribe()
+        if self._link is not None:
+            self._link.stop()
 
     def close(self) -> None:
         """Release the device or the broker connection (cleanup, shutdown); safe in any state."""
         self.stop()
-        self.close_device()
-        self.close_mqtt_conn()
+        link, self._link = self._link, None
+        if link is not None:
+            link.close()
+            self._closed(link.closed_detail)
 
     def send(self, text: str, topic: Optional[str] = None) -> None:
         """
@@ -188,85 +204,79 @@ class HardwareInterface:
         :param topic: the MQTT topic instead of ``command_topic`` (a device of a fleet).
         :raises TransportError: when the link is down.
         """
-        line = text.rstrip('\r\n')
-        if self.transport == 'serial':
-            self.write(line.encode() + b'\n')
-        elif self._mqtt is not None:
-            self._mqtt.publish(topic or self.config.command_topic, line.encode(),
-                               qos=self.config.mqtt.qos)
-        else:
-            raise TransportError('MQTT is not connected')
+        if self._link is None:
+            raise TransportError(f'{self.config.address} is not open')
+        self._link.send(text.rstrip('\r\n').encode(), topic or self.config.command_topic)
+
+    @property
+    def state(self) -> str:
+        """Return the transport's state: closed, open or started."""
+        return self._link.state if self._link is not None else CLOSED
+
+    def health(self) -> LinkHealth:
+        """Return the link's state and the counters as they are now."""
+        c = self.counters
+        return LinkHealth(self.transport, self.config.address, self.link_up, self.link_detail,
+                          c.received, self.dropped, self.framer.bytes_discarded,
+                          self.reconnects, dict(c.parse_errors), c.batch_samples,
+                          c.last_stamp_ns)
 
     @property
     def reconnects(self) -> int:
         """Return how often the link came back by itself since configure."""
-        link = self._serial if self._serial is not None else self._mqtt
-        return link.reconnects if link is not None else 0
+        return self._link.reconnects if self._link is not None else 0
 
     @property
     def dropped(self) -> int:
         """Return the messages dropped: unparsable, oversize, overflowing or cut in the framer."""
         return self.counters.dropped + self.framer.overflows + self.framer.truncated
 
-    # -- the seed's serial surface --------------------------------------------------------------
+    # -- the seed's surface, kept as a thin face over the one above -----------------------------
     def open_device(self, path: str, baud: int) -> bool:
         """
         Open the serial device; on failure log nothing, keep the reason in ``link_detail``.
 
         :return: True when the device is open.
         """
-        if self._serial is None or self._serial.port != path or self._serial.baud_rate != baud:
-            self.close_device()
-            self._serial = SerialLink(path, baud, self.framer, self._on_line, self._on_link,
-                                      self._log, self.config.reconnect_min,
-                                      self.config.reconnect_max)
+        self.config = replace(self.config, transport='serial', serial_port=path, baud_rate=baud)
         try:
-            self._serial.open_port()
+            self.connect()
         except TransportError as exc:
-            self._serial = None
             self.link_detail = str(exc)
             return False
         return True
 
     def is_device_open(self) -> bool:
-        """Return whether the serial device is open."""
-        return self._serial is not None and self._serial.is_open()
+        """Return whether the serial device is open now (not lost and waiting to reopen)."""
+        return self.transport == 'serial' and self.state != CLOSED and self.link_up
 
     def close_device(self) -> None:
         """Stop reading and close the serial device."""
-        link, self._serial = self._serial, None
-        if link is not None:
-            link.close()
-            self._closed(f'serial port {link.port} closed')
+        self.close()
 
-    def write(self, data: Union[bytes, str]) -> int:
+    def write(self, data: Union[bytes, str]) -> None:
         """
-        Write to the serial device.
+        Write one line to the device (its newline is added).
 
         :raises TransportError: when it is not open.
         """
-        if self._serial is None:
-            raise TransportError(f'serial port {self.config.serial_port} is not open')
-        return self._serial.write(data.encode() if isinstance(data, str) else data)
+        self.send(data.decode() if isinstance(data, bytes) else data)
 
     def start_read(self) -> None:
         """Start the serial reader thread."""
-        if self._serial is None:
-            raise TransportError(f'serial port {self.config.serial_port} is not open')
-        self._dispatching = True
-        self._serial.start()
+        self.start()
 
     def stop_read(self) -> None:
         """Stop the serial reader thread at once (the blocking read is cancelled)."""
         self.stop()
 
-    # -- the seed's MQTT surface -------------------------------------------------------------
     def mqtt_configure(self) -> None:
-        """Create the MQTT client from ``config.mqtt``."""
-        self.close_mqtt_conn()
-        link = MqttLink(self.config.mqtt, self._on_payload, self._on_link, self._log)
+        """Create the MQTT client from ``config.mqtt``, without connecting."""
+        self.close()
+        self.config = replace(self.config, transport='mqtt')
+        link = self._new_link()
         link.configure()            # raises TransportError for unusable settings: keep nothing
-        self._mqtt = link
+        self._link = link
 
     def mqtt_connect(self) -> None:
         """
@@ -274,32 +284,26 @@ class HardwareInterface:
 
         :raises TransportError: unreachable, refused or timed out (client dropped).
         """
-        if self._mqtt is None:
+        if self._link is None or self.transport != 'mqtt':
             self.mqtt_configure()
         try:
-            self._mqtt.connect()
+            self._link.open()
         except TransportError:
-            self._mqtt = None
+            self._link = None
             raise
 
     def mqtt_reader(self) -> None:
         """Subscribe (now and after each reconnect) and dispatch payloads to the sink."""
-        if self._mqtt is None:
-            raise TransportError('MQTT is not configured')
-        self._dispatching = True
-        self._mqtt.subscribe()
+        self.start()
 
     def close_mqtt_conn(self) -> None:
         """Disconnect from the broker and drop the client."""
-        link, self._mqtt = self._mqtt, None
-        if link is not None:
-            link.close()
-            self._closed(f'disconnected from MQTT broker {link.settings.address}')
+        self.close()
 
     @property
     def client_id(self) -> Optional[str]:
         """Return the MQTT client id in use, if any."""
-        return self._mqtt.client_id if self._mqtt is not None else None
+        return getattr(self._link, 'client_id', None)
 
     # -- the per-message path ------------------------------------------------------------------
     def parse_data(self, text: Union[bytes, str]) -> Optional[Message]:
@@ -333,39 +337,38 @@ class HardwareInterface:
                               f'{errors[kind]} so far')
 
     def publish_imu_data(self, readings: Sequence[ImuReading], stamp_ns: int,
-                         device: Optional[str] = None, refused: Sequence[str] = ()) -> None:
+                         topic: Optional[str] = None, refused: Sequence[str] = ()) -> None:
         """Hand one message to the sink, unless reading has been stopped."""
         with self._gate:
             if self._dispatching:
-                if device is None:
+                if topic is None:
                     self._sink(readings, stamp_ns)
                 else:
-                    self._sink(readings, stamp_ns, device, refused)
+                    self._sink(readings, stamp_ns, topic, refused)
 
-    def _on_line(self, data: bytes, stamp_ns: int, device: Optional[str] = None) -> None:
+    def _on_line(self, data: bytes, stamp_ns: int, topic: Optional[str] = None) -> None:
         counters = self.counters
         counters.received += 1
         counters.last_stamp_ns = stamp_ns
         message, refused = self._parse(data)
         readings = message.readings if message is not None else ()
-        if device is not None:          # fleet: every message of a device, for its counts
-            self.publish_imu_data(readings, stamp_ns, device, refused)
+        if topic is not None:           # fleet: every message of a device, for its counts
+            self.publish_imu_data(readings, stamp_ns, topic, refused)
         elif readings:
             self.publish_imu_data(readings, stamp_ns)
 
     def _on_payload(self, data: bytes, stamp_ns: int, topic: str) -> None:
-        level = self.config.fleet_level
-        device = topic.split('/')[level] if level >= 0 else None
+        topic = topic if self.config.fleet else None
         if len(data) > self.config.max_line_bytes:
             self.counters.received += 1
             self.counters.oversize += 1
-            if device is not None:
-                self.publish_imu_data((), stamp_ns, device, ('oversize',))
+            if topic is not None:
+                self.publish_imu_data((), stamp_ns, topic, ('oversize',))
             if self._throttle.ready('oversize'):
                 self._log.warning(f'dropped an MQTT payload of {len(data)} bytes '
                                   f'(max_line_bytes is {self.config.max_line_bytes})')
             return
-        self._on_line(data, stamp_ns, device)
+        self._on_line(data, stamp_ns, topic)
 
     def _closed(self, detail: str) -> None:
         # A deliberate close is news, not a warning.

@@ -136,7 +136,7 @@ class ImuBridgeNode(LifecycleNode):
                     self, lambda name: self._make_stream(qos, name),
                     lambda text, topic: self._hw.send(text, topic), self._param('command_topic'),
                     config.command_topic, self._param('fleet.max_devices'),
-                    self._param('fleet.forget_after_s'))
+                    self._param('fleet.forget_after_s'), config.fleet_level)
                 sink, on_link = self._fleet.publish, None
             else:
                 self._stream = self._make_stream(qos)
@@ -276,23 +276,23 @@ class ImuBridgeNode(LifecycleNode):
         hw = self._hw
         if hw is None:
             return None
-        last = hw.counters.last_stamp_ns
+        link = hw.health()
         now = time.time_ns()
         extra = self._stream.time_values(now) if self._stream is not None else {}
-        extra['batch samples'] = str(hw.counters.batch_samples)
+        extra['batch samples'] = str(link.batch_samples)
         if self._fleet is not None:
             extra.update(self._fleet.summary())
         gyro_bias = self._gyro_bias
         if gyro_bias is not None:
             extra.update(gyro_bias.diagnostic_values(now / 1e9))
         return Health(
-            transport=hw.transport, address=hw.config.address, state=self._state,
-            connected=hw.link_up, link_detail=hw.link_detail, received=hw.counters.received,
-            published=self.published, dropped=hw.dropped,
-            bytes_discarded=hw.framer.bytes_discarded, reconnects=hw.reconnects,
+            transport=link.transport, address=link.address, state=self._state,
+            connected=link.connected, link_detail=link.detail, received=link.received,
+            published=self.published, dropped=link.dropped,
+            bytes_discarded=link.bytes_discarded, reconnects=link.reconnects,
             rate_hz=self._rate.rate_hz,
-            age_s=(now - last) / 1e9 if last else float('inf'),
-            parse_errors=dict(hw.counters.parse_errors), extra=extra,
+            age_s=(now - link.last_stamp_ns) / 1e9 if link.last_stamp_ns else float('inf'),
+            parse_errors=link.parse_errors, extra=extra,
             warning=gyro_bias.warning() if gyro_bias is not None else '')
 
     def _publish_diagnostics(self) -> None:

@@ -35,6 +35,7 @@ import uuid
 import paho.mqtt.client as mqtt
 
 from .errors import TransportError
+from .transport import CLOSED, OPEN, STARTED
 
 PayloadSink = Callable[[bytes, int, str], None]     # payload, receive ns, topic
 LinkSink = Callable[[bool, str], None]
@@ -331,6 +332,35 @@ class MqttLink:
     def is_connected(self) -> bool:
         """Return whether the broker connection is up now."""
         return self._connected.is_set()
+
+    # -- the transport contract (imu_bridge.transport) ----------------------------------------
+    def open(self) -> None:  # noqa: A003 -- the contract's word, as in file objects
+        """Create the client and connect: :meth:`configure`, then :meth:`connect`."""
+        self.connect()
+
+    def start(self) -> None:
+        """Dispatch: :meth:`subscribe`."""
+        self.subscribe()
+
+    def stop(self) -> None:
+        """Stop dispatching: :meth:`unsubscribe`."""
+        self.unsubscribe()
+
+    def send(self, line: bytes, topic: Optional[str] = None) -> None:
+        """Publish one command on ``topic`` with the subscription's QoS."""
+        if not topic:
+            raise TransportError('no MQTT topic to send the command on')
+        self.publish(topic, line, qos=self.settings.qos)
+
+    @property
+    def state(self) -> str:
+        """Return CLOSED, OPEN or STARTED."""
+        return STARTED if self._subscribed else OPEN if self._client is not None else CLOSED
+
+    @property
+    def closed_detail(self) -> str:
+        """Return how a deliberate close is reported."""
+        return f'disconnected from MQTT broker {self.settings.address}'
 
     def close(self) -> None:
         """Disconnect cleanly and stop paho's thread; safe in any state."""

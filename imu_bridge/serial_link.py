@@ -34,6 +34,7 @@ import serial
 
 from .errors import TransportError
 from .framer import LineFramer
+from .transport import CLOSED, OPEN, STARTED
 
 LineSink = Callable[[bytes, int], None]
 LinkSink = Callable[[bool, str], None]
@@ -71,7 +72,7 @@ class SerialLink:
         self.reconnects = 0
 
     # -- device -------------------------------------------------------------------------------
-    def open_port(self) -> None:
+    def open(self) -> None:  # noqa: A003 -- the contract's word, as in file objects
         """
         Open the device, raw, exclusive, with blocking reads that :meth:`stop` can cancel.
 
@@ -94,6 +95,21 @@ class SerialLink:
     def is_open(self) -> bool:
         """Return whether the device is open now."""
         return self._serial is not None
+
+    @property
+    def state(self) -> str:
+        """Return CLOSED, OPEN or STARTED (the reader thread runs; it reopens a lost device)."""
+        return STARTED if self._thread is not None else OPEN if self._serial is not None \
+            else CLOSED
+
+    @property
+    def closed_detail(self) -> str:
+        """Return how a deliberate close is reported."""
+        return f'serial port {self.port} closed'
+
+    def send(self, line: bytes, topic: Optional[str] = None) -> None:
+        """Write one command line, adding its newline (``topic`` is for MQTT, unused here)."""
+        self.write(line + b'\n')
 
     def close(self) -> None:
         """Stop reading and close the device; safe to call in any state."""

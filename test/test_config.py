@@ -123,5 +123,5 @@ def test_axes_signed_or_not(order, signs):
 @given(st.lists(st.floats(0.0, 1e3), min_size=3, max_size=3))
 def test_stddevs_give_the_diagonal(stddev):
     matrix = covariance([0.0] * 9, stddev)
-    assert [matrix[0], matrix[4], matrix[8]] == [v * v for v in stddev]
-    assert sum(matrix) == pytest.approx(sum(v * v for v in stddev))
+    assert [matrix[0], matrix[4], matrix[8]] == [v ** 2 for v in stddev]
+    assert sum(matrix) == pytest.approx(sum(v ** 2 for v in stddev))

@@ -166,7 +166,7 @@ def test_backoff_grows_while_the_path_exists_but_will_not_open(device, monkeypat
     monkeypatch.setattr(serial_link, '_new_port', counted_new_port)
     current = device
     try:
-        serial_link.open_port()
+        serial_link.open()
         serial_link.start()
         device.write(reading_line(1) + b'\n')
         assert wait_until(lambda: received == [reading_line(1)])
@@ -204,7 +204,7 @@ def test_node_backoff_doubles_up_to_reconnect_max_s(ros, device, make_bridge):
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     first_arrival(device, sub, 0, HANG_S)
-    serial_link = node.hardware._serial
+    serial_link = node.hardware._link
     delays = []
     wait = serial_link._wait_before_reopen
 
@@ -246,7 +246,7 @@ def test_replug_is_seen_at_once_whatever_the_backoff(device):
                              backoff_min=30.0, backoff_max=30.0)
     current = device
     try:
-        serial_link.open_port()
+        serial_link.open()
         serial_link.start()
         assert probe(device, received, 1)
         device.close()
@@ -283,7 +283,7 @@ def test_a_stuck_write_times_out_and_does_not_hold_up_stop(device):
             outcome.append(str(exc))
     writer = threading.Thread(target=write_a_lot, name='test-stuck-writer', daemon=True)
     try:
-        serial_link.open_port()
+        serial_link.open()
         serial_link.start()
         writer.start()
         assert not wait_until(lambda: outcome, 0.3), 'the write was expected to block'

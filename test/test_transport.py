@@ -1,0 +1,89 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""Both transports keep one contract, through a real pty and a real broker; no ROS."""
+
+import logging
+import threading
+
+from harness import MqttPublisher, reading_line, wait_until
+from imu_bridge.errors import TransportError
+from imu_bridge.framer import LineFramer
+from imu_bridge.mqtt_link import MqttLink, MqttSettings
+from imu_bridge.serial_link import SerialLink
+from imu_bridge.transport import CLOSED, OPEN, STARTED, Transport
+import pytest
+
+CONTRACT = [name for name in vars(Transport) if not name.startswith('_')] + ['reconnects']
+
+
+def links(received):
+    log = logging.getLogger('test_transport')
+    return (lambda *message: received.append(message)), (lambda up, detail: None), log
+
+
+def check_contract(link: Transport, deliver, received, command, sent, ready=None) -> None:
+    """Walk one link through open, start, stop, close, sending a command on the way."""
+    assert all(hasattr(link, name) for name in CONTRACT), CONTRACT
+    threads = threading.active_count()
+    assert link.state == CLOSED
+    link.open()
+    assert link.state == OPEN
+    link.start()
+    assert link.state == STARTED
+    assert ready is None or ready()
+    deliver(reading_line(1))
+    assert wait_until(lambda: len(received) == 1, 5)
+    assert received[0][0] == reading_line(1)
+    link.send(b'ping', command)
+    assert sent() == b'ping\n' if command is None else sent() == b'ping'
+    link.stop()
+    assert link.state == OPEN
+    deliver(reading_line(2))
+    assert not wait_until(lambda: len(received) > 1, 0.3), 'delivered after stop()'
+    link.close()
+    link.close()                                      # idempotent
+    assert link.state == CLOSED
+    assert wait_until(lambda: threading.active_count() <= threads, 5), 'a thread was left'
+    assert link.closed_detail
+    with pytest.raises(TransportError):
+        link.send(b'ping', command)
+
+
+def test_the_serial_link_keeps_the_contract(device):
+    received = []
+    on_line, on_link, log = links(received)
+    link = SerialLink(device.link, 115200, LineFramer(), on_line, on_link, log)
+    check_contract(link, lambda line: device.write(line + b'\n'), received, None,
+                   lambda: device.read_line())
+    assert link.closed_detail == f'serial port {device.link} closed'
+
+
+def test_the_mqtt_link_keeps_the_contract(broker):
+    received, commands = [], []
+    on_payload, on_link, log = links(received)
+    listener = MqttPublisher(broker.port, 'unused')
+    listener.client.on_message = lambda client, userdata, msg: commands.append(msg.payload)
+    listener.client.subscribe('esp32/imu/cmd', 1)
+    assert broker.wait_log(r'test-esp32-\d+ 1 esp32/imu/cmd')
+    esp32 = MqttPublisher(broker.port)
+    link = MqttLink(MqttSettings(host='127.0.0.1', port=broker.port), on_payload, on_link, log)
+    try:
+        check_contract(link, esp32.send, received, 'esp32/imu/cmd',
+                       lambda: wait_until(lambda: commands, 5) and commands[0],
+                       lambda: broker.wait_log(r'imu_bridge-\S+ 1 esp32/imu\n'))
+    finally:
+        esp32.close()
+        listener.close()
+    assert link.closed_detail == f'disconnected from MQTT broker tcp://127.0.0.1:{broker.port}'
