@@ -18,136 +18,23 @@ Turn device sample times into host stamps: unwrap, lower-bound offset and skew, 
 Pure arithmetic, no I/O and no ROS: every time is passed in. One :class:`DeviceClock` and one
 :class:`Stamper` per device.
 
-The model
----------
-``host = offset + rate * device``. Each sample gives a point (device time ``x``, receive time
-``h``); the receive time is the sample time plus a delay that is never negative and now and then
-close to its minimum, so the points lie on or above the true line and the estimate follows their
-*lower* boundary (Zhang, Liu and Xia, "Clock synchronization algorithms for network
-measurements", INFOCOM 2002; ethz-asl's TimestampCorrector), never their mean. Internally a point
-is ``(x, y = h - x)`` in seconds from the first sample of the epoch, and the line is
-``y = a + s * x`` (``s = rate - 1``).
+``host = offset + rate * device``, fitted to the *lower* boundary of the (device time, receive
+time) points, since a receive time is the sample time plus a delay that is never negative. A
+point is ``(x, y = h - x)`` in seconds from the first sample of the epoch, the line
+``y = a + s * x`` (``s = rate - 1``), refitted from the lower convex hull of bucket minima and
+weighed against a prior rate.
 
-* Device time is cut into buckets of ``window_s / 240`` (0.25 s by default); a bucket keeps only
-  its least delayed point (the smallest ``y`` once detrended by the current slope). Buckets older
-  than ``window_s`` of device time are dropped: at most 241 points, whatever the input.
-* When a bucket closes (each one until the window is a third full, then every fourth: once a
-  second), the slope is refitted from the lower convex hull of the bucket points (monotone
-  chain, O(n)): the hull edge that crosses the mean device time, which is Zhang's
-  linear-programming optimum (the line below all points with the least summed distance to them),
-  except that the points within ``min(span / 3, 2 s)`` of the mean are left out of the hull, so
-  the edge is never a short one between two close points whose delays happen to differ. Early on
-  that slope is still uncertain (few points near the floor), so it is weighed against the prior
-  rate (1, or the last estimate) by their uncertainties. The fit counts as
-  ``2 * spread / baseline``, where ``spread`` is how far the second-lowest point of each outer
-  third lies above the line (a measure of how sparse points near the floor are); on the bench's
-  MQTT link that estimate matched the slope's real error (RMS ratio 0.6-1.4 over 1,100 refits).
-  The prior is two spreads in one (:func:`_weigh_against_prior`): +/- 50 ppm for 4 boards in 5
-  (an ESP32's 40 MHz crystal must be within 10 ppm for its radio, a few tens with temperature
-  and ageing) and +/- 300 ppm for any board. A noisy fit a few tens of ppm off is thus held near
-  the prior, while a fit hundreds of ppm off is followed as soon as it is clear. Once the prior
-  is the board's own last estimate (after a resync, a rebase or a silence), it counts as +/- 300
-  ppm alone: that estimate may come from an epoch too short to know it to tens of ppm. The rate is
-  clamped to 1 +/- 1000 ppm and ``a`` is set so that the line is below every point.
-* Between refits a sample costs O(1): a point below the line lowers ``a`` at once, so the line
-  stays below every point seen and a mapped time is never later than its receive time. A point
-  more than 50 ms below shows that the earlier points were not at the floor (a backlog when the
-  epoch started, a clock step too small for a resync): those are dropped, the rate is kept.
-* Until the points span ``MIN_SPAN_S`` (2 s) of device time there is no fit: the rate is the prior
-  (1 at the start; after a resync the rate of the epoch before, the same crystal most likely; after
-  a silence longer than the window the last estimate) and ``a`` is the lowest ``y`` seen, so the
-  first stamp of an epoch is its receive time.
-* All points of a batch are added before any of them is mapped: they share one receive time, of
-  which only the last sample is a tight bound.
+Resync, each counted with a sentence in ``last_resync_reason``, a new epoch starting at the
+sample that triggered it: (1) device time went back by more than ``max_jump_s``; (2) it went
+forward more than the receive time allows; (3) samples were dropped as out of order for more
+than ``max_jump_s``; (4) every sample for more than ``max_jump_s`` was later than the line by
+more than ``max_jump_s / 4``; (5) the host clock went back by more than ``max_jump_s``.
 
-Why the gap and the prior, measured on simulated links like those of the tests (MQTT at 500 Hz in
-batches of 10, 0-30 ms random delays, 20 runs of 60 s each): with Zhang's edge alone the error
-after the first 3 s reached 3.7 ms; with the gap it stayed under 2.7 ms, but at 80 ppm its p99
-was above 1 ms in 5 runs of 20. With a single +/- 300 ppm prior too, at 80 ppm, p99 <= 0.94 ms
-and the maximum <= 1.6 ms in all 20; with the two-spread prior, p99 <= 0.79 ms and the maximum
-<= 0.98 ms (at -50 ppm: 0.51 and 1.15 ms). Replayed on receive times recorded on the bench's
-MQTT link (12 runs, 4 of them by the bridge itself, 8 by a bare paho client; the machine's own
-floor of 0.2-0.5 ms included), the two-spread prior took the p99 after the first 3 s from
-0.81-1.16 ms to 0.63-0.91 ms. What it costs is early accuracy on a crystal hundreds of ppm off:
-at +/-500 ppm on the same simulated link the maximum after 3 s is up to 2.2 / 3.9 ms (fast /
-slow crystal; 2.1 / 2.6 ms with the single prior). A slow crystal fares worse because a lagging
-rate puts the line below the points, where no new point corrects it. After 60 s the skew is
-within 3.8 ppm in every case.
+Stamps are never later than their receive time and the stamps of one :class:`Stamper` strictly
+increase; where both cannot hold, increasing wins (counted in ``late_stamps``).
 
-Wrapping counters (``wrap_bits`` > 0) are unwrapped by a modular difference to the last accepted
-sample. When the wrap period is long (more than ``4 * max_jump_s``) the difference is taken
-around the device time that the line predicts for the receive time (so that a silence of several
-periods does not lose whole periods); for a short period it is the plain signed difference. A
-reboot that happens to put a wrapped counter within ``max_jump_s`` of where the old one would be
-cannot be told from jitter: ahead of it, the points above are dropped (no resync is counted);
-behind it by less than ``max_jump_s / 4``, stamps are that much early until the window has passed.
-
-A time that is not a finite number (NaN, inf, an int too large for a float) counts as no time.
-A stamp is no finer than the device's tick: a millisecond counter read at random phases of its
-tick adds up to 1 ms of error (at a fixed phase, as when one crystal times both, none).
-
-Where the link quantises receive times on the host's clock (a USB-serial latency timer), the
-lowest delay is the phase of the sample period against that grid, which drifts by the skew
-itself: until it wraps (every 1 ms / skew for 200 Hz against 16 ms), no lower bound can tell
-that drift from the skew, so a skew under ~30 ppm may read as up to that far off for a minute or
-more; the stamps stay within the 1 ms of the quantum all the same.
-
-Resync (the device rebooted, or a clock was reset)
---------------------------------------------------
-Each rule clears the history, counts one resync, records a sentence in ``last_resync_reason`` and
-starts a new epoch at the sample that triggered it, whose stamp is then its receive time.
-
-1. Device time went back by more than ``max_jump_s``: a reboot.
-2. Device time went forward more than the receive time allows: ahead of the line by more than
-   ``max_jump_s`` plus 1000 ppm of the receive time elapsed since the last sample (a device clock
-   set by SNTP, or a reboot seen across a wrap).
-3. Samples have been dropped as out of order for more than ``max_jump_s`` of receive time.
-4. Every sample for more than ``max_jump_s`` of receive time was later than the line by more
-   than ``max_jump_s / 4``.
-5. The host clock went back by more than ``max_jump_s`` (:class:`Stamper`).
-
-A smaller step back, or a repeated device time, is a sample out of order (a redelivery): dropped
-and counted in ``backwards``. A redelivery older than ``max_jump_s`` (an MQTT QoS 1 resend after
-a long reconnect) is taken for a reboot by rule 1, and the fresh samples after it resync again
-by rule 2: two resyncs, after which the new line starts again from the receive times.
-
-Rule 4 is for a board that rebooted after a short uptime: its new counter is only a little
-behind the old one (or even ahead of it), so rules 1 and 2 do not fire, and after the few samples
-dropped by the back step its points lie above the old line by the time between the two boots.
-That shift is at least the time from power-on to the first sample (about 0.3 s for an ESP32, plus
-the WiFi connection over MQTT), so a shift above ``max_jump_s / 4`` (0.25 s) that lasts: every
-sample in that time (a batch's last sample included) is more than 0.25 s late, is taken for a
-reboot. A link that delivers a backlog late (a WiFi stall) drains it faster than real time, so
-one of its samples comes close to the line again within the second and the run ends; a link whose
-every delay stays above 0.25 s for a second is resynced too, and its stamps are then receive times
-until its delays fall again and the new line follows them down. While the rule waits, the samples
-of a rebooted board are stamped up to that shift early (or dropped by the back step): about 1 s
-of wrong stamps per short-uptime reboot, against a whole window of them without the rule.
-
-Stamps
-------
-A stamp is never later than its receive time and the stamps of one :class:`Stamper` strictly
-increase: a mapped time at or before the previous stamp becomes the previous stamp + 1 ns. Where
-both cannot hold (two messages of one read share a receive time; a batch of more samples than ns
-since the last stamp; the host clock stepped back a little), increasing wins and the stamp, a few
-ns past its receive time, is counted in ``late_stamps``. The one exception to increasing: a host
-clock that stepped back by more than ``max_jump_s`` is a resync of its own (rule 5), and stamps go
-back with it, rather than crawling 1 ns apart until the host catches up.
-
-Defaults
---------
-``DEFAULT_WINDOW_S`` = 60 s. A longer window gives more chances of a near-minimum delay and a
-better slope (ends 0.05 ms off over 40 s are 2.5 ppm), and bridges a congested stretch of tens
-of seconds; a shorter one follows temperature drift better. A crystal drifting even 5 ppm a
-minute (a board warming up) bends the offset by ``d(skew)/dt * W**2 / 12`` = 25 us over a 60 s
-line, far below the link's jitter; at 240 buckets a refit costs about 0.1 ms, once a second.
-
-``DEFAULT_MAX_JUMP_S`` = 1 s. It must exceed every legitimate disagreement of device and receive
-time: USB-serial latency timers (16 ms), WiFi and broker jitter (1-50 ms), scheduling on a loaded
-host (~0.1 s), MQTT redeliveries of a few hundred ms of in-flight messages after a reconnect, and
-the skew over a silence (covered by the added 1000 ppm of elapsed time). It should stay below a
-reboot's signature: an ESP32 reboot takes at least ~0.3 s before its first sample (more with a
-WiFi reconnect), and ``max_jump_s / 4`` = 0.25 s (rule 4) stays below that.
+docs/device_clock.md gives the whole model, why each rule is there, the measurements behind the
+prior and the defaults, and what no estimator that sees only receive times can remove.
 """
 
 from bisect import bisect_left, bisect_right

@@ -16,9 +16,9 @@
 The node's parameters: one table that declares, validates and documents them.
 
 Every parameter is read at configure, except those marked ``live`` (``gyro_bias``), which apply at
-once in any state. Its descriptor carries a description, the type, a range where
-one exists and the allowed choices, so ``ros2 param describe`` explains it; the README's table is
-checked against this one by a test.
+once in any state. Its descriptor carries a description, the type, a range where one exists and
+the allowed choices, so ``ros2 param describe`` explains it; the table in docs/parameters.md is
+generated from this one, and a test checks that it is current.
 """
 
 from dataclasses import dataclass
@@ -281,7 +281,7 @@ def declare_all(node) -> Dict[str, str]:
 
 
 def markdown_table() -> str:
-    """Return the parameter table for the README, generated from :data:`PARAMETERS`."""
+    """Return the table of docs/parameters.md, generated from :data:`PARAMETERS`."""
     rows = ['| name | type | default | range / choices | meaning |', '|---|---|---|---|---|']
     for spec in PARAMETERS:
         default = spec.default

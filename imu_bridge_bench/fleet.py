@@ -46,7 +46,7 @@ SECONDS = {'quick': 8.0, 'full': 20.0}
 # One fleet bridge is one subscriber that gets every board's messages: mosquitto's default queue
 # of 1000 QoS 1 messages per client is 0.2 s of 50 boards at 100 Hz, and a bridge that a loaded
 # machine deschedules for longer loses what overflows ("Outgoing messages are being dropped",
-# a notice). The README asks for a larger queue for a fleet bridge; the bench uses that setting.
+# a notice). docs/fleet.md asks for a larger queue for a fleet bridge; the bench uses that setting.
 BROKER_EXTRA = 'max_queued_messages 10000\nlog_type notice\n'
 
 

@@ -15,7 +15,7 @@
 """
 Recovery: how soon data flows again after a serial replug and after a broker restart.
 
-The README says "within about 0.1 s of the replug, a restarted broker within about 2 s"; the
+docs/running.md says "within about 0.1 s of the replug, a restarted broker within about 2 s"; the
 tests only check that data comes back at all, so the figures are measured here.
 
 serial: the bridge (the real node, in a process of its own, active) reads a pty through a link
@@ -250,12 +250,12 @@ def rows(row, get) -> list:
         for pct in ('p50', 'max'):
             out.append(row('recovery', f'{label}, {pct}', 'ms',
                            get('recovery', key, 'replug_to_data_ms', pct), None, '-',
-                           'README: about 100 ms' if pct == 'p50' else '-'))
+                           'docs: about 100 ms' if pct == 'p50' else '-'))
     for kind, label in (('restart', 'MQTT broker restart -> data again'),
                         ('outage', f'MQTT broker back after {min(OUTAGE_DOWN_S):g}-'
                                    f'{max(OUTAGE_DOWN_S):g} s -> data again')):
         for pct in ('p50', 'max'):
             out.append(row('recovery', f'{label}, {pct}', 'ms',
                            get('recovery', 'mqtt', f'{kind}_to_data_ms', pct), None, '-',
-                           'README: about 2 s' if pct == 'p50' else '-'))
+                           'docs: about 2 s' if pct == 'p50' else '-'))
     return out

@@ -66,7 +66,7 @@ def test_missing_serial_port(ros, make_bridge, capfd, tmp_path):
 
 def test_serial_permission_denied_says_so(ros, device):
     """
-    The README's words for a device the user may not open, with the dialout hint.
+    The words of docs/running.md for a device the user may not open, with the dialout hint.
 
     The tests run as root, which opens anything: the bridge runs here without the capabilities
     that override file permissions, and the pty allows nobody, so the kernel really refuses.

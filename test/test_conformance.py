@@ -45,7 +45,7 @@ def test_defaults_follow_rep145(ros, device, make_bridge):
     msg = one_message(device, sub)
     assert msg.orientation_covariance[0] == -1.0
     assert (msg.orientation.x, msg.orientation.y, msg.orientation.z,
-            msg.orientation.w) == (0.0, 0.0, 0.0, 1.0)   # the default, as the README says
+            msg.orientation.w) == (0.0, 0.0, 0.0, 1.0)   # the default, as docs/output.md says
     assert list(msg.linear_acceleration_covariance) == [0.0] * 9       # unknown
     assert list(msg.angular_velocity_covariance) == [0.0] * 9
 

@@ -15,11 +15,11 @@
 """
 The lifecycle's failure paths: a failed activate stays inactive, a failed deactivate is an error.
 
-Nothing in a healthy set-up makes the reader fail to start or to stop, so the fault is put into
-the link (a thread that cannot be started, a stop that raises), everything else is real: the pty,
-the broker, the lifecycle services, a subscriber. The contract (DESIGN.md, README): activate that
-fails returns FAILURE and the node stays ``inactive`` with nothing published; an exception in a
-transition is an error, and ``on_error`` releases everything and returns to ``unconfigured``.
+Nothing in a healthy set-up makes the reader fail to start or to stop, so the fault is put into the
+link (a thread that cannot be started, a stop that raises), everything else is real: the pty, the
+broker, the lifecycle services, a subscriber. The contract (DESIGN.md, docs/running.md): activate
+that fails returns FAILURE and the node stays ``inactive`` with nothing published; an exception in
+a transition is an error, and ``on_error`` releases everything and returns to ``unconfigured``.
 """
 
 import threading

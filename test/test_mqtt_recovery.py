@@ -16,8 +16,8 @@
 The bridge survives its broker: a real mosquitto is killed and started again on the same port.
 
 Data must flow again, to a real subscription on ``imu_data``, once the broker is back; how soon
-(the README's "about 2 s") is measured by make bench (the recovery section), so a test only fails
-when nothing comes for :data:`HANG_S`: a hang, not a slow machine. The node stays active all
+(docs/running.md's "about 2 s") is measured by make bench (the recovery section), so a test only
+fails when nothing comes for :data:`HANG_S`: a hang, not a slow machine. The node stays active all
 along, says once that the broker is gone, and resubscribes by itself (subscribe on connect).
 """
 

@@ -12,7 +12,7 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Parameters explain themselves, refuse bad values with a reason, and match the README."""
+"""Parameters explain themselves, refuse bad values with a reason, and match their document."""
 
 from pathlib import Path
 import signal
@@ -139,11 +139,11 @@ def test_bad_yaml_value_fails_configure_naming_it(ros, tmp_path):
     assert len(failed) == 1 and 'mqtt.port' in failed[0], out
 
 
-def test_readme_parameter_table_is_generated_from_the_declarations():
-    readme = (REPO / 'README.md').read_text()
+def test_the_parameter_table_is_generated_from_the_declarations():
+    readme = (REPO / 'docs' / 'parameters.md').read_text()
     begin, end = '<!-- parameters:begin -->\n', '<!-- parameters:end -->'
     table = readme[readme.index(begin) + len(begin):readme.index(end)]
-    assert table == markdown_table(), 'run: .venv/bin/python scripts/update_readme_params.py'
+    assert table == markdown_table(), 'run: .venv/bin/python scripts/update_parameters_doc.py'
 
 
 def test_config_files_use_declared_names_and_wildcard_node():
@@ -168,7 +168,7 @@ def test_yaml_forms_users_write_start_and_apply(ros, device, tmp_path, axes):
     A board turned 90 degrees, and MQTT 5 written as a number, from a real parameter file.
 
     ROS's YAML reads a bare ``y`` as a boolean (``[y, -x, z]`` does not even start the node),
-    so the README writes axes signed, which needs no quotes; quoted names work as well.
+    so the docs write axes signed, which needs no quotes; quoted names work as well.
     """
     params = tmp_path / 'board.yaml'
     params.write_text('/**:\n  ros__parameters:\n    transport: serial\n'

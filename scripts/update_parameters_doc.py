@@ -12,7 +12,7 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Rewrite the parameter table in README.md from imu_bridge/parameters.py (the one source)."""
+"""Rewrite the table in docs/parameters.md from imu_bridge/parameters.py (the one source)."""
 
 from pathlib import Path
 import re
@@ -25,12 +25,12 @@ BEGIN, END = '<!-- parameters:begin -->\n', '<!-- parameters:end -->'
 
 
 def main() -> int:
-    readme = Path(__file__).resolve().parents[1] / 'README.md'
+    readme = Path(__file__).resolve().parents[1] / 'docs' / 'parameters.md'
     text = readme.read_text()
     new = re.sub(re.escape(BEGIN) + '.*?' + re.escape(END), BEGIN + markdown_table() + END,
                  text, flags=re.S)
     readme.write_text(new)
-    print('README.md parameter table', 'updated' if new != text else 'already current')
+    print('docs/parameters.md table', 'updated' if new != text else 'already current')
     return 0
 
 
