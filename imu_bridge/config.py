@@ -203,3 +203,19 @@ def stream_config(p: Getter, device: str = '') -> StreamConfig:
         gyro_covariance=gyro_cov, time_source=source, clock=clock,
         temperature_topic=prefix + p('temperature_topic') if p('publish_temperature') else None,
         temperature_period_ns=int(1e9 / rate) if rate > 0 else 0)
+
+
+@dataclass(frozen=True)
+class DiagnosticsSettings:
+    """The ``diagnostics.*`` parameters, read at configure."""
+
+    hardware_id: str
+    stale_timeout_s: float
+    expected_rate_hz: float
+    rate_tolerance: float
+
+
+def diagnostics_settings(p: Getter) -> DiagnosticsSettings:
+    """Return the ``diagnostics.*`` parameters."""
+    return DiagnosticsSettings(p('diagnostics.hardware_id'), p('diagnostics.stale_timeout_s'),
+                               p('diagnostics.expected_rate_hz'), p('diagnostics.rate_tolerance'))

@@ -21,9 +21,12 @@ state for ``Health.warning`` (an uncalibrated gyro that should be); OK otherwise
 """
 
 from dataclasses import dataclass, field
-from typing import Dict
+from typing import Dict, List
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+from .config import DiagnosticsSettings
+from .hardware_interface import LinkHealth
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
@@ -93,10 +96,23 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
     return OK, f'publishing at {health.rate_hz:.1f} Hz'
 
 
-def status(health: Health, name: str, hardware_id: str, stale_timeout: float,
-           expected_rate: float, tolerance: float) -> DiagnosticStatus:
+def bridge_health(link: LinkHealth, state: str, published: int, rate_hz: float, now_ns: int,
+                  extra: Dict[str, str], warning: str = '') -> Health:
+    """Return the bridge's :class:`Health` from its interface's snapshot and the node's state."""
+    return Health(
+        transport=link.transport, address=link.address, state=state, connected=link.connected,
+        link_detail=link.detail, received=link.received, published=published,
+        dropped=link.dropped, bytes_discarded=link.bytes_discarded, reconnects=link.reconnects,
+        rate_hz=rate_hz,
+        age_s=(now_ns - link.last_stamp_ns) / 1e9 if link.last_stamp_ns else float('inf'),
+        parse_errors=link.parse_errors, extra=extra, warning=warning)
+
+
+def status(health: Health, name: str, hardware_id: str,
+           settings: DiagnosticsSettings) -> DiagnosticStatus:
     """Return the ``DiagnosticStatus`` for ``health``, with every key-value."""
-    level, message = evaluate(health, stale_timeout, expected_rate, tolerance)
+    level, message = evaluate(health, settings.stale_timeout_s, settings.expected_rate_hz,
+                              settings.rate_tolerance)
     values = {
         'transport': health.transport,
         'device' if health.transport == 'serial' else 'broker': health.address,
@@ -117,3 +133,13 @@ def status(health: Health, name: str, hardware_id: str, stale_timeout: float,
         values[f'parse errors: {kind}'] = str(count)
     return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,
                             values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+
+def bridge_statuses(health: Health, node_name: str, settings: DiagnosticsSettings, fleet,
+                    now_ns: int) -> List[DiagnosticStatus]:
+    """Return the bridge's status, then one per device of ``fleet`` (None: a single device)."""
+    hardware_id = settings.hardware_id or f'{health.transport}:{health.address}'
+    out = [status(health, f'{node_name}: IMU link', hardware_id, settings)]
+    if fleet is not None:
+        out += fleet.statuses(health, node_name, settings, now_ns)
+    return out

@@ -38,6 +38,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Set
 from diagnostic_msgs.msg import DiagnosticStatus
 from std_msgs.msg import String
 
+from .config import DiagnosticsSettings
 from .diagnostics import Health, RateMeter, status
 from .errors import TransportError
 from .imu_parser import ImuReading
@@ -247,8 +248,8 @@ class Fleet:
             values[f'messages refused: {reason}'] = str(self.refused[reason])
         return values
 
-    def statuses(self, base: Health, node_name: str, hardware_id: str, stale_timeout: float,
-                 expected_rate: float, tolerance: float, now_ns: int) -> List[DiagnosticStatus]:
+    def statuses(self, base: Health, node_name: str, settings: DiagnosticsSettings,
+                 now_ns: int) -> List[DiagnosticStatus]:
         """Return one status per device, ``<node>: <device>``, with the keys of the bridge's."""
         out = []
         for device in sorted(self.devices.values(), key=lambda d: d.name):
@@ -266,6 +267,6 @@ class Fleet:
                 age_s=(now_ns - device.last_ns) / 1e9,
                 parse_errors={k: v for k, v in errors.items() if k != 'oversize'}, extra=extra)
             out.append(status(health, f'{node_name}: {device.name}',
-                              hardware_id or f'{base.transport}:{device.device_id}',
-                              stale_timeout, expected_rate, tolerance))
+                              settings.hardware_id or f'{base.transport}:{device.device_id}',
+                              settings))
         return out

@@ -18,7 +18,8 @@ One device's stream: its clock, its message builders, its publishers and its cou
 The node owns one :class:`ImuStream` for a single board. :meth:`ImuStream.publish` runs on the
 reader thread for every message: it stamps the message's samples (device clock or receive time,
 see :mod:`imu_bridge.device_clock`), then publishes an ``Imu`` per sample and a ``Temperature``
-within the temperature rate. The publishers are passed in, so this module creates no ROS entity.
+within the temperature rate. The publishers are passed in; :func:`make_stream` creates them on a
+node from a :class:`~imu_bridge.config.StreamConfig`.
 
 Gyro bias: the builder subtracts ``imu.gyro_bias``, or, while :attr:`ImuStream.tracker` (a
 :class:`~imu_bridge.gyro_bias.BiasTracker`) is set, the bias the tracker holds after it took the
@@ -28,7 +29,10 @@ each sample is also fed to it in SI and output axes, before the bias.
 
 from typing import Dict, Optional, Sequence, Tuple
 
-from .device_clock import Stamper
+from sensor_msgs.msg import Imu, Temperature
+
+from .config import StreamConfig
+from .device_clock import DeviceClock, Stamper
 from .imu_parser import ImuReading
 from .messages import ImuMessageBuilder, TemperatureMessageBuilder
 
@@ -167,3 +171,17 @@ class ImuStream:
             'samples without time': str(stamper.no_time),
             'time went backwards': str(stamper.backwards),
         }
+
+
+def make_stream(node, c: StreamConfig, qos) -> ImuStream:
+    """Create one device's builders, clock and lifecycle publishers on ``node``."""
+    imu = ImuMessageBuilder(c.frame_id, c.accel_units, c.gyro_units, c.axes,
+                            c.accel_covariance, c.gyro_covariance)
+    clock = DeviceClock(**c.clock) if c.clock is not None else None
+    imu_pub = node.create_lifecycle_publisher(Imu, c.imu_topic, qos)
+    temp = temp_pub = None
+    if c.temperature_topic is not None:
+        temp = TemperatureMessageBuilder(c.frame_id)
+        temp_pub = node.create_lifecycle_publisher(Temperature, c.temperature_topic, qos)
+    return ImuStream(imu_pub, imu, Stamper(c.time_source, clock), node.get_logger(),
+                     temp_pub, temp, c.temperature_period_ns, qos.depth)

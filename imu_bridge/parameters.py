@@ -262,7 +262,7 @@ def declare_all(node) -> Dict[str, str]:
     parameter falls back to its default and the returned mapping says why, so that configure can
     fail naming it.
 
-    :return: parameter name -> reason, for the overrides that were refused.
+    :return: parameter name -> reason, for the overrides that were refused (each is logged).
     """
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     refused: Dict[str, str] = {}
@@ -277,7 +277,36 @@ def declare_all(node) -> Dict[str, str]:
         reason = spec.check(node.get_parameter(spec.name).value)
         if reason:
             refused[spec.name] = reason
+    for reason in refused.values():
+        node.get_logger().error(f'{reason}; configure will fail until it is fixed')
     return refused
+
+
+def qos_profile(p: Callable[[str], Any]):
+    """Return the publishers' QoS profile from ``qos.depth`` and ``qos.reliability``."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    reliability = {'reliable': ReliabilityPolicy.RELIABLE,
+                   'best_effort': ReliabilityPolicy.BEST_EFFORT}[p('qos.reliability')]
+    return QoSProfile(depth=p('qos.depth'), reliability=reliability)
+
+
+def refused_change(names_values, node_state: str) -> Optional[str]:
+    """
+    Return why a set of parameter changes is refused, or None to accept all of them.
+
+    :param names_values: (name, value) of each change; names not in the table are accepted.
+    :param node_state: the lifecycle state: only ``live`` parameters change after configure.
+    """
+    for name, value in names_values:
+        spec = SPECS.get(name)
+        if spec is None:
+            continue
+        if node_state != 'unconfigured' and not spec.live:
+            return f'{name} is read at configure; run cleanup first (the node is {node_state})'
+        reason = spec.check(value)
+        if reason:
+            return reason
+    return None
 
 
 def markdown_table() -> str:

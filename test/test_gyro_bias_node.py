@@ -240,8 +240,9 @@ def test_the_file_is_written_and_read_at_the_next_configure(ros, device, make_br
 
 
 def _status(node) -> DiagnosticStatus:
+    from imu_bridge.config import DiagnosticsSettings
     from imu_bridge.diagnostics import status
-    return status(node.health(), 'x', 'x', 1.0, 0.0, 0.2)
+    return status(node.health(), 'x', 'x', DiagnosticsSettings('x', 1.0, 0.0, 0.2))
 
 
 def test_the_file_survives_a_process_restart(ros, device, tmp_path):

@@ -1,0 +1,82 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""The bridge's ``/diagnostics``, once a second, for the node that owns it (configured)."""
+
+import time
+from typing import Callable
+
+from diagnostic_msgs.msg import DiagnosticArray
+from std_msgs.msg import Header
+
+from .config import DiagnosticsSettings
+from .diagnostics import bridge_health, bridge_statuses, Health, RateMeter
+
+
+class DiagnosticsManager:
+    """Measure the rate, tick the fleet, and publish the bridge's health and each device's."""
+
+    def __init__(self, node, settings: DiagnosticsSettings, hw, stream=None, fleet=None,
+                 gyro_bias=None, published: Callable[[], int] = lambda: 0,
+                 state: Callable[[], str] = lambda: 'inactive') -> None:
+        """
+        Create the publisher and the timer on ``node``.
+
+        :param hw: the HardwareInterface, for its health snapshot.
+        :param stream: the single device's ImuStream, or None in fleet mode.
+        :param fleet: the Fleet, or None for a single device.
+        :param gyro_bias: the GyroBiasManager, if any.
+        :param published: the node's count of published Imu messages.
+        :param state: the node's lifecycle state label.
+        """
+        self._node, self._settings = node, settings
+        self._hw, self._stream, self._fleet, self._bias = hw, stream, fleet, gyro_bias
+        self._published, self._state = published, state
+        self.rate = RateMeter()
+        self._pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._timer = node.create_timer(1.0, self.publish)
+
+    def activated(self) -> None:
+        """Measure the rate from now."""
+        self.rate.restart(time.monotonic(), self._published())
+
+    def health(self) -> Health:
+        """Return the bridge's health now."""
+        link, now, bias = self._hw.health(), time.time_ns(), self._bias
+        extra = self._stream.time_values(now) if self._stream is not None else {}
+        extra['batch samples'] = str(link.batch_samples)
+        if self._fleet is not None:
+            extra.update(self._fleet.summary())
+        if bias is not None:
+            extra.update(bias.diagnostic_values(now / 1e9))
+        return bridge_health(link, self._state(), self._published(), self.rate.rate_hz, now,
+                             extra, bias.warning() if bias is not None else '')
+
+    def publish(self) -> None:
+        """Publish one ``DiagnosticArray`` (the timer's callback)."""
+        active = self._state() == 'active'
+        self.rate.tick(time.monotonic(), self._published(), active)
+        if self._fleet is not None:
+            self._fleet.tick(time.time_ns(), active)
+        statuses = bridge_statuses(self.health(), self._node.get_name(), self._settings,
+                                   self._fleet, time.time_ns())
+        self._pub.publish(DiagnosticArray(
+            header=Header(stamp=self._node.get_clock().now().to_msg()), status=statuses))
+
+    def destroy(self) -> None:
+        """Destroy the timer and the publisher."""
+        timer, self._timer = self._timer, None
+        if timer is not None:
+            self._node.destroy_timer(timer)
+            self._node.destroy_publisher(self._pub)
