@@ -52,12 +52,12 @@ _BATCH = re.compile(_INSIDE)                 # a batch from its first '{' (after
 _RETRY_BYTES = 4096     # a held message longer than this is scanned, not matched again per read
 
 
-# The commonest reads of all are one whole line, ``{...}\n``, and the first part of one. What
-# the framer must do with such a read depends only on its skeleton (its brackets, quotes,
-# backslashes and newlines), which one firmware repeats line after line: the verdict per
-# skeleton is kept, so such a read costs a translate and a lookup instead of a match.
+# The commonest reads of all are whole lines, ``{...}\n``, and the first part of one. What the
+# framer must do with such a line depends only on its skeleton (its brackets, quotes and
+# backslashes), which one firmware repeats line after line: the verdict per skeleton is kept, so
+# such a line costs a split, a translate and a lookup instead of a match.
 _NOT_SKELETON = bytes(b for b in range(256) if b not in b'{}[]"\\\n')
-_OTHER, _ONE_LINE, _OPEN = 0, 1, 2
+_OTHER, _WHOLE, _OPEN = 0, 1, 2
 _SKELETONS: Dict[bytes, int] = {}
 _SKELETONS_KEPT = 256            # skeletons remembered (each at most _SKELETON_BYTES long)
 _SKELETON_BYTES = 512
@@ -65,20 +65,17 @@ _SKELETON_BYTES = 512
 
 def _skeleton_kind(skeleton: bytes) -> int:
     """
-    Tell what a read that starts with ``{`` is, from its skeleton.
+    Tell what a piece of one line that starts with ``{`` is, from its skeleton.
 
-    :return: ``_ONE_LINE`` when it is one message that ends right before its only newline,
-        ``_OPEN`` when it is the start of one message, still open, with no newline, and
-        ``_OTHER`` for anything else (the general path decides).
+    :return: ``_WHOLE`` when it is one message that ends at its last byte, ``_OPEN`` when it is
+        the start of one message, still open, and ``_OTHER`` for anything else (the general
+        path decides).
     """
-    if b'\\' in skeleton:
+    if b'\\' in skeleton or b'\n' in skeleton:
         return _OTHER                # an escape needs the byte it escapes
-    newlines = skeleton.count(b'\n')
-    if newlines > 1 or newlines == 1 and skeleton[-1:] != b'\n':
-        return _OTHER
     depth = 0
     in_string = False
-    last = len(skeleton) - 1 - newlines
+    last = len(skeleton) - 1
     for i in range(last + 1):
         byte = skeleton[i]
         if byte == 0x22:
@@ -90,8 +87,19 @@ def _skeleton_kind(skeleton: bytes) -> int:
         else:
             depth -= 1
             if depth == 0:
-                return _ONE_LINE if newlines and i == last else _OTHER
-    return _OTHER if newlines else _OPEN
+                return _WHOLE if i == last else _OTHER
+    return _OPEN
+
+
+def _kind(data: bytes) -> int:
+    """Return :func:`_skeleton_kind` of ``data`` (which starts with ``{``), from the cache."""
+    skeleton = data.translate(None, _NOT_SKELETON)
+    kind = _SKELETONS.get(skeleton)
+    if kind is None:
+        kind = _skeleton_kind(skeleton)
+        if len(skeleton) <= _SKELETON_BYTES and len(_SKELETONS) < _SKELETONS_KEPT:
+            _SKELETONS[skeleton] = kind
+    return kind
 
 
 def _visible(data: bytes) -> int:
@@ -183,23 +191,26 @@ class LineFramer:
 
     def _frame(self, buf: bytes, out: List[bytes]) -> None:
         """Frame ``buf`` from the start, with no message open."""
-        size = len(buf)
         limit = self.max_line_bytes
-        if buf[:1] == b'{':                  # one whole line, or the start of one?
-            skeleton = buf.translate(None, _NOT_SKELETON)
-            kind = _SKELETONS.get(skeleton)
-            if kind is None:
-                kind = _skeleton_kind(skeleton)
-                if len(skeleton) <= _SKELETON_BYTES and len(_SKELETONS) < _SKELETONS_KEPT:
-                    _SKELETONS[skeleton] = kind
-            if kind == _ONE_LINE:
-                end = size - 2 if buf[-2:-1] == b'\r' else size - 1
-                if buf[end - 1:end] in b'}]' and end <= limit:
-                    out.append(buf[:end])
-                    return
-            elif kind == _OPEN and size <= min(_RETRY_BYTES, limit):
-                self._held += buf
+        # Whole lines, each one message, and perhaps the start of one: split, and look up.
+        lines = buf.split(b'\n')
+        last = lines.pop()
+        for i, line in enumerate(lines):
+            if line[-1:] == b'\r':
+                line = line[:-1]
+            if line[:1] == b'{' and line[-1:] == b'}' and len(line) <= limit and \
+                    _kind(line) == _WHOLE:
+                out.append(line)
+            elif line.translate(None, _WHITE):          # anything else: the general path
+                buf = b'\n'.join(lines[i:] + [last])
+                break
+        else:
+            if last[:1] == b'{' and len(last) <= min(_RETRY_BYTES, limit) and \
+                    _kind(last) == _OPEN:
+                self._held += last
                 return
+            buf = last
+        size = len(buf)
         pos = 0
         while pos < size:
             found = _START.search(buf, pos)
