@@ -15,7 +15,7 @@
 """
 The benchmark's helper processes, one role each, driven over stdin/stdout (one JSON per line).
 
-``python -m imu_bridge_bench.agents ROLE [options]``. Roles:
+Run as ``python -m imu_bridge_bench.roles ROLE [options]`` (:mod:`imu_bridge_bench.roles`). Roles:
 
 * writers (the device): ``pty-writer``, ``mqtt-writer``, and ``ros-talker`` (bare rclpy);
   commands ``stream``, ``wait``, ``halt``, ``probe``;
@@ -30,15 +30,12 @@ Every role answers ``exit``. Times are ``time.time_ns()`` (one clock for every p
 machine, and the clock the bridge stamps its messages with).
 """
 
-import argparse
 import json
 import os
-import signal
 import struct
-import sys
 import threading
 import time
-from typing import Callable, List, Optional
+from typing import List, Optional
 
 from . import wire
 
@@ -557,87 +554,3 @@ def _prebuilt_imu():
 def _paho_client(client_id: str):
     from imu_bridge.mqtt_link import new_client
     return new_client(client_id)
-
-
-ROLES = {
-    'pty-writer': lambda a: PtyWriter(),
-    'mqtt-writer': lambda a: MqttWriter(a.port, a.topic, a.qos),
-    'ros-talker': lambda a: RosTalker(),
-    'ros-subscriber': lambda a: RosSubscriber(a.reliability),
-    'pty-reader': lambda a: PtyReader(a.path),
-    'paho-reader': lambda a: PahoReader(a.port, a.topic, a.qos),
-    'serial-relay': lambda a: SerialRelay(a.path),
-    'mqtt-relay': lambda a: MqttRelay(a.port, a.topic, a.qos),
-}
-
-
-def _sample_time_role(name: str) -> Callable:
-    def make(args):
-        from . import agents_time       # imported late: it builds on the classes above
-        return agents_time.ROLES[name](args)
-    return make
-
-
-# The devices of the sample-time figures (issue 9): see agents_time.
-ROLES.update({name: _sample_time_role(name)
-              for name in ('sim-pty-writer', 'sim-mqtt-writer', 'mqtt-batch-writer')})
-
-
-def serve(make: Callable[[], object], channel) -> None:
-    """Create the role, say hello, then answer one command per line until ``exit``."""
-    def send(reply: dict) -> None:
-        channel.write(json.dumps(reply, separators=(',', ':')) + '\n')
-        channel.flush()
-
-    try:
-        role = make()
-    except Exception as exc:    # noqa: B902 -- the controller shows why the role did not start
-        send({'error': f'{type(exc).__name__}: {exc}'})
-        return
-    try:
-        send({'hello': role.hello(), 'pid': os.getpid()})
-        for text in sys.stdin:
-            request = json.loads(text)
-            name = request.pop('cmd')
-            if name == 'exit':
-                send({})
-                break
-            try:
-                send(getattr(role, 'cmd_' + name)(**request))
-            except Exception as exc:    # noqa: B902 -- reported, the role keeps serving
-                send({'error': f'{name}: {type(exc).__name__}: {exc}'})
-    finally:
-        close = getattr(role, 'close', None)
-        if close is not None:
-            close()
-
-
-def main(argv=None) -> int:
-    """Run one role; the controller ends it with ``exit``, SIGINT or SIGTERM."""
-    parser = argparse.ArgumentParser(prog='imu_bridge_bench.agents')
-    parser.add_argument('role', choices=sorted(ROLES))
-    parser.add_argument('--path', default='')
-    parser.add_argument('--port', type=int, default=1883)
-    parser.add_argument('--topic', default='esp32/imu')
-    parser.add_argument('--qos', type=int, default=1)
-    parser.add_argument('--reliability', choices=('reliable', 'best_effort'), default='reliable',
-                        help='of the ros-subscriber (a best-effort bridge matches no other)')
-    args = parser.parse_args(argv)
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    # The reply channel is a private copy of stdout; fd 1 goes to stderr, so that nothing a
-    # library prints can corrupt a reply.
-    channel = os.fdopen(os.dup(1), 'w', encoding='utf-8')
-    os.dup2(2, 1)
-    try:
-        serve(lambda: ROLES[args.role](args), channel)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        sys.stderr.flush()
-        # DDS threads can make interpreter teardown slow or stuck; everything is closed by now.
-        os._exit(0)
-    return 0
-
-
-if __name__ == '__main__':
-    sys.exit(main())

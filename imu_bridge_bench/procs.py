@@ -94,7 +94,7 @@ class Agent:
         self.name = name or role
         with procs.log(self.name) as log:
             self.proc = subprocess.Popen(
-                [sys.executable, '-m', 'imu_bridge_bench.agents', role, *args],
+                [sys.executable, '-m', 'imu_bridge_bench.roles', role, *args],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, cwd=REPO,
                 start_new_session=True)
         procs.add(self)
