@@ -93,6 +93,23 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+def error_lines(text: str) -> List[str]:
+    """Return the ``[ERROR]`` lines of a captured log."""
+    return [line for line in text.splitlines() if line.startswith('[ERROR]')]
+
+
+def mqtt_params(port: int, **extra) -> dict:
+    """Return the parameters of a bridge on the test's broker at ``port``, plus ``extra``."""
+    return {'transport': 'mqtt', 'mqtt__host': '127.0.0.1', 'mqtt__port': port,
+            'mqtt__client_id': 'bridge-under-test', **extra}
+
+
+def stamp_ns(msg) -> int:
+    """Return the stamp of a message with a header (or a ``Time`` itself) in nanoseconds."""
+    stamp = getattr(getattr(msg, 'header', None), 'stamp', msg)
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
 def reading_line(i: int) -> bytes:
     """Return a valid device line whose accel.x is ``i`` (a sequence number)."""
     return (b'{"accel":{"x":%d,"y":0.5,"z":9.8},"gyro":{"x":0.1,"y":0.2,"z":0.3},"Temp":30}'
@@ -395,3 +412,74 @@ def bridge_command(*ros_args: str, executable: Optional[str] = None) -> List[str
     """Return the command line that runs the bridge node with ``--ros-args`` ``ros_args``."""
     head = [executable] if executable else [sys.executable, '-m', 'imu_bridge.lifecycle_node']
     return head + ['--ros-args', *ros_args]
+
+
+class BridgeProcess:
+    """
+    The bridge executable in a process of its own, its output collected by a thread.
+
+    :meth:`end` stops it as a user would (SIGINT) and kills it if it does not exit, so that no
+    test leaves one running.
+    """
+
+    def __init__(self, env: dict, *ros_args: str, executable: Optional[str] = None) -> None:
+        self.lines: List[str] = []
+        self.proc = subprocess.Popen(bridge_command(*ros_args, executable=executable), env=env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self._reader = threading.Thread(target=self._read, name='bridge-output', daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip('\n'))
+
+    @property
+    def output(self) -> str:
+        return '\n'.join(self.lines)
+
+    def holds(self, path: str) -> bool:
+        """Return whether the process has ``path`` open."""
+        fd_dir = f'/proc/{self.proc.pid}/fd'
+        targets = []
+        for fd in os.listdir(fd_dir):
+            try:
+                targets.append(os.readlink(f'{fd_dir}/{fd}'))
+            except OSError:
+                pass
+        return path in targets
+
+    def stop(self, signum: int, timeout: float = 20.0) -> Optional[int]:
+        """Send ``signum``; return the exit code, or None when it did not exit in time."""
+        self.proc.send_signal(signum)
+        try:
+            code = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        self._reader.join(timeout=5)
+        return code
+
+    def stacks(self) -> str:
+        """Return where each thread of a hung process waits, for the failure message."""
+        out = []
+        for task in sorted(os.listdir(f'/proc/{self.proc.pid}/task')):
+            base = f'/proc/{self.proc.pid}/task/{task}'
+            try:
+                with open(f'{base}/comm') as comm, open(f'{base}/wchan') as wchan:
+                    out.append(f'{task} {comm.read().strip()}: {wchan.read().strip()}')
+            except OSError:
+                pass
+        return '\n'.join(out)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        self._reader.join(timeout=5)
+
+    def end(self, signum: int = signal.SIGINT, timeout: float = 15.0) -> int:
+        """Send ``signum``, kill the process if it does not exit in time; return its exit code."""
+        if self.proc.poll() is None and self.stop(signum, timeout) is None:
+            self.lines.append(f'[test: no exit {timeout:g} s after '
+                              f'{signal.Signals(signum).name}; killed]')
+        self.kill()
+        return self.proc.returncode

@@ -27,17 +27,13 @@ import stat
 import subprocess
 import threading
 
-from harness import bridge_command, end_process, free_port, open_fds
+from harness import bridge_command, end_process, error_lines, free_port, open_fds
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 
 
 NODE = 'hardware_interface'
-
-
-def error_lines(text: str):
-    return [line for line in text.splitlines() if line.startswith('[ERROR]')]
 
 
 def fails_twice(ros, capfd) -> tuple:

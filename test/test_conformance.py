@@ -17,7 +17,8 @@
 import math
 import time
 
-from harness import probe_and_settle, probe_until_received, reading_line, SEED_LINE, wait_until
+from harness import (probe_and_settle, probe_until_received, reading_line, SEED_LINE, stamp_ns,
+                     wait_until)
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, Temperature
@@ -135,10 +136,6 @@ def test_qos_profiles(ros, device, make_bridge, reliability):
         assert not wait_until(lambda: len(reliable) > 0, 0.5)
 
 
-def _ns(stamp) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
 def rate_limited(stamps, first: int, period_ns: int) -> list:
     """
     Return which of ``stamps`` get a Temperature, from the one at ``first`` on.
@@ -170,12 +167,12 @@ def test_temperature_rate_is_limited(ros, device, make_bridge):
         device.write(reading_line(i) + b'\n')
         time.sleep(0.01)
     assert sub.wait_count(50)
-    stamps = [_ns(m.header.stamp) for m in sub.messages]      # in the order of publishing
+    stamps = [stamp_ns(m.header.stamp) for m in sub.messages]      # in the order of publishing
     start = stamps[0]
     assert stamps[-1] - start >= 2 * period_ns, 'the readings were expected to span 0.4 s'
 
     def in_stream():
-        return sorted(t for t in (_ns(m.header.stamp) for m in temps.messages) if t >= start)
+        return sorted(t for t in (stamp_ns(m.header.stamp) for m in temps.messages) if t >= start)
     # The period that the probes' Temperature began ended within one period of the stream's
     # start, so the stream gets its first Temperature by then.
     assert wait_until(lambda: in_stream() and in_stream()[0] in stamps, 5), in_stream()

@@ -18,7 +18,7 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from harness import probe_until_received, reading_line, wait_until
+from harness import probe_until_received, reading_line, stamp_ns, wait_until
 from imu_bridge.diagnostics import RateMeter
 from imu_bridge.simulator import PtyDevice
 import pytest
@@ -81,10 +81,6 @@ def wait_status(diag, predicate, timeout=8.0, what=''):
 
 def wait_level(diag, level, timeout=6.0):
     return wait_status(diag, lambda status: status.level == level, timeout, f'at level {level}')
-
-
-def stamp_ns(array) -> int:
-    return array.header.stamp.sec * 1_000_000_000 + array.header.stamp.nanosec
 
 
 def test_ok_then_stale_then_slow_then_error(ros, device, make_bridge, diag):

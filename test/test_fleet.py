@@ -20,7 +20,7 @@ import threading
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from harness import (bridge_command, end_process, Mosquitto, MqttPublisher, probe_and_settle,
-                     probe_until_received, reading_line, settle, wait_until)
+                     probe_until_received, reading_line, settle, stamp_ns, wait_until)
 from imu_bridge.fleet import NAMED_REFUSALS, REFUSED_COLLISION, REFUSED_FULL, \
     REFUSED_INVALID, ros_name
 import pytest
@@ -96,7 +96,7 @@ def test_several_devices_each_complete_on_its_own_topic_and_frame(ros, broker, m
         assert subs[d].wait_count(60, 10), (d, len(subs[d]))
         assert subs[d].values() == [float(i) for i in range(60)], d
         assert {m.header.frame_id for m in subs[d].messages} == {f'{d}_imu_link'}
-        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in subs[d].messages]
+        stamps = [stamp_ns(m) for m in subs[d].messages]
         assert stamps == sorted(stamps)
         assert probe_until_received(lambda: boards[d].send(reading_line(-3)), temps[d]), d
         assert temps[d].messages[0].header.frame_id == f'{d}_imu_link'

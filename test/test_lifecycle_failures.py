@@ -24,7 +24,8 @@ a transition is an error, and ``on_error`` releases everything and returns to ``
 
 import threading
 
-from harness import MqttPublisher, open_fds, probe_until_received, reading_line, wait_until
+from harness import (error_lines, MqttPublisher, open_fds, probe_until_received, reading_line,
+                     wait_until)
 from imu_bridge.errors import TransportError
 from imu_bridge.mqtt_link import MqttLink
 from imu_bridge.serial_link import SerialLink
@@ -32,10 +33,6 @@ from sensor_msgs.msg import Imu
 
 
 NODE = 'hardware_interface'
-
-
-def error_lines(text: str) -> list:
-    return [line for line in text.splitlines() if line.startswith('[ERROR]')]
 
 
 def bridge_threads() -> list:

@@ -18,20 +18,13 @@ import re
 import socket
 import threading
 
-from harness import (MqttPublisher, probe_and_settle, probe_until_received, reading_line,
-                     SEED_LINE, wait_until)
+from harness import (mqtt_params, MqttPublisher, probe_and_settle, probe_until_received,
+                     reading_line, SEED_LINE, wait_until)
 import pytest
 from sensor_msgs.msg import Imu
 
 
 NODE = 'hardware_interface'
-
-
-def mqtt_params(broker, **extra):
-    params = {'transport': 'mqtt', 'mqtt__host': '127.0.0.1', 'mqtt__port': broker.port,
-              'mqtt__client_id': 'bridge-under-test'}
-    params.update(extra)
-    return params
 
 
 def test_defaults_are_the_seeds(make_bridge):
@@ -46,7 +39,7 @@ def test_defaults_are_the_seeds(make_bridge):
 
 
 def test_configure_connects_activate_subscribes_cleanup_disconnects(ros, broker, make_bridge):
-    node = make_bridge(**mqtt_params(broker))
+    node = make_bridge(**mqtt_params(broker.port))
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure')
     assert broker.wait_log(r'New client connected .* as bridge-under-test .*c1, k20')
@@ -100,8 +93,8 @@ def test_configure_connects_activate_subscribes_cleanup_disconnects(ros, broker,
 
 
 def test_unique_client_ids_by_default(ros, broker, make_bridge):
-    first = make_bridge('left', **mqtt_params(broker, mqtt__client_id=''))
-    second = make_bridge('right', **mqtt_params(broker, mqtt__client_id=''))
+    first = make_bridge('left', **mqtt_params(broker.port, mqtt__client_id=''))
+    second = make_bridge('right', **mqtt_params(broker.port, mqtt__client_id=''))
     assert ros.change_state('left', 'configure')
     assert ros.change_state('right', 'configure')
     ids = first.hardware.client_id, second.hardware.client_id
@@ -113,7 +106,7 @@ def test_unique_client_ids_by_default(ros, broker, make_bridge):
 @pytest.mark.parametrize('qos', [0, 2])
 def test_subscription_qos_is_the_parameter(ros, broker, make_bridge, qos):
     """``mqtt.qos`` 0 and 2 (1 is above): the broker sees it and delivers with it."""
-    make_bridge(**mqtt_params(broker, mqtt__qos=qos))
+    make_bridge(**mqtt_params(broker.port, mqtt__qos=qos))
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     assert broker.wait_log(rf'bridge-under-test {qos} esp32/imu')           # SUBSCRIBE
@@ -135,7 +128,7 @@ def test_subscription_qos_is_the_parameter(ros, broker, make_bridge, qos):
 
 
 def test_persistent_session_when_clean_session_is_false(ros, broker, make_bridge):
-    make_bridge(**mqtt_params(broker, mqtt__clean_session=False))
+    make_bridge(**mqtt_params(broker.port, mqtt__clean_session=False))
     assert ros.change_state(NODE, 'configure')
     assert broker.wait_log(r'New client connected .* as bridge-under-test \(p2, c0, k20')
     assert ros.change_state(NODE, 'cleanup')

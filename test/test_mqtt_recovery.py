@@ -25,19 +25,12 @@ import re
 import threading
 import time
 
-from harness import MqttPublisher, probe_until_received, reading_line, wait_until
+from harness import mqtt_params, MqttPublisher, probe_until_received, reading_line, wait_until
 from sensor_msgs.msg import Imu
 
 
 NODE = 'hardware_interface'
 HANG_S = 15.0                   # several longest backoffs (2 s) of paho, on a loaded machine
-
-
-def mqtt_params(broker, **extra):
-    params = {'transport': 'mqtt', 'mqtt__host': '127.0.0.1', 'mqtt__port': broker.port,
-              'mqtt__client_id': 'bridge-under-test'}
-    params.update(extra)
-    return params
 
 
 def warnings(text: str):
@@ -74,7 +67,7 @@ def flowing(broker, sub) -> None:
 
 def test_broker_restart_while_active(ros, broker, make_bridge, capfd):
     """A quick restart (``systemctl restart mosquitto``), three times, with default backoff."""
-    node = make_bridge(**mqtt_params(broker))
+    node = make_bridge(**mqtt_params(broker.port))
     sub = ros.subscribe(Imu, 'imu_data')
     threads = threading.active_count()
     assert ros.change_state(NODE, 'configure')
@@ -111,7 +104,7 @@ def test_long_broker_outage_while_active(ros, broker, make_bridge, capfd):
     wait before data flows again. The outages differ in length so that the broker returns at
     different points of the bridge's retry cycle.
     """
-    node = make_bridge(**mqtt_params(broker, mqtt__reconnect_min_s=0.25,
+    node = make_bridge(**mqtt_params(broker.port, mqtt__reconnect_min_s=0.25,
                                      mqtt__reconnect_max_s=2.0))
     sub = ros.subscribe(Imu, 'imu_data')
     assert ros.change_state(NODE, 'configure')
@@ -137,7 +130,7 @@ def test_long_broker_outage_while_active(ros, broker, make_bridge, capfd):
 
 def test_broker_down_when_activate_happens(ros, broker, make_bridge, capfd):
     """Configure connects; the broker goes away; activate still succeeds and data flows later."""
-    node = make_bridge(**mqtt_params(broker))
+    node = make_bridge(**mqtt_params(broker.port))
     sub = ros.subscribe(Imu, 'imu_data')
     threads = threading.active_count()
     assert ros.change_state(NODE, 'configure')
@@ -162,7 +155,7 @@ def test_broker_down_when_activate_happens(ros, broker, make_bridge, capfd):
 
 def test_cleanup_and_shutdown_while_the_broker_is_away(ros, broker, make_bridge):
     """Releasing a link that is busy reconnecting is prompt and leaves no thread behind."""
-    make_bridge(**mqtt_params(broker))
+    make_bridge(**mqtt_params(broker.port))
     threads = threading.active_count()
     assert ros.change_state(NODE, 'configure')
     assert ros.change_state(NODE, 'activate')

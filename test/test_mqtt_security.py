@@ -32,8 +32,8 @@ import threading
 from types import SimpleNamespace
 from typing import Dict
 
-from harness import (free_port, Mosquitto, MqttPublisher, open_fds, probe_until_received,
-                     reading_line, require_programs, wait_until)
+from harness import (error_lines, free_port, Mosquitto, mqtt_params, MqttPublisher, open_fds,
+                     probe_until_received, reading_line, require_programs, wait_until)
 import pytest
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.parameter import parameter_value_to_python
@@ -166,15 +166,10 @@ def secure_broker(tmp_path, pki) -> SecureMosquitto:
 
 
 # -- helpers ---------------------------------------------------------------------------------
-def bridge_params(port: int, **extra) -> dict:
-    params = {'transport': 'mqtt', 'mqtt__host': '127.0.0.1', 'mqtt__port': port,
-              'mqtt__client_id': 'bridge-under-test', 'mqtt__connect_timeout_s': 5.0}
-    params.update(extra)
-    return params
 
 
-def error_lines(text: str):
-    return [line for line in text.splitlines() if line.startswith('[ERROR]')]
+def secure_params(port: int, **extra) -> dict:
+    return mqtt_params(port, mqtt__connect_timeout_s=5.0, **extra)
 
 
 def assert_no_secret(text: str) -> None:
@@ -250,7 +245,7 @@ def graph_parameters(ros) -> Dict[str, object]:
 
 # -- authentication --------------------------------------------------------------------------
 def test_user_name_and_password(ros, secure_broker, make_bridge, capfd):
-    make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
+    make_bridge(**secure_params(secure_broker.ports['password'], mqtt__username=USER,
                                 mqtt__password=PASSWORD))
     configure_and_receive(ros, secure_broker, capfd)
     assert secure_broker.wait_log(rf"as bridge-under-test .*u'{USER}'")
@@ -260,7 +255,7 @@ def test_password_from_a_file(ros, secure_broker, make_bridge, capfd, tmp_path):
     secret = tmp_path / 'imu_bridge.secret'
     secret.write_text(PASSWORD + '\n')
     os.chmod(secret, 0o600)
-    make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
+    make_bridge(**secure_params(secure_broker.ports['password'], mqtt__username=USER,
                                 mqtt__password_file=str(secret)))
 
     def not_on_the_graph():
@@ -275,7 +270,7 @@ def test_password_from_a_file(ros, secure_broker, make_bridge, capfd, tmp_path):
 
 def test_wrong_password_fails_configure(ros, secure_broker, make_bridge, capfd):
     port = secure_broker.ports['password']
-    make_bridge(**bridge_params(port, mqtt__username=USER, mqtt__password=WRONG_PASSWORD))
+    make_bridge(**secure_params(port, mqtt__username=USER, mqtt__password=WRONG_PASSWORD))
     line = refused(ros, capfd)
     assert f'tcp://127.0.0.1:{port}' in line
     assert 'refused' in line and USER in line and 'password' in line
@@ -285,7 +280,7 @@ def test_wrong_password_fails_configure(ros, secure_broker, make_bridge, capfd):
 def test_wrong_password_from_a_file(ros, secure_broker, make_bridge, capfd, tmp_path):
     secret = tmp_path / 'stale.secret'
     secret.write_text(WRONG_PASSWORD + '\n')
-    make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
+    make_bridge(**secure_params(secure_broker.ports['password'], mqtt__username=USER,
                                 mqtt__password_file=str(secret)))
     line = refused(ros, capfd)
     assert 'refused' in line and USER in line and 'password' in line
@@ -293,7 +288,7 @@ def test_wrong_password_from_a_file(ros, secure_broker, make_bridge, capfd, tmp_
 
 def test_unreadable_password_file(ros, secure_broker, make_bridge, capfd, tmp_path):
     missing = str(tmp_path / 'no-such.secret')
-    make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
+    make_bridge(**secure_params(secure_broker.ports['password'], mqtt__username=USER,
                                 mqtt__password_file=missing))
     line = refused(ros, capfd)
     assert f'cannot read mqtt.password_file {missing}' in line, line
@@ -301,13 +296,13 @@ def test_unreadable_password_file(ros, secure_broker, make_bridge, capfd, tmp_pa
 
 
 def test_anonymous_to_a_broker_that_wants_a_password(ros, secure_broker, make_bridge, capfd):
-    make_bridge(**bridge_params(secure_broker.ports['password']))
+    make_bridge(**secure_params(secure_broker.ports['password']))
     line = refused(ros, capfd)
     assert 'refused' in line and 'mqtt.username' in line
 
 
 def test_password_without_a_user_name(ros, secure_broker, make_bridge, capfd):
-    make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__password=PASSWORD))
+    make_bridge(**secure_params(secure_broker.ports['password'], mqtt__password=PASSWORD))
     line = refused(ros, capfd)
     assert 'mqtt.username is empty' in line
 
@@ -317,7 +312,7 @@ def test_a_client_id_the_broker_does_not_allow_is_named(ros, make_bridge, capfd,
     # it gives for credentials too: the line must name the client id, not only a password.
     broker = Mosquitto(tmp_path, extra='clientid_prefixes robot-\n').start()
     try:
-        make_bridge(**bridge_params(broker.port))
+        make_bridge(**secure_params(broker.port))
         line = refused(ros, capfd)
     finally:
         broker.stop()
@@ -327,19 +322,19 @@ def test_a_client_id_the_broker_does_not_allow_is_named(ros, make_bridge, capfd,
 # -- TLS -------------------------------------------------------------------------------------
 def test_tls_with_the_brokers_ca(ros, secure_broker, make_bridge, capfd, pki):
     port = secure_broker.ports['tls']
-    make_bridge(**bridge_params(port, mqtt__tls__enabled=True, mqtt__tls__ca_file=pki.ca_crt))
+    make_bridge(**secure_params(port, mqtt__tls__enabled=True, mqtt__tls__ca_file=pki.ca_crt))
     text = configure_and_receive(ros, secure_broker, capfd)
     assert f'mqtts://127.0.0.1:{port}' in text
 
 
 def test_tls_by_host_name(ros, secure_broker, make_bridge, capfd, pki):
-    make_bridge(**bridge_params(secure_broker.ports['tls'], mqtt__host='localhost',
+    make_bridge(**secure_params(secure_broker.ports['tls'], mqtt__host='localhost',
                                 mqtt__tls__enabled=True, mqtt__tls__ca_file=pki.ca_crt))
     configure_and_receive(ros, secure_broker, capfd)
 
 
 def test_tls_with_a_client_certificate(ros, secure_broker, make_bridge, capfd, pki):
-    make_bridge(**bridge_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt,
                                 mqtt__tls__cert_file=pki.client_crt,
                                 mqtt__tls__key_file=pki.client_key))
@@ -355,7 +350,7 @@ def test_tls_with_a_password(ros, tmp_path, pki, make_bridge, capfd):
         f'allow_anonymous false\npassword_file {password_file}\ncafile {pki.ca_crt}\n'
         f'certfile {pki.server_crt}\nkeyfile {pki.server_key}\n')}).start()
     try:
-        make_bridge(**bridge_params(broker.ports['both'], mqtt__username=USER,
+        make_bridge(**secure_params(broker.ports['both'], mqtt__username=USER,
                                     mqtt__password=PASSWORD, mqtt__tls__enabled=True,
                                     mqtt__tls__ca_file=pki.ca_crt))
         configure_and_receive(ros, broker, capfd)
@@ -371,21 +366,21 @@ def test_tls_insecure_skips_the_broker_check(ros, secure_broker, make_bridge, ca
 
     It is for testing only: the link is encrypted, but to whom is not checked.
     """
-    make_bridge(**bridge_params(secure_broker.ports[listener], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports[listener], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt, mqtt__tls__insecure=True))
     configure_and_receive(ros, secure_broker, capfd)
 
 
 def test_server_certificate_from_another_ca(ros, secure_broker, make_bridge, capfd, pki):
     port = secure_broker.ports['rogue']
-    make_bridge(**bridge_params(port, mqtt__tls__enabled=True, mqtt__tls__ca_file=pki.ca_crt))
+    make_bridge(**secure_params(port, mqtt__tls__enabled=True, mqtt__tls__ca_file=pki.ca_crt))
     line = refused(ros, capfd)
     assert f'mqtts://127.0.0.1:{port}' in line
     assert 'not trusted' in line and 'mqtt.tls.ca_file' in line
 
 
 def test_server_certificate_for_another_name(ros, secure_broker, make_bridge, capfd, pki):
-    make_bridge(**bridge_params(secure_broker.ports['other_name'], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports['other_name'], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt))
     line = refused(ros, capfd)
     assert 'not valid for' in line and '127.0.0.1' in line and 'mqtt.host' in line
@@ -393,21 +388,21 @@ def test_server_certificate_for_another_name(ros, secure_broker, make_bridge, ca
 
 def test_plain_mqtt_to_a_tls_port(ros, secure_broker, make_bridge, capfd):
     port = secure_broker.ports['tls']
-    make_bridge(**bridge_params(port))
+    make_bridge(**secure_params(port))
     line = refused(ros, capfd)
     assert f'tcp://127.0.0.1:{port}' in line
     assert 'TLS' in line and 'mqtt.tls.enabled' in line
 
 
 def test_tls_to_a_plain_port(ros, secure_broker, make_bridge, capfd, pki):
-    make_bridge(**bridge_params(secure_broker.port, mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.port, mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt))
     line = refused(ros, capfd)
     assert 'TLS' in line and 'not a TLS port' in line
 
 
 def test_client_certificate_required_but_not_given(ros, secure_broker, make_bridge, capfd, pki):
-    make_bridge(**bridge_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt))
     line = refused(ros, capfd)
     assert 'client certificate' in line and 'mqtt.tls.cert_file' in line
@@ -415,14 +410,14 @@ def test_client_certificate_required_but_not_given(ros, secure_broker, make_brid
 
 def test_unreadable_ca_file(ros, secure_broker, make_bridge, capfd, tmp_path):
     missing = str(tmp_path / 'no-such-ca.crt')
-    make_bridge(**bridge_params(secure_broker.ports['tls'], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports['tls'], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=missing))
     line = refused(ros, capfd)
     assert missing in line and 'mqtt.tls.ca_file' in line
 
 
 def test_client_key_without_a_client_certificate(ros, secure_broker, make_bridge, capfd, pki):
-    make_bridge(**bridge_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt,
                                 mqtt__tls__key_file=pki.client_key))
     line = refused(ros, capfd)
@@ -431,7 +426,7 @@ def test_client_key_without_a_client_certificate(ros, secure_broker, make_bridge
 
 def test_client_key_that_does_not_match_the_certificate(ros, secure_broker, make_bridge, capfd,
                                                         pki):
-    make_bridge(**bridge_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt,
                                 mqtt__tls__cert_file=pki.client_crt,
                                 mqtt__tls__key_file=pki.server_key))
@@ -447,7 +442,7 @@ def warnings(text: str):
 def test_tls_with_client_certificate_survives_a_broker_restart(ros, secure_broker,
                                                                make_bridge, capfd, pki):
     """The TLS handshake is redone by paho's thread on reconnect, with the same context."""
-    node = make_bridge(**bridge_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
+    node = make_bridge(**secure_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
                                        mqtt__tls__ca_file=pki.ca_crt,
                                        mqtt__tls__cert_file=pki.client_crt,
                                        mqtt__tls__key_file=pki.client_key))
@@ -482,7 +477,7 @@ def test_password_changed_while_away_is_reported_once(ros, secure_broker, make_b
 
     Once the old password is accepted again, data flows without any operator action.
     """
-    node = make_bridge(**bridge_params(secure_broker.ports['password'], mqtt__username=USER,
+    node = make_bridge(**secure_params(secure_broker.ports['password'], mqtt__username=USER,
                                        mqtt__password=PASSWORD, mqtt__reconnect_min_s=0.1,
                                        mqtt__reconnect_max_s=0.5))
     sub = ros.subscribe(Imu, 'imu_data')
@@ -523,7 +518,7 @@ def test_tls_alert_keeps_the_retries_going(ros, secure_broker, make_bridge, capf
     A TLS alert reaches paho's network thread after the handshake; paho-mqtt 1.6 would let it
     end that thread, and with it every reconnect, unless the link reports it as a lost connection.
     """
-    node = make_bridge(**bridge_params(secure_broker.ports['tls'], mqtt__tls__enabled=True,
+    node = make_bridge(**secure_params(secure_broker.ports['tls'], mqtt__tls__enabled=True,
                                        mqtt__tls__ca_file=pki.ca_crt, mqtt__reconnect_min_s=0.1,
                                        mqtt__reconnect_max_s=0.5))
     sub = ros.subscribe(Imu, 'imu_data')
@@ -556,7 +551,7 @@ def test_client_key_with_a_passphrase(ros, secure_broker, make_bridge, capfd, pk
     encrypted = tmp_path / 'client-encrypted.key'
     _openssl('pkey', '-in', pki.client_key, '-aes256', '-passout', 'pass:imu-passphrase',
              '-out', str(encrypted), cwd=tmp_path)
-    make_bridge(**bridge_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
+    make_bridge(**secure_params(secure_broker.ports['mtls'], mqtt__tls__enabled=True,
                                 mqtt__tls__ca_file=pki.ca_crt,
                                 mqtt__tls__cert_file=pki.client_crt,
                                 mqtt__tls__key_file=str(encrypted)))

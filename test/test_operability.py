@@ -14,10 +14,8 @@
 
 """Autostart, commands back to the device, and two bridges side by side."""
 
-import subprocess
-
-from harness import (bridge_command, end_process, MqttPublisher, probe_until_received,
-                     reading_line, REPO, wait_until)
+from harness import (BridgeProcess, MqttPublisher, probe_until_received, reading_line, REPO,
+                     wait_until)
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu
 from std_msgs.msg import String
@@ -25,23 +23,9 @@ from std_msgs.msg import String
 NODE = 'hardware_interface'
 
 
-class Bridge:
-    """The bridge executable, with its output kept for the test to read."""
-
-    def __init__(self, ros, *ros_args):
-        self.proc = subprocess.Popen(bridge_command(*ros_args), env=ros.env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.output = ''
-
-    def stop(self) -> int:
-        """End the bridge with SIGINT (killed if it does not exit); return its exit code."""
-        self.output = end_process(self.proc)
-        return self.proc.returncode
-
-
 def test_autostart_comes_up_active_and_stays_manageable(ros, device):
     sub = ros.subscribe(Imu, 'imu_data')
-    bridge = Bridge(ros, '-p', 'autostart:=true', '-p', f'serial.port:={device.link}')
+    bridge = BridgeProcess(ros.env, '-p', 'autostart:=true', '-p', f'serial.port:={device.link}')
     try:
         assert wait_until(lambda: _state(ros) == 'active', 20)
         assert probe_until_received(lambda: device.write(reading_line(1) + b'\n'), sub)
@@ -49,7 +33,7 @@ def test_autostart_comes_up_active_and_stays_manageable(ros, device):
         assert ros.get_state(NODE) == 'inactive'
         assert ros.change_state(NODE, 'activate')
     finally:
-        code = bridge.stop()
+        code = bridge.end()
     assert code == 0, bridge.output
 
 
@@ -105,10 +89,11 @@ def test_two_bridges_renamed_and_namespaced_do_not_cross_talk(ros, device, broke
     mqtt_yaml = str(REPO / 'config' / 'mqtt.yaml')
     left_sub = ros.subscribe(Imu, '/left/imu_data')
     right_sub = ros.subscribe(Imu, '/right/imu_data')
-    left = Bridge(ros, '-r', '__node:=left', '-r', '__ns:=/left', '--params-file', serial_yaml,
-                  '-p', f'serial.port:={device.link}')
-    right = Bridge(ros, '-r', '__node:=right', '-r', '__ns:=/right', '--params-file', mqtt_yaml,
-                   '-p', 'mqtt.host:=127.0.0.1', '-p', f'mqtt.port:={broker.port}')
+    left = BridgeProcess(ros.env, '-r', '__node:=left', '-r', '__ns:=/left',
+                         '--params-file', serial_yaml, '-p', f'serial.port:={device.link}')
+    right = BridgeProcess(ros.env, '-r', '__node:=right', '-r', '__ns:=/right',
+                          '--params-file', mqtt_yaml, '-p', 'mqtt.host:=127.0.0.1',
+                          '-p', f'mqtt.port:={broker.port}')
     esp32 = MqttPublisher(broker.port)
     try:
         for name in ('/left/left', '/right/right'):
@@ -130,5 +115,5 @@ def test_two_bridges_renamed_and_namespaced_do_not_cross_talk(ros, device, broke
         # Both are stopped whatever happened; their exit codes are checked only after that, and
         # only when the test body passed, so that the first error is the one reported.
         esp32.close()
-        codes = left.stop(), right.stop()
+        codes = left.end(), right.end()
     assert codes == (0, 0), f'left:\n{left.output}\nright:\n{right.output}'

@@ -25,17 +25,13 @@ strictly increasing stamps, no sample lost to a wrap, a reboot or a batch, and t
 import itertools
 import statistics
 
-from harness import probe_until_received, quiet, wait_until
+from harness import probe_until_received, quiet, stamp_ns, wait_until
 from imu_bridge.simulator import Board, Crystal, MqttDevice, Player, Schedule
 import pytest
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu
 
 NODE = 'hardware_interface'
-
-
-def stamp_ns(msg: Imu) -> int:
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def start(ros, make_bridge, **params):

@@ -19,7 +19,7 @@ import os
 import termios
 import time
 
-from harness import open_fds, probe_and_settle, reading_line, SEED_LINE, wait_until
+from harness import open_fds, probe_and_settle, reading_line, SEED_LINE, stamp_ns, wait_until
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -54,7 +54,7 @@ def test_seed_message_arrives_with_exact_values(active, device):
             msg.angular_velocity.z) == (-0.024, -0.014, -0.001)
     # The receive time: taken when the bridge read the line, after it was written and before the
     # subscriber had it (the same clock, CLOCK_REALTIME, in this process).
-    stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+    stamp = stamp_ns(msg)
     assert written <= stamp <= received, (written, stamp, received)
 
 

@@ -25,14 +25,12 @@ import pty
 import random
 import select
 import signal
-import subprocess
 import threading
 import time
 import tty
 from typing import List, Optional
 
-from harness import (bridge_command, MqttPublisher, probe_until_received, reading_line,
-                     wait_until)
+from harness import BridgeProcess, MqttPublisher, probe_until_received, reading_line, wait_until
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -86,75 +84,16 @@ class Pty:
             os.unlink(self.link)
 
 
-class BridgeProcess:
-    """The bridge executable, its output collected by a thread; killed if it outlives the test."""
-
-    def __init__(self, env: dict, name: str, *params: str) -> None:
-        args = ['-r', f'__node:={name}']
-        for param in params:
-            args += ['-p', param]
-        self.name = name
-        self.lines: List[str] = []
-        self.proc = subprocess.Popen(bridge_command(*args), env=env, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
-        self._reader = threading.Thread(target=self._read, name=f'out-{name}', daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip('\n'))
-
-    @property
-    def output(self) -> str:
-        return '\n'.join(self.lines)
-
-    def holds(self, path: str) -> bool:
-        """Return whether the process has ``path`` open."""
-        fd_dir = f'/proc/{self.proc.pid}/fd'
-        targets = []
-        for fd in os.listdir(fd_dir):
-            try:
-                targets.append(os.readlink(f'{fd_dir}/{fd}'))
-            except OSError:
-                pass
-        return path in targets
-
-    def stop(self, signum: int, timeout: float = EXIT_TIMEOUT_S) -> Optional[int]:
-        """Send ``signum``; return the exit code, or None when it did not exit in time."""
-        self.proc.send_signal(signum)
-        try:
-            code = self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return None
-        self._reader.join(timeout=5)
-        return code
-
-    def stacks(self) -> str:
-        """Return where each thread of a hung process waits, for the failure message."""
-        out = []
-        for task in sorted(os.listdir(f'/proc/{self.proc.pid}/task')):
-            base = f'/proc/{self.proc.pid}/task/{task}'
-            try:
-                with open(f'{base}/comm') as comm, open(f'{base}/wchan') as wchan:
-                    out.append(f'{task} {comm.read().strip()}: {wchan.read().strip()}')
-            except OSError:
-                pass
-        return '\n'.join(out)
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-        self._reader.join(timeout=5)
-
-
 @pytest.fixture
 def processes():
     """Start bridge processes; every one of them is ended when the test ends."""
     started: List[BridgeProcess] = []
 
     def start(env: dict, name: str, *params: str) -> BridgeProcess:
-        process = BridgeProcess(env, name, *params)
+        args = ['-r', f'__node:={name}']
+        for param in params:
+            args += ['-p', param]
+        process = BridgeProcess(env, *args)
         started.append(process)
         return process
 
@@ -226,7 +165,7 @@ def run_once(ros, start, sub, transport: str, state: str, signum: int, name: str
         if delay:
             time.sleep(delay)               # vary the moment the signal comes
         began = time.monotonic()
-        code = bridge.stop(signum)
+        code = bridge.stop(signum, EXIT_TIMEOUT_S)
         took = time.monotonic() - began
         if code is None:
             stacks = bridge.stacks()
