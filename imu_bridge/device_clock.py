@@ -39,6 +39,7 @@ prior and the defaults, and what no estimator that sees only receive times can r
 
 from bisect import bisect_left, bisect_right
 from collections import deque
+from enum import Enum
 import math
 from operator import itemgetter
 from typing import List, Optional, Sequence, Union
@@ -68,16 +69,14 @@ _NEVER = -(1 << 63)         # "no stamp yet": below any stamp
 _first = itemgetter(0)
 
 
-class _NoTime:
-    """Marker of a sample without a usable device time (internal)."""
+class Unmapped(Enum):
+    """Why :meth:`DeviceClock.map_batch` gives a sample no host time."""
 
-    __slots__ = ()
-
-    def __repr__(self) -> str:
-        return 'NO_TIME'
+    DROPPED = 'out of order: a repeat or a small step back'
+    NO_TIME = 'no usable device time'
 
 
-NO_TIME = _NoTime()
+DROPPED, NO_TIME = Unmapped.DROPPED, Unmapped.NO_TIME
 
 
 class DeviceClock:
@@ -191,8 +190,8 @@ class DeviceClock:
 
         :param times: device times of the samples, in order; ``None`` for a sample without one.
         :param receive_ns: host time (ns) when the message was read.
-        :return: per sample an int (ns), ``None`` when dropped as out of order, or ``NO_TIME``
-            when it has no usable device time. Not yet made increasing (:class:`Stamper` does).
+        :return: per sample an int (ns), or why it has none: ``DROPPED`` (out of order) or
+            ``NO_TIME``. Not yet made increasing (:class:`Stamper` does).
         """
         out: list = []
         pending: list = []          # index in out, x, ... of accepted samples, mapped at the end
@@ -225,7 +224,7 @@ class DeviceClock:
         pending.clear()
 
     def _add(self, t: Number, receive_ns: int, out: list, pending: list):
-        """Classify one sample and add its point; return its x, ``None`` (dropped) or NO_TIME."""
+        """Classify one sample and add its point; return its x, ``DROPPED`` or ``NO_TIME``."""
         origin_raw = self._origin_raw
         if origin_raw is None:
             return self._start(t, receive_ns)
@@ -278,7 +277,7 @@ class DeviceClock:
         return x
 
     def _behind(self, t: Number, receive_ns: int, x: float, r: float, out: list,
-                pending: list) -> Union[None, float, _NoTime]:
+                pending: list) -> Union[float, Unmapped]:
         """Handle a device time at or before the last one: a reboot, or a sample to drop."""
         back = self._x_last - x
         if back > self.max_jump_s:
@@ -297,7 +296,7 @@ class DeviceClock:
         else:
             self._late_since = None
         self.backwards += 1
-        return None
+        return DROPPED
 
     def _rebase(self, x: float, y: float, q: float) -> None:
         """Drop the points above a far lower new one: they were not at the floor."""
@@ -328,7 +327,7 @@ class DeviceClock:
             d -= modulus
         return self._ticks_last + centre + d
 
-    def _start(self, t: Number, receive_ns: int) -> Union[float, _NoTime]:
+    def _start(self, t: Number, receive_ns: int) -> Union[float, Unmapped]:
         try:
             if not -_BIG < t * self._scale < _BIG:
                 raise OverflowError
@@ -349,7 +348,7 @@ class DeviceClock:
         return 0.0
 
     def _resync(self, t: Number, receive_ns: int, out: list, pending: list,
-                reason: str) -> Union[float, _NoTime]:
+                reason: str) -> Union[float, Unmapped]:
         self._flush(out, pending)           # this batch's earlier samples belong to the old epoch
         self.restart(reason)
         return self._start(t, receive_ns)
@@ -569,46 +568,28 @@ class Stamper:
             self._host_stepped_back((last_receive - receive_ns) * 1e-9)
         n = len(device_times)
         clock = self.clock
-        if clock is None:
-            mapped = [NO_TIME] * n
-        else:
-            mapped = clock.map_batch(device_times, receive_ns)
-            if n == 1 and mapped[0].__class__ is int:     # the common case, in short
-                m = mapped[0]
-                if m <= self._last:
-                    m = self._last + 1
-                if m > receive_ns:
-                    self.late_stamps += 1
-                self._last = m
-                self.samples += 1
-                self._delays.append((receive_ns, receive_ns - m))
-                return [m]
+        mapped = [NO_TIME] * n if clock is None else clock.map_batch(device_times, receive_ns)
         last = self._last
         out: list = []
         append = out.append
         record = self._delays.append
-        for m in mapped:
-            if m.__class__ is int:
-                if m <= last:
-                    m = last + 1
-                if m > receive_ns:
-                    self.late_stamps += 1
-                last = m
-                append(m)
+        for i, m in enumerate(mapped):
+            device_time = m.__class__ is int
+            if not device_time:
+                if m is DROPPED or self.source == 'device':
+                    if m is NO_TIME:
+                        self.no_time += 1
+                    append(None)
+                    continue
+                m = receive_ns - (n - 1 - i)             # receive-based, the last at receive_ns
+            if m <= last:                                # stamps strictly increase
+                m = last + 1
+            if m > receive_ns:
+                self.late_stamps += 1
+            last = m
+            append(m)
+            if device_time:
                 record((receive_ns, receive_ns - m))
-            elif m is None:
-                append(None)
-            elif self.source == 'device':
-                self.no_time += 1
-                append(None)
-            else:
-                m = receive_ns - (n - 1 - len(out))     # receive-based, the last at receive_ns
-                if m <= last:
-                    m = last + 1
-                if m > receive_ns:
-                    self.late_stamps += 1
-                last = m
-                append(m)
         self.samples += n - out.count(None)
         self._last = last
         return out

@@ -83,16 +83,23 @@ class ImuStream:
                               f'{self._depth}: a reliable subscriber may miss samples of '
                               'a batch; set qos.depth to at least the batch size')
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
-        imu_publish, serialized = self._imu_pub.publish, self._imu.serialized
+        imu = self._imu
+        imu_publish, si, pack = self._imu_pub.publish, imu.si, imu.pack
         temp = self._temp
         calibration, tracker = self.calibration, self._tracker
         for reading, stamp in zip(readings, stamps):
             if stamp is None:
                 continue
-            if calibration is None:
-                imu_publish(serialized(reading, stamp, tracker))
-            else:
-                imu_publish(self._feed(reading, stamp, calibration, tracker))
+            gyro, accel = si(reading)          # SI, output axes, before the bias
+            if calibration is not None:        # a calibration window runs (a few seconds)
+                calibration.add(gyro, accel, stamp * 1e-9)
+            if tracker is None:
+                bias = imu.gyro_bias
+            else:                              # the tracker takes the sample, then says the bias
+                (gx, gy, gz), (ax, ay, az) = gyro, accel
+                tracker.step(gx, gy, gz, ax, ay, az)   # six numbers: no tuple per sample
+                bias = (tracker.bias_x, tracker.bias_y, tracker.bias_z)
+            imu_publish(pack(gyro, accel, bias, stamp))
             if temp is not None and reading.temperature is not None \
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
@@ -148,14 +155,6 @@ class ImuStream:
         """Return the bias in use, rad/s (the tracker's while it tracks)."""
         tracker = self.tracker
         return tracker.bias if tracker is not None else self._imu.gyro_bias
-
-    def _feed(self, reading: ImuReading, stamp_ns: int, calibration, tracker) -> bytes:
-        # Reader thread, only while a calibration runs (a few seconds): feed it the SI values,
-        # then serialize as always (the builder converts them again, and feeds the tracker).
-        imu = self._imu
-        gyro, accel = imu.si(reading)
-        calibration.add(gyro, accel, stamp_ns * 1e-9)
-        return imu.serialized(reading, stamp_ns, tracker)
 
     def time_values(self, now_ns: int) -> Dict[str, str]:
         """Return the diagnostics key-values of the sample time."""

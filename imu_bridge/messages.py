@@ -78,44 +78,32 @@ class ImuMessageBuilder:
         :return: the (shared) message, ready to publish.
         """
         self._stamp.sec, self._stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-        (ax, sx), (ay, sy), (az, sz) = self._accel_map
-        v = reading.accel
-        out = self._accel
-        out.x, out.y, out.z = v[ax] * sx, v[ay] * sy, v[az] * sz
-        (ax, sx), (ay, sy), (az, sz) = self._gyro_map
-        v = reading.gyro
+        (gx, gy, gz), accel = self.si(reading)
         bx, by, bz = self.gyro_bias
+        out = self._accel
+        out.x, out.y, out.z = accel
         out = self._gyro
-        out.x, out.y, out.z = v[ax] * sx - bx, v[ay] * sy - by, v[az] * sz - bz
+        out.x, out.y, out.z = gx - bx, gy - by, gz - bz
         return self.msg
 
-    def serialized(self, reading: ImuReading, stamp_ns: int, tracker=None) -> bytes:
+    def pack(self, gyro: Tuple[float, float, float], accel: Tuple[float, float, float],
+             bias: Tuple[float, float, float], stamp_ns: int) -> bytes:
         """
-        Return the CDR bytes of the message :meth:`fill` would give, for ``publish(bytes)``.
+        Return the CDR bytes of the message, from SI values in output axes, for ``publish(bytes)``.
 
-        A test checks that these bytes deserialize to exactly what :meth:`fill` builds.
-
-        :param tracker: None, or a :class:`~imu_bridge.gyro_bias.BiasTracker` that follows the
-            bias: it takes the sample (SI, output axes) through ``step``, and the bias it then
-            holds is subtracted instead of :attr:`gyro_bias`. Six numbers are passed, not
-            vectors: tracking runs for every sample, and each object and call costs there.
+        The bytes of one serialization are patched in place: a test checks that they
+        deserialize to exactly what :meth:`fill` builds.
         """
         buf, (stamp_at, gyro_at, accel_at, pack_stamp, pack_vector) = self._cdr, self._offsets
         pack_stamp(buf, stamp_at, *divmod(stamp_ns, 1_000_000_000))
-        (i, si), (j, sj), (k, sk) = self._gyro_map
-        v = reading.gyro
-        gx, gy, gz = v[i] * si, v[j] * sj, v[k] * sk
-        (i, si), (j, sj), (k, sk) = self._accel_map
-        v = reading.accel
-        ax, ay, az = v[i] * si, v[j] * sj, v[k] * sk
-        if tracker is None:
-            bx, by, bz = self.gyro_bias
-        else:
-            tracker.step(gx, gy, gz, ax, ay, az)
-            bx, by, bz = tracker.bias_x, tracker.bias_y, tracker.bias_z
-        pack_vector(buf, gyro_at, gx - bx, gy - by, gz - bz)
-        pack_vector(buf, accel_at, ax, ay, az)
+        pack_vector(buf, gyro_at, gyro[0] - bias[0], gyro[1] - bias[1], gyro[2] - bias[2])
+        pack_vector(buf, accel_at, *accel)
         return bytes(buf)
+
+    def serialized(self, reading: ImuReading, stamp_ns: int) -> bytes:
+        """Return the CDR bytes of the message :meth:`fill` would give."""
+        gyro, accel = self.si(reading)
+        return self.pack(gyro, accel, self.gyro_bias, stamp_ns)
 
 
 def _cdr_template(msg: Imu):
