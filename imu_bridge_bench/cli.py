@@ -201,6 +201,7 @@ def main(argv=None) -> int:
               '1,000,000 of the target.')
     if args.json:
         document = {'plan': vars(plan), 'repeat': args.repeat, 'sections': only,
+                    'date': time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
                     'seconds': elapsed, 'load_average_before': load_before,
                     'load_average_after': os.getloadavg(), 'machine': machine,
                     'table': table, 'runs': _strip(runs)}

@@ -14,6 +14,8 @@
 
 """The README is a front door: short, and every document it or a document links to is there."""
 
+import importlib.util
+import json
 import re
 
 from harness import REPO
@@ -39,3 +41,15 @@ def test_the_readme_links_every_document():
 
 def test_the_readme_stays_a_front_door():
     assert len((REPO / 'README.md').read_text()) < 8000
+
+
+def test_the_performance_table_is_generated_from_its_bench_json():
+    spec = importlib.util.spec_from_file_location(
+        'update_performance_doc', REPO / 'scripts' / 'update_performance_doc.py')
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    bench = json.loads((REPO / 'docs' / 'performance.json').read_text())
+    doc = (REPO / 'docs' / 'performance.md').read_text()
+    generated = doc[doc.index(script.BEGIN) + len(script.BEGIN):doc.index(script.END)]
+    assert generated == script.table(bench), 'run: scripts/update_performance_doc.py'
+    assert bench['date'] in generated and bench['machine']['commit'] in generated
