@@ -19,10 +19,8 @@ import os
 import random
 
 from harness import Mosquitto, RosHarness
-from imu_bridge.lifecycle_node import ImuBridgeNode
 from imu_bridge.simulator import PtyDevice
 import pytest
-from rclpy.parameter import Parameter
 
 # Isolation must not depend on who starts pytest (make test, a bare `pytest`, `colcon test`):
 # DDS discovery stays on this host, and no static peer list reaches beyond it. rcl reads these
@@ -85,6 +83,8 @@ def make_bridge(ros):
     made = []
 
     def make(name: str = 'hardware_interface', namespace: str = '', **params):
+        from imu_bridge.lifecycle_node import ImuBridgeNode   # ROS: only where a bridge runs
+        from rclpy.parameter import Parameter
         overrides = [Parameter(key.replace('__', '.'), value=value)
                      for key, value in params.items()]
         node = ImuBridgeNode(name, namespace=namespace, context=ros.context,

@@ -32,12 +32,7 @@ import threading
 import time
 from typing import Callable, List, Optional
 
-from lifecycle_msgs.srv import ChangeState, GetState
 import pytest
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile
 
 REPO = Path(__file__).resolve().parents[1]
 SEED_LINE = (b'{"accel":{"x":0.037,"y":-1.164,"z":9.775},'
@@ -143,9 +138,17 @@ class Collector:
 
 
 class RosHarness:
-    """A context on a random domain, an executor on a thread, and a client node."""
+    """
+    A context on a random domain, an executor on a thread, and a client node.
+
+    ROS is imported here and not at the top of the module, so that the tests of the pure
+    modules, which use the harness's other helpers, import no ROS at all.
+    """
 
     def __init__(self) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
         # conftest gives every test its own domain in ROS_DOMAIN_ID; outside pytest, pick one.
         self.domain_id = int(os.environ.get('ROS_DOMAIN_ID') or random.randint(1, 100))
         self.context = Context()
@@ -178,6 +181,7 @@ class RosHarness:
         return env
 
     def subscribe(self, msg_type, topic: str, qos=None) -> Collector:
+        from rclpy.qos import QoSProfile
         collector = Collector()
         self.client.create_subscription(msg_type, topic, collector,
                                         qos if qos is not None else QoSProfile(depth=1000))
@@ -227,11 +231,13 @@ class RosHarness:
         readers of one participant in the order they were announced, so once get_state's reply
         reader is matched, change_state's is too.
         """
+        from lifecycle_msgs.srv import ChangeState, GetState
         self._client_for(ChangeState, f'{node}/change_state')
         self._call(GetState, f'{node}/get_state', GetState.Request(), timeout, repeat=True)
 
     def change_state(self, node: str, label: str, timeout: float = 15.0) -> bool:
         """Ask ``/<node>/change_state`` for a transition, as ``ros2 lifecycle set`` does."""
+        from lifecycle_msgs.srv import ChangeState
         self._lifecycle_ready(node, timeout)
         request = ChangeState.Request()
         request.transition.label = label
@@ -239,11 +245,13 @@ class RosHarness:
 
     def get_state(self, node: str, timeout: float = 15.0) -> str:
         """Return the label of ``/<node>``'s current lifecycle state."""
+        from lifecycle_msgs.srv import ChangeState, GetState
         self._client_for(ChangeState, f'{node}/change_state')    # see _lifecycle_ready
         return self._call(GetState, f'{node}/get_state', GetState.Request(), timeout,
                           repeat=True).current_state.label
 
     def close(self) -> None:
+        import rclpy
         self._running = False
         self.executor.wake()
         self._thread.join(timeout=5)

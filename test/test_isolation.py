@@ -47,3 +47,28 @@ def test_tests_that_follow_each_other_never_share_a_domain(ros_domain, turn):
     # Thirty random draws from 100 would collide nearly always; dealt in turn, never.
     assert ros_domain not in _domains_seen, _domains_seen
     _domains_seen.append(ros_domain)
+
+
+PURE = ['test_calibration_file.py', 'test_config.py', 'test_device_clock.py', 'test_docs.py',
+        'test_framer.py', 'test_gyro_bias.py', 'test_parser.py', 'test_protocol.py',
+        'test_simulator.py', 'test_transport.py']
+NO_ROS = """
+import importlib.abc, sys
+ROS = ('rclpy', 'rcl_interfaces', 'lifecycle_msgs', 'sensor_msgs', 'std_msgs', 'diagnostic_msgs')
+class NoRos(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ROS:
+            raise ImportError('a pure test imported ' + name)
+sys.meta_path.insert(0, NoRos())
+import pytest
+sys.exit(pytest.main(['--collect-only', '-q', '-p', 'no:cacheprovider', *sys.argv[1:]]))
+"""
+
+
+def test_the_tests_of_the_pure_modules_import_no_ros():
+    # Collected with every ROS package made unimportable: the modules, the harness helpers they
+    # use and conftest must all do without it.
+    here = os.path.dirname(os.path.abspath(__file__))
+    result = subprocess.run([sys.executable, '-c', NO_ROS, *PURE], cwd=here,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
