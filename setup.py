@@ -21,7 +21,7 @@ package_name = 'imu_bridge'
 setup(
     name=package_name,
     version='0.1.0',
-    packages=find_packages(include=['imu_bridge', 'imu_bridge.*']),  # not the bench
+    packages=find_packages(exclude=['test', 'imu_bridge_bench', 'imu_bridge_bench.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

@@ -20,12 +20,7 @@ holds. No ROS here, and no JSON: a transport hands complete messages (bytes, wit
 time) to the sink it was given and reports its link going up or down.
 """
 
-from typing import Optional
-
-try:
-    from typing import Protocol
-except ImportError:     # pragma: no cover -- Python < 3.8
-    Protocol = object
+from typing import Optional, Protocol
 
 CLOSED, OPEN, STARTED = 'closed', 'open', 'started'
 
