@@ -55,7 +55,6 @@ class ImuBridgeNode(LifecycleNode):
         self._hw: Optional[HardwareInterface] = None
         self._stream: Optional[ImuStream] = None
         self._fleet: Optional[Fleet] = None
-        self._imu_pub = self._temp_pub = None
         self._owned: List[tuple] = []        # (destroy, entity) created at configure
         self._gyro_bias: Optional[GyroBiasManager] = None
         self._diagnostics: Optional[DiagnosticsManager] = None
@@ -98,7 +97,6 @@ class ImuBridgeNode(LifecycleNode):
                 self._stream = make_stream(self, stream_config(p), qos)
                 self._owned += [(self.destroy_lifecycle_publisher, pub)
                                 for pub in self._stream.publishers]
-                self._imu_pub, self._temp_pub = (self._stream.publishers + (None,))[:2]
                 sink, on_link = self._stream.publish, self._stream.link_changed
             self._hw = HardwareInterface(config, sink, self.get_logger(), on_link=on_link)
             self._hw.connect()
@@ -197,7 +195,6 @@ class ImuBridgeNode(LifecycleNode):
         fleet, self._stream, self._fleet = self._fleet, None, None
         if fleet is not None:
             fleet.close()
-        self._imu_pub = self._temp_pub = None
         while self._owned:
             destroy, entity = self._owned.pop()
             destroy(entity)
@@ -212,6 +209,10 @@ class ImuBridgeNode(LifecycleNode):
         """Return the Imu messages this node has published."""
         parts = (self._stream, self._fleet)
         return self._published_before + sum(p.published for p in parts if p is not None)
+
+    @property
+    def _imu_pub(self):
+        return self._stream.publishers[0] if self._stream is not None else None
 
     @property
     def hardware(self) -> Optional[HardwareInterface]:

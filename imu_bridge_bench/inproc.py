@@ -168,7 +168,7 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
             'plain publish': lambda n: [publish(prebuilt) for _ in range(n)],
             'time.time_ns': lambda n: [time.time_ns() for _ in range(n)],
         }
-        temp_pub, temp = getattr(node, '_temp_pub', None), getattr(stream, '_temp', None)
+        temp_pub, temp = getattr(stream, '_temp_pub', None), getattr(stream, '_temp', None)
         if temp_pub is not None and temp is not None:
             filled_temp = temp.fill(41.0, stamp)
             pieces['temperature publish'] = lambda n: [temp_pub.publish(filled_temp)
