@@ -21,6 +21,8 @@
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-paho-mqtt</exec_depend>
   <exec_depend>python3-yaml</exec_depend>     <!-- the calibration file -->
+  <!-- db_writer with a postgresql:// URL (SQLite is Python's own sqlite3) -->
+  <exec_depend>python3-psycopg</exec_depend>
   <!-- the launch files in share/imu_bridge/launch, and `ros2 launch` to run them -->
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>launch</exec_depend>
@@ -42,6 +44,7 @@
   <test_depend>python3-colcon-common-extensions</test_depend>
   <test_depend>mosquitto</test_depend>     <!-- mosquitto and mosquitto_passwd -->
   <test_depend>openssl</test_depend>
+  <test_depend>postgresql</test_depend>    <!-- initdb, pg_ctl and psql: the tests' own server -->
 
   <export>
     <build_type>ament_python</build_type>

@@ -38,6 +38,7 @@ setup(
     entry_points={
         'console_scripts': [
             'lifecycle_node = imu_bridge.lifecycle_node:main',
+            'db_writer = imu_bridge.db_writer:main',
             'fake_esp32 = imu_bridge.simulator:main',
         ],
     },

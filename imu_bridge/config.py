@@ -109,14 +109,19 @@ def mqtt_protocol(value: object) -> Optional[str]:
 
 def read_password(p: Getter) -> str:
     """Return ``mqtt.password``, else the first line of ``mqtt.password_file``, else ''."""
-    password, path = p('mqtt.password'), p('mqtt.password_file')
-    if password or not path:
-        return password
+    password = p('mqtt.password')
+    return password or read_password_file(p('mqtt.password_file'), 'mqtt.password_file')
+
+
+def read_password_file(path: str, name: str) -> str:
+    """Return the first line of the file ``path`` (parameter ``name``), or '' for no path."""
+    if not path:
+        return ''
     try:
         with open(path, encoding='utf-8') as stream:
             return stream.readline().rstrip('\r\n')
     except OSError as exc:
-        raise ConfigError(f'cannot read mqtt.password_file {path}: {exc.strerror}') from None
+        raise ConfigError(f'cannot read {name} {path}: {exc.strerror}') from None
 
 
 def interface_config(p: Getter) -> InterfaceConfig:

@@ -27,7 +27,7 @@ import time
 from typing import List, Optional
 
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 
@@ -40,16 +40,16 @@ from .gyro_bias_node import GyroBiasManager
 from .hardware_interface import HardwareInterface
 from .imu_stream import ImuStream, make_stream
 from .parameters import declare_all, qos_profile, refused_change
+from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
 from .process import run_node
 
 NODE_NAME = 'hardware_interface'
-SUCCESS = TransitionCallbackReturn.SUCCESS
-FAILURE = TransitionCallbackReturn.FAILURE
-ERROR = TransitionCallbackReturn.ERROR
 
 
-class ImuBridgeNode(LifecycleNode):
+class ImuBridgeNode(ManagedNode):
     """Publish ``sensor_msgs/Imu`` on ``imu_data`` from an ESP32 over serial or MQTT."""
+
+    RELEASING = 'releasing the device'
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
         self._hw: Optional[HardwareInterface] = None
@@ -164,20 +164,6 @@ class ImuBridgeNode(LifecycleNode):
         self._state = 'finalized'
         return super().on_shutdown(state) if released else FAILURE
 
-    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Release everything and go back to unconfigured."""
-        self.get_logger().error(f'error while {state.label}: releasing the device')
-        self._state = 'unconfigured'
-        return SUCCESS if self._released('error processing') else FAILURE
-
-    def _released(self, transition: str) -> bool:
-        try:
-            self.release()
-        except Exception as exc:    # noqa: B902 -- one line, and a result, never a traceback
-            self.get_logger().error(f'{transition} failed: {exc}')
-            return False
-        return True
-
     def release(self) -> None:
         """Stop and close whatever is open, and destroy the publishers; safe in any state."""
         hw, self._hw = self._hw, None
@@ -198,11 +184,6 @@ class ImuBridgeNode(LifecycleNode):
         while self._owned:
             destroy, entity = self._owned.pop()
             destroy(entity)
-
-    def destroy_node(self) -> None:
-        """Release the device, then destroy the node."""
-        self.release()
-        super().destroy_node()
 
     @property
     def published(self) -> int:
@@ -234,14 +215,9 @@ class ImuBridgeNode(LifecycleNode):
         return diagnostics.health() if diagnostics is not None else None
 
 
-def _autostart(node: ImuBridgeNode) -> None:
-    if node.get_parameter('autostart').value and node.trigger_configure() == SUCCESS:
-        node.trigger_activate()
-
-
 def main(args=None) -> int:
     """Run the node until SIGINT or SIGTERM (see :mod:`imu_bridge.process`), then exit 0."""
-    return run_node(ImuBridgeNode, args, _autostart)
+    return run_node(ImuBridgeNode, args, autostart)
 
 
 if __name__ == '__main__':

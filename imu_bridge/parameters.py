@@ -254,9 +254,9 @@ PARAMETERS: List[Spec] = [
 SPECS: Dict[str, Spec] = {spec.name: spec for spec in PARAMETERS}
 
 
-def declare_all(node) -> Dict[str, str]:
+def declare_all(node, table: Optional[List[Spec]] = None) -> Dict[str, str]:
     """
-    Declare every parameter on ``node``.
+    Declare every parameter of ``table`` (the bridge's: :data:`PARAMETERS`) on ``node``.
 
     A bad value given at start-up (``--params-file``, ``-p``) must not kill the process: the
     parameter falls back to its default and the returned mapping says why, so that configure can
@@ -266,7 +266,7 @@ def declare_all(node) -> Dict[str, str]:
     """
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     refused: Dict[str, str] = {}
-    for spec in PARAMETERS:
+    for spec in PARAMETERS if table is None else table:
         descriptor = spec.descriptor()
         try:
             node.declare_parameter(spec.name, spec.default, descriptor)
@@ -290,15 +290,17 @@ def qos_profile(p: Callable[[str], Any]):
     return QoSProfile(depth=p('qos.depth'), reliability=reliability)
 
 
-def refused_change(names_values, node_state: str) -> Optional[str]:
+def refused_change(names_values, node_state: str,
+                   specs: Optional[Dict[str, Spec]] = None) -> Optional[str]:
     """
     Return why a set of parameter changes is refused, or None to accept all of them.
 
     :param names_values: (name, value) of each change; names not in the table are accepted.
     :param node_state: the lifecycle state: only ``live`` parameters change after configure.
+    :param specs: the node's parameters by name (the bridge's: :data:`SPECS`).
     """
     for name, value in names_values:
-        spec = SPECS.get(name)
+        spec = (SPECS if specs is None else specs).get(name)
         if spec is None:
             continue
         if node_state != 'unconfigured' and not spec.live:
@@ -309,10 +311,10 @@ def refused_change(names_values, node_state: str) -> Optional[str]:
     return None
 
 
-def markdown_table() -> str:
-    """Return the table of docs/parameters.md, generated from :data:`PARAMETERS`."""
+def markdown_table(table: Optional[List[Spec]] = None) -> str:
+    """Return a table of docs/parameters.md, generated from ``table`` (:data:`PARAMETERS`)."""
     rows = ['| name | type | default | range / choices | meaning |', '|---|---|---|---|---|']
-    for spec in PARAMETERS:
+    for spec in PARAMETERS if table is None else table:
         default = spec.default
         if isinstance(default, bool):
             shown = str(default).lower()

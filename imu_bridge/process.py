@@ -33,10 +33,12 @@ from rclpy.signals import SignalHandlerOptions
 
 
 def run_node(make_node: Callable[[], Node], args=None,
-             start: Optional[Callable[[Node], None]] = None) -> int:
+             start: Optional[Callable[[Node], None]] = None,
+             stopping: str = 'stopping: releasing the device') -> int:
     """
     Create the node, run ``start`` on it (e.g. autostart's transitions), spin until a signal.
 
+    :param stopping: the line logged when a signal came, before the node is destroyed.
     :return: the process's exit status, 0 after a signal.
     """
     signals = {signal.SIGINT, signal.SIGTERM}
@@ -73,7 +75,7 @@ def run_node(make_node: Callable[[], Node], args=None,
     stop.set()
     wakeup.trigger()
     spinner.join()
-    node.get_logger().info('stopping: releasing the device')
+    node.get_logger().info(stopping)
     node.destroy_node()
     executor.shutdown()
     rclpy.try_shutdown()

@@ -13,7 +13,9 @@
 # limitations under the License.
 
 """
-Demo: a simulated ESP32 on a pty, the bridge brought to active, live IMU data on screen.
+Demo: a simulated ESP32 on a pty, the bridge at active, live IMU data and the rows stored.
+
+The database writer stores the data into an SQLite file, its row count shown beside the data.
 
 Run by ``make demo`` (``make demo SECONDS=10`` stops by itself). Everything it starts it ends.
 """
@@ -21,6 +23,7 @@ Run by ``make demo`` (``make demo SECONDS=10`` stops by itself). Everything it s
 import argparse
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -69,6 +72,11 @@ def main() -> int:
         bridge = subprocess.Popen([py, '-m', 'imu_bridge.lifecycle_node', '--ros-args',
                                    '-p', f'serial.port:={link}'], start_new_session=True)
         children.append(bridge)
+        database = os.path.join(tmp, 'imu.sqlite3')
+        writer = subprocess.Popen([py, '-m', 'imu_bridge.db_writer', '--ros-args',
+                                   '-p', f'database.url:=sqlite://{database}',
+                                   '-p', 'autostart:=true'], start_new_session=True)
+        children.append(writer)
         rclpy.init()
         node = rclpy.create_node('imu_demo_monitor')
         executor = SingleThreadedExecutor()
@@ -101,9 +109,11 @@ def main() -> int:
                 a, g = msg.linear_acceleration, msg.angular_velocity
                 line = (f'/imu_data {len(recent):4d} Hz  accel [{a.x:+7.3f} {a.y:+7.3f} '
                         f'{a.z:+7.3f}] m/s^2  gyro [{g.x:+6.3f} {g.y:+6.3f} {g.z:+6.3f}] rad/s  '
-                        f'frame {msg.header.frame_id}')
+                        f'frame {msg.header.frame_id}  stored {stored_rows(database):6d} rows')
             print(('\r' + line) if tty else line, end='' if tty else '\n', flush=True)
         print('\ndemo: stopping' if tty else 'demo: stopping')
+        print(f'demo: the samples are in {database}: sqlite3 {database} '
+              '"SELECT count(*), min(stamp_ns), max(stamp_ns) FROM imu"')
         node.destroy_node()
         rclpy.try_shutdown()
     finally:
@@ -115,11 +125,16 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 child.kill()
                 child.wait()
-        try:
-            os.rmdir(tmp)
-        except OSError:
-            pass
     return 0
+
+
+def stored_rows(path: str) -> int:
+    """Return the rows the writer has committed so far (0 before its first commit)."""
+    try:
+        with sqlite3.connect(f'file:{path}?mode=ro', uri=True) as db:
+            return db.execute('SELECT count(*) FROM imu').fetchone()[0]
+    except sqlite3.Error:
+        return 0
 
 
 if __name__ == '__main__':

@@ -12,25 +12,34 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Rewrite the table in docs/parameters.md from imu_bridge/parameters.py (the one source)."""
+"""Rewrite the tables in docs/parameters.md from the parameter declarations (the one source)."""
 
 from pathlib import Path
 import re
 import sys
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from imu_bridge.parameters import markdown_table  # noqa: E402
+from imu_bridge.parameters import markdown_table, PARAMETERS  # noqa: E402
+from imu_bridge.writer_config import WRITER_PARAMETERS  # noqa: E402
 
-BEGIN, END = '<!-- parameters:begin -->\n', '<!-- parameters:end -->'
+# The marker name of each table, and the declarations it is generated from.
+TABLES = {'parameters': PARAMETERS, 'writer-parameters': WRITER_PARAMETERS}
+
+
+def markers(name: str):
+    """Return the lines that open and close the table ``name`` in docs/parameters.md."""
+    return f'<!-- {name}:begin -->\n', f'<!-- {name}:end -->'
 
 
 def main() -> int:
     readme = Path(__file__).resolve().parents[1] / 'docs' / 'parameters.md'
-    text = readme.read_text()
-    new = re.sub(re.escape(BEGIN) + '.*?' + re.escape(END), BEGIN + markdown_table() + END,
-                 text, flags=re.S)
+    text = new = readme.read_text()
+    for name, table in TABLES.items():
+        begin, end = markers(name)
+        new = re.sub(re.escape(begin) + '.*?' + re.escape(end),
+                     lambda _: begin + markdown_table(table) + end, new, flags=re.S)
     readme.write_text(new)
-    print('docs/parameters.md table', 'updated' if new != text else 'already current')
+    print('docs/parameters.md tables', 'updated' if new != text else 'already current')
     return 0
 
 

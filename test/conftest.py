@@ -20,6 +20,7 @@ import random
 
 from harness import Mosquitto, RosHarness
 from imu_bridge.simulator import PtyDevice
+from pg_server import postgres  # noqa: F401 -- a PostgreSQL server per test module
 import pytest
 
 # Isolation must not depend on who starts pytest (make test, a bare `pytest`, `colcon test`):

@@ -416,9 +416,10 @@ def end_process(proc: subprocess.Popen, signum: int = signal.SIGINT,
     return out or ''
 
 
-def bridge_command(*ros_args: str, executable: Optional[str] = None) -> List[str]:
-    """Return the command line that runs the bridge node with ``--ros-args`` ``ros_args``."""
-    head = [executable] if executable else [sys.executable, '-m', 'imu_bridge.lifecycle_node']
+def bridge_command(*ros_args: str, executable: Optional[str] = None,
+                   module: str = 'imu_bridge.lifecycle_node') -> List[str]:
+    """Return the command line that runs the bridge (or ``module``) with ``--ros-args``."""
+    head = [executable] if executable else [sys.executable, '-m', module]
     return head + ['--ros-args', *ros_args]
 
 
@@ -430,9 +431,11 @@ class BridgeProcess:
     test leaves one running.
     """
 
-    def __init__(self, env: dict, *ros_args: str, executable: Optional[str] = None) -> None:
+    def __init__(self, env: dict, *ros_args: str, executable: Optional[str] = None,
+                 module: str = 'imu_bridge.lifecycle_node') -> None:
         self.lines: List[str] = []
-        self.proc = subprocess.Popen(bridge_command(*ros_args, executable=executable), env=env,
+        self.proc = subprocess.Popen(bridge_command(*ros_args, executable=executable,
+                                                    module=module), env=env,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self._reader = threading.Thread(target=self._read, name='bridge-output', daemon=True)
         self._reader.start()
@@ -491,3 +494,13 @@ class BridgeProcess:
                               f'{signal.Signals(signum).name}; killed]')
         self.kill()
         return self.proc.returncode
+
+
+def defaults_getter(specs: dict, **overrides) -> Callable[[str], object]:
+    """Return a parameter getter over ``specs``' defaults, with ``a__b=v`` setting ``a.b``."""
+    values = {name: spec.default for name, spec in specs.items()}
+    for key, value in overrides.items():
+        name = key.replace('__', '.')
+        assert name in values, name
+        values[name] = value
+    return values.__getitem__

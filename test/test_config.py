@@ -18,7 +18,7 @@ import dataclasses
 import subprocess
 import sys
 
-from harness import REPO
+from harness import defaults_getter, REPO
 from hypothesis import given, strategies as st
 from imu_bridge.config import (ConfigError, covariance, FLEET_COMMAND_TOPIC, interface_config,
                                mqtt_protocol, parse_axes, stream_config)
@@ -29,13 +29,8 @@ import pytest
 
 
 def getter(**overrides):
-    """Return a parameter getter: the declared defaults, with ``a__b`` meaning ``a.b``."""
-    values = {name: spec.default for name, spec in SPECS.items()}
-    for key, value in overrides.items():
-        name = key.replace('__', '.')
-        assert name in values, name
-        values[name] = value
-    return values.__getitem__
+    """Return a getter of the declared defaults, with ``a__b`` meaning ``a.b``."""
+    return defaults_getter(SPECS, **overrides)
 
 
 def test_configuration_and_the_parameter_table_need_no_ros():

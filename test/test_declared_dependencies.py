@@ -39,6 +39,7 @@ MODULE_KEYS = {
     'jsonschema': 'python3-jsonschema',
     'numpy': 'python3-numpy',
     'paho': 'python3-paho-mqtt',
+    'psycopg': 'python3-psycopg',
     'pytest': 'python3-pytest',
     'serial': 'python3-serial',
     'yaml': 'python3-yaml',
@@ -52,6 +53,7 @@ PROGRAM_KEYS = {
     'mosquitto': 'mosquitto',
     'mosquitto_passwd': 'mosquitto',           # the Debian package mosquitto ships it
     'openssl': 'openssl',
+    'psql': 'postgresql',                      # initdb and pg_ctl too (found off PATH)
     'ros2': 'ros2launch',                      # `ros2 launch` (ros2launch pulls in ros2cli)
     'setpriv': None,                           # util-linux, Essential on Debian and Ubuntu
 }

@@ -48,15 +48,17 @@ def colcon(ws, *args, timeout=300):
 
 def test_install_layout(workspace):
     prefix = workspace / 'imu_bridge'
-    executable = prefix / 'lib' / 'imu_bridge' / 'lifecycle_node'
-    assert executable.is_file() and os.access(executable, os.X_OK)
+    for name in ('lifecycle_node', 'db_writer'):                   # ros2 run imu_bridge NAME
+        executable = prefix / 'lib' / 'imu_bridge' / name
+        assert executable.is_file() and os.access(executable, os.X_OK)
     assert (prefix / 'lib' / 'imu_bridge' / 'fake_esp32').is_file()
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' /
             'imu_bridge').is_file()
     assert (prefix / 'share' / 'imu_bridge' / 'package.xml').is_file()
-    for name in ('serial.yaml', 'mqtt.yaml'):
+    for name in ('serial.yaml', 'mqtt.yaml', 'db_writer.yaml'):
         assert (prefix / 'share' / 'imu_bridge' / 'config' / name).is_file()
-    for name in ('imu_bridge.launch.py', 'two_imus.launch.py'):     # ros2 launch imu_bridge NAME
+    for name in ('imu_bridge.launch.py', 'two_imus.launch.py',      # ros2 launch imu_bridge NAME
+                 'bridge_and_writer.launch.py'):
         assert (prefix / 'share' / 'imu_bridge' / 'launch' / name).is_file()
 
 
@@ -89,7 +91,8 @@ def test_package_xml_parses_and_names_every_import():
     assert package.name == 'imu_bridge' and package.package_format == 3
     assert package.get_build_type() == 'ament_python'
     declared = {d.name for d in package.exec_depends}
-    rosdep_key = {'serial': 'python3-serial', 'paho': 'python3-paho-mqtt', 'yaml': 'python3-yaml'}
+    rosdep_key = {'serial': 'python3-serial', 'paho': 'python3-paho-mqtt', 'yaml': 'python3-yaml',
+                  'psycopg': 'python3-psycopg'}
     imported = set()
     for path in (REPO / 'imu_bridge').glob('*.py'):
         for node in ast.walk(ast.parse(path.read_text())):

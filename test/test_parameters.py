@@ -139,15 +139,20 @@ def test_bad_yaml_value_fails_configure_naming_it(ros, tmp_path):
     assert len(failed) == 1 and 'mqtt.port' in failed[0], out
 
 
-def test_the_parameter_table_is_generated_from_the_declarations():
+@pytest.mark.parametrize('name', ['parameters', 'writer-parameters'])
+def test_the_parameter_tables_are_generated_from_the_declarations(name):
+    from imu_bridge.writer_config import WRITER_PARAMETERS
     readme = (REPO / 'docs' / 'parameters.md').read_text()
-    begin, end = '<!-- parameters:begin -->\n', '<!-- parameters:end -->'
+    begin, end = f'<!-- {name}:begin -->\n', f'<!-- {name}:end -->'
     table = readme[readme.index(begin) + len(begin):readme.index(end)]
-    assert table == markdown_table(), 'run: .venv/bin/python scripts/update_parameters_doc.py'
+    declared = PARAMETERS if name == 'parameters' else WRITER_PARAMETERS
+    assert table == markdown_table(declared), \
+        'run: .venv/bin/python scripts/update_parameters_doc.py'
 
 
 def test_config_files_use_declared_names_and_wildcard_node():
     import yaml
+    from imu_bridge.writer_config import WRITER_PARAMETERS
     for path in sorted(Path(REPO, 'config').glob('*.yaml')):
         data = yaml.safe_load(path.read_text())
         assert list(data) == ['/**'], f'{path.name} must key its parameters with /**:'
@@ -159,7 +164,8 @@ def test_config_files_use_declared_names_and_wildcard_node():
                 else:
                     yield f'{prefix}{key}'
         names = set(flatten(data['/**']['ros__parameters']))
-        assert names <= {spec.name for spec in PARAMETERS}, names
+        table = WRITER_PARAMETERS if path.name == 'db_writer.yaml' else PARAMETERS
+        assert names <= {spec.name for spec in table}, (path.name, names)
 
 
 @pytest.mark.parametrize('axes', ['[+y, -x, +z]', "['y', '-x', 'z']"])

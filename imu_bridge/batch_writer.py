@@ -1,0 +1,218 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The database writer's queue and commit thread, with no ROS here.
+
+Subscription callbacks only :meth:`BatchWriter.put` rows: a deque append. A thread of its own
+commits them in batches, when ``interval_s`` has passed since the oldest row waiting came, or
+when ``max_rows`` are waiting. A batch stays held until its commit succeeds: a failed commit (the
+store raised :class:`~imu_bridge.storage.StoreError`) is retried with a doubling backoff, and
+rows keep queueing meanwhile. Only a row that would make the queue hold more than
+``queue_max_rows`` (the batch held included) is refused, and counted.
+"""
+
+from collections import deque
+from dataclasses import dataclass
+import threading
+import time
+from typing import Callable, Deque, List, Optional
+
+from .storage import StoreError
+
+BACKOFF_MIN_S = 0.05
+BACKOFF_MAX_S = 2.0
+_COMMIT_TIMES = 1000        # the commits the p99 is taken over
+
+
+@dataclass(frozen=True)
+class WriterStats:
+    """A snapshot of the writer, for diagnostics and tests."""
+
+    received: int          # rows accepted into the queue
+    stored: int            # rows committed that were new
+    duplicates: int        # rows committed that were stored already (same stream and stamp)
+    dropped: int           # rows refused: the queue was full
+    depth: int             # rows waiting, the batch being committed included
+    errors: int            # failed commits (each retried)
+    last_error: str
+    last_commit_age_s: Optional[float]  # since the last successful commit; None before one
+    commit_p99_s: float    # p99 of a commit's duration, over the last commits
+    age_p99_s: float       # p99 of the oldest row's wait from put to commit, over the same
+
+
+class BatchWriter:
+    """Commit queued rows to a store, in batches, on a thread of its own."""
+
+    def __init__(self, store, interval_s: float = 0.25, max_rows: int = 5000,
+                 queue_max_rows: int = 1_000_000,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """
+        Start the commit thread.
+
+        :param store: has ``write(imu_rows, temperature_rows) -> new_rows`` and ``close()``.
+        """
+        self._store = store
+        self._interval, self._max_rows, self._bound = interval_s, max_rows, queue_max_rows
+        self._clock = clock
+        self._imu: Deque[tuple] = deque()
+        self._temperature: Deque[tuple] = deque()
+        self._held = 0                      # rows of the batch being committed
+        self._oldest: Optional[float] = None    # when the oldest row waiting was put
+        self._wake = threading.Event()      # a batch may be due
+        self._kick = threading.Event()      # retry now: flush or close is waiting
+        self._idle = threading.Condition()
+        self._stopping = False
+        self._flush_now = False
+        self.received = self.stored = self.duplicates = self.dropped = self.errors = 0
+        self.last_error = ''
+        self._last_commit: Optional[float] = None
+        self._commit_times: Deque[float] = deque(maxlen=_COMMIT_TIMES)
+        self._ages: Deque[float] = deque(maxlen=_COMMIT_TIMES)
+        self._thread = threading.Thread(target=self._run, name='db-commit', daemon=True)
+        self._thread.start()
+
+    # -- the callbacks' side -------------------------------------------------------------------
+    def put(self, row: tuple, temperature: bool = False) -> bool:
+        """Queue one row; return False (and count it) when the queue is full."""
+        imu, temp = self._imu, self._temperature
+        if len(imu) + len(temp) + self._held >= self._bound:
+            self.dropped += 1
+            return False
+        if self._oldest is None:
+            self._oldest = self._clock()
+            self._wake.set()
+        (temp if temperature else imu).append(row)
+        self.received += 1
+        if len(imu) + len(temp) == self._max_rows:
+            self._wake.set()
+        return True
+
+    # -- the commit thread ---------------------------------------------------------------------
+    def _run(self) -> None:
+        backoff = BACKOFF_MIN_S
+        imu: List[tuple] = []
+        temp: List[tuple] = []
+        while True:
+            if not imu and not temp:
+                if not self._wait_for_batch():
+                    return
+                imu, temp, oldest = self._take()
+            started = self._clock()
+            try:
+                new = self._store.write(imu, temp)
+            except StoreError as exc:
+                self.errors += 1
+                self.last_error = str(exc)
+                if self._stopping and not self._flush_now:
+                    return          # close() gave up waiting: the rows are reported, not kept
+                self._kick.wait(backoff)
+                self._kick.clear()
+                backoff = min(backoff * 2, BACKOFF_MAX_S)
+                continue
+            done = self._clock()
+            backoff = BACKOFF_MIN_S
+            count = len(imu) + len(temp)
+            self.stored += new
+            self.duplicates += count - new
+            self._commit_times.append(done - started)
+            self._ages.append(done - oldest)
+            self._last_commit = done
+            imu, temp = [], []
+            self._held = 0
+            with self._idle:
+                self._idle.notify_all()
+
+    def _wait_for_batch(self) -> bool:
+        """Wait until a batch is due; return False when the thread is to end."""
+        while True:
+            oldest = self._oldest
+            waiting = len(self._imu) + len(self._temperature)
+            if waiting and oldest is None:      # put() raced _take(): the row's wait starts now
+                self._oldest = oldest = self._clock()
+            if waiting and (self._flush_now or self._stopping or waiting >= self._max_rows or
+                            self._clock() - oldest >= self._interval):
+                return True
+            if not waiting:
+                with self._idle:
+                    self._idle.notify_all()
+                if self._stopping:
+                    return False
+            timeout = None if not waiting else max(0.0, oldest + self._interval - self._clock())
+            self._wake.wait(timeout)
+            self._wake.clear()
+
+    def _take(self):
+        """Move up to ``max_rows`` waiting rows into the batch; return it and its oldest time."""
+        oldest = self._oldest
+        imu = _pop(self._imu, self._max_rows)
+        temp = _pop(self._temperature, self._max_rows - len(imu))
+        self._held = len(imu) + len(temp)
+        # The rows left behind came after this batch's: their wait starts now at the latest.
+        self._oldest = self._clock() if self._imu or self._temperature else None
+        return imu, temp, oldest
+
+    # -- the node's side -----------------------------------------------------------------------
+    @property
+    def depth(self) -> int:
+        """Return the rows waiting, the batch being committed included."""
+        return len(self._imu) + len(self._temperature) + self._held
+
+    def flush(self, timeout: float) -> int:
+        """Commit everything queued now; return the rows still waiting after ``timeout``."""
+        self._flush_now = True
+        self._wake.set()
+        self._kick.set()
+        deadline = self._clock() + timeout
+        with self._idle:
+            while self.depth and self._clock() < deadline and self._thread.is_alive():
+                self._idle.wait(min(0.1, max(0.0, deadline - self._clock())))
+        self._flush_now = False
+        return self.depth
+
+    def close(self, timeout: float = 10.0) -> int:
+        """
+        Commit what is queued (for up to ``timeout``), end the thread and close the store.
+
+        :return: the rows that could not be committed, now lost (0 when all were stored).
+        """
+        left = self.flush(timeout)
+        self._stopping = True
+        self._wake.set()
+        self._kick.set()
+        self._thread.join(timeout=max(1.0, timeout))
+        self._store.close()
+        return left
+
+    def stats(self) -> WriterStats:
+        """Return a snapshot of the counters."""
+        last = self._last_commit
+        return WriterStats(
+            received=self.received, stored=self.stored, duplicates=self.duplicates,
+            dropped=self.dropped, depth=self.depth, errors=self.errors,
+            last_error=self.last_error,
+            last_commit_age_s=None if last is None else self._clock() - last,
+            commit_p99_s=_p99(self._commit_times), age_p99_s=_p99(self._ages))
+
+
+def _pop(queue: Deque[tuple], most: int) -> List[tuple]:
+    popleft = queue.popleft
+    return [popleft() for _ in range(min(most, len(queue)))]
+
+
+def _p99(values) -> float:
+    if not values:
+        return 0.0
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]

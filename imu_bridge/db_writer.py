@@ -1,0 +1,248 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The ``database_writer`` lifecycle node: Imu and Temperature topics into SQLite or PostgreSQL.
+
+configure opens the database and creates or checks the schema; activate subscribes; deactivate
+unsubscribes and commits everything received; cleanup and shutdown also close the database.
+What the parameters mean is :mod:`imu_bridge.writer_config`; the queue and its commit thread are
+:mod:`imu_bridge.batch_writer`; the database is :mod:`imu_bridge.storage` (docs/database.md).
+
+The subscriptions are raw: a row is read from the CDR bytes (:mod:`imu_bridge.imu_rows`), and a
+callback takes every message waiting on its subscription, not only the one it was called with,
+so a burst costs one executor wake-up.
+"""
+
+import sys
+import time
+from typing import Dict, List, Optional
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Imu, Temperature
+from std_msgs.msg import Header
+
+from .batch_writer import BatchWriter
+from .config import ConfigError
+from .diagnostics import RateMeter
+from .imu_rows import BadMessage, imu_row, temperature_row
+from .parameters import declare_all, refused_change
+from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
+from .process import run_node
+from .storage import open_store
+from .writer_config import (discovered, IMU_TYPE, writer_config, WRITER_NODE_NAME,
+                            WRITER_PARAMETERS, WRITER_SPECS, writer_status, WriterConfig)
+
+DISCOVERY_PERIOD_S = 0.5
+
+
+class DatabaseWriterNode(ManagedNode):
+    """Store every sample of the Imu (and Temperature) topics it follows, once, in a database."""
+
+    RELEASING = 'closing the database'
+
+    def __init__(self, node_name: str = WRITER_NODE_NAME, **kwargs) -> None:
+        self._config: Optional[WriterConfig] = None
+        self._writer: Optional[BatchWriter] = None
+        self._subs: Dict[str, object] = {}          # topic -> subscription
+        self._diagnostics_timer = None
+        self._discovery_timer = None
+        self._state = 'unconfigured'
+        self._incompatible = 0
+        self._bad = 0
+        self._rate = RateMeter()
+        super().__init__(node_name, **kwargs)
+        self._refused = declare_all(self, WRITER_PARAMETERS)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        reason = refused_change([(p.name, p.value) for p in params], self._state, WRITER_SPECS)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+        for param in params:
+            self._refused.pop(param.name, None)
+        return SetParametersResult(successful=True)
+
+    # -- transitions --------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Open the database, create or check its schema, start the commit thread."""
+        try:
+            if self._refused:
+                raise ConfigError('; '.join(self._refused.values()))
+            config = writer_config(lambda name: self.get_parameter(name).value)
+            store = open_store(config.url, config.password, config.synchronous,
+                               config.connect_timeout_s)
+        except Exception as exc:    # noqa: B902 -- one line and a result, never a traceback
+            self.get_logger().error(f'configure failed: {exc}')
+            return FAILURE
+        self._config = config
+        self._writer = BatchWriter(store, config.commit_interval_s, config.commit_max_rows,
+                                   config.queue_max_rows)
+        self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self._state = 'inactive'
+        self.get_logger().info(f'configured: storing into {config.url}')
+        return SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Subscribe to the topics (and start looking for new ones, with ``discover``)."""
+        config = self._config
+        try:
+            for topic in config.topics:
+                self._follow(topic, IMU_TYPE)
+            for topic in config.temperature_topics:
+                self._follow(topic, 'sensor_msgs/msg/Temperature')
+            if config.discover:
+                self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+                self._discover()
+        except Exception as exc:    # noqa: B902
+            self.get_logger().error(f'activate failed: {exc}')
+            self._unsubscribe()
+            return FAILURE
+        self._state = 'active'
+        self._rate.restart(time.monotonic(), self._writer.stored)
+        self.get_logger().info(f'active: storing {", ".join(sorted(self._subs))}'
+                               + (f' and topics matching {", ".join(config.discover)}'
+                                  if config.discover else ''))
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Unsubscribe, then commit everything received."""
+        self._unsubscribe()
+        self._state = 'inactive'
+        left = self._writer.flush(self._config.flush_timeout_s)
+        stats = self._writer.stats()
+        if left:
+            self.get_logger().warning(f'inactive: {left} rows still wait for the database '
+                                      f'({stats.last_error}); they are kept')
+        else:
+            self.get_logger().info(f'inactive ({stats.stored} rows stored, {stats.duplicates} '
+                                   f'duplicates skipped, {stats.dropped} dropped)')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Commit what is queued and close the database."""
+        self._state = 'unconfigured'
+        return SUCCESS if self._released('cleanup') else ERROR
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Unsubscribe, commit what is queued and close the database, from whichever state."""
+        self._state = 'finalized'
+        return SUCCESS if self._released('shutdown') else FAILURE
+
+    def release(self) -> None:
+        """Unsubscribe, commit what is queued, close the database; safe in any state."""
+        self._unsubscribe()
+        timer, self._diagnostics_timer = self._diagnostics_timer, None
+        if timer is not None:
+            self.destroy_timer(timer)
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            lost = writer.close(self._config.flush_timeout_s)
+            stats = writer.stats()
+            if lost:
+                self.get_logger().error(
+                    f'{lost} rows could not be committed and are lost ({stats.last_error})')
+            else:
+                self.get_logger().info(f'closed {self._config.url} ({stats.stored} rows stored)')
+
+    @property
+    def writer(self) -> Optional[BatchWriter]:
+        """Return the batch writer while configured (for tests)."""
+        return self._writer
+
+    @property
+    def streams(self) -> List[str]:
+        """Return the topics followed now."""
+        return sorted(self._subs)
+
+    # -- subscriptions (executor thread) ------------------------------------------------------
+    def _follow(self, topic: str, kind: str) -> None:
+        temperature = kind != IMU_TYPE
+        msg_type, to_row = (Temperature, temperature_row) if temperature else (Imu, imu_row)
+        reliability = ReliabilityPolicy.BEST_EFFORT \
+            if self._config.reliability == 'best_effort' else ReliabilityPolicy.RELIABLE
+        qos = QoSProfile(depth=self._config.depth, reliability=reliability)
+        holder = []
+        put, now_ns = self._writer.put, time.time_ns
+
+        def on_message(data: bytes) -> None:
+            # The executor took one message; take the rest that wait, in this one wake-up.
+            handle = holder[0].handle
+            name = holder[0].topic_name
+            while data is not None:
+                try:
+                    put(to_row(name, data, now_ns()), temperature)
+                except BadMessage:
+                    self._bad += 1
+                with handle:
+                    taken = handle.take_message(msg_type, True)
+                data = taken[0] if taken is not None else None
+
+        def on_incompatible(event) -> None:
+            self._incompatible += 1
+            self.get_logger().warning(
+                f'{topic}: a publisher offers QoS this subscription cannot take '
+                f'({event.last_policy_kind.name}); with qos.reliability {self._config.reliability}'
+                ' its messages are not stored', throttle_duration_sec=10.0)
+
+        sub = self.create_subscription(
+            msg_type, topic, on_message, qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=on_incompatible))
+        holder.append(sub)
+        self._subs[sub.topic_name] = sub
+
+    def _discover(self) -> None:
+        for topic, kind in discovered(self.get_topic_names_and_types(), self._config.discover,
+                                      self._subs):
+            self._follow(topic, kind)
+            self.get_logger().info(f'following {topic}')
+
+    def _unsubscribe(self) -> None:
+        while self._subs:
+            _, sub = self._subs.popitem()
+            self.destroy_subscription(sub)
+        timer, self._discovery_timer = self._discovery_timer, None
+        if timer is not None:
+            self.destroy_timer(timer)
+
+    # -- diagnostics ---------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        writer = self._writer
+        if writer is None:
+            return
+        stats = writer.stats()
+        rate = self._rate.tick(time.monotonic(), stats.stored, self._state == 'active')
+        level, message, values = writer_status(stats, self._state, rate, len(self._subs),
+                                               self._config, self._incompatible, self._bad)
+        status = DiagnosticStatus(
+            level=bytes([level]), name=f'{self.get_name()}: database', message=message,
+            hardware_id=self._config.hardware_id or str(self._config.url),
+            values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        self._diag_pub.publish(DiagnosticArray(
+            header=Header(stamp=self.get_clock().now().to_msg()), status=[status]))
+
+
+def main(args=None) -> int:
+    """Run the writer until SIGINT or SIGTERM, commit what it received, then exit 0."""
+    return run_node(DatabaseWriterNode, args, autostart,
+                    stopping='stopping: committing what was received')
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,443 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The database writer as users run it: its own process, a real bridge, SQLite and PostgreSQL.
+
+Each test compares the database with what a subscription of its own received from the bridge:
+every sample there must be stored, with the same stamp and values, once.
+"""
+
+import os
+import signal
+import sqlite3
+import threading
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from harness import BridgeProcess, error_lines, MqttPublisher, reading_line, stamp_ns, wait_until
+from hypothesis import given, settings, strategies as st
+from imu_bridge.imu_rows import imu_row, temperature_row
+import pytest
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import Imu, Temperature
+
+WRITER = 'database_writer'
+BRIDGE = 'hardware_interface'
+FINITE = st.floats(allow_nan=False, allow_infinity=False)
+
+
+class Database:
+    """The test's database: an SQLite file in the test's directory, or the module's PostgreSQL."""
+
+    def __init__(self, kind: str, tmp_path, postgres=None, name: str = '') -> None:
+        self.kind = kind
+        if kind == 'sqlite':
+            self.path = tmp_path / 'imu.sqlite3'
+            self.url = f'sqlite://{self.path}'
+        else:
+            name = name or f'test_{os.getpid()}_{time.monotonic_ns()}'
+            postgres.psql(f'CREATE DATABASE {name} OWNER imu')
+            self.server, self.name = postgres, name
+            self.url = f'postgresql://imu@127.0.0.1:{postgres.port}/{name}'
+
+    def rows(self, sql: str) -> list:
+        if self.kind == 'sqlite':
+            if not self.path.exists():
+                return []
+            with sqlite3.connect(f'file:{self.path}?mode=ro', uri=True) as db:
+                try:
+                    return db.execute(sql).fetchall()
+                except sqlite3.OperationalError:
+                    return []           # no schema yet
+        return self.server.rows(sql, self.name)
+
+    def count(self, where: str = 'ax >= 0') -> int:
+        return self.rows(f'SELECT count(*) FROM imu WHERE {where}')[0][0]
+
+
+@pytest.fixture(params=['sqlite', 'postgresql'])
+def database(request, tmp_path):
+    if request.param == 'sqlite':
+        return Database('sqlite', tmp_path)
+    return Database('postgresql', tmp_path, request.getfixturevalue('postgres'))
+
+
+@pytest.fixture
+def sqlite_db(tmp_path):
+    return Database('sqlite', tmp_path)
+
+
+class Writer(BridgeProcess):
+    """``db_writer`` in a process of its own."""
+
+    def __init__(self, ros, url: str, **params) -> None:
+        args = ['-p', f'database.url:={url}']
+        for key, value in params.items():
+            args += ['-p', f'{key.replace("__", ".")}:={value}']
+        super().__init__(ros.env, *args, module='imu_bridge.db_writer')
+        self.ros = ros
+
+    def to_active(self) -> None:
+        assert self.ros.change_state(WRITER, 'configure', timeout=30), self.output
+        assert self.ros.change_state(WRITER, 'activate'), self.output
+
+
+@pytest.fixture
+def writers():
+    made = []
+    yield made
+    for writer in made:
+        writer.end()
+
+
+class Timed:
+    """A subscription of the test's own that keeps each message with when it arrived."""
+
+    def __init__(self, ros, topic: str = 'imu_data') -> None:
+        self.items = []
+        ros.client.create_subscription(
+            Imu, topic, lambda msg: self.items.append((time.monotonic(), msg)),
+            QoSProfile(depth=1000))
+
+    def rows(self, since: float = 0.0) -> list:
+        """Return what a row holds of each message that arrived since ``since`` (ax >= 0)."""
+        return sorted((stamp_ns(m), m.header.frame_id, m.linear_acceleration.x,
+                       m.linear_acceleration.y, m.linear_acceleration.z, m.angular_velocity.x,
+                       m.angular_velocity.y, m.angular_velocity.z)
+                      for t, m in self.items if t >= since and m.linear_acceleration.x >= 0)
+
+
+def stored(db: Database, stream: str = '/imu_data') -> list:
+    return sorted(db.rows('SELECT stamp_ns, frame_id, ax, ay, az, gx, gy, gz FROM imu '
+                          f"WHERE stream = '{stream}' AND ax >= 0"))
+
+
+def bridge_to_active(ros, make_bridge, device, **params):
+    bridge = make_bridge(serial__port=device.link, **params)
+    assert ros.change_state(BRIDGE, 'configure') and ros.change_state(BRIDGE, 'activate')
+    return bridge
+
+
+def connect(device, db: Database, timeout: float = 20.0) -> None:
+    """Probe the writer through the bridge until a probe is stored (its subscription matched)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        device.write(reading_line(-1) + b'\n')
+        if wait_until(lambda: db.count('ax < 0') > 0, 0.3):
+            return
+    raise AssertionError('the writer stored no probe')
+
+
+def diagnostics(ros):
+    """Return a function giving the writer's latest diagnostic values (waits for one)."""
+    latest = {}
+
+    def keep(msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == f'{WRITER}: database':
+                latest.update({kv.key: kv.value for kv in status.values},
+                              _level=status.level, _message=status.message)
+
+    ros.client.create_subscription(DiagnosticArray, '/diagnostics', keep, 10)
+    return lambda: dict(latest)
+
+
+class Feeder:
+    """A board sending ``reading_line(i)`` at 100 Hz on a thread, until stopped."""
+
+    def __init__(self, device) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(device,), name='feeder')
+        self._thread.start()
+
+    def _run(self, device) -> None:
+        i = 0
+        while not self._stop.wait(0.01):
+            device.write(reading_line(i) + b'\n')
+            i += 1
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def send_lines(device, first: int, count: int, rate_hz: float = 0.0) -> None:
+    for i in range(first, first + count):
+        device.write(reading_line(i) + b'\n')
+        if rate_hz:
+            time.sleep(1.0 / rate_hz)
+
+
+# -- what it stores ----------------------------------------------------------------------------
+def test_every_sample_is_stored_with_its_exact_stamp_and_values(ros, make_bridge, device,
+                                                                database, writers):
+    timed = Timed(ros)
+    writers.append(Writer(ros, database.url))
+    writers[0].to_active()
+    bridge_to_active(ros, make_bridge, device)
+    connect(device, database)
+    send_lines(device, 0, 500, rate_hz=1000)
+    assert wait_until(lambda: database.count() == 500, 15), database.count()
+    assert wait_until(lambda: len(timed.rows()) == 500, 5)
+    assert stored(database) == timed.rows()
+    temperatures = database.rows('SELECT count(*), min(celsius), max(celsius) FROM temperature '
+                                 "WHERE stream = '/temperature'")
+    assert temperatures[0][0] > 0 and temperatures[0][1:] == (30.0, 30.0)
+    assert writers[0].end() == 0
+    assert not error_lines(writers[0].output), writers[0].output
+
+
+def test_a_fleet_is_discovered_while_it_runs(ros, make_bridge, broker, sqlite_db, writers):
+    writers.append(Writer(ros, sqlite_db.url, topics='[""]', temperature_topics='[""]',
+                          discover='["/*/imu_data", "/*/temperature"]'))
+    writers[0].to_active()
+    make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port,
+                mqtt__client_id='fleet-bridge', mqtt__topic='esp32/+/imu')
+    assert ros.change_state(BRIDGE, 'configure') and ros.change_state(BRIDGE, 'activate')
+    for device in ('imu01', 'imu02', 'imu03'):         # one after the other, mid-run
+        board = MqttPublisher(broker.port, f'esp32/{device}/imu')
+        for i in range(300):                            # 3 s at 100 Hz
+            board.send(reading_line(i), wait=False)
+            time.sleep(0.01)
+        board.close()
+    assert wait_until(lambda: sqlite_db.count('ax = 299') == 3, 5)
+    streams = {row[0]: row[1:] for row in sqlite_db.rows(
+        'SELECT stream, count(*), min(ax), max(ax) FROM imu GROUP BY stream')}
+    assert sorted(streams) == ['/imu01/imu_data', '/imu02/imu_data', '/imu03/imu_data']
+    for device, (count, low, high) in streams.items():
+        # Picked up within 2 s of the device's first sample (200 samples at 100 Hz), and every
+        # sample after that stored.
+        assert high == 299 and low <= 200 and count == 300 - low, (device, streams)
+    temps = [r[0] for r in sqlite_db.rows('SELECT DISTINCT stream FROM temperature')]
+    assert sorted(temps) == ['/imu01/temperature', '/imu02/temperature', '/imu03/temperature']
+    assert 'following /imu03/imu_data' in writers[0].output
+
+
+def test_a_sample_that_arrives_twice_is_stored_once(ros, sqlite_db, writers):
+    writers.append(Writer(ros, sqlite_db.url, commit__interval_s=0.05))
+    writers[0].to_active()
+    diag = diagnostics(ros)
+    pub = ros.client.create_publisher(Imu, 'imu_data', 10)
+    msg = Imu()
+    msg.header.frame_id = 'imu_link'
+    msg.orientation_covariance[0] = -1.0
+    deadline = time.monotonic() + 20
+    while sqlite_db.count('stamp_ns = 1') == 0 and time.monotonic() < deadline:
+        msg.header.stamp.nanosec = 1                    # the probe: the same sample each time
+        pub.publish(msg)
+        time.sleep(0.2)
+    for i in range(2, 102):
+        msg.header.stamp.nanosec = i
+        msg.linear_acceleration.x = float(i)
+        pub.publish(msg)
+        pub.publish(msg)                                # a redelivery, say
+    assert wait_until(lambda: sqlite_db.count('stamp_ns > 1') == 100, 10)
+    assert wait_until(lambda: int(diag().get('duplicates skipped', 0)) >= 100, 5), diag()
+    assert sqlite_db.rows('SELECT count(*), count(DISTINCT stamp_ns) FROM imu') == \
+        [(101, 101)]
+
+
+# -- what a stop costs -------------------------------------------------------------------------
+@pytest.mark.parametrize('how', ['SIGINT', 'SIGTERM', 'deactivate', 'shutdown'])
+def test_a_stop_loses_nothing_received(ros, make_bridge, device, sqlite_db, writers, how):
+    # The interval is far longer than the test: only the stop itself can have committed.
+    timed = Timed(ros)
+    writers.append(Writer(ros, sqlite_db.url, commit__interval_s=60.0, commit__max_rows=100000,
+                          temperature_topics='[""]'))
+    writer = writers[0]
+    writer.to_active()
+    diag = diagnostics(ros)
+    bridge_to_active(ros, make_bridge, device)
+    deadline = time.monotonic() + 20        # the probes: until the writer has received one
+    while not int(diag().get('rows received', 0)) and time.monotonic() < deadline:
+        device.write(reading_line(-1) + b'\n')
+        time.sleep(0.3)
+    send_lines(device, 0, 400, rate_hz=2000)
+    assert wait_until(lambda: len(timed.rows()) == 400, 10)
+    received = len([1 for _, m in timed.items])
+    assert wait_until(lambda: int(diag().get('rows received', 0)) >= received, 10), diag()
+    assert sqlite_db.count() == 0
+    if how in ('SIGINT', 'SIGTERM'):
+        assert writer.end(getattr(signal, how)) == 0, writer.output
+    elif how == 'deactivate':
+        assert ros.change_state(WRITER, 'deactivate', timeout=30), writer.output
+    else:
+        assert ros.change_state(WRITER, 'shutdown', timeout=30), writer.output
+    assert stored(sqlite_db) == timed.rows()
+    with sqlite3.connect(str(sqlite_db.path)) as db:
+        assert db.execute('PRAGMA integrity_check').fetchone()[0] == 'ok'
+
+
+def test_sigkill_loses_at_most_the_commit_interval(ros, make_bridge, device, database,
+                                                   writers):
+    interval = 0.25
+    timed = Timed(ros)
+    writers.append(Writer(ros, database.url, commit__interval_s=interval))
+    writer = writers[0]
+    writer.to_active()
+    bridge_to_active(ros, make_bridge, device)
+    connect(device, database)
+    feeder = Feeder(device)
+    time.sleep(3.0)
+    writer.proc.kill()
+    killed = time.monotonic()
+    writer.proc.wait(timeout=10)
+    feeder.stop()
+    if database.kind == 'sqlite':
+        with sqlite3.connect(str(database.path)) as db:
+            assert db.execute('PRAGMA integrity_check').fetchone()[0] == 'ok'
+    have = set(stored(database))
+    sent = timed.rows()
+    assert len(sent) > 250
+    missing = [row for row in sent if row not in have]
+    # Everything that reached the writer more than one interval before the kill (plus the time
+    # a message takes from the test's subscription to the writer's) is there.
+    settled = set(timed.rows(0.0)) - set(timed.rows(killed - interval - 0.15))
+    assert not [row for row in missing if row in settled], (len(missing), len(sent))
+    assert len(missing) <= (interval + 0.15) * 100 + 5, len(missing)
+    assert len(have) == len(set(have))
+
+
+# -- the database away or slow -----------------------------------------------------------------
+def test_postgres_restarts_during_a_stream_lose_nothing(ros, make_bridge, device, postgres,
+                                                        tmp_path, writers):
+    db = Database('postgresql', tmp_path, postgres)
+    timed = Timed(ros)
+    writers.append(Writer(ros, db.url, commit__interval_s=0.1))
+    writers[0].to_active()
+    diag = diagnostics(ros)
+    bridge_to_active(ros, make_bridge, device)
+    connect(device, db)
+    feeder = Feeder(device)
+    for _ in range(3):                  # 3 restarts within 15 s, each 1 s down
+        time.sleep(2.0)
+        postgres.restart(down_s=1.0)
+        assert wait_until(lambda: int(diag().get('database errors', 0)) > 0, 5), diag()
+    time.sleep(2.0)
+    feeder.stop()
+    assert wait_until(lambda: len(stored(db)) >= len(timed.rows()), 20), diag()
+    assert stored(db) == timed.rows()
+    assert int(diag()['rows dropped (queue full)']) == 0
+
+
+def test_a_locked_file_is_waited_out_and_a_full_queue_counted(ros, make_bridge, device,
+                                                              sqlite_db, writers):
+    timed = Timed(ros)
+    writers.append(Writer(ros, sqlite_db.url, commit__interval_s=0.05, queue__max_rows=300,
+                          temperature_topics='[""]'))
+    writers[0].to_active()
+    diag = diagnostics(ros)
+    bridge_to_active(ros, make_bridge, device)
+    connect(device, sqlite_db)
+    other = sqlite3.connect(str(sqlite_db.path), isolation_level=None)
+    assert wait_until(lambda: diag().get('queue depth') == '0', 5), diag()
+    other.execute('BEGIN EXCLUSIVE')                # another program holds the file
+    send_lines(device, 0, 200, rate_hz=500)
+    assert wait_until(lambda: int(diag().get('database errors', 0)) > 0, 5), diag()
+    assert wait_until(lambda: diag().get('queue depth') == '200', 5), diag()
+    assert 'locked' in diag()['last database error']
+    other.execute('ROLLBACK')
+    assert wait_until(lambda: sqlite_db.count() == 200, 10), diag()
+    assert stored(sqlite_db) == timed.rows()          # waited out: nothing lost
+    assert wait_until(lambda: diag().get('queue depth') == '0', 5), diag()
+    other.execute('BEGIN EXCLUSIVE')
+    send_lines(device, 200, 500, rate_hz=500)         # 500 more than queue.max_rows holds
+    assert wait_until(lambda: diag().get('rows dropped (queue full)') == '200', 10), diag()
+    assert diag()['queue depth'] == '300'
+    assert wait_until(lambda: 'dropped' in diag()['_message'], 5), diag()
+    assert diag()['_level'] == b'\x02' and 'database unavailable' in diag()['_message']
+    other.execute('ROLLBACK')
+    other.close()
+    assert wait_until(lambda: sqlite_db.count() == 500, 10), diag()
+    # Those the queue took are stored; those beyond it are the ones counted.
+    assert [r[0] for r in sqlite_db.rows('SELECT ax FROM imu WHERE ax >= 0 ORDER BY ax')] == \
+        list(range(500))
+
+
+def test_a_database_it_cannot_write_fails_configure_with_the_reason(ros, tmp_path, writers):
+    newer = tmp_path / 'newer.sqlite3'
+    with sqlite3.connect(str(newer)) as db:
+        db.executescript('CREATE TABLE imu_bridge_schema (version integer);'
+                         'INSERT INTO imu_bridge_schema VALUES (2);')
+    for url, words in ((f'sqlite://{newer}', 'schema version 2; this writer knows version 1'),
+                       ('mysql://localhost/imu', 'must start with sqlite:// or postgresql://')):
+        writer = Writer(ros, url)
+        writers.append(writer)
+        assert not ros.change_state(WRITER, 'configure', timeout=30)
+        assert ros.get_state(WRITER) == 'unconfigured'
+        assert writer.end() == 0
+        errors = error_lines(writer.output)
+        assert len(errors) == 1 and 'configure failed' in errors[0] and words in errors[0], \
+            writer.output
+
+
+def test_a_password_is_read_from_its_file_and_shown_nowhere(ros, postgres, tmp_path, writers):
+    secret = tmp_path / 'pg-password'
+    secret.write_text('s3cret-pw\n')
+    url = f'postgresql://secret@127.0.0.1:{postgres.port}/other'
+    writers.append(Writer(ros, url, database__password_file=str(secret)))
+    writers[0].to_active()
+    diag = diagnostics(ros)
+    assert wait_until(lambda: 'database' in diag(), 5)
+    assert diag()['database'] == url
+    names = ros.client.get_node_names_and_namespaces()
+    assert (WRITER, '/') in names
+    from rcl_interfaces.srv import ListParameters, GetParameters
+    listed = ros._call(ListParameters, f'/{WRITER}/list_parameters',
+                       ListParameters.Request(), 10)
+    got = ros._call(GetParameters, f'/{WRITER}/get_parameters',
+                    GetParameters.Request(names=list(listed.result.names)), 10)
+    assert 's3cret-pw' not in str(got.values) and 's3cret-pw' not in str(diag())
+    writers[0].end()
+    assert 's3cret-pw' not in writers[0].output
+    assert ('configured: storing into ' + url) in writers[0].output
+
+
+def test_a_best_effort_publisher_is_reported_not_silent(ros, sqlite_db, writers):
+    writers.append(Writer(ros, sqlite_db.url))
+    writers[0].to_active()
+    diag = diagnostics(ros)
+    ros.client.create_publisher(Imu, 'imu_data', QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    assert wait_until(lambda: int(diag().get('incompatible QoS', 0)) > 0, 10), diag()
+    assert wait_until(lambda: 'a publisher offers QoS this subscription cannot take'
+                      in writers[0].output, 5)
+    assert 'RELIABILITY' in writers[0].output
+
+
+# -- the rows read from the bytes --------------------------------------------------------------
+@settings(max_examples=150, deadline=None)
+@given(frame=st.text(st.characters(exclude_characters='\x00'), max_size=17),
+       sec=st.integers(-2**31, 2**31 - 1), nanosec=st.integers(0, 999_999_999),
+       values=st.lists(FINITE, min_size=10, max_size=10), orientation_known=st.booleans())
+def test_rows_read_from_the_bytes_match_rclpy(frame, sec, nanosec, values, orientation_known):
+    msg = Imu()
+    msg.header.frame_id = frame
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    (msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z,
+     msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z) = values[:6]
+    q = msg.orientation
+    q.x, q.y, q.z, q.w = values[6:]
+    msg.orientation_covariance[0] = 0.01 if orientation_known else -1.0
+    msg.angular_velocity_covariance[4] = 7.0          # covariances are not columns: ignored
+    row = imu_row('/s', serialize_message(msg), 5)
+    want_q = tuple(values[6:]) if orientation_known else (None,) * 4
+    assert row == ('/s', sec * 1_000_000_000 + nanosec, frame, *values[:6], *want_q, 5)
+    temp = Temperature(temperature=values[0], variance=abs(values[1]))
+    temp.header.frame_id = frame
+    temp.header.stamp.sec, temp.header.stamp.nanosec = sec, nanosec
+    assert temperature_row('/t', serialize_message(temp), 6) == \
+        ('/t', sec * 1_000_000_000 + nanosec, frame, values[0], abs(values[1]), 6)

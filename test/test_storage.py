@@ -1,0 +1,320 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""The storage back ends and the batch writer, on a real SQLite file and a real PostgreSQL."""
+
+import math
+import os
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+
+from harness import REPO, wait_until
+from hypothesis import given, HealthCheck, settings, strategies as st
+from imu_bridge.batch_writer import BatchWriter
+from imu_bridge.storage import (DatabaseUrl, IMU_COLUMNS, open_store, parse_url, redact,
+                                SCHEMA_VERSION, SchemaError, StoreError)
+import pytest
+
+FINITE = st.floats(allow_nan=False, allow_infinity=False)
+
+
+def imu(i: int, stream: str = '/imu_data', value: float = 0.5) -> tuple:
+    """Return an Imu row whose stamp is ``i`` ns and accel.x is ``i`` (a sequence number)."""
+    return (stream, i, 'imu_link', float(i), value, 9.8, 0.1, 0.2, 0.3,
+            None, None, None, None, i + 1000)
+
+
+def sqlite_rows(path, table: str = 'imu'):
+    with sqlite3.connect(str(path)) as db:
+        return db.execute(f'SELECT * FROM {table} ORDER BY stream, stamp_ns').fetchall()
+
+
+# -- URLs --------------------------------------------------------------------------------------
+def test_urls_parse_and_print_without_a_password(tmp_path):
+    assert parse_url('sqlite:///var/lib/imu.db') == DatabaseUrl('sqlite', path='/var/lib/imu.db')
+    assert parse_url('sqlite:////var/lib/imu.db').path == '/var/lib/imu.db'
+    assert parse_url('sqlite://data/imu.db').path == 'data/imu.db'
+    assert parse_url('', default_sqlite=str(tmp_path / 'x.db')).path == str(tmp_path / 'x.db')
+    pg = parse_url('postgresql://robot@db.local:5433/fleet')
+    assert (pg.kind, pg.user, pg.host, pg.port, pg.dbname) == \
+        ('postgresql', 'robot', 'db.local', 5433, 'fleet')
+    assert str(pg) == 'postgresql://robot@db.local:5433/fleet'
+    assert str(parse_url('postgres://h/d')) == 'postgresql://h:5432/d'
+    for bad, words in (('mysql://h/d', 'must start with'), ('postgresql://h', 'names no database'),
+                       ('sqlite://', 'names no file'),
+                       ('postgresql://u:hunter2@h/d', 'password_file')):
+        with pytest.raises(ValueError, match=words) as raised:
+            parse_url(bad)
+        assert 'hunter2' not in str(raised.value)
+
+
+@given(st.text(alphabet='ABCDEFGHIJKLMNOPQRSTUVWXYZ!$&()*+,;=~-_.', min_size=1, max_size=20))
+def test_a_password_never_survives_redaction(password):
+    url = f'postgresql://user:{password}@host:5432/db'     # the rest has no capital letter
+    assert redact(url) == 'postgresql://user:***@host:5432/db'
+    with pytest.raises(ValueError) as raised:
+        parse_url(url)
+    assert f':{password}@' not in str(raised.value)
+
+
+# -- SQLite ------------------------------------------------------------------------------------
+def test_sqlite_stores_exact_values_once_in_wal_mode(tmp_path):
+    url = parse_url(f'sqlite://{tmp_path}/a/b/imu.db')      # directories are made
+    store = open_store(url)
+    rows = [imu(i) for i in range(500)]
+    assert store.write(rows, [('/temperature', 1, 'imu_link', 41.01, 0.0, 5)]) == 501
+    assert store.write(rows[100:200] + [imu(500)]) == 1      # a batch again: stored once
+    store.close()
+    assert sqlite_rows(url.path) == sorted(rows + [imu(500)])
+    assert sqlite_rows(url.path, 'temperature') == [('/temperature', 1, 'imu_link', 41.01, 0.0,
+                                                     5)]
+    with sqlite3.connect(url.path) as db:
+        assert db.execute('PRAGMA journal_mode').fetchone()[0] == 'wal'
+        assert db.execute('SELECT version FROM imu_bridge_schema').fetchall() == \
+            [(SCHEMA_VERSION,)]
+        plan = ' '.join(str(r) for r in db.execute(
+            'EXPLAIN QUERY PLAN SELECT * FROM imu WHERE stream = ? AND stamp_ns BETWEEN ? AND ?',
+            ('/imu_data', 10, 20)))
+    assert 'PRIMARY KEY' in plan or 'INDEX' in plan, plan      # a range over the key, no scan
+
+
+@settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(values=st.lists(st.tuples(st.integers(-2**63, 2**63 - 1), FINITE, FINITE,
+                                 st.one_of(st.none(), FINITE)), min_size=1, max_size=40))
+def test_sqlite_gives_back_every_value_bit_for_bit(tmp_path, values):
+    path = tmp_path / f'h{abs(hash(str(values)))}.db'
+    store = open_store(parse_url(f'sqlite://{path}'))
+    rows = {}
+    for stamp, a, g, q in values:
+        rows.setdefault(stamp, ('/s', stamp, 'f', a, -a, 0.0, g, 0.0, -g,
+                                q, q, q, q, 7))
+    store.write(list(rows.values()))
+    store.close()
+    assert sqlite_rows(path) == sorted(rows.values())
+
+
+def test_sqlite_written_while_another_process_reads(tmp_path):
+    path = tmp_path / 'imu.db'
+    store = open_store(parse_url(f'sqlite://{path}'))
+    store.write([imu(0)])
+    reader = subprocess.Popen(
+        [sys.executable, '-c', 'import sqlite3, sys, time\n'
+         'db = sqlite3.connect(sys.argv[1])\n'
+         'db.execute("BEGIN"); n = db.execute("SELECT count(*) FROM imu").fetchone()[0]\n'
+         'print(n, flush=True); time.sleep(2)\n'
+         'print(db.execute("SELECT count(*) FROM imu").fetchone()[0], flush=True)',
+         str(path)], stdout=subprocess.PIPE, text=True)
+    first = reader.stdout.readline().strip()
+    started = time.monotonic()
+    for i in range(1, 50):                   # a reader holding a snapshot does not block writes
+        store.write([imu(i)])
+    assert time.monotonic() - started < 1.5
+    out, _ = reader.communicate(timeout=10)
+    assert (first, out.strip()) == ('1', '1')    # its snapshot stayed consistent
+    store.close()
+    assert len(sqlite_rows(path)) == 50
+
+
+def test_sqlite_locked_by_another_writer_fails_whole_then_succeeds(tmp_path):
+    path = tmp_path / 'imu.db'
+    store = open_store(parse_url(f'sqlite://{path}'))
+    other = sqlite3.connect(str(path), isolation_level=None)
+    other.execute('BEGIN EXCLUSIVE')
+    with pytest.raises(StoreError, match='locked'):
+        store.write([imu(1), imu(2)])
+    other.execute('ROLLBACK')
+    other.close()
+    assert store.write([imu(1), imu(2)]) == 2
+    store.close()
+
+
+def test_a_read_only_sqlite_file_is_refused_at_open(tmp_path):
+    # As root, permissions do not bind: the open runs without the capabilities that override
+    # them, as test_configure_failures does for the serial device.
+    path = tmp_path / 'imu.db'
+    open_store(parse_url(f'sqlite://{path}')).close()
+    os.chmod(path, 0o444)
+    code = ('import sys\nfrom imu_bridge.storage import open_store, parse_url, StoreError\n'
+            'try:\n    open_store(parse_url(sys.argv[1])).write([])\n'
+            '    s = open_store(parse_url(sys.argv[1]))\n'
+            '    s.write([("/s", 1, "f", 0., 0., 0., 0., 0., 0., None, None, None, None, 1)])\n'
+            'except StoreError as exc:\n    print("refused:", exc)\n')
+    out = subprocess.run(['setpriv', '--bounding-set', '-dac_override,-dac_read_search', '--',
+                          sys.executable, '-c', code, f'sqlite://{path}'], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert 'refused:' in out.stdout and 'readonly' in out.stdout.replace('read-only',
+                                                                         'readonly'), \
+        out.stdout + out.stderr
+
+
+def test_sqlite_of_another_schema_is_refused(tmp_path):
+    newer = tmp_path / 'newer.db'
+    open_store(parse_url(f'sqlite://{newer}')).close()
+    with sqlite3.connect(str(newer)) as db:
+        db.execute('UPDATE imu_bridge_schema SET version = 99')
+    with pytest.raises(SchemaError, match='schema version 99; this writer knows version 1'):
+        open_store(parse_url(f'sqlite://{newer}'))
+    foreign = tmp_path / 'foreign.db'
+    with sqlite3.connect(str(foreign)) as db:
+        db.execute('CREATE TABLE imu (t REAL)')
+    with pytest.raises(SchemaError, match='did not create'):
+        open_store(parse_url(f'sqlite://{foreign}'))
+    with sqlite3.connect(str(foreign)) as db:         # and nothing was changed in it
+        assert [r[0] for r in db.execute('SELECT name FROM sqlite_master')] == ['imu']
+
+
+# -- PostgreSQL --------------------------------------------------------------------------------
+def test_postgres_stores_exact_values_once(postgres):
+    store = open_store(parse_url(postgres.url))
+    rows = [imu(i, '/pg_exact', value=math.pi) for i in range(2000)]
+    rows[5] = rows[5][:9] + (0.0, 0.0, 0.7071067811865476, 0.7071067811865476) + rows[5][13:]
+    assert store.write(rows, [('/temperature', 3, 'imu_link', -40.5, 0.25, 9)]) == 2001
+    assert store.write(rows[:10]) == 0
+    store.close()
+    assert postgres.rows("SELECT * FROM imu WHERE stream = '/pg_exact' ORDER BY stamp_ns") == \
+        rows
+    assert postgres.rows('SELECT * FROM temperature') == \
+        [('/temperature', 3, 'imu_link', -40.5, 0.25, 9)]
+
+
+def test_postgres_survives_a_restart_and_authenticates_from_a_password(postgres):
+    store = open_store(parse_url(postgres.url))
+    store.write([imu(1, '/pg_restart')])
+    postgres.restart()
+    with pytest.raises(StoreError):
+        store.write([imu(2, '/pg_restart')])     # the connection it had is gone ...
+    assert store.write([imu(2, '/pg_restart')]) == 1     # ... the next write reconnects
+    store.close()
+    secret = parse_url(f'postgresql://secret@127.0.0.1:{postgres.port}/other')
+    with pytest.raises(StoreError, match='password authentication failed') as raised:
+        open_store(secret, password='wrong-pw')
+    assert 'wrong-pw' not in str(raised.value)
+    open_store(secret, password='s3cret-pw').close()
+
+
+def test_postgres_of_another_schema_is_refused(postgres):
+    postgres.psql('CREATE DATABASE newer OWNER imu')
+    url = parse_url(postgres.url.rsplit('/', 1)[0] + '/newer')
+    open_store(url).close()
+    postgres.psql('UPDATE imu_bridge_schema SET version = 2', 'newer')
+    with pytest.raises(SchemaError, match='schema version 2'):
+        open_store(url)
+
+
+# -- the batch writer --------------------------------------------------------------------------
+def test_rows_are_committed_within_the_interval_and_at_max_rows(tmp_path):
+    path = tmp_path / 'imu.db'
+    writer = BatchWriter(open_store(parse_url(f'sqlite://{path}')), interval_s=0.2,
+                         max_rows=100)
+    writer.put(imu(0))
+    put_at = time.monotonic()
+    assert wait_until(lambda: writer.stats().stored == 1, 3)
+    waited = time.monotonic() - put_at
+    assert 0.15 < waited, waited                   # not before the interval ...
+    for i in range(1, 101):
+        writer.put(imu(i))
+    assert wait_until(lambda: writer.stats().stored == 101, 3)   # ... at once at max_rows
+    assert writer.close() == 0
+    assert len(sqlite_rows(path)) == 101
+
+
+def test_a_locked_file_keeps_the_batch_queued_until_it_commits(tmp_path):
+    path = tmp_path / 'imu.db'
+    writer = BatchWriter(open_store(parse_url(f'sqlite://{path}')), interval_s=0.05,
+                         max_rows=50, queue_max_rows=10_000)
+    other = sqlite3.connect(str(path), isolation_level=None)
+    other.execute('BEGIN EXCLUSIVE')
+    for i in range(3000):
+        writer.put(imu(i))
+        if i % 100 == 0:
+            time.sleep(0.01)
+    assert wait_until(lambda: writer.stats().errors >= 3, 5)
+    stats = writer.stats()
+    assert stats.stored == 0 and stats.depth == 3000 and stats.dropped == 0
+    assert 'locked' in stats.last_error
+    other.execute('ROLLBACK')
+    other.close()
+    assert wait_until(lambda: writer.stats().stored == 3000, 10), writer.stats()
+    assert writer.close() == 0
+    assert [r[1] for r in sqlite_rows(path)] == list(range(3000))
+
+
+def test_a_full_queue_drops_and_counts_only_what_is_beyond_it(tmp_path):
+    path = tmp_path / 'imu.db'
+    writer = BatchWriter(open_store(parse_url(f'sqlite://{path}')), interval_s=0.05,
+                         queue_max_rows=500)
+    other = sqlite3.connect(str(path), isolation_level=None)
+    other.execute('BEGIN EXCLUSIVE')
+    accepted = [writer.put(imu(i)) for i in range(800)]
+    assert accepted == [True] * 500 + [False] * 300
+    assert writer.stats().dropped == 300
+    other.execute('ROLLBACK')
+    other.close()
+    assert writer.close() == 0
+    assert [r[1] for r in sqlite_rows(path)] == list(range(500))
+
+
+def test_close_commits_everything_queued_or_says_what_it_lost(tmp_path):
+    path = tmp_path / 'imu.db'
+    writer = BatchWriter(open_store(parse_url(f'sqlite://{path}')), interval_s=30.0)
+    for i in range(1234):
+        writer.put(imu(i))
+    assert writer.stats().stored == 0                  # the interval is far away
+    assert writer.close(timeout=10) == 0               # close does not wait for it
+    assert len(sqlite_rows(path)) == 1234
+    writer = BatchWriter(open_store(parse_url(f'sqlite://{path}')), interval_s=30.0)
+    other = sqlite3.connect(str(path), isolation_level=None)
+    other.execute('BEGIN EXCLUSIVE')
+    for i in range(2000, 2010):
+        writer.put(imu(i))
+    assert writer.close(timeout=0.5) == 10             # lost, and said so
+    other.execute('ROLLBACK')
+    other.close()
+    assert not [t for t in threading.enumerate() if t.name == 'db-commit']
+
+
+def test_postgres_restarts_lose_nothing_while_the_queue_holds(postgres):
+    writer = BatchWriter(open_store(parse_url(postgres.url)), interval_s=0.05)
+    stop = threading.Event()
+
+    def produce() -> None:
+        i = 0
+        while not stop.is_set():
+            writer.put(imu(i, '/pg_queue'))
+            i += 1
+            time.sleep(0.0005)
+        produce.count = i
+
+    thread = threading.Thread(target=produce)
+    thread.start()
+    for _ in range(3):
+        time.sleep(0.5)
+        postgres.restart(down_s=1.0)
+    time.sleep(0.5)
+    stop.set()
+    thread.join()
+    assert writer.close(timeout=20) == 0
+    stats = writer.stats()
+    assert stats.errors >= 3 and stats.dropped == 0, stats
+    assert postgres.rows('SELECT count(*), min(stamp_ns), max(stamp_ns) FROM imu '
+                         "WHERE stream = '/pg_queue'") == [(produce.count, 0, produce.count - 1)]
+
+
+def test_columns_are_the_documented_ones():
+    doc = (REPO / 'docs' / 'database.md').read_text()
+    for column in IMU_COLUMNS:
+        assert f'`{column}`' in doc, column

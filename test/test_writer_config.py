@@ -1,0 +1,98 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""The database writer's parameters and status, with plain values: no ROS, no node."""
+
+import dataclasses
+
+from harness import defaults_getter
+from hypothesis import given, strategies as st
+from imu_bridge.batch_writer import WriterStats
+from imu_bridge.config import ConfigError
+from imu_bridge.writer_config import (discovered, ERROR, IMU_TYPE, OK, TEMPERATURE_TYPE, WARN,
+                                      writer_config, WRITER_SPECS, writer_status)
+import pytest
+
+
+def getter(**overrides):
+    """Return a getter of the declared defaults, with ``a__b`` meaning ``a.b``."""
+    return defaults_getter(WRITER_SPECS, **overrides)
+
+
+def test_the_defaults_store_imu_data_into_a_file_under_ros_home(tmp_path):
+    config = writer_config(getter(), environ={'ROS_HOME': str(tmp_path)})
+    assert str(config.url) == f'sqlite://{tmp_path}/imu_bridge/imu.sqlite3'
+    assert (config.topics, config.temperature_topics, config.discover) == \
+        (('imu_data',), ('temperature',), ())
+    assert (config.commit_interval_s, config.synchronous, config.reliability) == \
+        (0.25, 'normal', 'reliable')
+    home = writer_config(getter(), environ={'HOME': str(tmp_path)})
+    assert str(home.url).endswith('/.ros/imu_bridge/imu.sqlite3')
+
+
+def test_a_password_comes_from_its_file_only(tmp_path):
+    secret = tmp_path / 'pw'
+    secret.write_text('hunter2\nignored\n')
+    config = writer_config(getter(database__url='postgresql://robot@db/imu',
+                                  database__password_file=str(secret)))
+    assert config.password == 'hunter2' and 'hunter2' not in str(config.url)
+    for overrides, words in (
+            ({'database__url': 'postgresql://robot:hunter2@db/imu'}, 'password_file'),
+            ({'database__url': 'postgresql://db/imu',
+              'database__password_file': str(tmp_path / 'none')}, 'cannot read'),
+            ({'database__url': f'sqlite://{tmp_path}/x.db',
+              'database__password_file': str(secret)}, 'SQLite takes no password'),
+            ({'topics': [''], 'discover': ['']}, 'nothing to store')):
+        with pytest.raises(ConfigError, match=words) as raised:
+            writer_config(getter(**overrides))
+        assert 'hunter2' not in str(raised.value)
+
+
+def test_discovery_follows_matching_imu_and_temperature_topics_once():
+    graph = [('/imu01/imu_data', [IMU_TYPE]), ('/imu01/temperature', [TEMPERATURE_TYPE]),
+             ('/imu02/imu_data', [IMU_TYPE]), ('/imu02/status', ['std_msgs/msg/String']),
+             ('/camera/imu_data', ['std_msgs/msg/String']), ('/imu_data', [IMU_TYPE])]
+    patterns = ('/*/imu_data', '/*/temperature')
+    assert discovered(graph, patterns, set()) == [
+        ('/imu01/imu_data', IMU_TYPE), ('/imu01/temperature', TEMPERATURE_TYPE),
+        ('/imu02/imu_data', IMU_TYPE)]
+    assert discovered(graph, patterns, {'/imu01/imu_data', '/imu01/temperature'}) == \
+        [('/imu02/imu_data', IMU_TYPE)]
+    assert discovered(graph, ('/imu0[2]/*',), set()) == [('/imu02/imu_data', IMU_TYPE)]
+
+
+STATS = WriterStats(received=10, stored=10, duplicates=0, dropped=0, depth=0, errors=0,
+                    last_error='', last_commit_age_s=0.1, commit_p99_s=0.001, age_p99_s=0.25)
+
+
+@given(dropped=st.integers(0, 10**6), errors=st.integers(0, 100),
+       depth=st.integers(0, 10**6), age=st.one_of(st.none(), st.floats(0, 1e4)))
+def test_the_status_says_what_is_wrong_first(dropped, errors, depth, age):
+    config = writer_config(getter(database__url='sqlite:///x.db'))
+    stats = dataclasses.replace(STATS, dropped=dropped, errors=errors, depth=depth,
+                                last_commit_age_s=age)
+    level, message, values = writer_status(stats, 'active', 40.0, 2, config)
+    stalled = depth and (age is None or age > 2 * 0.25 + 1.0)
+    assert values['rows dropped (queue full)'] == str(dropped)
+    assert values['database'] == 'sqlite:///x.db'
+    if stalled and errors:
+        assert level == ERROR and f'{depth} rows waiting' in message
+    elif dropped:
+        assert level == WARN and f'{dropped} rows dropped' in message
+    elif stalled:
+        assert level == WARN and 'behind' in message
+    else:
+        assert (level, message) == (OK, 'storing')
+    if dropped:
+        assert 'dropped' in message
