@@ -41,8 +41,8 @@ from .batch_writer import BatchWriter
 from .config import ConfigError
 from .diagnostics import RateMeter
 from .imu_rows import BadMessage, imu_row, temperature_row
-from .parameters import declare_all, refused_change
 from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
+from .parameters import declare_all, refused_change
 from .process import run_node
 from .storage import open_store
 from .writer_config import (discovered, IMU_TYPE, writer_config, WRITER_NODE_NAME,

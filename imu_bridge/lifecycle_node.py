@@ -39,8 +39,8 @@ from .fleet import Fleet
 from .gyro_bias_node import GyroBiasManager
 from .hardware_interface import HardwareInterface
 from .imu_stream import ImuStream, make_stream
-from .parameters import declare_all, qos_profile, refused_change
 from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
+from .parameters import declare_all, qos_profile, refused_change
 from .process import run_node
 
 NODE_NAME = 'hardware_interface'

@@ -13,8 +13,10 @@
 # limitations under the License.
 
 """
-What the package's lifecycle nodes share: one ``release()`` that frees everything, used by every
-transition that must, and transitions that log one line and return a result, never raise.
+What the package's lifecycle nodes share: a ``release()`` that frees everything.
+
+Every transition that must free what it holds uses it; transitions log one line and return a
+result, never raise.
 """
 
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
