@@ -20,9 +20,9 @@ unsubscribes and commits everything received; cleanup and shutdown also close th
 What the parameters mean is :mod:`imu_bridge.writer_config`; the queue and its commit thread are
 :mod:`imu_bridge.batch_writer`; the database is :mod:`imu_bridge.storage` (docs/database.md).
 
-The subscriptions are raw: a row is read from the CDR bytes (:mod:`imu_bridge.imu_rows`), and a
-callback takes every message waiting on its subscription, not only the one it was called with,
-so a burst costs one executor wake-up.
+The subscriptions are raw: a row is read from the CDR bytes (:mod:`imu_bridge.imu_rows`), on a
+receiver thread of its own (:mod:`imu_bridge.raw_receiver`) that takes every message waiting at
+each wake-up; the executor runs the transitions, timers, QoS events and services.
 """
 
 import sys
@@ -44,9 +44,11 @@ from .imu_rows import BadMessage, imu_row, temperature_row
 from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
 from .parameters import declare_all, refused_change
 from .process import run_node
+from .raw_receiver import RawReceiver
 from .storage import open_store
-from .writer_config import (discovered, IMU_TYPE, writer_config, WRITER_NODE_NAME,
-                            WRITER_PARAMETERS, WRITER_SPECS, writer_status, WriterConfig)
+from .writer_config import (discovered, IMU_TYPE, offers_enough, writer_config,
+                            WRITER_NODE_NAME, WRITER_PARAMETERS, WRITER_SPECS, writer_status,
+                            WriterConfig)
 
 DISCOVERY_PERIOD_S = 0.5
 
@@ -62,8 +64,10 @@ class DatabaseWriterNode(ManagedNode):
         self._subs: Dict[str, object] = {}          # topic -> subscription
         self._diagnostics_timer = None
         self._discovery_timer = None
+        self._receiver: Optional[RawReceiver] = None
         self._state = 'unconfigured'
-        self._incompatible = 0
+        self._incompatible = 0                      # publishers now whose QoS cannot match
+        self._warned = set()
         self._bad = 0
         self._rate = RateMeter()
         super().__init__(node_name, **kwargs)
@@ -95,6 +99,7 @@ class DatabaseWriterNode(ManagedNode):
         self._writer = BatchWriter(store, config.commit_interval_s, config.commit_max_rows,
                                    config.queue_max_rows)
         self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self._receiver = RawReceiver(self.context)
         self._state = 'inactive'
         self.get_logger().info(f'configured: storing into {config.url}')
         return SUCCESS
@@ -103,6 +108,7 @@ class DatabaseWriterNode(ManagedNode):
         """Subscribe to the topics (and start looking for new ones, with ``discover``)."""
         config = self._config
         try:
+            self._receiver.start()
             for topic in config.topics:
                 self._follow(topic, IMU_TYPE)
             for topic in config.temperature_topics:
@@ -148,6 +154,9 @@ class DatabaseWriterNode(ManagedNode):
     def release(self) -> None:
         """Unsubscribe, commit what is queued, close the database; safe in any state."""
         self._unsubscribe()
+        receiver, self._receiver = self._receiver, None
+        if receiver is not None:
+            receiver.destroy()
         timer, self._diagnostics_timer = self._diagnostics_timer, None
         if timer is not None:
             self.destroy_timer(timer)
@@ -171,41 +180,34 @@ class DatabaseWriterNode(ManagedNode):
         """Return the topics followed now."""
         return sorted(self._subs)
 
-    # -- subscriptions (executor thread) ------------------------------------------------------
+    # -- subscriptions (made on the executor thread, taken on the receiver's) ---------------
     def _follow(self, topic: str, kind: str) -> None:
         temperature = kind != IMU_TYPE
         msg_type, to_row = (Temperature, temperature_row) if temperature else (Imu, imu_row)
         reliability = ReliabilityPolicy.BEST_EFFORT \
             if self._config.reliability == 'best_effort' else ReliabilityPolicy.RELIABLE
         qos = QoSProfile(depth=self._config.depth, reliability=reliability)
-        holder = []
-        put, now_ns = self._writer.put, time.time_ns
 
-        def on_message(data: bytes) -> None:
-            # The executor took one message; take the rest that wait, in this one wake-up.
-            handle = holder[0].handle
-            name = holder[0].topic_name
-            while data is not None:
+        # No QoS event handlers: an rmw wakes the executor for every message of a subscription
+        # that has them. Incompatible publishers are looked for once a second instead.
+        sub = self.create_subscription(
+            msg_type, topic, lambda _: None, qos, raw=True, callback_group=self._receiver.group,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+        put, now_ns, name = self._writer.put, time.time_ns, sub.topic_name
+
+        def drain(handle) -> None:
+            # Every message waiting, in one wake-up of the receiver's thread.
+            while True:
+                taken = handle.take_message(msg_type, True)
+                if taken is None:
+                    return
                 try:
-                    put(to_row(name, data, now_ns()), temperature)
+                    put(to_row(name, taken[0], now_ns()), temperature)
                 except BadMessage:
                     self._bad += 1
-                with handle:
-                    taken = handle.take_message(msg_type, True)
-                data = taken[0] if taken is not None else None
 
-        def on_incompatible(event) -> None:
-            self._incompatible += 1
-            self.get_logger().warning(
-                f'{topic}: a publisher offers QoS this subscription cannot take '
-                f'({event.last_policy_kind.name}); with qos.reliability {self._config.reliability}'
-                ' its messages are not stored', throttle_duration_sec=10.0)
-
-        sub = self.create_subscription(
-            msg_type, topic, on_message, qos, raw=True,
-            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=on_incompatible))
-        holder.append(sub)
-        self._subs[sub.topic_name] = sub
+        self._subs[name] = sub
+        self._receiver.add(sub, drain)
 
     def _discover(self) -> None:
         for topic, kind in discovered(self.get_topic_names_and_types(), self._config.discover,
@@ -214,6 +216,8 @@ class DatabaseWriterNode(ManagedNode):
             self.get_logger().info(f'following {topic}')
 
     def _unsubscribe(self) -> None:
+        if self._receiver is not None:
+            self._receiver.stop()           # no message is taken after this
         while self._subs:
             _, sub = self._subs.popitem()
             self.destroy_subscription(sub)
@@ -222,10 +226,32 @@ class DatabaseWriterNode(ManagedNode):
             self.destroy_timer(timer)
 
     # -- diagnostics ---------------------------------------------------------------------------
+    def _check_publishers(self) -> None:
+        """Count (and name, once each) the publishers whose QoS the subscriptions cannot take."""
+        ours = self._config.reliability
+        count = 0
+        for topic in list(self._subs):
+            for info in self.get_publishers_info_by_topic(topic):
+                offered = 'best_effort' if info.qos_profile.reliability == \
+                    ReliabilityPolicy.BEST_EFFORT else 'reliable'
+                if not offers_enough(offered, ours):
+                    count += 1
+                    key = (topic, info.node_namespace, info.node_name)
+                    if key not in self._warned:
+                        self._warned.add(key)
+                        self.get_logger().warning(
+                            f'{topic}: publisher {info.node_namespace.rstrip("/")}/'
+                            f'{info.node_name} offers QoS this subscription cannot take '
+                            f'(RELIABILITY {offered}, qos.reliability {ours}): its messages are '
+                            'not stored')
+        self._incompatible = count
+
     def _publish_diagnostics(self) -> None:
         writer = self._writer
         if writer is None:
             return
+        if self._state == 'active':
+            self._check_publishers()
         stats = writer.stats()
         rate = self._rate.tick(time.monotonic(), stats.stored, self._state == 'active')
         level, message, values = writer_status(stats, self._state, rate, len(self._subs),

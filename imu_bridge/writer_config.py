@@ -149,6 +149,11 @@ def discovered(names_and_types, patterns: Tuple[str, ...],
     return found
 
 
+def offers_enough(offered: str, requested: str) -> bool:
+    """Return whether a publisher's reliability can be taken by a subscription's (DDS rule)."""
+    return offered == 'reliable' or requested == 'best_effort'
+
+
 def writer_status(stats: WriterStats, state: str, rows_per_s: float, streams: int,
                   config: WriterConfig, incompatible: int = 0,
                   bad_messages: int = 0) -> Tuple[int, str, Dict[str, str]]:

@@ -413,9 +413,12 @@ def test_a_best_effort_publisher_is_reported_not_silent(ros, sqlite_db, writers)
     ros.client.create_publisher(Imu, 'imu_data', QoSProfile(
         depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
     assert wait_until(lambda: int(diag().get('incompatible QoS', 0)) > 0, 10), diag()
-    assert wait_until(lambda: 'a publisher offers QoS this subscription cannot take'
-                      in writers[0].output, 5)
-    assert 'RELIABILITY' in writers[0].output
+    assert wait_until(lambda: 'offers QoS this subscription cannot take' in writers[0].output,
+                      5)
+    line = [x for x in writers[0].lines if 'cannot take' in x][0]
+    assert line.startswith('[WARN]') and '/imu_data: publisher /test_client_' in line and \
+        'RELIABILITY best_effort, qos.reliability reliable' in line, line
+    assert len([x for x in writers[0].lines if 'cannot take' in x]) == 1    # once, not per second
 
 
 # -- the rows read from the bytes --------------------------------------------------------------
