@@ -137,8 +137,10 @@ class DatabaseWriterNode(ManagedNode):
             self.get_logger().warning(f'inactive: {left} rows still wait for the database '
                                       f'({stats.last_error}); they are kept')
         else:
-            self.get_logger().info(f'inactive ({stats.stored} rows stored, {stats.duplicates} '
-                                   f'duplicates skipped, {stats.dropped} dropped)')
+            self.get_logger().info(
+                f'inactive ({stats.stored} rows stored, {stats.duplicates} duplicates skipped, '
+                f'{stats.dropped} dropped; row wait p99 {stats.age_p99_s:.3f} s, commit time '
+                f'p99 {stats.commit_p99_s:.4f} s)')
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
