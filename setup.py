@@ -21,7 +21,8 @@ package_name = 'imu_bridge'
 setup(
     name=package_name,
     version='0.1.0',
-    packages=find_packages(exclude=['test', 'imu_bridge_bench', 'imu_bridge_bench.*']),
+    packages=find_packages(exclude=['test', 'imu_bridge_bench', 'imu_bridge_bench.*',
+                                    'imu_bridge_testing', 'imu_bridge_testing.*']),
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),

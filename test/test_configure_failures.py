@@ -127,7 +127,7 @@ def set_parameter(ros, name, value):
     request = SetParameters.Request()
     request.parameters = [ParameterMsg(
         name=name, value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))]
-    return ros._call(SetParameters, f'{NODE}/set_parameters', request, 10).results[0]
+    return ros.call(SetParameters, f'{NODE}/set_parameters', request, 10).results[0]
 
 
 def test_unknown_transport_at_runtime_is_refused_with_a_reason(ros, make_bridge):

@@ -102,8 +102,8 @@ def calibrate(ros, timeout: float = 30.0) -> Trigger.Response:
 
 def get_bias_parameter(ros, timeout: float = 15.0):
     request = GetParameters.Request(names=['gyro_bias'])
-    response = ros._call(GetParameters, f'/{NODE}/get_parameters', request, timeout,
-                         repeat=True)
+    response = ros.call(GetParameters, f'/{NODE}/get_parameters', request, timeout,
+                        repeat=True)
     value = response.values[0]
     assert value.type == ParameterType.PARAMETER_DOUBLE_ARRAY
     return tuple(value.double_array_value)

@@ -236,10 +236,10 @@ def refused(ros, capfd) -> str:
 
 def graph_parameters(ros) -> Dict[str, object]:
     """Return every parameter of the bridge as another node on the ROS graph reads it."""
-    names = ros._call(ListParameters, f'{NODE}/list_parameters', ListParameters.Request(),
-                      10).result.names
-    values = ros._call(GetParameters, f'{NODE}/get_parameters',
-                       GetParameters.Request(names=names), 10).values
+    names = ros.call(ListParameters, f'{NODE}/list_parameters', ListParameters.Request(),
+                     10).result.names
+    values = ros.call(GetParameters, f'{NODE}/get_parameters',
+                      GetParameters.Request(names=names), 10).values
     return {name: parameter_value_to_python(value) for name, value in zip(names, values)}
 
 

@@ -177,7 +177,8 @@ def test_colcon_test_collects_the_suite_and_runs_it(workspace):
 
 
 def test_the_bench_is_not_installed(workspace):
-    """The benchmark is a tool of this repository, not part of the product a user installs."""
-    found = [str(path) for path in workspace.rglob('*') if 'imu_bridge_bench' in path.name]
+    """The benchmark and its support package are tools of this repository, not the product."""
+    found = [str(path) for path in workspace.rglob('*')
+             if 'imu_bridge_bench' in path.name or 'imu_bridge_testing' in path.name]
     assert not found, found
     assert (workspace / 'imu_bridge' / 'lib').is_dir()      # the install itself is there

@@ -31,14 +31,14 @@ NODE = 'hardware_interface'
 
 def describe(ros, names):
     request = DescribeParameters.Request(names=names)
-    return ros._call(DescribeParameters, f'{NODE}/describe_parameters', request,
-                     10).descriptors
+    return ros.call(DescribeParameters, f'{NODE}/describe_parameters', request,
+                    10).descriptors
 
 
 def set_remote(ros, name, value):
     msg = ParameterMsg(name=name, value=Parameter(name, value=value).get_parameter_value())
     request = SetParameters.Request(parameters=[msg])
-    return ros._call(SetParameters, f'{NODE}/set_parameters', request, 10).results[0]
+    return ros.call(SetParameters, f'{NODE}/set_parameters', request, 10).results[0]
 
 
 def test_every_parameter_is_described(ros, make_bridge):
