@@ -28,6 +28,13 @@ from .processes import wait_until
 
 SEED_LINE = (b'{"accel":{"x":0.037,"y":-1.164,"z":9.775},'
              b'"gyro":{"x":-0.024,"y":-0.014,"z":-0.001},"Temp":41.01}')
+SEED_VALUES = ('imu_link', (0.037, -1.164, 9.775), (-0.024, -0.014, -0.001))
+
+
+def imu_values(msg) -> tuple:
+    """Return an Imu's frame id, acceleration and angular velocity (``SEED_VALUES``' shape)."""
+    a, g = msg.linear_acceleration, msg.angular_velocity
+    return msg.header.frame_id, (a.x, a.y, a.z), (g.x, g.y, g.z)
 
 
 def quiet(collector, seconds: float) -> bool:

@@ -18,8 +18,8 @@ import re
 import socket
 import threading
 
-from harness import (mqtt_params, MqttPublisher, probe_and_settle, probe_until_received,
-                     reading_line, SEED_LINE, wait_until)
+from harness import (imu_values, mqtt_params, MqttPublisher, probe_and_settle,
+                     probe_until_received, reading_line, SEED_LINE, SEED_VALUES, wait_until)
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -54,11 +54,7 @@ def test_configure_connects_activate_subscribes_cleanup_disconnects(ros, broker,
         esp32.send(SEED_LINE)
         assert sub.wait_count(1)
         msg = sub.messages[0]
-        assert msg.header.frame_id == 'imu_link'
-        assert (msg.linear_acceleration.x, msg.linear_acceleration.y,
-                msg.linear_acceleration.z) == (0.037, -1.164, 9.775)
-        assert (msg.angular_velocity.x, msg.angular_velocity.y,
-                msg.angular_velocity.z) == (-0.024, -0.014, -0.001)
+        assert imu_values(msg) == SEED_VALUES
         for i in range(50):
             esp32.send(reading_line(i))
         assert wait_until(lambda: len(sub) >= 51, 5)

@@ -19,7 +19,8 @@ import os
 import termios
 import time
 
-from harness import open_fds, probe_and_settle, reading_line, SEED_LINE, stamp_ns, wait_until
+from harness import (imu_values, open_fds, probe_and_settle, reading_line, SEED_LINE,
+                     SEED_VALUES, stamp_ns, wait_until)
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -47,11 +48,7 @@ def test_seed_message_arrives_with_exact_values(active, device):
     assert sub.wait_count(1)
     received = time.time_ns()
     msg = sub.messages[0]
-    assert msg.header.frame_id == 'imu_link'
-    assert (msg.linear_acceleration.x, msg.linear_acceleration.y,
-            msg.linear_acceleration.z) == (0.037, -1.164, 9.775)
-    assert (msg.angular_velocity.x, msg.angular_velocity.y,
-            msg.angular_velocity.z) == (-0.024, -0.014, -0.001)
+    assert imu_values(msg) == SEED_VALUES
     # The receive time: taken when the bridge read the line, after it was written and before the
     # subscriber had it (the same clock, CLOCK_REALTIME, in this process).
     stamp = stamp_ns(msg)
