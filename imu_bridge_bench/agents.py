@@ -22,7 +22,8 @@ Run as ``python -m imu_bridge_bench.roles ROLE [options]`` (:mod:`imu_bridge_ben
 * observers (what arrived, when): ``ros-subscriber`` on ``imu_data``, and the bare transport
   floors ``pty-reader`` and ``paho-reader``; commands ``arm``, ``status``, ``report``;
 * consumers measured against the bridge: ``serial-relay`` and ``mqtt-relay``, the minimal relays
-  of issue 5 (read, split, ``json.loads``, fill one prebuilt ``Imu``, publish).
+  of issue 5 (read, split, ``json.loads``, fill one prebuilt ``Imu``, publish), each reading its
+  link as the bare floor of that link does (:class:`SerialSource`, :class:`PahoSource`).
 * the devices of the sample-time figures (simulated board with true times, batched MQTT):
   see :mod:`imu_bridge_bench.agents_time`.
 
@@ -35,7 +36,7 @@ import os
 import struct
 import threading
 import time
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 from . import wire
 
@@ -44,7 +45,14 @@ SUBSCRIBER_DEPTH = 10000    # the measuring subscriber keeps up, and queues deep
 
 
 # -- writers -----------------------------------------------------------------------------------
-class Writer:
+class Role:
+    """What every role answers: ``hello`` (what the controller needs to know of it)."""
+
+    def hello(self) -> dict:
+        return {}
+
+
+class Writer(Role):
     """Send sequence-numbered messages at a rate (or as fast as the wire takes them)."""
 
     timeout = 2.0
@@ -178,9 +186,6 @@ class MqttWriter(Writer):
         self.wire = wire.MqttWire('127.0.0.1', port, topic, qos, f'bench-device-{os.getpid()}')
         self._base_acked = 0
 
-    def hello(self) -> dict:
-        return {}
-
     def emit(self, first: int, last: int) -> None:
         packet = self.wire.packet
         self.wire.write(b''.join([packet(wire.line(seq)) for seq in range(first, last)]),
@@ -212,9 +217,6 @@ class RosTalker(Writer):
                                         reliability=ReliabilityPolicy.RELIABLE))
         self.msg = _prebuilt_imu()
 
-    def hello(self) -> dict:
-        return {}
-
     def emit(self, first: int, last: int) -> None:
         msg, publish = self.msg, self.pub.publish
         stamp, accel = msg.header.stamp, msg.linear_acceleration
@@ -222,15 +224,6 @@ class RosTalker(Writer):
             stamp.sec, stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
             accel.x = float(seq)
             publish(msg)
-
-    def emit_recorded(self, seq: int) -> int:
-        # The send time of a bare publish is taken before publish() is called.
-        now = time.time_ns()
-        msg = self.msg
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now, 1_000_000_000)
-        msg.linear_acceleration.x = float(seq)
-        self.pub.publish(msg)
-        return now
 
     def close(self) -> None:
         self.ros.close()
@@ -264,7 +257,7 @@ class Tally:
             self.stamp_ns.append(stamp)
 
 
-class Observer:
+class Observer(Role):
     """Count (and with ``record``, time) what arrives; probes are counted apart."""
 
     def __init__(self) -> None:
@@ -355,19 +348,16 @@ class RosSubscriber(Observer):
         self.ros.close()
 
 
-class PtyReader(Observer):
-    """The bare pty floor: read with pyserial as the bridge does, split lines, count them."""
+class SerialSource:
+    """Read a pty with pyserial as the bridge does, split lines, hand them on with their time."""
 
-    def __init__(self, path: str) -> None:
-        super().__init__()
+    def __init__(self, path: str, on_lines: Callable[[List[bytes], int], None]) -> None:
         import serial
         self.port = serial.Serial(path, 115200, timeout=None)
+        self._on_lines = on_lines
         self._running = True
         self._thread = threading.Thread(target=self._read_loop, name='read', daemon=True)
         self._thread.start()
-
-    def hello(self) -> dict:
-        return {}
 
     def _read_loop(self) -> None:
         port, buf = self.port, b''
@@ -379,15 +369,7 @@ class PtyReader(Observer):
             now = time.time_ns()
             lines = (buf + data).split(b'\n')
             buf = lines.pop()
-            tally = self.tally
-            if tally.record:
-                for text in lines:
-                    self.add(wire.seq_of(text), now)
-            else:
-                if not tally.count:
-                    tally.first_ns = now
-                tally.count += len(lines)
-                tally.last_ns = now
+            self._on_lines(lines, now)
 
     def close(self) -> None:
         self._running = False
@@ -399,45 +381,58 @@ class PtyReader(Observer):
         self.port.close()
 
 
-class PahoReader(Observer):
-    """The bare MQTT floor: paho receiving the same stream, counting (and timing) messages."""
+class PahoSource:
+    """Subscribe with paho and hand on every payload with its receive time."""
 
-    def __init__(self, port: int, topic: str, qos: int) -> None:
-        super().__init__()
-        self.client = _paho_client(f'bench-paho-reader-{os.getpid()}')
+    def __init__(self, port: int, topic: str, qos: int,
+                 on_payload: Callable[[bytes, int], None]) -> None:
+        from imu_bridge.mqtt_link import new_client
+        self.client = new_client(f'bench-paho-{os.getpid()}')
         subscribed = threading.Event()
         self.client.on_connect = lambda c, *a: c.subscribe(topic, qos)
         self.client.on_subscribe = lambda *a: subscribed.set()
-        self.client.on_message = self._on_message
+        self.client.on_message = lambda c, u, m: on_payload(m.payload, time.time_ns())
         self.client.connect('127.0.0.1', port, keepalive=60)
         self.client.loop_start()
         if not subscribed.wait(10.0):
-            raise RuntimeError('paho reader: no SUBACK')
-
-    def hello(self) -> dict:
-        return {}
-
-    def _on_message(self, client, userdata, message) -> None:
-        now = time.time_ns()
-        tally = self.tally
-        if tally.record:
-            self.add(wire.seq_of(message.payload), now)
-        else:
-            if not tally.count:
-                tally.first_ns = now
-            tally.count += 1
-            tally.last_ns = now
+            raise RuntimeError('paho: no SUBACK')
 
     def close(self) -> None:
         self.client.disconnect()
         self.client.loop_stop()
 
 
-# -- minimal relays ----------------------------------------------------------------------------
-class _Relay:
-    """Fill one prebuilt ``Imu`` from ``json.loads`` of a line and publish it (no validation)."""
+class BareReader(Observer):
+    """A bare transport floor (pty or paho): count, and with ``record`` time, what arrives."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, source: Callable[..., object]) -> None:
+        super().__init__()
+        self.source = source(self._on_lines)
+
+    def _on_lines(self, lines, now: int) -> None:
+        tally = self.tally
+        if tally.record:
+            for text in lines:
+                self.add(wire.seq_of(text), now)
+        else:
+            if not tally.count:
+                tally.first_ns = now
+            tally.count += len(lines)
+            tally.last_ns = now
+
+    def close(self) -> None:
+        self.source.close()
+
+
+# -- minimal relays ----------------------------------------------------------------------------
+class Relay(Role):
+    """
+    The minimal relay of a link: ``json.loads`` of a line, fill one prebuilt ``Imu``, publish.
+
+    No validation, no framing beyond a split on newlines: what the bridge is measured against.
+    """
+
+    def __init__(self, name: str, source: Callable[..., object]) -> None:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import Imu
         self.ros = _Ros(name)
@@ -446,6 +441,7 @@ class _Relay:
                                         reliability=ReliabilityPolicy.RELIABLE))
         self.msg = _prebuilt_imu()
         self.received = 0
+        self.source = source(self.relay)
 
     def hello(self) -> dict:
         return {'pid': os.getpid()}
@@ -468,59 +464,8 @@ class _Relay:
             gyro.x, gyro.y, gyro.z = g['x'], g['y'], g['z']
             publish(msg)
 
-
-class SerialRelay(_Relay):
-    """The minimal serial relay: pyserial read, split on newline, relay each line."""
-
-    def __init__(self, path: str) -> None:
-        super().__init__('imu_bench_serial_relay')
-        import serial
-        self.port = serial.Serial(path, 115200, timeout=None)
-        self._running = True
-        self._thread = threading.Thread(target=self._read_loop, name='relay', daemon=True)
-        self._thread.start()
-
-    def _read_loop(self) -> None:
-        port, buf = self.port, b''
-        while self._running:
-            try:
-                data = port.read(port.in_waiting or 1)
-            except Exception:   # noqa: B902 -- cancelled or closed: the loop ends
-                return
-            stamp = time.time_ns()
-            lines = (buf + data).split(b'\n')
-            buf = lines.pop()
-            self.relay(lines, stamp)
-
     def close(self) -> None:
-        self._running = False
-        try:
-            self.port.cancel_read()
-        except Exception:   # noqa: B902
-            pass
-        self._thread.join(2.0)
-        self.port.close()
-        self.ros.close()
-
-
-class MqttRelay(_Relay):
-    """The minimal MQTT relay: paho ``on_message`` -> ``json.loads`` -> fill -> publish."""
-
-    def __init__(self, port: int, topic: str, qos: int) -> None:
-        super().__init__('imu_bench_mqtt_relay')
-        self.client = _paho_client(f'bench-mqtt-relay-{os.getpid()}')
-        subscribed = threading.Event()
-        self.client.on_connect = lambda c, *a: c.subscribe(topic, qos)
-        self.client.on_subscribe = lambda *a: subscribed.set()
-        self.client.on_message = lambda c, u, m: self.relay((m.payload,), time.time_ns())
-        self.client.connect('127.0.0.1', port, keepalive=60)
-        self.client.loop_start()
-        if not subscribed.wait(10.0):
-            raise RuntimeError('mqtt relay: no SUBACK')
-
-    def close(self) -> None:
-        self.client.disconnect()
-        self.client.loop_stop()
+        self.source.close()
         self.ros.close()
 
 
@@ -549,8 +494,3 @@ def _prebuilt_imu():
     msg.header.frame_id = 'imu_link'
     msg.orientation_covariance[0] = -1.0
     return msg
-
-
-def _paho_client(client_id: str):
-    from imu_bridge.mqtt_link import new_client
-    return new_client(client_id)

@@ -15,19 +15,13 @@
 """
 The devices of the sample-time figures (issue 9), as roles of :mod:`imu_bridge_bench.agents`.
 
-* ``sim-pty-writer`` and ``sim-mqtt-writer``: the simulator's own board (:mod:`imu_bridge.
-  simulator`: crystal with skew, offset and wrap, batches, latency-timer bunching, per-message
-  delay, reboots), played by its ``Player`` on a pty or to the broker. It keeps the true time of
-  every sample it sent. Commands ``setup`` (the crystal), ``probe``, ``play``, ``wait``,
-  ``truth``, ``halt``. The player is punctual (``spin_s``) and the MQTT board writes each
-  PUBLISH from the player's thread on a raw socket (:class:`WireDevice`), as an ESP32's C client
-  does from its task: the link delay measured is the one the schedule models plus the broker's,
-  not the 0.2-0.5 ms a sleeping thread and paho's hand-over to its network thread would add.
-* ``mqtt-batch-writer``: the raw-socket MQTT device of the throughput search, sending
-  ``set_batch`` samples per payload (1: a plain object), each with its own device time ``t``;
-  otherwise the commands of every writer (``stream``, ``wait``, ``probe``).
-
-No ROS here.
+* ``sim-pty-writer`` and ``sim-mqtt-writer``: the simulator's board (crystal with skew, offset
+  and wrap, batches, latency-timer bunching, delays, reboots) played by its ``Player``, keeping
+  the true time of every sample. Commands ``setup``, ``probe``, ``play``, ``wait``, ``truth``,
+  ``halt``. The MQTT board writes each PUBLISH from the player's thread on a raw socket, as an
+  ESP32's C client does: paho's hand-over to its network thread would add 0.2-0.5 ms.
+* ``mqtt-batch-writer``: the throughput device, ``set_batch`` samples per payload, each with
+  its own device time ``t``. No ROS here.
 """
 
 import os
@@ -145,8 +139,6 @@ class SimWriter:
                 'never_sent': numbered - len(samples),      # a batch lost in a reboot
                 'writes': len(player.record), 'write_late_ms': stats.summary(late),
                 'reboots_ns': self.crystal.reboots,
-                'wrap_ns': _wrap_time(self.crystal, player.start_ns,
-                                      samples[-1].true_ns if samples else player.start_ns),
                 'fault': '' if player.error is None else repr(player.error)}
 
     def cmd_truth(self) -> dict:
@@ -163,25 +155,6 @@ class SimWriter:
         if self.player is not None:
             self.player.stop()
         self.device.close()
-
-
-def _wrap_time(crystal: Crystal, first_ns: int, last_ns: int) -> Optional[int]:
-    """Return the host time of the first counter wrap between two times (bisection), or None."""
-    if not crystal.wrap_bits:
-        return None
-    limit = (1 << crystal.wrap_bits) * {'us': 1_000, 'ms': 1_000_000, 's': 1_000_000_000}[
-        crystal.units]
-    end = crystal.reboots[0] if crystal.reboots else last_ns
-    if end <= first_ns or crystal.device_ns(end - 1) < limit:
-        return None
-    low, high = first_ns, end - 1
-    while high - low > 1000:
-        middle = (low + high) // 2
-        if crystal.device_ns(middle) >= limit:
-            high = middle
-        else:
-            low = middle
-    return high
 
 
 def _sim_pty_writer(args) -> SimWriter:

@@ -13,11 +13,12 @@
 # limitations under the License.
 
 """
-``python -m imu_bridge_bench [--quick] [--repeat N] [--json FILE]``: run, print, save.
+``python -m imu_bridge_bench [--quick] [--only S,..] [--repeat N] [--json FILE]``.
 
-One repetition measures every floor and every bridge figure; ``--repeat N`` runs N of them and
-reports medians. Progress goes to stderr, the table to stdout. Everything a repetition starts
-(agents, bridges, mosquitto) is ended in a ``finally``, also on Ctrl-C and SIGTERM.
+One repetition runs every section of :data:`imu_bridge_bench.sections.SECTIONS`; ``--repeat N``
+runs N of them and reports medians. Progress goes to stderr, the table to stdout. Everything a
+repetition starts (agents, bridges, mosquitto) is ended in a ``finally``, also on Ctrl-C and
+SIGTERM.
 """
 
 import argparse
@@ -34,10 +35,13 @@ import tempfile
 import time
 from typing import Dict, List
 
-from . import batch, fleet, inproc, recovery, report, report_time, sections, stamp
-from .procs import Agent, BenchError, Processes, REPO, RosControl
+from imu_bridge_testing.processes import REPO
 
-SECTIONS = ('cost', 'stop', 'serial', 'rclpy', 'mqtt', 'recovery', 'batch', 'stamp', 'fleet')
+from . import report
+from .procs import Agent, Bench, FAILURES, FULL, Plan, Processes, QUICK
+from .sections import SECTIONS
+
+NAMES = [section.name for section in SECTIONS]
 
 
 def _say(text: str) -> None:
@@ -48,55 +52,35 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def run_once(plan: sections.Plan, only: List[str], log_dir: Path) -> Dict:
-    """Measure one repetition; return the raw results."""
+def run_once(plan: Plan, only: List[str], log_dir: Path) -> Dict:
+    """Measure one repetition; return what each section returned, and ``errors``."""
+    from imu_bridge_testing.ros import RosContext
     results: Dict = {'errors': {}}
     procs = Processes(log_dir)
     try:
-        ros = procs.add(RosControl())
+        ros = procs.add(RosContext('imu_bench_control', signal_handlers=False))
         # A best-effort bridge (--bridge-param qos.reliability:=best_effort) matches only a
         # best-effort subscriber. The floors publish reliably: they match either, and deliver to
         # a best-effort one without acknowledgements, as the bridge then does.
         subscriber = Agent(procs, 'ros-subscriber', '--reliability',
                            plan.bridge_params.get('qos.reliability', 'reliable'))
-        steps = {
-            'cost': lambda: inproc.cost_per_message(ros, plan.cost_rounds, plan.cost_batch, _say,
-                                                    plan.bridge_params),
-            'stop': lambda: inproc.stop_read(procs, plan.stops, _say),
-            'rclpy': lambda: sections.rclpy_floor(plan, procs, subscriber, _say),
-            'serial': lambda: sections.serial(plan, procs, ros, subscriber, _say),
-            'mqtt': lambda: sections.mqtt(plan, procs, ros, subscriber, _say),
-            'recovery': lambda: recovery.measure(plan, procs, ros, subscriber, _say),
-            # Issue 9; a run they cannot do is listed in errors, and the others go on.
-            'batch': lambda: batch.section(plan, procs, ros, subscriber, _say,
-                                           results['errors']),
-            'stamp': lambda: stamp.section(plan, procs, ros, subscriber, _say,
-                                           results['errors']),
-            # Issue 11: boards into one fleet bridge, and into one bridge each.
-            'fleet': lambda: fleet.section(plan, procs, ros, _say),
-        }
-        for name in SECTIONS:
-            if name not in only:
-                continue
-            mark = procs.mark()
-            try:
-                results['stop_read' if name == 'stop' else name] = steps[name]()
-            except BenchError as exc:
-                # One broken step (a bridge that does not come up, no broker) leaves the rest
-                # of the table; what it started is ended before the next step.
-                _say(f'{name}: FAILED: {exc}')
-                results['errors'][name] = str(exc)
-                procs.close(mark)
+        bench = Bench(plan, procs, ros, subscriber, _say, results['errors'], results)
+        for section in SECTIONS:
+            if section.name in only:
+                # One broken section (a bridge that does not come up, no broker) leaves the
+                # rest of the table; what it started is ended before the next one.
+                measured = bench.part(section.name, lambda: section.measure(bench))
+                if measured is not None:
+                    results[section.name] = measured
     finally:
         procs.close()
-    report.add_floor_sums(results)
     return results
 
 
 def _strip(value):
-    """Drop the raw latency samples (they are summarised) from what goes to JSON."""
+    """Drop the raw latency samples (they are summarised) and the rows (they are the table)."""
     if isinstance(value, dict):
-        return {k: _strip(v) for k, v in value.items() if k != 'samples_ms'}
+        return {k: _strip(v) for k, v in value.items() if k not in ('samples_ms', 'rows')}
     if isinstance(value, list):
         return [_strip(v) for v in value]
     return value
@@ -126,17 +110,17 @@ def main(argv=None) -> int:
     """Run the benchmark; return 0 when every step ran (a missed target is not an error)."""
     parser = argparse.ArgumentParser(
         prog='python -m imu_bridge_bench',
-        description='The bridge beside its floors: cost per message, lossless throughput, '
-                    'end-to-end latency, CPU, stop latency and memory (issue 5); batches and '
-                    'stamp accuracy against the true sample times (issue 9).')
+        description='The bridge beside its floors, measured in the same run: cost per message, '
+                    'lossless throughput, latency, CPU, stop, memory, recovery, batches, stamp '
+                    'accuracy and fleets.')
     parser.add_argument('--quick', action='store_true',
                         help='short windows (a few minutes); memory over 100,000 messages; '
                              'device-time runs of 15 s, not 65')
     parser.add_argument('--repeat', type=int, default=1, metavar='N',
                         help='repeat everything N times and report medians')
     parser.add_argument('--json', metavar='FILE', help='also write the results as JSON')
-    parser.add_argument('--only', default=','.join(SECTIONS),
-                        help=f'comma-separated sections to run ({",".join(SECTIONS)})')
+    parser.add_argument('--only', default=','.join(NAMES),
+                        help=f'comma-separated sections to run ({",".join(NAMES)})')
     parser.add_argument('--bridge-param', action='append', default=[], metavar='NAME:=VALUE',
                         help='a parameter for every bridge it starts (repeatable), e.g. '
                              'publish_temperature:=false')
@@ -144,7 +128,7 @@ def main(argv=None) -> int:
                         help='keep the directory with the logs of every process')
     args = parser.parse_args(argv)
     only = [name.strip() for name in args.only.split(',') if name.strip()]
-    unknown = set(only) - set(SECTIONS)
+    unknown = set(only) - set(NAMES)
     if unknown or args.repeat < 1:
         parser.error(f'unknown section(s) {", ".join(sorted(unknown))}' if unknown
                      else '--repeat must be at least 1')
@@ -154,8 +138,7 @@ def main(argv=None) -> int:
         if not sep or not name:
             parser.error(f'--bridge-param {text!r}: expected NAME:=VALUE')
         params[name] = value
-    plan = dataclasses.replace(sections.QUICK if args.quick else sections.FULL,
-                               bridge_params=params)
+    plan = dataclasses.replace(QUICK if args.quick else FULL, bridge_params=params)
     signal.signal(signal.SIGTERM, _interrupt)
     log_dir = Path(tempfile.mkdtemp(prefix='imu-bench-'))
     started = time.monotonic()
@@ -170,17 +153,16 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         _say('interrupted; every process it started has been ended')
         return 130
-    except BenchError as exc:
+    except FAILURES as exc:
         _say(f'cannot run: {exc}')
         return 1
     finally:
-        failed = any(run['errors'] for run in runs)
-        if ok and not failed and not args.keep_logs:
+        if ok and not any(run['errors'] for run in runs) and not args.keep_logs:
             shutil.rmtree(log_dir, ignore_errors=True)
         else:
             _say(f'logs kept in {log_dir}')
     elapsed = time.monotonic() - started
-    table = report.aggregate(runs, report_time.rows())
+    table = report.aggregate(runs)
     machine = _machine()
     extra = ''.join(f' {k}:={v}' for k, v in params.items())
     print(f'imu_bridge benchmark: {plan.name} plan, {args.repeat} repetition(s), '
@@ -194,13 +176,10 @@ def main(argv=None) -> int:
     for rep, run in enumerate(runs, 1):
         for name, error in run['errors'].items():
             print(f'FAILED in repetition {rep}: {name}: {error}')
-    for text in report_time.notes(plan.name, runs):
+    for text in report.notes([{k: v for k, v in run.items() if k != 'errors'} for run in runs]):
         print(text)
-    if plan.memory_messages < 1_000_000 and 'serial' in only:
-        print(f'note: --quick measures memory over {plan.memory_messages:,} messages, not the '
-              '1,000,000 of the target.')
     if args.json:
-        document = {'plan': vars(plan), 'repeat': args.repeat, 'sections': only,
+        document = {'plan': dataclasses.asdict(plan), 'repeat': args.repeat, 'sections': only,
                     'date': time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime()),
                     'seconds': elapsed, 'load_average_before': load_before,
                     'load_average_after': os.getloadavg(), 'machine': machine,

@@ -15,16 +15,13 @@
 """
 Fleet (issue 11): many boards through one mosquitto into one fleet bridge, or into one each.
 
-The broker runs with ``max_queued_messages 10000`` (see :data:`BROKER_EXTRA`). The boards are
-``fake_esp32 --devices N`` (one MQTT client and one crystal each, 100 Hz, QoS 1),
+The boards are ``fake_esp32 --devices N`` (one MQTT client and one crystal each, 100 Hz, QoS 1)
 in a process of their own, which writes every send to a truth file. A bridge's published count
-per device is read from its ``/diagnostics`` (``<node>: <device>`` in fleet mode, ``<node>: IMU
-link`` for a single bridge) and compared with the samples the boards sent: lossless or not. CPU
-is the bridges' CPU time over the boards' run, as a share of one core; RSS is read at its end.
+per device is read from its ``/diagnostics`` and compared with what the boards sent. CPU is the
+bridges' CPU time over the boards' run, as a share of one core; RSS is read at its end.
 
 Runs: 50 boards into one fleet bridge; then 20 boards into a fresh fleet bridge, and the same 20
-into 20 single-device bridges (``mqtt.topic`` = one board's topic each), one after the other in
-the same run, so that they do not share the CPU.
+into 20 single-device bridges, one after the other, so that they do not share the CPU.
 """
 
 from collections import Counter
@@ -33,79 +30,26 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
-import threading
 import time
-from typing import Dict, List
+from typing import Dict
+
+from imu_bridge_testing.processes import end_group, param_args, REPO, wait_until
 
 from . import stats
-from .procs import _end_group, BenchError, Broker, Processes, REPO, RosControl, start_bridge
-from .streams import Say
+from .diagnostics import DiagnosticsWatch
+from .procs import Bench, BenchError
+from .report import row
 
 RATE_HZ = 100.0
-SECONDS = {'quick': 8.0, 'full': 20.0}
 # One fleet bridge is one subscriber that gets every board's messages: mosquitto's default queue
-# of 1000 QoS 1 messages per client is 0.2 s of 50 boards at 100 Hz, and a bridge that a loaded
-# machine deschedules for longer loses what overflows ("Outgoing messages are being dropped",
-# a notice). docs/fleet.md asks for a larger queue for a fleet bridge; the bench uses that setting.
+# of 1000 QoS 1 messages per client is 0.2 s of 50 boards at 100 Hz. docs/fleet.md asks for a
+# larger queue for a fleet bridge; the bench uses that setting.
 BROKER_EXTRA = 'max_queued_messages 10000\nlog_type notice\n'
 
 
-class _Node:
-    """A bridge process started active (autostart), with a node name of its own."""
-
-    def __init__(self, procs: Processes, name: str, port: int, topic: str,
-                 params: Dict[str, str]) -> None:
-        args = ['-r', f'__node:={name}', '-p', 'transport:=mqtt', '-p', 'mqtt.host:=127.0.0.1',
-                '-p', f'mqtt.port:={port}', '-p', f'mqtt.topic:={topic}',
-                '-p', 'autostart:=true']
-        for key, value in params.items():
-            args += ['-p', f'{key}:={value}']
-        self.proc = start_bridge(procs, name, args)
-        procs.add(self)
-        self.name = name
-        self.pid = self.proc.pid
-
-    def close(self) -> None:
-        _end_group(self.proc, signal.SIGINT, 10.0)
-
-    def __repr__(self) -> str:
-        return f'<bridge {self.name} pid {self.pid}>'
-
-
-class _Diagnostics:
-    """The latest status of every name on /diagnostics, as key-value dicts."""
-
-    def __init__(self, ros: RosControl) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
-        self.latest: Dict[str, Dict[str, str]] = {}
-        self._lock = threading.Lock()
-        self._sub = ros.node.create_subscription(DiagnosticArray, '/diagnostics',
-                                                 self._on, 1000)
-        self._ros = ros
-
-    def _on(self, array) -> None:
-        with self._lock:
-            for status in array.status:
-                self.latest[status.name] = {kv.key: kv.value for kv in status.values}
-
-    def get(self, name: str) -> Dict[str, str]:
-        with self._lock:
-            return dict(self.latest.get(name, {}))
-
-    def close(self) -> None:
-        self._ros.node.destroy_subscription(self._sub)
-
-
-def _wait(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise BenchError(f'{what} within {timeout:g} s')
-        time.sleep(0.05)
-
-
-def _play(procs: Processes, port: int, devices: int, seconds: float, truth: Path) -> None:
-    with procs.log(f'boards-{devices}') as log:
+def _play(bench: Bench, port: int, devices: int, truth: Path) -> None:
+    seconds = bench.plan.fleet_seconds
+    with bench.procs.log(f'boards-{devices}') as log:
         proc = subprocess.Popen(
             [sys.executable, '-m', 'imu_bridge.simulator', '--mqtt', f'127.0.0.1:{port}',
              '--devices', str(devices), '--rate', f'{RATE_HZ:g}', '--seconds', f'{seconds:g}',
@@ -117,7 +61,7 @@ def _play(procs: Processes, port: int, devices: int, seconds: float, truth: Path
     except subprocess.TimeoutExpired:
         raise BenchError(f'{devices} simulated boards did not finish') from None
     finally:
-        _end_group(proc, signal.SIGINT, 5.0)
+        end_group(proc, signal.SIGINT, 5.0)
     if proc.returncode != 0:
         raise BenchError(f'the simulated boards exited with {proc.returncode}')
 
@@ -131,103 +75,73 @@ def _sent(truth: Path) -> Counter:
     return sent
 
 
-def _run(procs: Processes, ros: RosControl, diag: _Diagnostics, port: int, devices: int,
-         seconds: float, fleet: bool, tag: str, params: Dict[str, str], say: Say) -> Dict:
+def _run(bench: Bench, diag: DiagnosticsWatch, port: int, devices: int, fleet: bool,
+         tag: str) -> Dict:
     ids = [f'imu{i:02d}' for i in range(1, devices + 1)]
-    mark = procs.mark()
+    mark = bench.procs.mark()
     try:
-        if fleet:
-            name = f'fleet_{tag}'
-            bridges = [_Node(procs, name, port, 'esp32/+/imu', params)]
-            status = {d: f'{name}: {d}' for d in ids}
-            ready = [f'{name}: IMU link']
-        else:
-            bridges = [_Node(procs, f'single_{tag}_{d}', port, f'esp32/{d}/imu', params)
-                       for d in ids]
-            status = {d: f'single_{tag}_{d}: IMU link' for d in ids}
-            ready = list(status.values())
-        _wait(lambda: all(diag.get(n).get('lifecycle state') == 'active' for n in ready),
-              120, f'{len(bridges)} bridge(s) active')
+        nodes = [f'fleet_{tag}'] if fleet else [f'single_{tag}_{d}' for d in ids]
+        bridges = []
+        for i, name in enumerate(nodes):
+            topic = 'esp32/+/imu' if fleet else f'esp32/{ids[i]}/imu'
+            params = {'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': port,
+                      'mqtt.topic': topic, 'autostart': 'true', **bench.plan.bridge_params}
+            bridges.append(bench.procs.bridge(name, '-r', f'__node:={name}',
+                                              *param_args(params)))
+        status = {d: f'{nodes[0]}: {d}' if fleet else f'single_{tag}_{d}: IMU link' for d in ids}
+        ready = [f'{name}: IMU link' for name in nodes]
+        if not wait_until(lambda: all(diag.latest(n).get('lifecycle state') == 'active'
+                                      for n in ready), 120, 0.05):
+            raise BenchError(f'{len(bridges)} bridge(s) not active within 120 s')
         cpu_before = sum(stats.cpu_seconds(b.pid) for b in bridges)
         start = time.monotonic()
-        truth = procs.log_dir / f'truth-{tag}.jsonl'
-        say(f'fleet: {devices} boards at {RATE_HZ:g} Hz for {seconds:g} s into '
-            f'{"one fleet bridge" if fleet else f"{devices} single bridges"}')
-        _play(procs, port, devices, seconds, truth)
+        truth = bench.procs.log_dir / f'truth-{tag}.jsonl'
+        bench.say(f'fleet: {devices} boards at {RATE_HZ:g} Hz for {bench.plan.fleet_seconds:g}'
+                  f' s into {"one fleet bridge" if fleet else f"{devices} single bridges"}')
+        _play(bench, port, devices, truth)
         wall = time.monotonic() - start
         cpu = sum(stats.cpu_seconds(b.pid) for b in bridges) - cpu_before
         rss = sum(stats.rss_bytes(b.pid) for b in bridges)
         sent = _sent(truth)
 
         def published() -> Dict[str, int]:
-            return {d: int(diag.get(status[d]).get('messages published', 0)) for d in ids}
-        try:
-            _wait(lambda: all(published()[d] >= sent[d] for d in ids), 5.0, 'all published')
-        except BenchError:
-            pass                                    # lossy: reported as such
-        got = published()
+            return {d: int(diag.latest(status[d]).get('messages published', 0)) for d in ids}
+        wait_until(lambda: all(published()[d] >= sent[d] for d in ids), 5.0, 0.05)
+        got = published()                           # lossy: reported as such
         samples = sum(sent.values())
         lost = sum(max(sent[d] - got[d], 0) for d in ids)
         share = cpu / wall
         return {'boards': devices, 'bridges': len(bridges), 'sent': samples, 'lost': lost,
-                'lossless': lost == 0, 'seconds': wall, 'cpu_share': share,
-                'rss_bytes': rss, 'samples_per_s': samples / wall,
-                'cpu_per_1k_samples_per_s': share / (samples / wall / 1000.0)
-                if samples else None}
+                'seconds': wall, 'cpu_share': share, 'rss_bytes': rss,
+                'samples_per_s': samples / wall,
+                'cpu_per_1k_samples_per_s': share / (samples / wall / 1000.0) if samples else None}
     finally:
-        procs.close(mark)
+        bench.procs.close(mark)
 
 
-def section(plan, procs: Processes, ros: RosControl, say: Say) -> Dict:
-    """Run the fleet section; return its raw results."""
-    seconds = SECONDS.get(plan.name, SECONDS['full'])
-    params = dict(plan.bridge_params)
-    mark = procs.mark()
-    broker = Broker(procs, BROKER_EXTRA)
-    diag = _Diagnostics(ros)
-    try:
-        out = {'fleet50': _run(procs, ros, diag, broker.port, 50, seconds, True, 'f50',
-                               params, say),
-               'fleet20': _run(procs, ros, diag, broker.port, 20, seconds, True, 'f20',
-                               params, say),
-               'single20': _run(procs, ros, diag, broker.port, 20, seconds, False, 's20',
-                                params, say)}
-    finally:
-        diag.close()
-        procs.close(mark)                   # the broker too: it is this section's
+def section(bench: Bench) -> Dict:
+    """Run the fleet section: 50 boards into one fleet bridge, then 20 into one and into 20."""
+    broker = bench.procs.broker(BROKER_EXTRA)
+    diag = bench.procs.add(DiagnosticsWatch(bench.ros))
+    out = {'fleet50': _run(bench, diag, broker.port, 50, True, 'f50'),
+           'fleet20': _run(bench, diag, broker.port, 20, True, 'f20'),
+           'single20': _run(bench, diag, broker.port, 20, False, 's20')}
     f, s = out['fleet20'], out['single20']
     out['rss_ratio'] = f['rss_bytes'] / s['rss_bytes']
     out['cpu_ratio'] = f['cpu_share'] / s['cpu_share'] if s['cpu_share'] else None
-    return out
-
-
-def rows(row, get) -> List:
-    """Return the section's table rows, made with ``report.Row`` and ``report._get``."""
-    def scaled(getter, factor):
-        return lambda results: None if getter(results) is None else getter(results) * factor
-
-    def lost_zero(b, f, r, d):
-        return None if b is None else b == 0
-
-    def at_most(limit):
-        return lambda b, f, r, d: None if b is None else b <= limit
-
-    out = [row('fleet', '50 boards x 100 Hz -> 1 fleet bridge: samples lost', 'msg',
-               get('fleet', 'fleet50', 'lost'), None, '-', 'lossless', lost_zero),
-           row('fleet', '  samples sent', 'msg', get('fleet', 'fleet50', 'sent')),
-           row('fleet', '  CPU, share of one core', '%',
-               scaled(get('fleet', 'fleet50', 'cpu_share'), 100.0)),
-           row('fleet', '  RSS', 'MB', scaled(get('fleet', 'fleet50', 'rss_bytes'), 1e-6)),
-           row('fleet', '  CPU per 1,000 samples/s', '%',
-               scaled(get('fleet', 'fleet50', 'cpu_per_1k_samples_per_s'), 100.0))]
-    for key, label in (('fleet20', '20 boards -> 1 fleet bridge'),
+    rows = [row('50 boards x 100 Hz -> 1 fleet bridge: samples lost', 'msg',
+                out['fleet50']['lost'], target='lossless', exactly=0),
+            row('50 boards: samples sent', 'msg', out['fleet50']['sent']),
+            row('50 boards: CPU per 1,000 samples/s', '%',
+                out['fleet50']['cpu_per_1k_samples_per_s'], scale=100.0)]
+    for key, label in (('fleet50', '50 boards -> 1 fleet bridge'),
+                       ('fleet20', '20 boards -> 1 fleet bridge'),
                        ('single20', '20 boards -> 20 single bridges')):
-        out += [row('fleet', f'{label}: samples lost', 'msg', get('fleet', key, 'lost')),
-                row('fleet', '  CPU, share of one core', '%',
-                    scaled(get('fleet', key, 'cpu_share'), 100.0)),
-                row('fleet', '  RSS (sum)', 'MB', scaled(get('fleet', key, 'rss_bytes'), 1e-6))]
-    out += [row('fleet', '20 boards: fleet RSS / 20 singles RSS', 'x',
-                get('fleet', 'rss_ratio'), None, '-', '<= 0.1', at_most(0.1)),
-            row('fleet', '20 boards: fleet CPU / 20 singles CPU', 'x',
-                get('fleet', 'cpu_ratio'), None, '-', '<= 0.5', at_most(0.5))]
+        if key != 'fleet50':
+            rows.append(row(f'{label}: samples lost', 'msg', out[key]['lost']))
+        rows += [row(f'{label}: CPU, share of one core', '%', out[key]['cpu_share'], scale=100.0),
+                 row(f'{label}: RSS (sum)', 'MB', out[key]['rss_bytes'], scale=1e-6)]
+    rows += [row('20 boards: fleet RSS / 20 singles RSS', 'x', out['rss_ratio'], most=0.1),
+             row('20 boards: fleet CPU / 20 singles CPU', 'x', out['cpu_ratio'], most=0.5)]
+    out['rows'] = rows
     return out

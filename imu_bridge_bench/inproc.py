@@ -13,42 +13,44 @@
 # limitations under the License.
 
 """
-In-process figures: the cost of one message through the bridge, and ``stop_read()``.
+In process: the cost of one message (and of one sample in a batch), and ``stop_read()``.
 
-The cost is taken on a real :class:`ImuBridgeNode`, configured and active on a pty, whose
+The costs are taken on a real :class:`ImuBridgeNode`, configured and active on a pty, whose
 lifecycle publisher is matched by the measuring subscriber in another process: the bridge path
-``HardwareInterface._on_line -> ImuStream.publish`` (parse, validate, fill, publish)
-against the floor ``json.loads`` of the same line + ``publish()`` of a message built once, both
-in batches taken in turn, so that drift on this shared machine hits both alike.
+``HardwareInterface._on_line -> ImuStream.publish`` (parse, validate, fill, publish) against the
+floor ``json.loads`` of the same line + ``publish()`` of a message built once. The cases run in
+turns (every other round reversed), so that drift on this shared machine hits them alike.
 """
 
 import contextlib
 import json
 import logging
 import time
-from typing import Callable, Dict, List
+from typing import Callable, Dict, List, Tuple
 
-from . import inproc_bias, stats, wire
-from .procs import Agent, BenchError, Processes, RosControl
-from .streams import Say
+from imu_bridge.gyro_bias import BiasTracker
+from imu_bridge.simulator import Board, encode
+
+from . import stats, wire
+from .procs import Agent, Bench, BenchError
+from .report import row
 
 LINES = [wire.line(seq) for seq in range(64)]
+BIAS = (0.021, -0.013, 0.0072)
+SIZES = (10, 50)
+PERIOD_NS = 50_000            # the batches' board: 20 kHz
+DELAY_NS = 1_000_000          # receive time = last sample of the message + 1 ms
+PIECES = ('json.loads', 'parse_reading', 'ImuMessageBuilder.fill', 'LineFramer.feed (1 line)',
+          'lifecycle publish', 'temperature publish', 'plain publish', 'time.time_ns')
 
 
-def _per_message(function: Callable[[int], None], batch: int) -> float:
-    start = time.perf_counter_ns()
-    function(batch)
-    return (time.perf_counter_ns() - start) / batch / 1000.0      # microseconds
-
-
-def _turns(cases: Dict[str, Callable[[int], None]], rounds: int, batch: int) -> Dict:
+def turns(cases: Dict[str, Callable[[int], None]], rounds: int, batch: int) -> Dict:
     """
     Run every case ``rounds`` times in turn; return per-message microseconds.
 
-    ``us`` is the median over the rounds, ``best_us`` the fastest round: on a shared machine the
-    least disturbed round is the better estimate of what the code itself costs. Every other round
-    runs the cases in reverse order, so that no case always follows the same one (a case that
-    leaves the DDS writer busy slows the next).
+    ``us`` is the median over the rounds, ``best_us`` the fastest round (the least disturbed).
+    Every other round runs the cases in reverse order, so that no case always follows the same
+    one (a case that leaves the DDS writer busy slows the next).
     """
     samples: Dict[str, List[float]] = {name: [] for name in cases}
     order = list(cases.items())
@@ -56,33 +58,33 @@ def _turns(cases: Dict[str, Callable[[int], None]], rounds: int, batch: int) -> 
         function(batch // 4)
     for round_ in range(rounds):
         for name, function in (order if round_ % 2 == 0 else order[::-1]):
-            samples[name].append(_per_message(function, batch))
+            start = time.perf_counter_ns()
+            function(batch)
+            samples[name].append((time.perf_counter_ns() - start) / batch / 1000.0)
     return {name: {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
             for name, values in samples.items()}
 
 
 @contextlib.contextmanager
-def active_bridge(ros: RosControl, name: str, params: Dict[str, str]):
+def active_bridge(bench: Bench, name: str):
     """
     Bring an in-process bridge on a bench pty to active, beside a plain floor publisher.
 
-    Both publish on ``imu_data`` and are matched by the measuring subscriber before this yields;
-    everything is shut down and closed afterwards.
-
-    :param params: bridge parameters (``--bridge-param``), values in ROS's YAML syntax.
-    :return: (the yield) the node and the floor publisher.
+    Both publish on ``imu_data`` and are matched by the measuring subscriber before this yields
+    the node and the floor publisher; everything is shut down and closed afterwards.
     """
     from imu_bridge.lifecycle_node import ImuBridgeNode
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
-
     import yaml
+
     device = wire.PtyWire()
     overrides = [Parameter('serial.port', value=device.path)]
-    overrides += [Parameter(key, value=yaml.safe_load(value)) for key, value in params.items()]
-    node = ImuBridgeNode(name, context=ros.context, parameter_overrides=overrides)
+    overrides += [Parameter(key, value=yaml.safe_load(value))     # ROS's YAML syntax
+                  for key, value in bench.plan.bridge_params.items()]
+    node = ImuBridgeNode(name, context=bench.ros.context, parameter_overrides=overrides)
     try:
         if node.trigger_configure() != TransitionCallbackReturn.SUCCESS or \
                 node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
@@ -102,33 +104,45 @@ def active_bridge(ros: RosControl, name: str, params: Dict[str, str]):
         device.close()
 
 
-def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
-                     params: Dict[str, str]) -> Dict:
+def _bias_cases(stream, on_line: Callable[[bytes, int], None], stamp: int) -> Dict:
     """
-    Measure the bridge's per-message path against its floor, and the pieces of it.
+    Return the cases ``bias_on`` and ``bias_off``: lines of a still board with a gyro bias.
 
-    :param params: bridge parameters (``--bridge-param``), values in ROS's YAML syntax.
+    Every sample is steady, so the tracker takes its longest branch (the bias moves, the
+    builder gets a new one); each case sets the stream's bias and tracker, then restores them.
     """
+    board = Board(motion='still', gyro_bias=BIAS, gyro_noise=0.002, accel_noise=0.02, seed=1)
+    lines = [encode(board.reading(0))[:-1] for _ in range(64)]
+
+    def case(bias) -> Callable[[int], None]:
+        def run(n: int) -> None:
+            stream.tracker = BiasTracker(bias) if any(bias) else None
+            stream.set_gyro_bias(bias)
+            try:
+                for i in range(n):
+                    on_line(lines[i & 63], stamp)
+            finally:
+                stream.tracker = None
+                stream.set_gyro_bias((0.0, 0.0, 0.0))
+        return run
+
+    return {'bias_on': case(BIAS), 'bias_off': case((0.0, 0.0, 0.0))}
+
+
+def cost(bench: Bench) -> Dict:
+    """Measure the bridge's per-message path against its floor, and the pieces of it."""
     from imu_bridge.imu_parser import parse_reading
     from imu_bridge.messages import ImuMessageBuilder
     from sensor_msgs.msg import Imu
 
-    with active_bridge(ros, 'imu_bench_inproc', params) as (node, floor_pub):
+    plan = bench.plan
+    with active_bridge(bench, 'imu_bench_inproc') as (node, floor_pub):
         hw = node.hardware
         prebuilt = Imu()
         prebuilt.header.frame_id = 'imu_link'
         loads, publish = json.loads, floor_pub.publish
         stamp = time.time_ns()
-        on_line = getattr(hw, '_on_line', None)
-        stream = getattr(node, '_stream', None)
-        if on_line is not None and stream is not None:
-            path = 'HardwareInterface._on_line -> ImuStream.publish'
-        else:                      # the private names moved: the same pieces, public
-            builder = ImuMessageBuilder('imu_link')
-            path = 'parse_reading + ImuMessageBuilder.fill + publish (private path not found)'
-
-            def on_line(text: bytes, stamp_ns: int) -> None:
-                publish(builder.fill(parse_reading(text), stamp_ns))
+        on_line, stream = hw._on_line, node._stream     # the bridge's own per-line path
         feed = hw.framer.feed
         framed = [text + b'\n' for text in LINES]
 
@@ -152,9 +166,9 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
                     loads(text)
                     publish(prebuilt)
 
-        bias = inproc_bias.cases(stream, on_line, stamp) if stream is not None else {}
-        main = _turns({'bridge': bridge, 'floor': floor, 'bridge_read': bridge_read,
-                       'floor_read': floor_read, **bias}, rounds, batch)
+        bias = _bias_cases(stream, on_line, stamp)
+        main = turns({'bridge': bridge, 'floor': floor, 'bridge_read': bridge_read,
+                      'floor_read': floor_read, **bias}, plan.cost_rounds, plan.cost_batch)
         reading = parse_reading(LINES[0])
         builder = ImuMessageBuilder('imu_link')
         life_pub = getattr(node, '_imu_pub', None) or floor_pub
@@ -173,18 +187,32 @@ def cost_per_message(ros: RosControl, rounds: int, batch: int, say: Say,
             filled_temp = temp.fill(41.0, stamp)
             pieces['temperature publish'] = lambda n: [temp_pub.publish(filled_temp)
                                                        for _ in range(n)]
-        parts = _turns(pieces, max(3, rounds // 2), batch)
-        say(f'cost per message: bridge {main["bridge"]["us"]:.1f} us, floor '
-            f'{main["floor"]["us"]:.1f} us ({path})')
-        return {'path': path, 'main': main, 'pieces': parts,
-                'published': getattr(node, 'published', None)}
+        parts = turns(pieces, max(3, plan.cost_rounds // 2), plan.cost_batch)
+    bench.say(f'cost per message: bridge {main["bridge"]["us"]:.1f} us, floor '
+              f'{main["floor"]["us"]:.1f} us')
+
+    def us(case: str, key: str = 'us'):
+        return main.get(case, {}).get(key)
+    rows = [row('cost per message: parse + build + publish', 'us', us('bridge'), us('floor'),
+                'json.loads + publish(prebuilt), same process', ratio_most=1.5),
+            row('  same, fastest round of each (least disturbed)', 'us',
+                us('bridge', 'best_us'), us('floor', 'best_us'), 'same floor, fastest round'),
+            row('cost per read of 1 line: framer + the above', 'us', us('bridge_read'),
+                us('floor_read'), 'split + json.loads + publish(prebuilt)'),
+            row('cost per message, still board: gyro bias correction + tracking on', 'us',
+                us('bias_on'), us('bias_off'), 'same lines, bias and tracking off',
+                ratio_most=1.1)]
+    rows += [row(f'  piece: {name}', 'us', parts.get(name, {}).get('us')) for name in PIECES]
+    return {'path': 'HardwareInterface._on_line -> ImuStream.publish', 'main': main,
+            'pieces': parts, 'rows': rows,
+            'published': getattr(node, 'published', None)}
 
 
-def stop_read(procs: Processes, stops: int, say: Say) -> Dict:
+def stop(bench: Bench) -> Dict:
     """Time how long ``HardwareInterface.stop_read`` takes while a device writes 1,000 lines/s."""
     from imu_bridge.hardware_interface import HardwareInterface, InterfaceConfig
 
-    writer = Agent(procs, 'pty-writer', name='stop-writer')
+    writer = Agent(bench.procs, 'pty-writer', name='stop-writer')
     path = writer.hello['path']
     got = [0]
 
@@ -197,7 +225,7 @@ def stop_read(procs: Processes, stops: int, say: Say) -> Dict:
         if not hw.open_device(path, 115200):
             raise BenchError(f'cannot open {path}: {hw.link_detail}')
         writer.call('stream', base=0, count=10 ** 12, rate=1000.0, drop=True)
-        for _ in range(stops):
+        for _ in range(bench.plan.stops):
             hw.start_read()
             before = got[0]
             deadline = time.monotonic() + 2.0
@@ -213,5 +241,80 @@ def stop_read(procs: Processes, stops: int, say: Say) -> Dict:
         hw.close()
         writer.close()
     result = stats.summary(times)
-    say(f'stop_read(): p50 {result["p50"]:.3f} ms, p99 {result["p99"]:.3f} ms over {stops}')
-    return {'ms': result}
+    bench.say(f'stop_read(): p50 {result["p50"]:.3f} ms, p99 {result["p99"]:.3f} ms over '
+              f'{len(times)}')
+    return {'ms': result, 'rows': [row('stop_read() in process, p50', 'ms', result['p50']),
+                                   row('stop_read() in process, p99', 'ms', result['p99'],
+                                       most=50.0)]}
+
+
+class Timeline:
+    """The messages of a steady 20 kHz board with a device clock; each call continues the last."""
+
+    def __init__(self, start_ns: int) -> None:
+        self._host_ns = start_ns
+        self._device_us = 100_000_000          # the counter: 100 s since power-on
+        self._seq = 0
+
+    def _sample(self) -> bytes:
+        self._host_ns += PERIOD_NS
+        self._device_us += PERIOD_NS // 1000
+        self._seq = (self._seq + 1) % 1000
+        return b'%s,"t":%d}' % (wire.line(self._seq)[:-1], self._device_us)
+
+    def messages(self, size: int, count: int) -> List[Tuple[bytes, int]]:
+        """Return ``count`` messages of ``size`` samples (1: a plain object), receive times."""
+        return [(self._sample() if size == 1 else
+                 b'[' + b','.join([self._sample() for _ in range(size)]) + b']',
+                 self._host_ns + DELAY_NS) for _ in range(count)]
+
+
+def batch_cost(bench: Bench) -> Dict:
+    """
+    Measure the per-sample cost inside batches of 10 and 50 against the single-message floor.
+
+    Every sample carries a device time ``t`` and each call goes on from where the last left
+    off, so that the bridge's clock follows one plausible stream (a repeated ``t`` would be
+    dropped as going back, and cost nothing). The inputs of a round are made before its timer.
+    """
+    from sensor_msgs.msg import Imu
+
+    rounds, samples = bench.plan.cost_rounds, 2 * bench.plan.cost_batch
+    with active_bridge(bench, 'imu_bench_batch_cost') as (node, floor_pub):
+        on_line = node.hardware._on_line
+        prebuilt = Imu()
+        prebuilt.header.frame_id = 'imu_link'
+        loads, publish = json.loads, floor_pub.publish
+        timeline = Timeline(time.time_ns())
+
+        def published() -> int:
+            return getattr(node, 'published', 0)
+
+        def floor(inputs: List[Tuple[bytes, int]]) -> None:
+            for text, _ in inputs:
+                loads(text)
+                publish(prebuilt)
+
+        def bridge(inputs: List[Tuple[bytes, int]]) -> None:
+            for text, receive_ns in inputs:
+                on_line(text, receive_ns)
+
+        cases: Dict[str, Tuple[int, Callable]] = {'floor': (1, floor), 'single': (1, bridge)}
+        cases.update({f'batch{size}': (size, bridge) for size in SIZES})
+        for size, function in cases.values():                       # warm-up
+            function(timeline.messages(size, max(1, samples // 4 // size)))
+        before = published()
+        times: Dict[str, List[float]] = {name: [] for name in cases}
+        for _ in range(rounds):
+            for name, (size, function) in cases.items():
+                inputs = timeline.messages(size, samples // size)
+                start = time.perf_counter_ns()
+                function(inputs)
+                times[name].append((time.perf_counter_ns() - start) / samples / 1000.0)
+        # Every sample of the bridge's cases must have been published, or the cost is of less.
+        unpublished = (len(cases) - 1) * samples * rounds - (published() - before)
+    out: Dict = {'samples_per_round': samples, 'rounds': rounds, 'unpublished': unpublished}
+    for name, values in times.items():
+        out[name] = {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
+    bench.say('per-sample cost (us): ' + ', '.join(f'{n} {out[n]["us"]:.1f}' for n in times))
+    return out

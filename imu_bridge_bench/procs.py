@@ -13,46 +13,72 @@
 # limitations under the License.
 
 """
-The processes a run starts, and how it ends every one of them.
+What every section stands on: the plan, the processes a run starts, the bench's context.
 
 Each child gets a session (process group) of its own and is registered in :class:`Processes`,
-which ends them in reverse order in a ``finally``: a polite request, then SIGINT to the group,
-then SIGKILL to the group.
+which ends them in reverse order in a ``finally``. Brokers, bridge processes and the rclpy
+context come from the support package the tests use too (``imu_bridge_testing``).
 """
 
+from dataclasses import dataclass, field
 import json
 import os
 from pathlib import Path
 import select
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
-from typing import Dict, List, Tuple
+from typing import Callable, Dict, List, Optional
 
-REPO = Path(__file__).resolve().parents[1]
+from imu_bridge_testing.mosquitto import Mosquitto
+from imu_bridge_testing.processes import BridgeProcess, end_group, param_args, REPO
+
+Say = Callable[[str], None]
 
 
 class BenchError(RuntimeError):
     """A step of the benchmark could not be carried out."""
 
 
-def _end_group(proc: subprocess.Popen, first: int, grace: float) -> None:
-    if proc.poll() is not None:
-        return
-    for sig, wait in ((first, grace), (signal.SIGKILL, 5.0)):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(timeout=wait)
-            return
-        except subprocess.TimeoutExpired:
-            continue
+# What a failed step raises: ours, the support package's (RuntimeError) and timeouts.
+FAILURES = (RuntimeError, TimeoutError)
+
+
+@dataclass
+class Plan:
+    """How long and how many: full (the default) or ``--quick``."""
+
+    name: str
+    cost_rounds: int
+    cost_batch: int
+    stops: int
+    floor_seconds: float       # latency window of a bare floor, per rate
+    window_seconds: float      # latency + CPU window of the bridge and the relays, per rate
+    ladder_seconds: float      # one step of the lossless-throughput search
+    refine: int
+    retry: int
+    burst_count: int
+    cycles: int                # deactivate/activate cycles over the services
+    memory_messages: int
+    ladder_cap: float          # highest rate a search tries
+    context: bool              # also the searches that only give context (relays, bare rclpy)
+    recovery_rounds: int       # serial replugs; MQTT: half restarts, half outages
+    fleet_seconds: float
+    stamp_seconds: Dict[str, float]     # receive, device and reboot runs
+    bridge_params: Dict[str, str] = field(default_factory=dict)     # --bridge-param
+
+
+FULL = Plan('full', cost_rounds=81, cost_batch=250, stops=200, floor_seconds=3.0,
+            window_seconds=5.0, ladder_seconds=0.6, refine=2, retry=1, burst_count=100_000,
+            cycles=40, memory_messages=1_000_000, ladder_cap=256_000, context=True,
+            recovery_rounds=12, fleet_seconds=20.0,
+            stamp_seconds={'receive': 20.0, 'device': 65.0, 'reboot': 30.0})
+QUICK = Plan('quick', cost_rounds=31, cost_batch=250, stops=40, floor_seconds=1.0,
+             window_seconds=1.5, ladder_seconds=0.4, refine=1, retry=1, burst_count=20_000,
+             cycles=10, memory_messages=100_000, ladder_cap=128_000, context=False,
+             recovery_rounds=4, fleet_seconds=8.0,
+             stamp_seconds={'receive': 8.0, 'device': 15.0, 'reboot': 15.0})
 
 
 class Processes:
@@ -86,9 +112,19 @@ class Processes:
     def log(self, name: str):
         return open(self.log_dir / f'{name}.log', 'ab')
 
+    def broker(self, extra: str = '') -> Mosquitto:
+        """Start a mosquitto of the run's own (no TCP_NODELAY: the figures were taken so)."""
+        return self.add(Mosquitto(self.log_dir, extra=extra, log_types=('error', 'warning'),
+                                  nodelay=False).start())
+
+    def bridge(self, name: str, *ros_args: str) -> BridgeProcess:
+        """Start ``python -m imu_bridge.lifecycle_node`` in a session of its own, logged."""
+        return self.add(BridgeProcess(None, *ros_args, log_path=self.log_dir / f'{name}.log',
+                                      session=True))
+
 
 class Agent:
-    """A helper process of :mod:`imu_bridge_bench.agents`, driven one JSON line at a time."""
+    """A helper process of :mod:`imu_bridge_bench.roles`, driven one JSON line at a time."""
 
     def __init__(self, procs: Processes, role: str, *args: str, name: str = '') -> None:
         self.name = name or role
@@ -139,7 +175,7 @@ class Agent:
                 self.proc.wait(timeout=5.0)
             except (BenchError, OSError, ValueError, subprocess.TimeoutExpired):
                 pass
-        _end_group(self.proc, signal.SIGINT, 3.0)
+        end_group(self.proc, signal.SIGINT, 3.0)
         for stream in (self.proc.stdin, self.proc.stdout):
             try:
                 stream.close()
@@ -148,167 +184,53 @@ class Agent:
         self._procs.discard(self)
 
 
-def free_port() -> int:
-    """Return a TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as sock:
-        sock.bind(('127.0.0.1', 0))
-        return sock.getsockname()[1]
+@dataclass
+class Bench:
+    """What a section gets: the plan, the run's processes and rclpy context, the subscriber."""
 
+    plan: Plan
+    procs: Processes
+    ros: object                     # imu_bridge_testing.ros.RosContext
+    subscriber: Agent               # the measuring subscriber on imu_data
+    say: Say
+    errors: Dict[str, str]          # a part of a section that failed, and why
+    results: Dict                   # the sections of this repetition measured so far
 
-class Broker:
-    """A mosquitto of the run's own on a free 127.0.0.1 port, from a written config file."""
-
-    def __init__(self, procs: Processes, extra: str = '') -> None:
-        self.port = free_port()
-        self.config = (f'listener {self.port} 127.0.0.1\n'
-                       'allow_anonymous true\n'
-                       'persistence false\n'
-                       'log_dest stderr\n'
-                       'log_type error\n'
-                       'log_type warning\n' + extra)
-        conf = procs.log_dir / 'mosquitto.conf'
-        conf.write_text(self.config)
-        binary = shutil.which('mosquitto') or '/usr/sbin/mosquitto'   # sbin: not always in PATH
-        with procs.log('mosquitto') as log:
-            self.proc = subprocess.Popen([binary, '-c', str(conf)], stdout=subprocess.DEVNULL,
-                                         stderr=log, start_new_session=True)
-        procs.add(self)
-        deadline = time.monotonic() + 10.0
-        while not self._listening():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.close()
-                raise BenchError('mosquitto did not start (see mosquitto.log)')
-            time.sleep(0.02)
-
-    def _listening(self) -> bool:
-        with socket.socket() as sock:
-            return sock.connect_ex(('127.0.0.1', self.port)) == 0
-
-    def close(self) -> None:
-        _end_group(self.proc, signal.SIGTERM, 3.0)
-
-    def __repr__(self) -> str:
-        return f'<mosquitto :{self.port}>'
-
-
-class RosControl:
-    """The run's own rclpy context: a node that calls the bridge's lifecycle services."""
-
-    def __init__(self) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
-        self.context = Context()
-        rclpy.init(args=[], context=self.context,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f'imu_bench_control_{os.getpid()}', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._clients: Dict[Tuple[str, str], object] = {}
-        self._running = True
-        self._thread = threading.Thread(target=self._spin, name='bench-executor', daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while self._running and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.1)
-
-    def _client(self, srv_type, name: str):
-        key = (srv_type.__name__, name)
-        if key not in self._clients:
-            self._clients[key] = self.node.create_client(srv_type, name)
-        return self._clients[key]
-
-    def call(self, srv_type, name: str, request, timeout: float = 20.0):
+    def bridge(self, name: str, own: Optional[Dict] = None, **params) -> BridgeProcess:
         """
-        Call a service and return ``(response, seconds)`` of the call alone.
+        Start the real node and bring it to active through its lifecycle services.
 
-        The wait for the service to be discovered is not part of the time.
+        :param own: parameters of the run that win over ``--bridge-param``; ``params`` do not.
         """
-        client = self._client(srv_type, name)
-        if not client.wait_for_service(timeout_sec=timeout):
-            raise BenchError(f'service {name} did not appear')
-        done = threading.Event()
-        start = time.perf_counter()
-        future = client.call_async(request)
-        future.add_done_callback(lambda _: done.set())
-        if not done.wait(timeout):
-            raise BenchError(f'service {name} did not answer')
-        return future.result(), time.perf_counter() - start
+        values = dict(params)
+        values.update(self.plan.bridge_params)
+        values.update(own or {})
+        bridge = self.procs.bridge(name, *param_args(values))
+        try:
+            if self.ros.get_state(bridge.node, timeout=30.0) != 'unconfigured':
+                raise BenchError(f'{name} did not come up unconfigured')
+        except TimeoutError:
+            raise BenchError(f'{name} did not come up (see {name}.log)') from None
+        self.transition(bridge, 'configure')
+        self.transition(bridge, 'activate')
+        return bridge
 
-    def change_state(self, node: str, label: str) -> float:
-        """Ask ``/<node>/change_state`` for a transition; return how long the call took."""
-        from lifecycle_msgs.srv import ChangeState
-        request = ChangeState.Request()
-        request.transition.label = label
-        response, seconds = self.call(ChangeState, f'/{node}/change_state', request)
-        if not response.success:
-            raise BenchError(f'{node}: {label} failed (see the bridge log)')
-        return seconds
+    def transition(self, bridge: BridgeProcess, label: str) -> float:
+        """Ask the bridge for a transition; return how long the service call took."""
+        if bridge.proc.poll() is not None:
+            raise BenchError(f'the bridge exited (see {bridge.log_path.name})')
+        if not self.ros.change_state(bridge.node, label, timeout=20.0):
+            raise BenchError(f'{bridge.node}: {label} failed (see the bridge log)')
+        return self.ros.last_call_s
 
-    def get_state(self, node: str) -> Tuple[str, float]:
-        """Return ``/<node>``'s state label and how long the call took."""
-        from lifecycle_msgs.srv import GetState
-        response, seconds = self.call(GetState, f'/{node}/get_state', GetState.Request())
-        return response.current_state.label, seconds
-
-    def close(self) -> None:
-        import rclpy
-        self._running = False
-        self.executor.wake()
-        self._thread.join(timeout=5)
-        for client in self._clients.values():
-            self.node.destroy_client(client)
-        self.executor.remove_node(self.node)
-        self.node.destroy_node()
-        self.executor.shutdown()
-        rclpy.try_shutdown(context=self.context)
-
-    def __repr__(self) -> str:
-        return '<bench rclpy context>'
-
-
-def start_bridge(procs: 'Processes', name: str, ros_args: List[str]) -> subprocess.Popen:
-    """Start ``python -m imu_bridge.lifecycle_node --ros-args ...`` in a session of its own."""
-    with procs.log(name) as log:
-        return subprocess.Popen(
-            [sys.executable, '-m', 'imu_bridge.lifecycle_node', '--ros-args', *ros_args],
-            stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, cwd=REPO,
-            env=dict(os.environ, PYTHONUNBUFFERED='1'), start_new_session=True)
-
-
-class Bridge:
-    """The real node, ``python -m imu_bridge.lifecycle_node``, driven through its services."""
-
-    node = 'hardware_interface'
-
-    def __init__(self, procs: Processes, ros: RosControl, name: str, **params) -> None:
-        self.name = name
-        self.ros = ros
-        args = []
-        for key, value in params.items():
-            if isinstance(value, bool):
-                value = 'true' if value else 'false'
-            args += ['-p', f'{key}:={value}']
-        self.proc = start_bridge(procs, name, args)
-        procs.add(self)
-        self._procs = procs
-        self.pid = self.proc.pid
-
-    def __repr__(self) -> str:
-        return f'<bridge {self.name} pid {self.pid}>'
-
-    def transition(self, label: str) -> float:
-        if self.proc.poll() is not None:
-            raise BenchError(f'the bridge exited (see {self.name}.log)')
-        return self.ros.change_state(self.node, label)
-
-    def state(self) -> Tuple[str, float]:
-        if self.proc.poll() is not None:
-            raise BenchError(f'the bridge exited (see {self.name}.log)')
-        return self.ros.get_state(self.node)
-
-    def close(self) -> None:
-        _end_group(self.proc, signal.SIGINT, 10.0)
-        self._procs.discard(self)
+    def part(self, name: str, measure: Callable[[], Dict]) -> Optional[Dict]:
+        """Measure one part of a section; a failure is listed in ``errors``, the rest goes on."""
+        mark = self.procs.mark()
+        try:
+            return measure()
+        except FAILURES as exc:
+            self.say(f'{name}: FAILED: {exc}')
+            self.errors[name] = str(exc)
+            return None
+        finally:
+            self.procs.close(mark)

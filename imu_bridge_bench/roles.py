@@ -28,22 +28,31 @@ import sys
 from typing import Callable
 
 from . import agents_time
-from .agents import (MqttRelay, MqttWriter, PahoReader, PtyReader, PtyWriter, RosSubscriber,
-                     RosTalker, SerialRelay)
+from .agents import (BareReader, MqttWriter, PahoSource, PtyWriter, Relay, RosSubscriber,
+                     RosTalker, SerialSource)
+
+
+def _serial(a):
+    return lambda sink: SerialSource(a.path, sink)
+
+
+def _paho(a):
+    def source(sink):
+        return PahoSource(a.port, a.topic, a.qos, lambda payload, now: sink([payload], now))
+    return source
+
 
 ROLES = {
     'pty-writer': lambda a: PtyWriter(),
     'mqtt-writer': lambda a: MqttWriter(a.port, a.topic, a.qos),
     'ros-talker': lambda a: RosTalker(),
     'ros-subscriber': lambda a: RosSubscriber(a.reliability),
-    'pty-reader': lambda a: PtyReader(a.path),
-    'paho-reader': lambda a: PahoReader(a.port, a.topic, a.qos),
-    'serial-relay': lambda a: SerialRelay(a.path),
-    'mqtt-relay': lambda a: MqttRelay(a.port, a.topic, a.qos),
+    'pty-reader': lambda a: BareReader(_serial(a)),
+    'paho-reader': lambda a: BareReader(_paho(a)),
+    'serial-relay': lambda a: Relay('imu_bench_serial_relay', _serial(a)),
+    'mqtt-relay': lambda a: Relay('imu_bench_mqtt_relay', _paho(a)),
+    **agents_time.ROLES,          # the devices of the sample-time figures
 }
-
-
-ROLES.update(agents_time.ROLES)       # the devices of the sample-time figures
 
 
 def serve(make: Callable[[], object], channel) -> None:

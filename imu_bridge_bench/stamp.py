@@ -16,52 +16,33 @@
 Stamp accuracy (issue 9): how far each ``imu_data`` stamp is from the instant of its sample.
 
 The device is the simulator's board (:mod:`imu_bridge_bench.agents_time`), which knows the true
-time of every sample it sends; the measuring subscriber reads each message's stamp and sequence
-number; the error of a sample is its stamp minus its true time. Each link runs through a real
-bridge twice, with ``time_source: receive`` (the floor: what stamping at arrival gives on that
-link) and ``time_source: device``:
+time of every sample it sends; the error of a sample is its stamp minus its true time. Each link
+runs through a real bridge twice, with ``time_source: receive`` (the floor: stamping at arrival
+on that link) and ``time_source: device``:
 
 * serial at 200 Hz through a 16 ms latency timer (an FTDI's default), the crystal 80 ppm fast;
-* MQTT at 500 Hz in batches of 10, each payload delayed 0-30 ms (order kept), the crystal
-  50 ppm slow;
+* MQTT at 500 Hz in batches of 10, each payload delayed 0-30 ms (order kept), 50 ppm slow;
 * serial as above with a 32-bit counter that wraps a third of the way in and a reboot (1 s of
   silence, the counter from 0) two thirds of the way in, device time only.
 
-Figures per run: |error| p50/p99/max over all samples and "settled" (after the first 3 s and
-outside 2 s after a reboot), the error of ``dt`` between consecutive samples, samples lost,
-and the bridge's own view from ``/diagnostics`` (clock skew, resyncs, drops) at the end of the run.
-A bridge that does not declare ``time_source`` (the device clock not wired yet) is not measured
-in device mode; the run says so and the others go on.
+Figures: |error| p50/p99/max over all samples and "settled" (after the first 3 s and outside
+2 s after a reboot), the error of ``dt`` between consecutive samples, samples lost, and the
+bridge's own view from ``/diagnostics`` (clock skew, resyncs) at the end of the run.
 """
 
-from dataclasses import asdict, dataclass, replace
-import threading
-import time
+from dataclasses import asdict, dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from . import stats
-from .procs import Agent, BenchError, Bridge, Broker, Processes, RosControl
-from .sections import _start_bridge, Plan
-from .streams import Rig, Say
+from .diagnostics import DiagnosticsWatch, number
+from .procs import Agent, Bench, BenchError
+from .report import row
+from .streams import Rig
 
-STATUS = 'hardware_interface: IMU link'       # the bridge's diagnostics status
 SETTLE_S = 3.0           # "after the first 3 s"
 REBOOT_GUARD_S = 2.0     # "outside 2 s after a reboot"
 OFFSET_S = 100.0         # counter reading at power-on: probes before the play stay positive
 US_WRAP_S = (1 << 32) * 1e-6
-
-
-@dataclass(frozen=True)
-class StampPlan:
-    """How long each run plays (the full plan reads the skew after 60 s or more)."""
-
-    receive_seconds: float
-    device_seconds: float
-    reboot_seconds: float
-
-
-PLANS = {'full': StampPlan(receive_seconds=20.0, device_seconds=65.0, reboot_seconds=30.0),
-         'quick': StampPlan(receive_seconds=8.0, device_seconds=15.0, reboot_seconds=15.0)}
 
 
 @dataclass(frozen=True)
@@ -72,7 +53,7 @@ class Scenario:
     label: str
     transport: str
     rate_hz: float
-    skew_ppm: float               # the simulator's sign: positive = the crystal runs fast
+    skew_ppm: float               # the simulator's sign (and device_clock's): + runs fast
     batch: int = 0
     bunch_ms: float = 0.0
     delay_ms: float = 0.0
@@ -91,17 +72,6 @@ SCENARIOS = (
 )
 
 
-def expected_skew_estimate(skew_ppm: float) -> float:
-    """
-    Return what the bridge should estimate for a crystal ``skew_ppm`` fast (simulator's sign).
-
-    ``imu_bridge.device_clock`` reports how fast the board's clock runs (device seconds per host
-    second, minus one), the simulator's convention, so the two are the same number.
-    """
-    return skew_ppm
-
-
-# -- the figures, from plain numbers ------------------------------------------------------------
 def stamp_errors(seqs: Sequence[int], true_ns: Sequence[int], got_seqs: Sequence[int],
                  got_stamps: Sequence[int], start_ns: int, reboots_ns: Sequence[int] = (),
                  settle_s: float = SETTLE_S, guard_s: float = REBOOT_GUARD_S) -> Dict:
@@ -168,154 +138,61 @@ def stamp_errors(seqs: Sequence[int], true_ns: Sequence[int], got_seqs: Sequence
             'settled_dt_error_ms': stats.summary(settled_dt)}
 
 
-# -- what the bridge says about itself ----------------------------------------------------------
-class DiagnosticsWatch:
-    """Every ``/diagnostics`` status of one name, heard by the bench's own node."""
-
-    def __init__(self, ros: RosControl, name: str = STATUS) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
-        self.name = name
-        self._ros = ros
-        self._lock = threading.Lock()
-        self._heard: List[Tuple[int, Dict[str, str]]] = []
-        self._sub = ros.node.create_subscription(DiagnosticArray, '/diagnostics',
-                                                 self._on_array, 10)
-
-    def _on_array(self, msg) -> None:
-        now = time.time_ns()
-        for status in msg.status:
-            if status.name == self.name:
-                values = {kv.key: kv.value for kv in status.values}
-                values['(level)'] = str(int.from_bytes(status.level, 'little')
-                                        if isinstance(status.level, bytes) else status.level)
-                values['(message)'] = status.message
-                with self._lock:
-                    self._heard.append((now, values))
-
-    def clear(self) -> None:
-        with self._lock:
-            self._heard = []
-
-    def heard(self) -> List[Tuple[int, Dict[str, str]]]:
-        with self._lock:
-            return list(self._heard)
-
-    def close(self) -> None:
-        self._ros.node.destroy_subscription(self._sub)
-
-    def __repr__(self) -> str:
-        return f'<diagnostics watch {self.name!r}>'
-
-
-def _number(values: Dict[str, str], key: str) -> Optional[float]:
-    try:
-        return float(values[key])
-    except (KeyError, ValueError):
-        return None
-
-
-def undeclared(ros: RosControl, node: str, names: Sequence[str]) -> List[str]:
-    """Return which of ``names`` the node does not declare."""
-    from rcl_interfaces.msg import ParameterType
-    from rcl_interfaces.srv import GetParameters
-    missing = []
-    for name in names:
-        # One name per call: rclpy answers no values at all when any name is undeclared.
-        request = GetParameters.Request()
-        request.names = [name]
-        response, _ = ros.call(GetParameters, f'/{node}/get_parameters', request)
-        if not response.values or response.values[0].type == ParameterType.PARAMETER_NOT_SET:
-            missing.append(name)
-    return missing
-
-
-# -- one run ------------------------------------------------------------------------------------
-class _Context:
-    def __init__(self, plan: Plan, procs: Processes, ros: RosControl, subscriber: Agent,
-                 say: Say, diag: DiagnosticsWatch, broker: Optional[Broker]) -> None:
-        self.plan, self.procs, self.ros, self.subscriber = plan, procs, ros, subscriber
-        self.say, self.diag, self.broker = say, diag, broker
-
-
-def _bridge(ctx: _Context, name: str, params: Dict) -> Bridge:
-    # The run's own time parameters win over --bridge-param; the rest (QoS, ...) still apply.
-    user = {k: v for k, v in ctx.plan.bridge_params.items() if k not in params}
-    return _start_bridge(ctx.procs, ctx.ros, replace(ctx.plan, bridge_params=user), name,
-                         **params)
-
-
-def _run(ctx: _Context, scenario: Scenario, mode: str, seconds: float) -> Dict:
-    procs = ctx.procs
+def _run(bench: Bench, diag: DiagnosticsWatch, broker, scenario: Scenario, mode: str,
+         seconds: float) -> Dict:
+    """Play one scenario through a fresh bridge in one time source; return its figures."""
     tag = f'{scenario.name}-{mode}'
-    mark = procs.mark()
-    try:
-        if scenario.transport == 'serial':
-            writer = Agent(procs, 'sim-pty-writer', name=f'sim-writer-{tag}')
-            link = {'transport': 'serial', 'serial.port': writer.hello['path']}
-        else:
-            topic = f'bench/time/{tag}'
-            writer = Agent(procs, 'sim-mqtt-writer', '--port', str(ctx.broker.port),
-                           '--topic', topic, '--qos', '1', name=f'sim-writer-{tag}')
-            link = {'transport': 'mqtt', 'mqtt.host': '127.0.0.1',
-                    'mqtt.port': ctx.broker.port, 'mqtt.topic': topic, 'mqtt.qos': 1}
-        timing = {'time_source': mode, 'device_time.units': 'us',
-                  'device_time.wrap_bits': scenario.wrap_bits}
-        bridge = _bridge(ctx, f'bridge-time-{tag}', dict(link, **timing))
-        missing = undeclared(ctx.ros, bridge.node, list(timing))
-        out: Dict = {'seconds': seconds, 'time_source': mode}
-        if missing:
-            text = (f'this bridge does not declare {", ".join(missing)} (the device clock is '
-                    'not wired into the node yet)')
-            if mode != 'receive':
-                return {'not_measured': text}
-            out['note'] = text + '; it stamps with receive time anyway'
-        offset = OFFSET_S
-        wrap_at = reboot_at = None
-        if scenario.wrap_bits:
-            wrap_at, reboot_at = seconds / 3, 2 * seconds / 3
-            offset = US_WRAP_S - wrap_at - 1.0       # about 1 s of probes before the play
-        writer.call('setup', skew_ppm=scenario.skew_ppm, offset_s=offset,
-                    wrap_bits=scenario.wrap_bits)
-        rig = Rig(writer, ctx.subscriber, ctx.say)        # probes until the DDS match
-        if scenario.transport == 'mqtt':
-            # The first message after the bridge subscribes waits in mosquitto for the bridge's
-            # delayed ACK of the SUBACK (Nagle's algorithm: 20-40 ms here), a delay of the
-            # bench's sequence, not of the link: one more probe crosses at the link's own delay,
-            # so that the play starts, as a board's stream goes on, from a clock already seen.
-            rig.probe()
-        ctx.subscriber.call('arm', base=0, count=1 << 40, record=True)
-        ctx.diag.clear()
-        writer.call('play', rate_hz=scenario.rate_hz, seconds=seconds, batch=scenario.batch,
-                    bunch_ms=scenario.bunch_ms, delay_ms=scenario.delay_ms,
-                    reboot_after_s=reboot_at if scenario.reboot else None,
-                    reboot_silence_s=1.0)
-        sent = writer.call('wait', timeout=seconds + 120.0)
-        heard = ctx.diag.heard()
-        truth = writer.call('truth', timeout=60.0)
-        rig.drain(len(truth['seqs']), settle=1.0)
-        got = ctx.subscriber.call('report', timeout=120.0)
-        if sent['fault']:
-            raise BenchError(f'the simulated board failed: {sent["fault"]}')
-        start = sent['start_ns']
-        out.update(stamp_errors(truth['seqs'], truth['true_ns'], got['seqs'], got['stamp_ns'],
-                                start, sent['reboots_ns']))
-        kept = ('sent', 'messages', 'never_sent', 'writes', 'write_late_ms')
-        out['device'] = {k: sent[k] for k in kept}
-        if sent['wrap_ns']:
-            out['device']['wrap_at_s'] = (sent['wrap_ns'] - start) / 1e9
-        out['device']['reboots_at_s'] = [(r - start) / 1e9 for r in sent['reboots_ns']]
-        out.update(_diagnostics(heard, start, scenario))
-        if not out['received'] and out['sent']:
-            refused = {k: v for k, v in out.get('diagnostics', {}).items()
-                       if k.startswith('parse errors')}
-            if scenario.batch and any('not_object' in k for k in refused):
-                return {'not_measured': 'this bridge refused every batch ('
-                        + ', '.join(f'{k} {v}' for k, v in refused.items())
-                        + '): batches are not wired into the node yet'}
-            raise BenchError(f'none of {out["sent"]} samples arrived (see the bridge log)')
-        return out
-    finally:
-        procs.close(mark)
+    if scenario.transport == 'serial':
+        writer = Agent(bench.procs, 'sim-pty-writer', name=f'sim-writer-{tag}')
+        link = {'transport': 'serial', 'serial.port': writer.hello['path']}
+    else:
+        topic = f'bench/time/{tag}'
+        writer = Agent(bench.procs, 'sim-mqtt-writer', '--port', str(broker.port), '--topic',
+                       topic, '--qos', '1', name=f'sim-writer-{tag}')
+        link = {'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': broker.port,
+                'mqtt.topic': topic, 'mqtt.qos': 1}
+    timing = {'time_source': mode, 'device_time.units': 'us',
+              'device_time.wrap_bits': scenario.wrap_bits}
+    # The run's own time parameters win over --bridge-param; the rest (QoS, ...) still apply.
+    bench.bridge(f'bridge-time-{tag}', own=dict(link, **timing))
+    offset = OFFSET_S
+    reboot_at = None
+    if scenario.wrap_bits:
+        reboot_at = 2 * seconds / 3
+        offset = US_WRAP_S - seconds / 3 - 1.0       # wraps a third in; 1 s of probes before
+    writer.call('setup', skew_ppm=scenario.skew_ppm, offset_s=offset,
+                wrap_bits=scenario.wrap_bits)
+    rig = Rig(writer, bench.subscriber, bench.say)        # probes until the DDS match
+    if scenario.transport == 'mqtt':
+        # The first message after the bridge subscribes waits in mosquitto for the bridge's
+        # delayed ACK of the SUBACK (Nagle's algorithm: 20-40 ms here), a delay of the bench's
+        # sequence, not of the link: one more probe crosses at the link's own delay, so that
+        # the play starts, as a board's stream goes on, from a clock already seen.
+        rig.probe()
+    bench.subscriber.call('arm', base=0, count=1 << 40, record=True)
+    diag.clear()
+    writer.call('play', rate_hz=scenario.rate_hz, seconds=seconds, batch=scenario.batch,
+                bunch_ms=scenario.bunch_ms, delay_ms=scenario.delay_ms,
+                reboot_after_s=reboot_at if scenario.reboot else None, reboot_silence_s=1.0)
+    sent = writer.call('wait', timeout=seconds + 120.0)
+    heard = diag.heard()
+    truth = writer.call('truth', timeout=60.0)
+    rig.drain(len(truth['seqs']), settle=1.0)
+    got = bench.subscriber.call('report', timeout=120.0)
+    if sent['fault']:
+        raise BenchError(f'the simulated board failed: {sent["fault"]}')
+    start = sent['start_ns']
+    out: Dict = {'seconds': seconds, 'time_source': mode}
+    out.update(stamp_errors(truth['seqs'], truth['true_ns'], got['seqs'], got['stamp_ns'],
+                            start, sent['reboots_ns']))
+    out['device'] = {k: sent[k] for k in ('sent', 'messages', 'never_sent', 'writes',
+                                          'write_late_ms')}
+    out['device']['reboots_at_s'] = [(r - start) / 1e9 for r in sent['reboots_ns']]
+    out.update(_diagnostics(heard, start, scenario))
+    if not out['received'] and out['sent']:
+        refused = {k: v for k, v in out['diagnostics'].items() if k.startswith('parse errors')}
+        raise BenchError(f'none of {out["sent"]} samples arrived ({refused or "see the log"})')
+    return out
 
 
 def _diagnostics(heard: List[Tuple[int, Dict[str, str]]], start_ns: int,
@@ -324,59 +201,83 @@ def _diagnostics(heard: List[Tuple[int, Dict[str, str]]], start_ns: int,
     if not heard:
         return {'diagnostics': {}}
     at, values = heard[-1]
-    out: Dict = {'diagnostics': values, 'diagnostics_at_s': (at - start_ns) / 1e9}
-    history = [(round((ns - start_ns) / 1e9, 1), _number(v, 'clock skew (ppm)'))
+    estimate = number(values, 'clock skew (ppm)')
+    history = [(round((ns - start_ns) / 1e9, 1), number(v, 'clock skew (ppm)'))
                for ns, v in heard]
-    estimate = _number(values, 'clock skew (ppm)')
-    expected = expected_skew_estimate(scenario.skew_ppm)
-    out['skew'] = {'simulated_ppm': scenario.skew_ppm, 'expected_estimate_ppm': expected,
-                   'estimate_ppm': estimate, 'after_s': out['diagnostics_at_s'],
-                   'error_ppm': None if estimate is None else estimate - expected,
-                   'history': [h for h in history if h[1] is not None]}
-    if estimate is not None and abs(estimate + expected) < abs(estimate - expected):
-        out['skew']['note'] = ('the estimate has the opposite sign of the device_clock '
-                               'convention (device s per host s - 1)')
-    out['resyncs'] = _number(values, 'clock resyncs')
-    return out
+    return {'diagnostics': values, 'diagnostics_at_s': (at - start_ns) / 1e9,
+            'resyncs': number(values, 'clock resyncs'),
+            'skew': {'simulated_ppm': scenario.skew_ppm, 'estimate_ppm': estimate,
+                     'after_s': (at - start_ns) / 1e9,
+                     'history': [h for h in history if h[1] is not None]}}
 
 
-# -- the section --------------------------------------------------------------------------------
-def section(plan: Plan, procs: Processes, ros: RosControl, subscriber: Agent, say: Say,
-            errors: Dict[str, str]) -> Dict:
-    """
-    Run every scenario in every time source; a failed run is listed in ``errors``.
+# Rows per scenario: label, key, percentile, the floor's scenario and time source, the limits.
+RECEIVE = 'time_source receive, same link'
+ROWS = (('|stamp - true| p50', 'error_ms', 'p50', {}),
+        ('|stamp - true| p99', 'error_ms', 'p99', {'most': 1.0, 'ratio_most': 0.1}),
+        ('|stamp - true| max', 'error_ms', 'max', {}),
+        ('|stamp - true| max after the first 3 s', 'settled_error_ms', 'max', {'most': 3.0}),
+        ('dt error p99', 'dt_error_ms', 'p99', {'most': 0.2}))
+REBOOT_ROWS = (('|stamp - true| p99', 'error_ms', 'p99', {'most': 1.0, 'ratio_most': 0.1}),
+               ('max after 3 s, outside 2 s after the reboot', 'settled_error_ms', 'max',
+                {'most': 3.0}),
+               ('dt error p99, same samples', 'settled_dt_error_ms', 'p99', {'most': 0.2}))
 
-    :return: per scenario and time source the figures of :func:`stamp_errors` and the bridge's
-        diagnostics; ``not_measured`` lists the runs this bridge cannot do yet, and why.
-    """
-    splan = PLANS.get(plan.name, PLANS['full'])
-    out: Dict = {'plan': asdict(splan), 'not_measured': {}}
-    mark = procs.mark()
-    try:
-        diag = procs.add(DiagnosticsWatch(ros))
-        broker = Broker(procs) if any(s.transport == 'mqtt' for s in SCENARIOS) else None
-        ctx = _Context(plan, procs, ros, subscriber, say, diag, broker)
-        for scenario in SCENARIOS:
-            entry = out.setdefault(scenario.name, {'scenario': asdict(scenario)})
-            for mode in scenario.modes:
-                seconds = (splan.reboot_seconds if scenario.reboot else
-                           splan.receive_seconds if mode == 'receive' else splan.device_seconds)
-                key = f'{scenario.name} {mode}'
-                say(f'stamp accuracy: {scenario.label}, time_source {mode}, {seconds:g} s')
-                try:
-                    result = _run(ctx, scenario, mode, seconds)
-                except BenchError as exc:
-                    say(f'stamp accuracy: {key}: FAILED: {exc}')
-                    errors[f'stamp: {key}'] = str(exc)
-                    continue
-                entry[mode] = result
-                if 'not_measured' in result:
-                    out['not_measured'][key] = result['not_measured']
-                    say(f'stamp accuracy: {key}: not measured: {result["not_measured"]}')
-                    continue
-                say(_summary_line(key, result))
-    finally:
-        procs.close(mark)
+
+def _rows(out: Dict) -> List[Dict]:
+    def get(name: str, mode: str, *keys):
+        value = out.get(name, {}).get(mode)
+        for key in keys:
+            value = (value or {}).get(key)
+        return value
+    rows = []
+    for s in SCENARIOS:
+        # A reboot run has no receive twin: its floor is the plain serial run's.
+        floor, floor_used = (('serial', 'serial, time_source receive') if s.reboot
+                             else (s.name, RECEIVE))
+        for i, (label, key, pct, limits) in enumerate(REBOOT_ROWS if s.reboot else ROWS):
+            rows.append(row(f'{s.label if i == 0 else s.name}: {label}', 'ms',
+                            get(s.name, 'device', key, pct), get(floor, 'receive', key, pct),
+                            floor_used, **limits))
+        if s.reboot:
+            rows += [row(f'{s.name}: clock resyncs (/diagnostics)', 'count',
+                         get(s.name, 'device', 'resyncs'), target='1 (the reboot)', exactly=1),
+                     row(f'{s.name}: samples lost (beyond those never sent)', 'msg',
+                         get(s.name, 'device', 'lost'), exactly=0)]
+        else:
+            rows += [row(f'{s.name}: skew estimate at the end (/diagnostics)', 'ppm',
+                         get(s.name, 'device', 'skew', 'estimate_ppm'), s.skew_ppm,
+                         'simulated skew (positive: the board runs fast)',
+                         target='within 5 ppm', within=5.0),
+                     row(f'{s.name}: samples lost', 'msg', get(s.name, 'device', 'lost'),
+                         get(s.name, 'receive', 'lost'), RECEIVE, exactly=0)]
+    return rows
+
+
+def section(bench: Bench) -> Dict:
+    """Run every scenario in every time source; a failed run is listed in the errors."""
+    seconds = bench.plan.stamp_seconds
+    out: Dict = {}
+    diag = bench.procs.add(DiagnosticsWatch(bench.ros))
+    broker = bench.procs.broker()
+    for scenario in SCENARIOS:
+        entry = out.setdefault(scenario.name, {'scenario': asdict(scenario)})
+        for mode in scenario.modes:
+            length = seconds['reboot' if scenario.reboot else mode]
+            key = f'{scenario.name} {mode}'
+            bench.say(f'stamp accuracy: {scenario.label}, time_source {mode}, {length:g} s')
+            result = bench.part(f'stamp: {key}', lambda: _run(bench, diag, broker, scenario,
+                                                              mode, length))
+            if result is None:
+                continue
+            entry[mode] = result
+            bench.say(_summary_line(key, result))
+    out['rows'] = _rows(out)
+    if bench.plan.name != 'full':
+        out['notes'] = [f'note: --{bench.plan.name} plays device-time runs of '
+                        f'{seconds["device"]:g} s (receive {seconds["receive"]:g} s): the skew '
+                        f'estimate is read after about {seconds["device"]:g} s, not the 60 s of '
+                        'the target.']
     return out
 
 
@@ -386,10 +287,8 @@ def _summary_line(key: str, result: Dict) -> str:
     err, dt = result['error_ms'], result['dt_error_ms']
     text = (f'stamp accuracy: {key}: |error| p50 {ms(err["p50"])} p99 {ms(err["p99"])} '
             f'max settled {ms(result["settled_error_ms"]["max"])} ms, dt p99 {ms(dt["p99"])} '
-            f'ms, lost {result["lost"]} of {result["sent"]}; board writes late p99 '
-            f'{ms(result["device"]["write_late_ms"]["p99"])} ms')
+            f'ms, lost {result["lost"]} of {result["sent"]}')
     skew = result.get('skew', {})
     if skew.get('estimate_ppm') is not None:
-        text += (f', skew {skew["estimate_ppm"]:+.1f} ppm (expected '
-                 f'{skew["expected_estimate_ppm"]:+.1f}) after {skew["after_s"]:.0f} s')
+        text += f', skew {skew["estimate_ppm"]:+.1f} ppm after {skew["after_s"]:.0f} s'
     return text

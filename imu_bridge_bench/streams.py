@@ -23,12 +23,10 @@ reports what arrived; with ``record`` every message's send and receive time is k
 
 import math
 import time
-from typing import Callable, Dict, List, Optional
+from typing import Dict, List, Optional
 
 from . import stats
-from .procs import Agent, BenchError
-
-Say = Callable[[str], None]
+from .procs import Agent, BenchError, Say
 
 
 class Rig:
