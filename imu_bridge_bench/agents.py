@@ -13,22 +13,16 @@
 # limitations under the License.
 
 """
-The benchmark's helper processes, one role each, driven over stdin/stdout (one JSON per line).
+The bench's helper processes, one role each (:mod:`imu_bridge_bench.roles` serves them).
 
-Run as ``python -m imu_bridge_bench.roles ROLE [options]`` (:mod:`imu_bridge_bench.roles`). Roles:
-
-* writers (the device): ``pty-writer``, ``mqtt-writer``, and ``ros-talker`` (bare rclpy);
-  commands ``stream``, ``wait``, ``halt``, ``probe``;
+* writers (the device): ``pty-writer``, ``mqtt-writer``, ``ros-talker`` (bare rclpy); commands
+  ``stream``, ``wait``, ``progress``, ``halt``, ``probe``;
 * observers (what arrived, when): ``ros-subscriber`` on ``imu_data``, and the bare transport
   floors ``pty-reader`` and ``paho-reader``; commands ``arm``, ``status``, ``report``;
-* consumers measured against the bridge: ``serial-relay`` and ``mqtt-relay``, the minimal relays
-  of issue 5 (read, split, ``json.loads``, fill one prebuilt ``Imu``, publish), each reading its
-  link as the bare floor of that link does (:class:`SerialSource`, :class:`PahoSource`).
-* the devices of the sample-time figures (simulated board with true times, batched MQTT):
-  see :mod:`imu_bridge_bench.agents_time`.
+* the minimal relays the bridge is measured against, ``serial-relay`` and ``mqtt-relay``: read
+  the link as its bare floor does, ``json.loads``, fill one prebuilt ``Imu``, publish.
 
-Every role answers ``exit``. Times are ``time.time_ns()`` (one clock for every process on this
-machine, and the clock the bridge stamps its messages with).
+Times are ``time.time_ns()``: one clock for every process here, the one the bridge stamps with.
 """
 
 import json
@@ -44,7 +38,6 @@ IMU_QOS_DEPTH = 10          # the bridge's publisher: depth 10, reliable
 SUBSCRIBER_DEPTH = 10000    # the measuring subscriber keeps up, and queues deep when it cannot
 
 
-# -- writers -----------------------------------------------------------------------------------
 class Role:
     """What every role answers: ``hello`` (what the controller needs to know of it)."""
 
@@ -52,8 +45,9 @@ class Role:
         return {}
 
 
+# -- writers -----------------------------------------------------------------------------------
 class Writer(Role):
-    """Send sequence-numbered messages at a rate (or as fast as the wire takes them)."""
+    """Send sequence-numbered messages at a rate (0: as fast as the wire takes them)."""
 
     timeout = 2.0
 
@@ -95,8 +89,7 @@ class Writer(Role):
         if self._thread is not None:
             raise RuntimeError('a stream is already running')
         self._stop.clear()
-        self._result = {}
-        self._sent = 0
+        self._result, self._sent = {}, 0
         self._thread = threading.Thread(target=self._run, name='stream', daemon=True,
                                         args=(base, count, rate, record, drop))
         self._thread.start()
@@ -196,9 +189,8 @@ class MqttWriter(Writer):
         return super().cmd_stream(**kwargs)
 
     def finish(self, sent: int) -> dict:
-        if not self.wire.qos:
-            return {}
-        return {'acked': self.wire.wait_acked(self._base_acked + sent, 10.0)}
+        return {'acked': self.wire.wait_acked(self._base_acked + sent, 10.0)} \
+            if self.wire.qos else {}
 
     def close(self) -> None:
         self.wire.close()
@@ -209,13 +201,7 @@ class RosTalker(Writer):
 
     def __init__(self) -> None:
         super().__init__()
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Imu
-        self.ros = _Ros('imu_bench_talker')
-        self.pub = self.ros.node.create_publisher(
-            Imu, 'imu_data', QoSProfile(depth=IMU_QOS_DEPTH,
-                                        reliability=ReliabilityPolicy.RELIABLE))
-        self.msg = _prebuilt_imu()
+        self.ros, self.pub, self.msg = _imu_publisher('imu_bench_talker')
 
     def emit(self, first: int, last: int) -> None:
         msg, publish = self.msg, self.pub.publish
@@ -234,36 +220,19 @@ class Tally:
     """What arrived of the stream ``base`` .. ``base + count - 1``; replaced on every arm."""
 
     def __init__(self, base: int = 0, count: int = 0, record: bool = False) -> None:
-        self.base = base
-        self.end = base + count
-        self.record = record
-        self.count = 0
-        self.first_ns = 0
-        self.last_ns = 0
+        self.base, self.end, self.record = base, base + count, record
+        self.count = self.first_ns = self.last_ns = 0
         self.seqs: List[int] = []
         self.recv_ns: List[int] = []
         self.stamp_ns: List[int] = []
 
-    def add(self, seq: int, now: int, stamp: int = 0) -> None:
-        if not self.base <= seq < self.end:
-            return
-        if not self.count:
-            self.first_ns = now
-        self.count += 1
-        self.last_ns = now
-        if self.record:
-            self.seqs.append(seq)
-            self.recv_ns.append(now)
-            self.stamp_ns.append(stamp)
-
 
 class Observer(Role):
-    """Count (and with ``record``, time) what arrives; probes are counted apart."""
+    """Count (and with ``record``, time) what arrives; probes and strays are counted apart."""
 
     def __init__(self) -> None:
         self.tally = Tally()
-        self.probes = 0
-        self.others = 0
+        self.probes = self.others = 0
 
     def cmd_arm(self, base: int, count: int, record: bool = False) -> dict:
         self.tally = Tally(base, count, record)
@@ -276,19 +245,24 @@ class Observer(Role):
 
     def cmd_report(self) -> dict:
         tally = self.tally
-        return {'count': tally.count, 'seqs': tally.seqs, 'recv_ns': tally.recv_ns,
-                'stamp_ns': tally.stamp_ns, 'first_ns': tally.first_ns,
-                'last_ns': tally.last_ns}
+        return dict(self.cmd_status(), seqs=tally.seqs, recv_ns=tally.recv_ns,
+                    stamp_ns=tally.stamp_ns)
 
     def add(self, seq: int, now: int, stamp: int = 0) -> None:
+        tally = self.tally
         if seq == wire.PROBE:
             self.probes += 1
-            return
-        tally = self.tally
-        if tally.base <= seq < tally.end:
-            tally.add(seq, now, stamp)
-        else:
+        elif not tally.base <= seq < tally.end:
             self.others += 1
+        else:
+            if not tally.count:
+                tally.first_ns = now
+            tally.count += 1
+            tally.last_ns = now
+            if tally.record:
+                tally.seqs.append(seq)
+                tally.recv_ns.append(now)
+                tally.stamp_ns.append(stamp)
 
 
 class RosSubscriber(Observer):
@@ -382,16 +356,16 @@ class SerialSource:
 
 
 class PahoSource:
-    """Subscribe with paho and hand on every payload with its receive time."""
+    """Subscribe with paho and hand on every payload (as a list of one) with its time."""
 
     def __init__(self, port: int, topic: str, qos: int,
-                 on_payload: Callable[[bytes, int], None]) -> None:
+                 on_lines: Callable[[List[bytes], int], None]) -> None:
         from imu_bridge.mqtt_link import new_client
         self.client = new_client(f'bench-paho-{os.getpid()}')
         subscribed = threading.Event()
         self.client.on_connect = lambda c, *a: c.subscribe(topic, qos)
         self.client.on_subscribe = lambda *a: subscribed.set()
-        self.client.on_message = lambda c, u, m: on_payload(m.payload, time.time_ns())
+        self.client.on_message = lambda c, u, m: on_lines([m.payload], time.time_ns())
         self.client.connect('127.0.0.1', port, keepalive=60)
         self.client.loop_start()
         if not subscribed.wait(10.0):
@@ -403,13 +377,13 @@ class PahoSource:
 
 
 class BareReader(Observer):
-    """A bare transport floor (pty or paho): count, and with ``record`` time, what arrives."""
+    """A bare transport floor: count what arrives (and with ``record``, time each message)."""
 
     def __init__(self, source: Callable[..., object]) -> None:
         super().__init__()
         self.source = source(self._on_lines)
 
-    def _on_lines(self, lines, now: int) -> None:
+    def _on_lines(self, lines: List[bytes], now: int) -> None:
         tally = self.tally
         if tally.record:
             for text in lines:
@@ -424,22 +398,11 @@ class BareReader(Observer):
         self.source.close()
 
 
-# -- minimal relays ----------------------------------------------------------------------------
 class Relay(Role):
-    """
-    The minimal relay of a link: ``json.loads`` of a line, fill one prebuilt ``Imu``, publish.
-
-    No validation, no framing beyond a split on newlines: what the bridge is measured against.
-    """
+    """A minimal relay: ``json.loads`` of a line, fill one prebuilt ``Imu``, publish; no checks."""
 
     def __init__(self, name: str, source: Callable[..., object]) -> None:
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Imu
-        self.ros = _Ros(name)
-        self.pub = self.ros.node.create_publisher(
-            Imu, 'imu_data', QoSProfile(depth=IMU_QOS_DEPTH,
-                                        reliability=ReliabilityPolicy.RELIABLE))
-        self.msg = _prebuilt_imu()
+        self.ros, self.pub, self.msg = _imu_publisher(name)
         self.received = 0
         self.source = source(self.relay)
 
@@ -449,7 +412,7 @@ class Relay(Role):
     def cmd_status(self) -> dict:
         return {'received': self.received}
 
-    def relay(self, lines, stamp_ns: int) -> None:
+    def relay(self, lines: List[bytes], stamp_ns: int) -> None:
         msg, publish, loads = self.msg, self.pub.publish, json.loads
         stamp, accel, gyro = msg.header.stamp, msg.linear_acceleration, msg.angular_velocity
         stamp.sec, stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
@@ -469,7 +432,6 @@ class Relay(Role):
         self.ros.close()
 
 
-# -- shared pieces -----------------------------------------------------------------------------
 class _Ros:
     """One rclpy context and node; nothing spins it (publishers and take loops need no spin)."""
 
@@ -488,9 +450,14 @@ class _Ros:
         rclpy.try_shutdown(context=self.context)
 
 
-def _prebuilt_imu():
+def _imu_publisher(name: str):
+    """Return a node of its own, a publisher as the bridge's on ``imu_data``, and an ``Imu``."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
+    ros = _Ros(name)
+    pub = ros.node.create_publisher(Imu, 'imu_data', QoSProfile(
+        depth=IMU_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE))
     msg = Imu()
     msg.header.frame_id = 'imu_link'
     msg.orientation_covariance[0] = -1.0
-    return msg
+    return ros, pub, msg

@@ -15,60 +15,101 @@
 """
 Batches (issue 9): what many samples per message buy, in process and over MQTT QoS 1.
 
-In process (:func:`imu_bridge_bench.inproc.batch_cost`): the cost of one sample inside a batch
-of 10 and of 50, beside the single-message cost floor. Over MQTT QoS 1, through one real bridge:
-the lossless rate in samples/s of batches, beside single-sample messages measured with the same
-device (``mqtt-batch-writer``: every sample carries its device time ``t``) and the same search.
+In process, as :mod:`imu_bridge_bench.inproc` measures single messages: the cost of one sample
+inside a batch of 10 and of 50, beside the single-message cost floor. Over MQTT QoS 1, through
+one real bridge: the lossless rate in samples/s of batches, beside single-sample messages with
+the same device (``mqtt-batch-writer``: every sample carries its device time ``t``) and search.
 """
 
+import json
 import time
-from typing import Dict, Optional
+from typing import Callable, Dict, List, Tuple
 
-from .diagnostics import DiagnosticsWatch
-from .inproc import batch_cost, SIZES
+from . import stats, wire
+from .inproc import active_bridge
 from .procs import Agent, Bench
 from .report import row
 from .streams import ladder, Rig
 
-COUNTERS = ('messages received', 'messages published', 'messages dropped')
+SIZES = (10, 50)
+PERIOD_NS = 50_000            # the in-process board: 20 kHz
+DELAY_NS = 1_000_000          # receive time = last sample of the message + 1 ms
 
 
-def _counters(diag: DiagnosticsWatch, after_ns: int, timeout: float = 3.0) -> Dict[str, int]:
-    """Return the bridge's counters from the first status heard at or after ``after_ns``."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for at, values in diag.heard():
-            if at >= after_ns:
-                try:
-                    return {k: int(values[k]) for k in COUNTERS}
-                except (KeyError, ValueError):
-                    return {}
-        time.sleep(0.05)
-    return {}
+class Timeline:
+    """The messages of a steady 20 kHz board with a device clock; each call continues the last."""
+
+    def __init__(self, start_ns: int) -> None:
+        self._host_ns = start_ns
+        self._device_us = 100_000_000          # the counter: 100 s since power-on
+        self._seq = 0
+
+    def _sample(self) -> bytes:
+        self._host_ns += PERIOD_NS
+        self._device_us += PERIOD_NS // 1000
+        self._seq = (self._seq + 1) % 1000
+        return b'%s,"t":%d}' % (wire.line(self._seq)[:-1], self._device_us)
+
+    def messages(self, size: int, count: int) -> List[Tuple[bytes, int]]:
+        """Return ``count`` messages of ``size`` samples (1: a plain object), receive times."""
+        return [(self._sample() if size == 1 else
+                 b'[' + b','.join([self._sample() for _ in range(size)]) + b']',
+                 self._host_ns + DELAY_NS) for _ in range(count)]
 
 
-def _where_lost(before: Dict[str, int], after: Dict[str, int], sent: int, received: int,
-                late: int) -> Dict[str, Optional[int]]:
+def batch_cost(bench: Bench) -> Dict:
     """
-    Split the samples a search counted as lost by where they went.
+    Measure the per-sample cost inside batches of 10 and 50 against the single-message floor.
 
-    ``late`` arrived after their trial had ended: a backlog, not a loss. ``published`` minus
-    what arrived was lost in DDS; ``sent`` minus ``published``, before or inside the bridge.
+    Every sample carries a device time ``t`` and each call goes on from where the last left
+    off, so that the bridge's clock follows one plausible stream (a repeated ``t`` would be
+    dropped as going back, and cost nothing). The inputs of a round are made before its timer.
     """
-    def delta(key: str) -> Optional[int]:
-        return after[key] - before[key] if key in after and key in before else None
-    published = delta('messages published')
-    return {'sent': sent, 'payloads_received': delta('messages received'),
-            'published': published, 'received': received, 'late': late,
-            'dropped': delta('messages dropped'),
-            'lost_in_dds': None if published is None else published - received - late,
-            'lost_before_publish': None if published is None else sent - published}
+    from sensor_msgs.msg import Imu
+
+    rounds, samples = bench.plan.cost_rounds, 2 * bench.plan.cost_batch
+    with active_bridge(bench, 'imu_bench_batch_cost') as (node, floor_pub):
+        on_line = node.hardware._on_line
+        prebuilt = Imu()
+        prebuilt.header.frame_id = 'imu_link'
+        loads, publish = json.loads, floor_pub.publish
+        timeline = Timeline(time.time_ns())
+
+        def published() -> int:
+            return getattr(node, 'published', 0)
+
+        def floor(inputs: List[Tuple[bytes, int]]) -> None:
+            for text, _ in inputs:
+                loads(text)
+                publish(prebuilt)
+
+        def bridge(inputs: List[Tuple[bytes, int]]) -> None:
+            for text, receive_ns in inputs:
+                on_line(text, receive_ns)
+
+        cases: Dict[str, Tuple[int, Callable]] = {'floor': (1, floor), 'single': (1, bridge)}
+        cases.update({f'batch{size}': (size, bridge) for size in SIZES})
+        for size, function in cases.values():                       # warm-up
+            function(timeline.messages(size, max(1, samples // 4 // size)))
+        before = published()
+        times: Dict[str, List[float]] = {name: [] for name in cases}
+        for _ in range(rounds):
+            for name, (size, function) in cases.items():
+                inputs = timeline.messages(size, samples // size)
+                start = time.perf_counter_ns()
+                function(inputs)
+                times[name].append((time.perf_counter_ns() - start) / samples / 1000.0)
+        # Every sample of the bridge's cases must have been published, or the cost is of less.
+        unpublished = (len(cases) - 1) * samples * rounds - (published() - before)
+    out: Dict = {'samples_per_round': samples, 'rounds': rounds, 'unpublished': unpublished}
+    for name, values in times.items():
+        out[name] = {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
+    bench.say('per-sample cost (us): ' + ', '.join(f'{n} {out[n]["us"]:.1f}' for n in times))
+    return out
 
 
 def mqtt_throughput(bench: Bench) -> Dict:
     """Search the lossless rate of single samples, then of each batch size, on one bridge."""
-    out: Dict = {}
-    diag = bench.procs.add(DiagnosticsWatch(bench.ros))
     broker = bench.procs.broker()
     writer = Agent(bench.procs, 'mqtt-batch-writer', '--port', str(broker.port), '--topic',
                    'bench/batch', '--qos', '1')
@@ -77,24 +118,16 @@ def mqtt_throughput(bench: Bench) -> Dict:
         'mqtt.topic': 'bench/batch', 'mqtt.qos': 1})
     rig = Rig(writer, bench.subscriber, bench.say, cpu_pid=bridge.pid)
     plan = bench.plan
+    out: Dict = {}
     for size in (1,) + SIZES:
         key = 'single' if size == 1 else f'batch{size}'
         writer.call('set_batch', batch=size)
         bench.say(f'batches over MQTT QoS 1: {size} sample(s) per payload, lossless search '
                   '(rates in samples/s)')
-        before = _counters(diag, time.time_ns())
-        others = bench.subscriber.call('status')['others']
         found = bench.part(f'batch: mqtt {key}', lambda: ladder(
             rig, plan.ladder_seconds, cap=plan.ladder_cap, refine=plan.refine, retry=plan.retry))
-        if found is None:
-            continue
-        trials = found['trials']
-        out[key] = {'ladder': found, 'losses': _where_lost(
-            before, _counters(diag, time.time_ns()), sum(t['sent'] for t in trials),
-            sum(t['received'] for t in trials),
-            bench.subscriber.call('status')['others'] - others)}
-        bench.say(f'batches over MQTT, {key}: lossless {found["lossless_rate"] or 0:,.0f} '
-                  f'samples/s; where the search lost samples: {out[key]["losses"]}')
+        if found is not None:
+            out[key] = {'ladder': found}
     return out
 
 

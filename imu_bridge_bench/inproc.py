@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-In process: the cost of one message (and of one sample in a batch), and ``stop_read()``.
+In process: the cost of one message, and ``stop_read()``.
 
 The costs are taken on a real :class:`ImuBridgeNode`, configured and active on a pty, whose
 lifecycle publisher is matched by the measuring subscriber in another process: the bridge path
@@ -26,7 +26,7 @@ import contextlib
 import json
 import logging
 import time
-from typing import Callable, Dict, List, Tuple
+from typing import Callable, Dict, List
 
 from imu_bridge.gyro_bias import BiasTracker
 from imu_bridge.simulator import Board, encode
@@ -37,9 +37,6 @@ from .report import row
 
 LINES = [wire.line(seq) for seq in range(64)]
 BIAS = (0.021, -0.013, 0.0072)
-SIZES = (10, 50)
-PERIOD_NS = 50_000            # the batches' board: 20 kHz
-DELAY_NS = 1_000_000          # receive time = last sample of the message + 1 ms
 PIECES = ('json.loads', 'parse_reading', 'ImuMessageBuilder.fill', 'LineFramer.feed (1 line)',
           'lifecycle publish', 'temperature publish', 'plain publish', 'time.time_ns')
 
@@ -246,75 +243,3 @@ def stop(bench: Bench) -> Dict:
     return {'ms': result, 'rows': [row('stop_read() in process, p50', 'ms', result['p50']),
                                    row('stop_read() in process, p99', 'ms', result['p99'],
                                        most=50.0)]}
-
-
-class Timeline:
-    """The messages of a steady 20 kHz board with a device clock; each call continues the last."""
-
-    def __init__(self, start_ns: int) -> None:
-        self._host_ns = start_ns
-        self._device_us = 100_000_000          # the counter: 100 s since power-on
-        self._seq = 0
-
-    def _sample(self) -> bytes:
-        self._host_ns += PERIOD_NS
-        self._device_us += PERIOD_NS // 1000
-        self._seq = (self._seq + 1) % 1000
-        return b'%s,"t":%d}' % (wire.line(self._seq)[:-1], self._device_us)
-
-    def messages(self, size: int, count: int) -> List[Tuple[bytes, int]]:
-        """Return ``count`` messages of ``size`` samples (1: a plain object), receive times."""
-        return [(self._sample() if size == 1 else
-                 b'[' + b','.join([self._sample() for _ in range(size)]) + b']',
-                 self._host_ns + DELAY_NS) for _ in range(count)]
-
-
-def batch_cost(bench: Bench) -> Dict:
-    """
-    Measure the per-sample cost inside batches of 10 and 50 against the single-message floor.
-
-    Every sample carries a device time ``t`` and each call goes on from where the last left
-    off, so that the bridge's clock follows one plausible stream (a repeated ``t`` would be
-    dropped as going back, and cost nothing). The inputs of a round are made before its timer.
-    """
-    from sensor_msgs.msg import Imu
-
-    rounds, samples = bench.plan.cost_rounds, 2 * bench.plan.cost_batch
-    with active_bridge(bench, 'imu_bench_batch_cost') as (node, floor_pub):
-        on_line = node.hardware._on_line
-        prebuilt = Imu()
-        prebuilt.header.frame_id = 'imu_link'
-        loads, publish = json.loads, floor_pub.publish
-        timeline = Timeline(time.time_ns())
-
-        def published() -> int:
-            return getattr(node, 'published', 0)
-
-        def floor(inputs: List[Tuple[bytes, int]]) -> None:
-            for text, _ in inputs:
-                loads(text)
-                publish(prebuilt)
-
-        def bridge(inputs: List[Tuple[bytes, int]]) -> None:
-            for text, receive_ns in inputs:
-                on_line(text, receive_ns)
-
-        cases: Dict[str, Tuple[int, Callable]] = {'floor': (1, floor), 'single': (1, bridge)}
-        cases.update({f'batch{size}': (size, bridge) for size in SIZES})
-        for size, function in cases.values():                       # warm-up
-            function(timeline.messages(size, max(1, samples // 4 // size)))
-        before = published()
-        times: Dict[str, List[float]] = {name: [] for name in cases}
-        for _ in range(rounds):
-            for name, (size, function) in cases.items():
-                inputs = timeline.messages(size, samples // size)
-                start = time.perf_counter_ns()
-                function(inputs)
-                times[name].append((time.perf_counter_ns() - start) / samples / 1000.0)
-        # Every sample of the bridge's cases must have been published, or the cost is of less.
-        unpublished = (len(cases) - 1) * samples * rounds - (published() - before)
-    out: Dict = {'samples_per_round': samples, 'rounds': rounds, 'unpublished': unpublished}
-    for name, values in times.items():
-        out[name] = {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
-    bench.say('per-sample cost (us): ' + ', '.join(f'{n} {out[n]["us"]:.1f}' for n in times))
-    return out

@@ -37,9 +37,7 @@ def _serial(a):
 
 
 def _paho(a):
-    def source(sink):
-        return PahoSource(a.port, a.topic, a.qos, lambda payload, now: sink([payload], now))
-    return source
+    return lambda sink: PahoSource(a.port, a.topic, a.qos, sink)
 
 
 ROLES = {

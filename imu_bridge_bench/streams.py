@@ -74,14 +74,12 @@ class Rig:
         self.observer.call('arm', base=base, count=count, record=record)
         relayed = self.relay.call('status')['received'] if self.relay else 0
         cpu0 = stats.cpu_seconds(self.cpu_pid) if cpu else 0.0
-        ticks0 = stats.stat_cpu_seconds(self.cpu_pid) if cpu else 0.0
         wall0 = time.monotonic()
         self.writer.call('stream', base=base, count=count, rate=rate, record=record)
         expected = count / rate if rate > 0 else 0.0
         sent = self.writer.call('wait', timeout=max(120.0, 4 * expected))
         wall1 = time.monotonic()
         cpu1 = stats.cpu_seconds(self.cpu_pid) if cpu else 0.0
-        ticks1 = stats.stat_cpu_seconds(self.cpu_pid) if cpu else 0.0
         status = self.drain(count, settle)
         out = {'offered': rate, 'count': count, 'sent': sent['sent'],
                'achieved': sent['achieved'], 'received': status['count'],
@@ -95,8 +93,6 @@ class Rig:
             out['delivered_rate'] = status['count'] / ((status['last_ns'] - sent['t0_ns']) / 1e9)
         if cpu:
             out['cpu_share'] = (cpu1 - cpu0) / (wall1 - wall0)
-            out['cpu_share_stat_ticks'] = (ticks1 - ticks0) / (wall1 - wall0)
-            out['cpu_window_s'] = wall1 - wall0
         if record:
             out.update(latencies(sent['send_ns'], base, self.observer.call('report')))
         return out
