@@ -20,7 +20,7 @@ import random
 
 from harness import Mosquitto, RosHarness
 from imu_bridge.simulator import PtyDevice
-from pg_server import postgres  # noqa: F401 -- a PostgreSQL server per test module
+from imu_bridge_testing.postgres import PostgresServer, require_postgres
 import pytest
 
 # Isolation must not depend on who starts pytest (make test, a bare `pytest`, `colcon test`):
@@ -76,6 +76,15 @@ def broker(tmp_path):
     mosquitto = Mosquitto(tmp_path).start()
     yield mosquitto
     mosquitto.stop()
+
+
+@pytest.fixture(scope='module')
+def postgres():
+    """Return a PostgreSQL server of the test module's own; removed after its last test."""
+    require_postgres()
+    server = PostgresServer().init()
+    yield server
+    server.remove()
 
 
 @pytest.fixture

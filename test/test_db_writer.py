@@ -87,7 +87,7 @@ class Writer(BridgeProcess):
         args = ['-p', f'database.url:={url}']
         for key, value in params.items():
             args += ['-p', f'{key.replace("__", ".")}:={value}']
-        super().__init__(ros.env, *args, module='imu_bridge.db_writer')
+        super().__init__(ros.env, *args, module='imu_bridge.db_writer', node=WRITER)
         self.ros = ros
 
     def to_active(self) -> None:
@@ -396,10 +396,10 @@ def test_a_password_is_read_from_its_file_and_shown_nowhere(ros, postgres, tmp_p
     names = ros.client.get_node_names_and_namespaces()
     assert (WRITER, '/') in names
     from rcl_interfaces.srv import ListParameters, GetParameters
-    listed = ros._call(ListParameters, f'/{WRITER}/list_parameters',
-                       ListParameters.Request(), 10)
-    got = ros._call(GetParameters, f'/{WRITER}/get_parameters',
-                    GetParameters.Request(names=list(listed.result.names)), 10)
+    listed = ros.call(ListParameters, f'/{WRITER}/list_parameters', ListParameters.Request(),
+                      10)
+    got = ros.call(GetParameters, f'/{WRITER}/get_parameters',
+                   GetParameters.Request(names=list(listed.result.names)), 10)
     assert 's3cret-pw' not in str(got.values) and 's3cret-pw' not in str(diag())
     writers[0].end()
     assert 's3cret-pw' not in writers[0].output

@@ -12,19 +12,19 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""A PostgreSQL server of the test's own: initdb into a directory, pg_ctl on a loopback port."""
+"""A PostgreSQL server of a test's (or the bench's) own: initdb, then pg_ctl on a loopback port."""
 
 import os
 from pathlib import Path
 import pwd
 import shutil
-import socket
 import subprocess
 import tempfile
 import time
 from typing import List, Optional
 
-import pytest
+from .processes import free_port
+
 
 PG_BIN_DIRS = sorted(Path('/usr/lib/postgresql').glob('*/bin'), reverse=True)
 
@@ -35,12 +35,6 @@ def find_program(name: str) -> Optional[str]:
         if (directory / name).exists():
             return str(directory / name)
     return shutil.which(name)
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(('127.0.0.1', 0))
-        return sock.getsockname()[1]
 
 
 class PostgresServer:
@@ -60,7 +54,7 @@ class PostgresServer:
         # server's user must reach it.
         self.dir = Path(tempfile.mkdtemp(prefix='imu-bridge-pg-'))
         self.data = self.dir / 'data'
-        self.port = port or _free_port()
+        self.port = port or free_port()
         self.log_file = self.dir / 'server.log'
         self._run_as = None
         if os.geteuid() == 0:
@@ -149,14 +143,5 @@ def require_postgres() -> None:
     """Skip (or, under ``make test``, fail) the calling test when PostgreSQL is not installed."""
     missing = [name for name in ('initdb', 'pg_ctl', 'psql') if not find_program(name)]
     if missing:
-        from harness import require_programs      # its rule: skip, or fail under make test
+        from .processes import require_programs     # its rule: skip, or fail under make test
         require_programs(*missing)
-
-
-@pytest.fixture(scope='module')
-def postgres():
-    """Return a PostgreSQL server of the test module's own; removed after its last test."""
-    require_postgres()
-    server = PostgresServer().init()
-    yield server
-    server.remove()
