@@ -90,11 +90,11 @@ class BatchWriter:
         if len(imu) + len(temp) + self._held >= self._bound:
             self.dropped += 1
             return False
-        if self._oldest is None:
-            self._oldest = self._clock()
-            self._wake.set()
         (temp if temperature else imu).append(row)
         self.received += 1
+        if self._oldest is None:        # after the append: the woken thread must find the row
+            self._oldest = self._clock()
+            self._wake.set()
         if len(imu) + len(temp) == self._max_rows:
             self._wake.set()
         return True
@@ -149,7 +149,7 @@ class BatchWriter:
                     self._idle.notify_all()
                 if self._stopping:
                     return False
-            timeout = None if not waiting else max(0.0, oldest + self._interval - self._clock())
+            timeout = None if oldest is None else max(0.0, oldest + self._interval - self._clock())
             self._wake.wait(timeout)
             self._wake.clear()
 

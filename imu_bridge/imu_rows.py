@@ -27,7 +27,6 @@ import struct
 from typing import Optional, Tuple
 
 _STAMP = {b'\x00\x01': struct.Struct('<iII'), b'\x00\x00': struct.Struct('>iII')}
-_IMU = {b'\x00\x01': struct.Struct('<37d'), b'\x00\x00': struct.Struct('>37d')}
 _TEMPERATURE = {b'\x00\x01': struct.Struct('<2d'), b'\x00\x00': struct.Struct('>2d')}
 
 
@@ -50,24 +49,44 @@ def _header(data: bytes) -> Tuple[bytes, int, str, int]:
     return order, sec * 1_000_000_000 + nanosec, frame_id, 4 + body + (-body % 8)
 
 
+_WHOLE = {}     # (byte order, frame_id length) -> the Struct of a whole Imu message
+
+
+def _whole_imu(order: bytes, length: int) -> struct.Struct:
+    """Return the Struct of a whole Imu: stamp, frame_id of ``length`` bytes, 37 doubles."""
+    shape = _WHOLE.get((order, length))
+    if shape is None:
+        body = 12 + length
+        shape = struct.Struct(('<' if order == b'\x00\x01' else '>') +
+                              f'4xiII{length}s{-body % 8}x37d')
+        if len(_WHOLE) < 64:
+            _WHOLE[(order, length)] = shape
+    return shape
+
+
 def imu_row(stream: str, data: bytes, received_ns: int) -> tuple:
     """
     Return the row of one serialized Imu (storage.IMU_COLUMNS).
 
     The orientation is NULL when ``orientation_covariance[0]`` is -1 ("no estimate", REP-145).
+    One ``unpack`` of the whole message, its shape kept per frame_id length.
 
     :raises BadMessage: for bytes too short or of another encoding.
     """
-    order, stamp_ns, frame_id, at = _header(data)
-    values = _IMU[order]
-    if at + values.size > len(data):
+    order = bytes(data[:2])
+    stamp = _STAMP.get(order)
+    if stamp is None or len(data) < 16:
+        raise BadMessage(f'not plain CDR (encapsulation {order.hex() or "missing"})')
+    length = stamp.unpack_from(data, 4)[2]
+    shape = _whole_imu(order, length)
+    if length < 1 or shape.size > len(data):
         raise BadMessage('Imu message too short')
-    v = values.unpack_from(data, at)
+    sec, nanosec, _, frame, *v = shape.unpack_from(data)
     # orientation xyzw 0..3, its covariance 4..12, angular_velocity 13..15, its covariance
     # 16..24, linear_acceleration 25..27, its covariance 28..36
     q: Tuple[Optional[float], ...] = (None,) * 4 if v[4] == -1.0 else v[0:4]
-    return (stream, stamp_ns, frame_id, v[25], v[26], v[27], v[13], v[14], v[15], *q,
-            received_ns)
+    return (stream, sec * 1_000_000_000 + nanosec, frame[:-1].decode('utf-8', 'replace'),
+            v[25], v[26], v[27], v[13], v[14], v[15], *q, received_ns)
 
 
 def temperature_row(stream: str, data: bytes, received_ns: int) -> tuple:

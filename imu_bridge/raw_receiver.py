@@ -17,10 +17,11 @@ Take the raw messages of some subscriptions on a thread of their own, not throug
 
 An rclpy executor spends tens of microseconds on each wake-up (it rebuilds its wait set from
 every entity of the node, makes a task per callback), which caps a Python subscriber near
-10,000 messages/s; a thread that waits on the subscriptions alone and takes every message each
-wake-up finds is limited by the take itself. The subscriptions belong to a callback group that
-the executor never waits on for subscriptions (their QoS events still go through it), so each
-message is taken exactly once, here.
+10,000 messages/s. A thread that waits on the subscriptions alone, takes every message each
+wake-up finds, and after a wake-up that took messages lets the next ones gather for
+:data:`GATHER_S` (so that under load one wake-up takes many) is limited by the take itself. The
+subscriptions belong to a callback group that the executor never waits on for subscriptions, so
+each message is taken exactly once, here.
 
 The wait set is rclpy's own ``_rclpy.WaitSet``, which ``rclpy.wait_for_message`` uses in the same
 way; rclpy 7 (Jazzy) has no public wait set.
@@ -28,6 +29,7 @@ way; rclpy 7 (Jazzy) has no public wait set.
 
 from contextlib import ExitStack
 import threading
+import time
 from typing import Callable, List, Tuple
 
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -37,6 +39,7 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.subscription import Subscription
 
 Drain = Callable[[object], None]    # takes every message waiting on a subscription handle
+GATHER_S = 0.002                    # after a wake-up that took messages, before the next wait
 
 
 class ReceiverGroup(ReentrantCallbackGroup):
@@ -87,28 +90,38 @@ class RawReceiver:
         self._wake.destroy()
 
     def _run(self) -> None:
-        wait_set = None
+        # The subscriptions' handles are held while the set is unchanged (entering them is the
+        # dearer part of a wake-up); a change, or the stop, wakes the wait and lets them go.
         while not self._stopping:
             subs = self._subs
-            if self._changed or wait_set is None:
-                self._changed = False
-                wait_set = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, self._context.handle)
+            self._changed = False
             try:
                 with ExitStack() as held:
                     for sub, _ in subs:
                         held.enter_context(sub.handle)
                     held.enter_context(self._wake.handle)
                     held.enter_context(self._context.handle)
-                    wait_set.clear_entities()
-                    for sub, _ in subs:
-                        wait_set.add_subscription(sub.handle)
-                    wait_set.add_guard_condition(self._wake.handle)
-                    wait_set.wait(-1)
-                    if self._stopping:
-                        return
-                    ready = wait_set.get_ready_entities('subscription')
-                    for sub, drain in subs:
-                        if sub.handle.pointer in ready:
-                            drain(sub.handle)
+                    self._serve(subs)
             except InvalidHandle:
                 self._changed = True        # a subscription went while it was waited on
+
+    def _serve(self, subs) -> None:
+        wait_set = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, self._context.handle)
+        handles = [(sub.handle, sub.handle.pointer, drain) for sub, drain in subs]
+        wake = self._wake.handle
+        while not self._stopping and not self._changed:
+            wait_set.clear_entities()
+            for handle, _, _ in handles:
+                wait_set.add_subscription(handle)
+            wait_set.add_guard_condition(wake)
+            wait_set.wait(-1)
+            ready = wait_set.get_ready_entities('subscription')
+            if not ready:
+                continue
+            for handle, pointer, drain in handles:
+                if pointer in ready:
+                    drain(handle)
+            # Let the next messages gather: one wake-up then takes many. The writer commits
+            # every commit.interval_s, so a few milliseconds here cost nothing, and DDS holds
+            # qos.depth messages meanwhile.
+            time.sleep(GATHER_S)

@@ -215,6 +215,31 @@ class RosTalker(Writer):
         self.ros.close()
 
 
+class RosFleetTalker(Writer):
+    """Bare rclpy for a fleet: each sequence number published on ``/imuNN/imu_data`` of each."""
+
+    def __init__(self, devices: int) -> None:
+        super().__init__()
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        self.ros, pub, self.msg = _imu_publisher('imu_bench_fleet_talker')
+        self.ros.node.destroy_publisher(pub)
+        qos = QoSProfile(depth=IMU_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        self.pubs = [self.ros.node.create_publisher(type(self.msg), f'/imu{i:02d}/imu_data', qos)
+                     for i in range(devices)]
+
+    def emit(self, first: int, last: int) -> None:
+        msg = self.msg
+        stamp, accel = msg.header.stamp, msg.linear_acceleration
+        for seq in range(first, last):
+            accel.x = float(seq)
+            for pub in self.pubs:
+                stamp.sec, stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
+                pub.publish(msg)
+
+    def close(self) -> None:
+        self.ros.close()
+
+
 # -- observers ---------------------------------------------------------------------------------
 class Tally:
     """What arrived of the stream ``base`` .. ``base + count - 1``; replaced on every arm."""

@@ -28,8 +28,8 @@ import sys
 from typing import Callable
 
 from . import agents_time
-from .agents import (BareReader, MqttWriter, PahoSource, PtyWriter, Relay, RosSubscriber,
-                     RosTalker, SerialSource)
+from .agents import (BareReader, MqttWriter, PahoSource, PtyWriter, Relay, RosFleetTalker,
+                     RosSubscriber, RosTalker, SerialSource)
 
 
 def _serial(a):
@@ -44,6 +44,7 @@ ROLES = {
     'pty-writer': lambda a: PtyWriter(),
     'mqtt-writer': lambda a: MqttWriter(a.port, a.topic, a.qos),
     'ros-talker': lambda a: RosTalker(),
+    'ros-fleet-talker': lambda a: RosFleetTalker(a.devices),
     'ros-subscriber': lambda a: RosSubscriber(a.reliability),
     'pty-reader': lambda a: BareReader(_serial(a)),
     'paho-reader': lambda a: BareReader(_paho(a)),
@@ -90,6 +91,7 @@ def main(argv=None) -> int:
     parser.add_argument('--port', type=int, default=1883)
     parser.add_argument('--topic', default='esp32/imu')
     parser.add_argument('--qos', type=int, default=1)
+    parser.add_argument('--devices', type=int, default=50, help='of the ros-fleet-talker')
     parser.add_argument('--reliability', choices=('reliable', 'best_effort'), default='reliable',
                         help='of the ros-subscriber (a best-effort bridge matches no other)')
     args = parser.parse_args(argv)

@@ -25,7 +25,7 @@ to :data:`SECTIONS`.
 
 from typing import Callable, Dict, NamedTuple
 
-from . import batch, fleet, inproc, links, recovery, stamp
+from . import batch, database, fleet, inproc, links, recovery, stamp
 from .procs import Bench
 
 
@@ -44,4 +44,5 @@ SECTIONS = (
     Section('batch', batch.section),
     Section('stamp', stamp.section),
     Section('fleet', fleet.section),
+    Section('database', database.section),
 )

@@ -1,0 +1,254 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The database section: ``db_writer`` beside its floors, in the same run.
+
+Floors: the bare rclpy subscription (the measuring subscriber's wait-set take loop, the fastest
+Python path) fed by the same talker, bare ``sqlite3`` batched inserts and bare psycopg binary
+COPY. The writer is fed by the bench's rclpy talker (a publisher like the bridge's: reliable,
+depth 10), and what it stored is read back from the database: a row counts when its sequence
+number (``ax``) is in the trial's range. The lossless rate is the same search as the links'.
+"""
+
+import re
+import shutil
+import sqlite3
+import tempfile
+import time
+from typing import Dict, Optional
+
+from imu_bridge.storage import IMU_COLUMNS
+from imu_bridge_testing.postgres import find_program, PostgresServer
+from imu_bridge_testing.processes import BridgeProcess, param_args
+
+from . import stats
+from .procs import Agent, Bench, BenchError
+from .report import row
+from .streams import ladder, Rig
+
+WRITER = 'database_writer'
+INTERVAL_S = 0.25
+FLEET_DEVICES, FLEET_HZ = 50, 100.0
+ROW = ('/imu_data', 0, 'imu_link', 0.0, 0.5, 9.8, 0.1, 0.2, 0.3, None, None, None, None, 0)
+
+
+class DatabaseObserver:
+    """What the writer stored, read back, answering the commands a Rig asks an observer."""
+
+    def __init__(self, name: str, rows) -> None:
+        self.name = name
+        self._rows = rows           # sql -> list of tuples
+        self._base = self._end = 0
+        self._since = time.time_ns()    # rows of an earlier writer in the same table are not its
+
+    def call(self, cmd: str, **kwargs) -> Dict:
+        if cmd == 'arm':
+            self._base, self._end = kwargs['base'], kwargs['base'] + kwargs['count']
+            return {}
+        count, first, last = self._rows(
+            f'SELECT count(*), min(received_ns), max(received_ns) FROM imu '
+            f'WHERE ax >= {self._base} AND ax < {self._end} AND received_ns >= {self._since}')[0]
+        probes = self._rows(f'SELECT count(*) FROM imu WHERE ax = -1 AND received_ns >= '
+                            f'{self._since}')[0][0]
+        return {'count': count, 'probes': probes, 'first_ns': first or 0, 'last_ns': last or 0}
+
+
+def _writer(bench: Bench, name: str, url: str, **params) -> BridgeProcess:
+    values = {'database.url': url, 'temperature_topics': '[""]',
+              'commit.interval_s': INTERVAL_S, **params}
+    writer = bench.procs.add(BridgeProcess(
+        None, *param_args(values), log_path=bench.procs.log_dir / f'{name}.log', session=True,
+        node=WRITER, module='imu_bridge.db_writer'))
+    bench.transition(writer, 'configure')
+    bench.transition(writer, 'activate')
+    return writer
+
+
+def _row_wait_p99(bench: Bench, writer: BridgeProcess) -> Optional[float]:
+    """Deactivate the writer; return the row wait p99 its log line says."""
+    bench.transition(writer, 'deactivate')
+    text = writer.log_path.read_text(errors='replace')
+    found = re.findall(r'row wait p99 ([0-9.]+) s', text)
+    return float(found[-1]) if found else None
+
+
+def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
+    """Search the lossless rate; then, with a writer of its own, CPU and row wait at 10,000/s."""
+    plan, out = bench.plan, {}
+    for part in ('ladder', 'steady'):
+        talker = Agent(bench.procs, 'ros-talker', name=f'talker-{name}-{part}')
+        writer = _writer(bench, f'writer-{name}-{part}', url)
+        rig = Rig(talker, DatabaseObserver(f'writer-{name}', rows), bench.say,
+                  cpu_pid=writer.pid)
+        if part == 'ladder':
+            out['ladder'] = ladder(rig, plan.ladder_seconds, start=5000.0, cap=plan.ladder_cap,
+                                   refine=plan.refine, retry=plan.retry)
+        else:
+            rate = 10_000.0
+            trial = rig.trial(rate, int(rate * plan.window_seconds * 2), cpu=True, settle=0.5)
+            out['cpu_per_1000'] = trial.get('cpu_share', 0.0) / (rate / 1000.0)
+            out['lost_at_10k'] = trial['lost']
+            out['row_wait_p99_s'] = _row_wait_p99(bench, writer)
+        writer.close()
+        bench.procs.discard(writer)
+        talker.close()
+    bench.say(f'  writer -> {name}: lossless {out["ladder"].get("lossless_rate") or 0:,.0f} '
+              f'rows/s; at 10,000/s {100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 '
+              f'rows/s, row wait p99 {out["row_wait_p99_s"]} s, lost {out["lost_at_10k"]}')
+    return out
+
+
+def _bare_sqlite(count: int = 200_000, batch: int = 5000) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        db = sqlite3.connect(f'{tmp}/bare.db', isolation_level=None)
+        db.execute('PRAGMA journal_mode=WAL')
+        db.execute('PRAGMA synchronous=NORMAL')
+        db.execute(f'CREATE TABLE imu ({", ".join(IMU_COLUMNS)}, PRIMARY KEY (stream, stamp_ns))'
+                   ' WITHOUT ROWID')
+        insert = f'INSERT INTO imu VALUES ({", ".join("?" * len(IMU_COLUMNS))})'
+        rows = [ROW[:1] + (i,) + ROW[2:] for i in range(count)]
+        start = time.perf_counter()
+        for i in range(0, count, batch):
+            db.execute('BEGIN')
+            db.executemany(insert, rows[i:i + batch])
+            db.execute('COMMIT')
+        elapsed = time.perf_counter() - start
+        db.close()
+    return count / elapsed
+
+
+def _bare_copy(server: PostgresServer, count: int = 200_000, batch: int = 5000) -> float:
+    import psycopg
+    types = ['text' if c in ('stream', 'frame_id') else 'int8' if c.endswith('_ns') else 'float8'
+             for c in IMU_COLUMNS]
+    with psycopg.connect(host='127.0.0.1', port=server.port, dbname='imu', user='imu',
+                         autocommit=True) as conn:
+        conn.execute('CREATE TABLE bare (' + ', '.join(
+            f'{c} {"text" if t == "text" else "bigint" if t == "int8" else "double precision"}'
+            for c, t in zip(IMU_COLUMNS, types)) + ', PRIMARY KEY (stream, stamp_ns))')
+        rows = [ROW[:1] + (i,) + ROW[2:] for i in range(count)]
+        start = time.perf_counter()
+        for i in range(0, count, batch):
+            with conn.transaction(), conn.cursor() as cur, \
+                    cur.copy(f'COPY bare ({", ".join(IMU_COLUMNS)}) FROM STDIN (FORMAT BINARY)') \
+                    as copy:
+                copy.set_types(types)
+                for r in rows[i:i + batch]:
+                    copy.write_row(r)
+        elapsed = time.perf_counter() - start
+        conn.execute('DROP TABLE bare')
+    return count / elapsed
+
+
+def _fleet(bench: Bench, url: str, rows) -> Dict:
+    """50 topics at 100 Hz each, found by discover; every row of the trial must be stored."""
+    talker = Agent(bench.procs, 'ros-fleet-talker', '--devices', str(FLEET_DEVICES),
+                   name='fleet-talker')
+    writer = _writer(bench, 'writer-fleet', url, topics='[""]',
+                     discover='["/*/imu_data"]')
+    deadline = time.monotonic() + 60.0
+    while rows('SELECT count(DISTINCT stream) FROM imu WHERE ax = -1')[0][0] < FLEET_DEVICES:
+        if time.monotonic() > deadline:
+            raise BenchError('the writer did not discover every device within 60 s')
+        talker.call('probe')
+        time.sleep(0.5)
+    rounds = int(FLEET_HZ * bench.plan.fleet_seconds)
+    base = 1
+    cpu0, wall0 = stats.cpu_seconds(writer.pid), time.monotonic()
+    talker.call('stream', base=base, count=rounds, rate=FLEET_HZ)
+    talker.call('wait', timeout=rounds / FLEET_HZ * 4 + 60)
+    cpu1, wall1 = stats.cpu_seconds(writer.pid), time.monotonic()
+    want = rounds * FLEET_DEVICES
+    query = f'SELECT count(*) FROM imu WHERE ax >= {base} AND ax < {base + rounds}'
+    deadline = time.monotonic() + 10.0
+    while rows(query)[0][0] < want and time.monotonic() < deadline:
+        time.sleep(0.1)
+    stored = rows(query)[0][0]
+    rate = want / (wall1 - wall0)
+    out = {'rows': want, 'lost': want - stored,
+           'cpu_per_1000': (cpu1 - cpu0) / (wall1 - wall0) / (rate / 1000.0)}
+    bench.say(f'  fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz: {stored:,} of {want:,} rows stored, '
+              f'{100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 rows/s')
+    return out
+
+
+def _sqlite_reader(path: str):
+    """Return ``sql -> rows`` on the file, read-only; before the writer made it, no rows."""
+    def rows(sql: str):
+        with sqlite3.connect(f'file:{path}?mode=ro', uri=True) as db:
+            try:
+                return db.execute(sql).fetchall()
+            except sqlite3.OperationalError:
+                return [(0, None, None)]
+    return rows
+
+
+def section(bench: Bench) -> Dict:
+    """Measure the floors, then the writer into SQLite and PostgreSQL, then a fleet."""
+    say = bench.say
+    out: Dict = {}
+    say('database floor: bare rclpy subscription (wait-set take loop), same talker')
+    talker = Agent(bench.procs, 'ros-talker', name='talker-floor')
+    rig = Rig(talker, bench.subscriber, say)
+    out['subscription'] = ladder(rig, bench.plan.ladder_seconds, start=5000.0,
+                                 cap=bench.plan.ladder_cap, refine=bench.plan.refine,
+                                 retry=bench.plan.retry)
+    talker.close()
+    out['sqlite_floor'] = _bare_sqlite()
+    say(f'database floor: bare sqlite3 batched inserts {out["sqlite_floor"]:,.0f} rows/s')
+    tmp = tempfile.mkdtemp(prefix='imu-bench-db-')
+    say('database: the writer into SQLite')
+    out['sqlite'] = bench.part('database sqlite', lambda: _measure_writer(
+        bench, 'sqlite', f'sqlite://{tmp}/imu.sqlite3', _sqlite_reader(f'{tmp}/imu.sqlite3')))
+    say(f'database: a fleet of {FLEET_DEVICES} x {FLEET_HZ:g} Hz into SQLite')
+    out['fleet'] = bench.part('database fleet', lambda: _fleet(
+        bench, f'sqlite://{tmp}/fleet.sqlite3', _sqlite_reader(f'{tmp}/fleet.sqlite3')))
+    if find_program('initdb') and find_program('pg_ctl'):
+        server = PostgresServer().init()
+        try:
+            out['copy_floor'] = _bare_copy(server)
+            say(f'database floor: bare psycopg binary COPY {out["copy_floor"]:,.0f} rows/s')
+            say('database: the writer into PostgreSQL')
+            out['postgresql'] = bench.part('database postgresql', lambda: _measure_writer(
+                bench, 'postgresql', server.url, lambda sql: server.rows(sql)))
+        finally:
+            server.remove()
+    shutil.rmtree(tmp, ignore_errors=True)
+    out['rows'] = _rows(out)
+    return out
+
+
+def _rows(out: Dict):
+    floor = (out.get('subscription') or {}).get('lossless_rate')
+
+    def get(part: str, key: str):
+        return (out.get(part) or {}).get(key)
+    rows = [row('context: bare rclpy subscription, lossless', 'rows/s', floor,
+                floor_used='(wait-set take loop, the same talker)'),
+            row('context: bare sqlite3 batched inserts', 'rows/s', out.get('sqlite_floor')),
+            row('context: bare psycopg binary COPY', 'rows/s', out.get('copy_floor'))]
+    for part, name in (('sqlite', 'SQLite'), ('postgresql', 'PostgreSQL')):
+        lossless = (get(part, 'ladder') or {}).get('lossless_rate')
+        rows += [row(f'writer -> {name}, lossless', 'rows/s', lossless, floor,
+                     'bare rclpy subscription', least=30000, ratio_least=0.8),
+                 row(f'writer -> {name}, row wait p99', 's', get(part, 'row_wait_p99_s'),
+                     most=2 * INTERVAL_S),
+                 row(f'writer -> {name}, CPU per 1,000 rows/s (at 10,000/s)', '% of a core',
+                     get(part, 'cpu_per_1000'), scale=100.0)]
+    rows += [row(f'writer, fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz, rows lost', 'rows',
+                 get('fleet', 'lost'), exactly=0),
+             row(f'writer, fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz, CPU per 1,000 rows/s',
+                 '% of a core', get('fleet', 'cpu_per_1000'), scale=100.0)]
+    return rows
