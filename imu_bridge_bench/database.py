@@ -54,14 +54,18 @@ class DatabaseObserver:
         self._since = time.time_ns()    # rows of an earlier writer in the same table are not its
 
     def call(self, cmd: str, **kwargs) -> Dict:
+        # Each query is a range of the key (stream, stamp_ns): the talker stamps with the time
+        # it sends, so a trial's rows are those stamped since it was armed. A scan of the whole
+        # table, every 20 ms, would slow the writer it measures.
         if cmd == 'arm':
             self._base, self._end = kwargs['base'], kwargs['base'] + kwargs['count']
+            self._since = time.time_ns()
             return {}
+        recent = f"stream = '/imu_data' AND stamp_ns >= {self._since}"
         count, first, last = self._rows(
             f'SELECT count(*), min(received_ns), max(received_ns) FROM imu '
-            f'WHERE ax >= {self._base} AND ax < {self._end} AND received_ns >= {self._since}')[0]
-        probes = self._rows(f'SELECT count(*) FROM imu WHERE ax = -1 AND received_ns >= '
-                            f'{self._since}')[0][0]
+            f'WHERE {recent} AND ax >= {self._base} AND ax < {self._end}')[0]
+        probes = self._rows(f'SELECT count(*) FROM imu WHERE {recent} AND ax = -1')[0][0]
         return {'count': count, 'probes': probes, 'first_ns': first or 0, 'last_ns': last or 0}
 
 
