@@ -35,6 +35,7 @@ import uuid
 import paho.mqtt.client as mqtt
 
 from .errors import TransportError
+from .threads import name_os_thread
 from .transport import CLOSED, OPEN, STARTED
 
 PayloadSink = Callable[[bytes, int, str], None]     # payload, receive ns, topic
@@ -292,6 +293,7 @@ class MqttLink:
         except (OSError, ValueError) as exc:
             raise self._failed(self._unreachable(exc)) from None
         client.loop_start()
+        name_os_thread(client._thread, 'imu-mqtt')    # paho's network thread
         answered = self._first_done.wait(max(deadline - time.monotonic(), 0.0))
         client.on_log = None
         if not answered:

@@ -31,6 +31,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from .threads import name_os_thread
+
 
 def run_node(make_node: Callable[[], Node], args=None,
              start: Optional[Callable[[Node], None]] = None,
@@ -67,6 +69,7 @@ def run_node(make_node: Callable[[], Node], args=None,
 
     spinner = threading.Thread(target=spin, name='imu-executor')
     spinner.start()
+    name_os_thread(spinner, 'imu-executor')
     while spinner.is_alive() and not requested.is_set():
         if signal.sigtimedwait(signals, 0.5) is not None:
             break

@@ -38,6 +38,8 @@ from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.subscription import Subscription
 
+from .threads import name_os_thread
+
 Drain = Callable[[object], None]    # takes every message waiting on a subscription handle
 GATHER_S = 0.002                    # after a wake-up that took messages, before the next wait
 
@@ -73,6 +75,7 @@ class RawReceiver:
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name='db-receive', daemon=True)
         self._thread.start()
+        name_os_thread(self._thread, 'db-receive')
 
     def stop(self) -> None:
         """Stop the thread: no message is taken once this returns; forget the subscriptions."""

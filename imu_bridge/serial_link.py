@@ -34,6 +34,7 @@ import serial
 
 from .errors import TransportError
 from .framer import LineFramer
+from .threads import name_os_thread
 from .transport import CLOSED, OPEN, STARTED
 
 LineSink = Callable[[bytes, int], None]
@@ -164,6 +165,7 @@ class SerialLink:
         self._thread = threading.Thread(target=self._run, name=f'imu-serial-{self.port}',
                                         daemon=True)
         self._thread.start()
+        name_os_thread(self._thread, 'imu-serial')
 
     def stop(self) -> None:
         """Stop the reader thread at once (its blocking read is cancelled) and join it."""

@@ -25,7 +25,7 @@ to :data:`SECTIONS`.
 
 from typing import Callable, Dict, NamedTuple
 
-from . import batch, database, fleet, inproc, links, recovery, stamp
+from . import batch, database, fleet, inproc, links, recovery, stamp, threads
 from .procs import Bench
 
 
@@ -40,6 +40,7 @@ SECTIONS = (
     Section('rclpy', links.rclpy),          # before the links: their latency floor sums use it
     Section('serial', links.serial),
     Section('mqtt', links.mqtt),
+    Section('threads', threads.section),
     Section('recovery', recovery.section),
     Section('batch', batch.section),
     Section('stamp', stamp.section),

@@ -423,7 +423,7 @@ def test_a_best_effort_publisher_is_reported_not_silent(ros, sqlite_db, writers)
 
 # -- the rows read from the bytes --------------------------------------------------------------
 @settings(max_examples=150, deadline=None)
-@given(frame=st.text(st.characters(exclude_characters='\x00'), max_size=17),
+@given(frame=st.text(st.characters(codec='utf-8', exclude_characters='\x00'), max_size=17),
        sec=st.integers(-2**31, 2**31 - 1), nanosec=st.integers(0, 999_999_999),
        values=st.lists(FINITE, min_size=10, max_size=10), orientation_known=st.booleans())
 def test_rows_read_from_the_bytes_match_rclpy(frame, sec, nanosec, values, orientation_known):

@@ -52,7 +52,7 @@ def test_tests_that_follow_each_other_never_share_a_domain(ros_domain, turn):
 PURE = ['test_calibration_file.py', 'test_config.py', 'test_device_clock.py', 'test_docs.py',
         'test_framer.py', 'test_gyro_bias.py', 'test_parser.py', 'test_protocol.py',
         'test_orientation.py', 'test_simulator.py', 'test_storage.py', 'test_transport.py',
-        'test_writer_config.py']
+        'test_threads.py', 'test_writer_config.py']
 NO_ROS = """
 import importlib.abc, sys
 ROS = ('rclpy', 'rcl_interfaces', 'lifecycle_msgs', 'sensor_msgs', 'std_msgs', 'diagnostic_msgs')
