@@ -129,8 +129,15 @@ class GyroBiasManager:
         self._pub = node.create_publisher(Vector3Stamped, '~/gyro_bias', BIAS_QOS)
         self._service = node.create_service(Trigger, '~/calibrate', self._on_calibrate,
                                             callback_group=ReentrantCallbackGroup())
+        # The poll runs only while something needs it (a window open, a tracker publishing):
+        # idle, it woke the executor ten times a second for nothing.
         self._timer = node.create_timer(POLL_PERIOD_S, self._tick)
+        self._idle_timer()
         self._publish()
+
+    def _idle_timer(self) -> None:
+        if self._window is None and self._tracker is None:
+            self._timer.cancel()
 
     # -- the bias ---------------------------------------------------------------------------
     @property
@@ -199,6 +206,7 @@ class GyroBiasManager:
                                                self._tolerance, start_s=time.time()))
         self._window, self._request, self._auto = window, request, request is None
         self._stream.calibration = window
+        self._timer.reset()
         self._log.info(f'calibrating the gyro bias: keep the board still for '
                        f'{self._duration:g} s')
         return ''
@@ -219,6 +227,7 @@ class GyroBiasManager:
         if window is not None:
             window.close()
         self._stream.calibration = None
+        self._idle_timer()
         request, self._request = self._request, None
         return request
 

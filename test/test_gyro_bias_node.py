@@ -155,7 +155,9 @@ def close(a, b, tolerance: float) -> bool:
 
 # -- calibrate ------------------------------------------------------------------------------
 def test_a_still_board_is_calibrated_and_imu_data_is_bias_free(ros, device, make_bridge):
-    start(ros, make_bridge, device, calibration__duration_s=3.0)
+    bridge = start(ros, make_bridge, device, calibration__duration_s=3.0)
+    poll = bridge._gyro_bias._timer
+    assert poll.is_canceled(), 'the calibration poll runs with no calibration to poll'
     sub = ros.subscribe(Imu, 'imu_data')
     with Playing(device, still_board()):
         assert wait_until(lambda: len(sub) > 10, 10), 'no imu_data'
@@ -166,6 +168,7 @@ def test_a_still_board_is_calibrated_and_imu_data_is_bias_free(ros, device, make
         bias, n_cal, stddev_cal = parse_response_bias(response.message)
         assert close(bias, BIAS, 0.001), response.message
         assert get_bias_parameter(ros) == pytest.approx(bias, abs=1e-5)
+        assert poll.is_canceled(), 'the poll outlived the calibration'
         sub.clear()
         # 2 s of samples, every one published after the bias was set.
         assert wait_until(lambda: len(sub) >= 2 * RATE + 10, 15)
