@@ -30,7 +30,7 @@ import time
 from typing import Callable, Deque, List, Optional
 
 from .storage import StoreError
-from .threads import name_os_thread
+from .threads import name_this_thread
 
 BACKOFF_MIN_S = 0.05
 BACKOFF_MAX_S = 2.0
@@ -83,7 +83,6 @@ class BatchWriter:
         self._ages: Deque[float] = deque(maxlen=_COMMIT_TIMES)
         self._thread = threading.Thread(target=self._run, name='db-commit', daemon=True)
         self._thread.start()
-        name_os_thread(self._thread, 'db-commit')
 
     # -- the callbacks' side -------------------------------------------------------------------
     def put(self, row: tuple, temperature: bool = False) -> bool:
@@ -103,6 +102,7 @@ class BatchWriter:
 
     # -- the commit thread ---------------------------------------------------------------------
     def _run(self) -> None:
+        name_this_thread('db-commit')
         backoff = BACKOFF_MIN_S
         imu: List[tuple] = []
         temp: List[tuple] = []

@@ -35,7 +35,7 @@ import uuid
 import paho.mqtt.client as mqtt
 
 from .errors import TransportError
-from .threads import name_os_thread
+from .threads import name_this_thread
 from .transport import CLOSED, OPEN, STARTED
 
 PayloadSink = Callable[[bytes, int, str], None]     # payload, receive ns, topic
@@ -293,7 +293,6 @@ class MqttLink:
         except (OSError, ValueError) as exc:
             raise self._failed(self._unreachable(exc)) from None
         client.loop_start()
-        name_os_thread(client._thread, 'imu-mqtt')    # paho's network thread
         answered = self._first_done.wait(max(deadline - time.monotonic(), 0.0))
         client.on_log = None
         if not answered:
@@ -396,6 +395,7 @@ class MqttLink:
             self._first_error = _tidy(buf)
 
     def _on_connect(self, client, userdata, flags, rc, properties=None) -> None:
+        name_this_thread('imu-mqtt')       # paho's network thread, which calls this
         code = _code(rc)
         if code != 0:
             text = self._refusal(code, rc)

@@ -31,7 +31,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from .threads import name_os_thread
+from .threads import name_this_thread
 
 
 def run_node(make_node: Callable[[], Node], args=None,
@@ -61,6 +61,7 @@ def run_node(make_node: Callable[[], Node], args=None,
     wakeup = node.create_guard_condition(lambda: None)   # ends a spin_once at once
 
     def spin() -> None:
+        name_this_thread('imu-executor')
         try:
             while not stop.is_set():
                 executor.spin_once(timeout_sec=1.0)
@@ -69,7 +70,6 @@ def run_node(make_node: Callable[[], Node], args=None,
 
     spinner = threading.Thread(target=spin, name='imu-executor')
     spinner.start()
-    name_os_thread(spinner, 'imu-executor')
     while spinner.is_alive() and not requested.is_set():
         if signal.sigtimedwait(signals, 0.5) is not None:
             break

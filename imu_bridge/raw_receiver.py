@@ -38,7 +38,7 @@ from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.subscription import Subscription
 
-from .threads import name_os_thread
+from .threads import name_this_thread
 
 Drain = Callable[[object], None]    # takes every message waiting on a subscription handle
 GATHER_S = 0.002                    # after a wake-up that took messages, before the next wait
@@ -75,7 +75,6 @@ class RawReceiver:
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name='db-receive', daemon=True)
         self._thread.start()
-        name_os_thread(self._thread, 'db-receive')
 
     def stop(self) -> None:
         """Stop the thread: no message is taken once this returns; forget the subscriptions."""
@@ -93,6 +92,7 @@ class RawReceiver:
         self._wake.destroy()
 
     def _run(self) -> None:
+        name_this_thread('db-receive')
         # The subscriptions' handles are held while the set is unchanged (entering them is the
         # dearer part of a wake-up); a change, or the stop, wakes the wait and lets them go.
         while not self._stopping:

@@ -34,7 +34,7 @@ import serial
 
 from .errors import TransportError
 from .framer import LineFramer
-from .threads import name_os_thread
+from .threads import name_this_thread
 from .transport import CLOSED, OPEN, STARTED
 
 LineSink = Callable[[bytes, int], None]
@@ -165,7 +165,6 @@ class SerialLink:
         self._thread = threading.Thread(target=self._run, name=f'imu-serial-{self.port}',
                                         daemon=True)
         self._thread.start()
-        name_os_thread(self._thread, 'imu-serial')
 
     def stop(self) -> None:
         """Stop the reader thread at once (its blocking read is cancelled) and join it."""
@@ -191,6 +190,7 @@ class SerialLink:
         return self._thread is not None
 
     def _run(self) -> None:
+        name_this_thread('imu-serial')
         delay = self.backoff_min
         while not self._stop.is_set():
             port = self._serial

@@ -17,20 +17,21 @@ Names of the package's threads as the system shows them (``top -H``, ``ps -L``, 
 
 Python 3.12 gives a thread's name to Python only; every thread of the process shows as
 ``python`` to the system, so a breakdown of the bridge's CPU by thread could not tell the serial
-reader from the executor. DDS names its own threads (``dds.*``).
+reader from the executor. DDS names its own threads (``dds.*``). Each thread names itself, first
+thing (paho's network thread in its first callback): naming another thread from outside races
+with its end.
 """
 
 import ctypes
-import threading
 
+_PR_SET_NAME = 15
 try:
-    _setname = ctypes.CDLL(None).pthread_setname_np
-    _setname.argtypes = (ctypes.c_ulong, ctypes.c_char_p)
-except (OSError, AttributeError):        # not glibc: the names stay Python's
-    _setname = None
+    _prctl = ctypes.CDLL(None).prctl
+except (OSError, AttributeError):        # not Linux: the names stay Python's
+    _prctl = None
 
 
-def name_os_thread(thread: threading.Thread, name: str) -> None:
-    """Give the started ``thread`` the system name ``name`` (15 bytes at most)."""
-    if _setname is not None and thread.ident is not None:
-        _setname(thread.ident, name.encode()[:15])
+def name_this_thread(name: str) -> None:
+    """Give the calling thread the system name ``name`` (15 bytes at most)."""
+    if _prctl is not None:
+        _prctl(_PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)

@@ -16,17 +16,18 @@
 
 import threading
 
-from imu_bridge.threads import name_os_thread
+from imu_bridge.threads import name_this_thread
 
 
-def test_a_started_thread_gets_its_system_name():
-    stop = threading.Event()
-    thread = threading.Thread(target=stop.wait)
+def test_a_thread_names_itself_for_the_system():
+    seen = []
+
+    def run() -> None:
+        name_this_thread('imu-serial-and-more')         # cut at 15 bytes, as Linux does
+        with open(f'/proc/self/task/{threading.get_native_id()}/comm') as comm:
+            seen.append(comm.read().strip())
+
+    thread = threading.Thread(target=run)
     thread.start()
-    try:
-        name_os_thread(thread, 'imu-serial-and-more')        # cut at 15 bytes, as Linux does
-        with open(f'/proc/self/task/{thread.native_id}/comm') as comm:
-            assert comm.read().strip() == 'imu-serial-and-'
-    finally:
-        stop.set()
-        thread.join()
+    thread.join()
+    assert seen == ['imu-serial-and-']
