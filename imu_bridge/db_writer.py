@@ -46,9 +46,9 @@ from .parameters import declare_all, refused_change
 from .process import run_node
 from .raw_receiver import RawReceiver
 from .storage import open_store
-from .writer_config import (discovered, IMU_TYPE, offers_enough, writer_config,
-                            WRITER_NODE_NAME, WRITER_PARAMETERS, WRITER_SPECS, writer_status,
-                            WriterConfig)
+from .writer_config import (discovered, IMU_TYPE, offers_enough, TEMPERATURE_TYPE,
+                            writer_config, WRITER_NODE_NAME, WRITER_PARAMETERS, WRITER_SPECS,
+                            writer_status, WriterConfig)
 
 DISCOVERY_PERIOD_S = 0.5
 
@@ -112,7 +112,7 @@ class DatabaseWriterNode(ManagedNode):
             for topic in config.topics:
                 self._follow(topic, IMU_TYPE)
             for topic in config.temperature_topics:
-                self._follow(topic, 'sensor_msgs/msg/Temperature')
+                self._follow(topic, TEMPERATURE_TYPE)
             if config.discover:
                 self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover)
                 self._discover()

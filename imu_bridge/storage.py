@@ -198,9 +198,8 @@ class SqliteStore:
             "SELECT name FROM sqlite_master WHERE type = 'table'")]
         version = None
         if 'imu_bridge_schema' in tables:
-            row = self._db.execute('SELECT max(version) FROM imu_bridge_schema').fetchone()
-            version = row[0] if row else None
-        _refuse_foreign(self.url, tables, version if 'imu_bridge_schema' in tables else None)
+            version = self._db.execute('SELECT max(version) FROM imu_bridge_schema').fetchone()[0]
+        _refuse_foreign(self.url, tables, version)
         if 'imu_bridge_schema' not in tables:
             script = _TABLES.format(real='REAL', key=' WITHOUT ROWID', version=SCHEMA_VERSION)
             self._db.executescript(f'BEGIN IMMEDIATE; {script} COMMIT;')
@@ -321,7 +320,7 @@ class PostgresStore:
                         names = ', '.join(columns)
                         with cur.copy(f'COPY incoming_{table} ({names}) FROM STDIN '
                                       '(FORMAT BINARY)') as copy:
-                            copy.set_types(_pg_types(columns))
+                            copy.set_types(pg_types(columns))
                             write_row = copy.write_row
                             for row in rows:
                                 write_row(row)
@@ -339,7 +338,8 @@ class PostgresStore:
         self._drop()
 
 
-def _pg_types(columns: Sequence[str]) -> list:
+def pg_types(columns: Sequence[str]) -> list:
+    """Return the PostgreSQL types of ``columns`` for a binary COPY."""
     return ['text' if c in ('stream', 'frame_id') else 'int8' if c.endswith('_ns')
             else 'float8' for c in columns]
 

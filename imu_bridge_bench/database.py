@@ -29,7 +29,7 @@ import tempfile
 import time
 from typing import Dict, Optional
 
-from imu_bridge.storage import IMU_COLUMNS
+from imu_bridge.storage import IMU_COLUMNS, pg_types
 from imu_bridge_testing.postgres import find_program, PostgresServer
 from imu_bridge_testing.processes import BridgeProcess, param_args
 
@@ -135,13 +135,11 @@ def _bare_sqlite(count: int = 200_000, batch: int = 5000) -> float:
 
 def _bare_copy(server: PostgresServer, count: int = 200_000, batch: int = 5000) -> float:
     import psycopg
-    types = ['text' if c in ('stream', 'frame_id') else 'int8' if c.endswith('_ns') else 'float8'
-             for c in IMU_COLUMNS]
+    types = pg_types(IMU_COLUMNS)
     with psycopg.connect(host='127.0.0.1', port=server.port, dbname='imu', user='imu',
                          autocommit=True) as conn:
-        conn.execute('CREATE TABLE bare (' + ', '.join(
-            f'{c} {"text" if t == "text" else "bigint" if t == "int8" else "double precision"}'
-            for c, t in zip(IMU_COLUMNS, types)) + ', PRIMARY KEY (stream, stamp_ns))')
+        columns = ', '.join(f'{c} {t}' for c, t in zip(IMU_COLUMNS, types))
+        conn.execute(f'CREATE TABLE bare ({columns}, PRIMARY KEY (stream, stamp_ns))')
         rows = [ROW[:1] + (i,) + ROW[2:] for i in range(count)]
         start = time.perf_counter()
         for i in range(0, count, batch):
