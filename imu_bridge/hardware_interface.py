@@ -31,8 +31,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 from .errors import TransportError
 from .framer import DEFAULT_MAX_LINE_BYTES, LineFramer
-from .imu_parser import (DEFAULT_MAX_BATCH_SAMPLES, ImuReading, Message, parse_message,
-                         ParseError, TIME_LIMIT)
+from .imu_parser import (DEFAULT_FIELDS, DEFAULT_MAX_BATCH_SAMPLES, Fields, ImuReading, Message,
+                         parse_message, ParseError, sample_reader, TIME_LIMIT)
 from .mqtt_link import MqttLink, MqttSettings
 from .serial_link import RECONNECT_MAX_S, RECONNECT_MIN_S, SerialLink
 from .transport import CLOSED, Transport
@@ -60,6 +60,7 @@ class InterfaceConfig:
     max_batch_samples: int = DEFAULT_MAX_BATCH_SAMPLES
     time_field: str = 't'
     time_limit: int = TIME_LIMIT                 # 2**wrap_bits for a wrapping device counter
+    fields: Fields = DEFAULT_FIELDS              # where each value sits in a sample
     mqtt: MqttSettings = field(default_factory=MqttSettings)
     command_topic: str = 'esp32/imu/cmd'        # MQTT topic for send()
     fleet_level: int = -1                        # topic level that names the device; -1: one
@@ -141,6 +142,7 @@ class HardwareInterface:
         self.config = config
         self.counters = Counters()
         self.framer = LineFramer(config.max_line_bytes)
+        self._read_sample = sample_reader(config.fields, config.time_field, config.time_limit)
         self.link_up = False
         self.link_detail = 'not opened'
         self._sink = sink
@@ -318,8 +320,8 @@ class HardwareInterface:
         # The message (None: dropped whole) and the kinds of what was refused, all counted.
         config = self.config
         try:
-            message = parse_message(text, config.time_field, config.max_batch_samples,
-                                    config.time_limit)
+            message = parse_message(text, max_samples=config.max_batch_samples,
+                                    reader=self._read_sample)
         except ParseError as exc:
             self._count(exc.kind, exc.detail)
             return None, (exc.kind,)

@@ -26,17 +26,26 @@ The device format::
 A missing axis, or a missing one of the two vectors, reads as 0.0; an object with neither
 ``accel`` nor ``gyro`` is no sample (``no_imu_data``); a missing ``Temp`` reads as ``None``.
 A sample may carry its device time (a non-negative integer under ``time_field``, ``t`` by
-default), and a message may be a batch of samples: a JSON array of sample objects, or
-``{"samples": [...]}``. See ``docs/protocol.md``.
+default), a magnetic field ``mag`` and, when asked for, the board's own orientation; a message
+may be a batch of samples: a JSON array of sample objects, or ``{"samples": [...]}``.
+
+Where each value sits is a :class:`Fields`: a vector is one key holding an object ``{x,y,z}`` or
+an array ``[x,y,z]``, or three top-level keys (``{"ax":..,"ay":..,"az":..}``); an orientation
+one key (an object or an array of four) or four top-level keys. See ``docs/protocol.md``.
 """
 
 import json
 import math
-from typing import List, NamedTuple, Optional, Tuple, Union
+from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple, Union
+
+from .orientation import ORDERS, Quaternion, quaternion_of
 
 Vector = Tuple[float, float, float]
 _ZERO: Vector = (0.0, 0.0, 0.0)
 _isfinite = math.isfinite
+# A device orientation that is there but no quaternion (not numbers, a key missing): it is
+# refused for its sample, as a NaN one is, while the sample's accel and gyro still count.
+BAD_QUATERNION: Quaternion = (math.nan, math.nan, math.nan, math.nan)
 
 
 class ParseError(ValueError):
@@ -55,6 +64,55 @@ class ImuReading(NamedTuple):
     gyro: Vector
     temperature: Optional[float]
     device_time: Optional[int] = None    # the device's counter, in its units; None: not sent
+    mag: Optional[Vector] = None         # the magnetic field, device units; None: not sent
+    orientation: Optional[Quaternion] = None   # (w, x, y, z) as sent, not yet checked
+
+
+class Fields(NamedTuple):
+    """
+    Where a sample's values are: the ``fields.*`` parameters.
+
+    ``accel``, ``gyro`` and ``mag`` are one key (an object or array) or three top-level keys,
+    x, y, z; ``orientation`` is one key or four top-level keys in ``order``; ``temperature`` is
+    one key. ``mag`` or ``orientation`` with no key at all is not read.
+    """
+
+    accel: Tuple[str, ...] = ('accel',)
+    gyro: Tuple[str, ...] = ('gyro',)
+    temperature: str = 'Temp'
+    mag: Tuple[str, ...] = ('mag',)
+    orientation: Tuple[str, ...] = ()
+    order: str = 'wxyz'                  # of an orientation array (and of four keys)
+
+
+DEFAULT_FIELDS = Fields()
+
+
+def check_fields(fields: Fields, time_field: str = 't') -> None:
+    """
+    Refuse a layout that cannot be read.
+
+    :raises ValueError: naming the field: a wrong number of keys, an empty key, a key used
+        twice (the device time's included), ``samples`` (which makes an object a batch), or an
+        unknown order.
+    """
+    seen = {time_field: 'device_time.field'}
+    for name, keys, counts in (('accel', fields.accel, (1, 3)), ('gyro', fields.gyro, (1, 3)),
+                               ('temperature', (fields.temperature,), (1,)),
+                               ('mag', fields.mag, (0, 1, 3)),
+                               ('orientation', fields.orientation, (0, 1, 4))):
+        if len(keys) not in counts:
+            raise ValueError(f'fields.{name} needs {" or ".join(map(str, counts))} keys, '
+                             f'not {len(keys)}')
+        for key in keys:
+            if not key or key == 'samples':
+                raise ValueError(f'fields.{name}: {key!r} cannot be a key of a sample')
+            if key in seen:
+                raise ValueError(f'fields.{name}: key {key!r} is also {seen[key]}')
+            seen[key] = f'fields.{name}'
+    if fields.order not in ORDERS:
+        raise ValueError(f'orientation order must be one of {", ".join(ORDERS)}, not '
+                         f'{fields.order!r}')
 
 
 class Message(NamedTuple):
@@ -91,10 +149,14 @@ def _number(value: object, where: str) -> float:
 def _vector(value: object, key: str) -> Vector:
     if value is None:
         return _ZERO
-    if type(value) is not dict:
-        raise ParseError('wrong_type', f'{key!r} must be an object, not {type(value).__name__}')
-    get = value.get
-    x, y, z = get('x', 0.0), get('y', 0.0), get('z', 0.0)
+    if type(value) is dict:
+        get = value.get
+        x, y, z = get('x', 0.0), get('y', 0.0), get('z', 0.0)
+    elif type(value) is list and len(value) == 3:
+        x, y, z = value
+    else:
+        raise ParseError('wrong_type', f'{key!r} must be an object or an array of 3, not '
+                                       f'{_kind(value)}')
     # The common case, three floats, in one test: a sum of finite floats is finite (or, for
     # values near 1e308, overflows and takes the slow path below, which accepts them).
     if type(x) is float and type(y) is float and type(z) is float and _isfinite(x + y + z):
@@ -102,6 +164,10 @@ def _vector(value: object, key: str) -> Vector:
     return (0.0 if x is None else _number(x, key + '.x'),
             0.0 if y is None else _number(y, key + '.y'),
             0.0 if z is None else _number(z, key + '.z'))
+
+
+def _kind(value: object) -> str:
+    return f'an array of {len(value)}' if type(value) is list else type(value).__name__
 
 
 def _device_time(value: object, field: str, limit: int) -> int:
@@ -113,19 +179,65 @@ def _device_time(value: object, field: str, limit: int) -> int:
     raise ParseError('wrong_type', f'{field} must be an integer, not {type(value).__name__}')
 
 
-def _sample(obj: object, time_field: str, time_limit: int) -> ImuReading:
-    if type(obj) is not dict:
-        raise ParseError('not_object', f'a JSON {type(obj).__name__}, not an object')
-    accel = obj.get('accel')
-    gyro = obj.get('gyro')
-    if accel is None and gyro is None:
-        # Not a sample: all zeros would be free fall, which a filter would believe.
-        raise ParseError('no_imu_data', 'neither accel nor gyro')
-    temp = obj.get('Temp')
-    stamp = obj.get(time_field)
-    return ImuReading(_vector(accel, 'accel'), _vector(gyro, 'gyro'),
-                      None if temp is None else _number(temp, 'Temp'),
-                      None if stamp is None else _device_time(stamp, time_field, time_limit))
+def _getter(keys: Sequence[str]) -> Callable[[dict], object]:
+    # What a sample holds under one key, or its top-level keys gathered into an array (None
+    # when none of them is there: the value is absent, not zero).
+    if len(keys) == 1:
+        key = keys[0]
+        return lambda obj: obj.get(key)
+
+    def gather(obj: dict) -> Optional[list]:
+        values = [obj.get(key) for key in keys]
+        return None if values.count(None) == len(values) else values
+    return gather
+
+
+def _orientation(value: object, order: str) -> Quaternion:
+    try:
+        return quaternion_of(value, order)
+    except (ValueError, OverflowError):
+        return BAD_QUATERNION
+
+
+SampleReader = Callable[[object], ImuReading]
+
+
+def sample_reader(fields: Fields = DEFAULT_FIELDS, time_field: str = 't',
+                  time_limit: int = TIME_LIMIT) -> SampleReader:
+    """
+    Return the function that turns one decoded sample object into an :class:`ImuReading`.
+
+    :param fields: where the values are (:func:`check_fields` must accept it).
+    :param time_field: the key of the device time.
+    :param time_limit: device times must be below this (``2**wrap_bits`` for a wrapping counter).
+    """
+    accel_of, gyro_of = _getter(fields.accel), _getter(fields.gyro)
+    mag_of = _getter(fields.mag) if fields.mag else None
+    orientation_of = _getter(fields.orientation) if fields.orientation else None
+    temp_key, order = fields.temperature, fields.order
+
+    def read(obj: object) -> ImuReading:
+        if type(obj) is not dict:
+            raise ParseError('not_object', f'a JSON {type(obj).__name__}, not an object')
+        accel = accel_of(obj)
+        gyro = gyro_of(obj)
+        if accel is None and gyro is None:
+            # Not a sample: all zeros would be free fall, which a filter would believe.
+            raise ParseError('no_imu_data', 'neither accel nor gyro')
+        temp = obj.get(temp_key)
+        stamp = obj.get(time_field)
+        mag = None if mag_of is None else mag_of(obj)
+        quat = None if orientation_of is None else orientation_of(obj)
+        return ImuReading(_vector(accel, 'accel'), _vector(gyro, 'gyro'),
+                          None if temp is None else _number(temp, temp_key),
+                          None if stamp is None else _device_time(stamp, time_field,
+                                                                  time_limit),
+                          None if mag is None else _vector(mag, 'mag'),
+                          None if quat is None else _orientation(quat, order))
+    return read
+
+
+_DEFAULT_READER = sample_reader()
 
 
 def _decode_text(text: Union[bytes, str]) -> object:
@@ -143,23 +255,31 @@ def _decode_text(text: Union[bytes, str]) -> object:
         raise ParseError('not_json', str(exc)) from None
 
 
+def _reader(fields: Fields, time_field: str, time_limit: int) -> SampleReader:
+    if fields == DEFAULT_FIELDS and time_field == 't' and time_limit == TIME_LIMIT:
+        return _DEFAULT_READER
+    return sample_reader(fields, time_field, time_limit)
+
+
 def parse_reading(text: Union[bytes, str], time_field: str = 't',
-                  time_limit: int = TIME_LIMIT) -> ImuReading:
+                  time_limit: int = TIME_LIMIT, fields: Fields = DEFAULT_FIELDS) -> ImuReading:
     """
     Parse and validate one message that holds one sample.
 
     :param text: the JSON object, as bytes (UTF-8) or str.
     :param time_field: the key of the device time.
     :param time_limit: device times must be below this (``2**wrap_bits`` for a wrapping counter).
+    :param fields: where the values are.
     :return: the reading; absent axes are 0.0 (``temperature`` and ``device_time`` None).
     :raises ParseError: for anything that is not such an object.
     """
-    return _sample(_decode_text(text), time_field, time_limit)
+    return _reader(fields, time_field, time_limit)(_decode_text(text))
 
 
 def parse_message(text: Union[bytes, str], time_field: str = 't',
                   max_samples: int = DEFAULT_MAX_BATCH_SAMPLES,
-                  time_limit: int = TIME_LIMIT) -> Message:
+                  time_limit: int = TIME_LIMIT, fields: Fields = DEFAULT_FIELDS,
+                  reader: Optional[SampleReader] = None) -> Message:
     """
     Parse one message: a sample object, a JSON array of them, or ``{"samples": [...]}``.
 
@@ -170,13 +290,17 @@ def parse_message(text: Union[bytes, str], time_field: str = 't',
     :param time_field: the key of the device time in each sample.
     :param max_samples: the largest batch accepted.
     :param time_limit: device times must be below this.
+    :param fields: where the values are.
+    :param reader: the :func:`sample_reader` of ``fields``, ``time_field`` and ``time_limit``,
+        made once by a caller that parses many messages (then those three are not read).
     :return: the usable samples, in order, and the kinds of those refused.
     :raises ParseError: when the message as a whole is unusable (including ``batch_too_large``).
     """
+    read = reader or _reader(fields, time_field, time_limit)
     obj = _decode_text(text)
     if type(obj) is dict:
         if 'samples' not in obj:
-            return Message([_sample(obj, time_field, time_limit)], [], False)
+            return Message([read(obj)], [], False)
         obj = obj['samples']
         if type(obj) is not list:
             raise ParseError('wrong_type', f"'samples' must be an array, not {type(obj).__name__}")
@@ -193,7 +317,7 @@ def parse_message(text: Union[bytes, str], time_field: str = 't',
         try:
             if type(item) is dict and 'samples' in item:
                 raise ParseError('wrong_type', 'a batch inside a batch')
-            readings.append(_sample(item, time_field, time_limit))
+            readings.append(read(item))
         except ParseError as exc:
             refused.append(exc.kind)
     return Message(readings, refused, True)

@@ -40,6 +40,7 @@ was found.
 """
 
 import argparse
+import functools
 from importlib.util import find_spec
 import json
 import math
@@ -161,7 +162,9 @@ class Checker:
     def __init__(self, framer: ModuleType, parser: ModuleType, skip: Sequence[str] = (),
                  only: Optional[str] = None) -> None:
         self.LineFramer = framer.LineFramer
-        self.parse_message = parser.parse_message
+        # Every key read, the board's own orientation included, so that its code is fuzzed too.
+        fields = parser.Fields(orientation=('orientation',))
+        self.parse_message = functools.partial(parser.parse_message, fields=fields)
         self.ParseError = parser.ParseError
         self.ImuReading = parser.ImuReading
         self.skip = frozenset(skip)
@@ -308,7 +311,8 @@ class Checker:
                 self.fail('unknown-kind', f'{show(payload)}: refused sample kind {kind!r}')
         if not readings and not message.batch:
             self.fail('bad-reading', f'{show(payload)} gave no sample and no error')
-        samples = tuple(tuple(r.accel) + tuple(r.gyro) + (r.temperature, r.device_time)
+        samples = tuple(tuple(r.accel) + tuple(r.gyro) +
+                        (r.temperature, r.device_time, r.mag, _comparable(r.orientation))
                         for r in readings)
         return ('ok', (samples, len(refused)))
 
@@ -316,17 +320,58 @@ class Checker:
         """Tell whether a reading has six finite floats, Temp and a device time or None."""
         if type(reading) is not self.ImuReading:
             return False
-        accel, gyro, temperature, device_time = reading
-        for vector in (accel, gyro):
+        accel, gyro, temperature, device_time, mag, orientation = reading
+        for vector in (accel, gyro) if mag is None else (accel, gyro, mag):
             if type(vector) is not tuple or len(vector) != 3:
                 return False
             if not all(type(v) is float and math.isfinite(v) for v in vector):
                 return False
+        if orientation is not None and (type(orientation) is not tuple or len(orientation) != 4
+                                        or not all(type(v) is float for v in orientation)):
+            return False
         if device_time is not None and (type(device_time) is not int
                                         or not 0 <= device_time < 1 << 64):
             return False
         return temperature is None or (type(temperature) is float
                                        and math.isfinite(temperature))
+
+
+def _comparable(orientation: Optional[tuple]) -> Optional[tuple]:
+    # NaN is unequal to itself: compare its text instead.
+    return None if orientation is None else tuple(repr(v) for v in orientation)
+
+
+def _reference_vector(value: object) -> Tuple[str, Optional[list]]:
+    if type(value) is dict:
+        items = [value.get(axis) for axis in ('x', 'y', 'z')]
+    elif type(value) is list and len(value) == 3:
+        items = value
+    else:
+        return ('invalid', None)
+    verdict, numbers = 'valid', []
+    for item in items:
+        state, number = ('valid', 0.0) if item is None else _reference_number(item)
+        if state == 'invalid':
+            return ('invalid', None)
+        verdict = 'unsure' if state == 'unsure' else verdict
+        numbers.append(number)
+    return (verdict, numbers)
+
+
+def _reference_orientation(value: object) -> Optional[tuple]:
+    # Any number goes (NaN too: refused later, when published); anything else is no quaternion.
+    nan = (math.nan,) * 4
+    if type(value) is dict:
+        keys = ('w', 'x', 'y', 'z') if 'w' in value else ('real', 'i', 'j', 'k')
+        items = [value.get(key) for key in keys] if keys[0] in value else None
+    else:
+        items = value if type(value) is list and len(value) == 4 else None
+    if items is None or not all(type(v) in (int, float) for v in items):
+        return _comparable(nan)
+    try:
+        return _comparable(tuple(float(v) for v in items))
+    except OverflowError:               # an integer beyond a float's range: no number at all
+        return _comparable(nan)
 
 
 def _reference_number(value: object) -> Tuple[str, Optional[float]]:
@@ -386,15 +431,11 @@ def reference_sample(obj: object) -> Tuple[str, Optional[tuple]]:
         if vector is None:
             values += [0.0, 0.0, 0.0]
             continue
-        if type(vector) is not dict:
+        state, numbers = _reference_vector(vector)
+        if state == 'invalid':
             return ('invalid', None)
-        for axis in ('x', 'y', 'z'):
-            value = vector.get(axis)
-            state, number = ('valid', 0.0) if value is None else _reference_number(value)
-            if state == 'invalid':
-                return ('invalid', None)
-            verdict = 'unsure' if state == 'unsure' else verdict
-            values.append(number)
+        verdict = 'unsure' if state == 'unsure' else verdict
+        values += numbers
     temp = obj.get('Temp')
     state, number = ('valid', None) if temp is None else _reference_number(temp)
     if state == 'invalid':
@@ -405,6 +446,17 @@ def reference_sample(obj: object) -> Tuple[str, Optional[tuple]]:
     if stamp is not None and not (type(stamp) is int and 0 <= stamp < 1 << 64):
         return ('invalid', None)
     values.append(stamp)
+    mag = obj.get('mag')
+    if mag is None:
+        values.append(None)
+    else:
+        state, numbers = _reference_vector(mag)
+        if state == 'invalid':
+            return ('invalid', None)
+        verdict = 'unsure' if state == 'unsure' else verdict
+        values.append(None if numbers is None else tuple(numbers))
+    quaternion = obj.get('orientation')
+    values.append(None if quaternion is None else _reference_orientation(quaternion))
     return (verdict, tuple(values) if verdict == 'valid' else None)
 
 
@@ -452,13 +504,20 @@ def seeds() -> Dict[str, bytes]:
                                b'[ \n{"accel":{}}, {"Temp":3}, 5]\n'
                                b'{"samples":[{"accel":{"y":1}}]}\n[  12][I] boot\n'),
         'no-imu-data': encode_case(b'{"x":0,"y":0,"z":0}\n{"Temp":20,"t":5}\n{"accel":null}\n'),
+        'mag-orientation': encode_case(
+            b'{"accel":[0,0,9.8],"gyro":[0.1,null,0],"mag":[20,-3,-42],'
+            b'"orientation":[1,0,0,0]}\n[{"gyro":{},"mag":{"z":-40},"orientation":'
+            b'{"w":0.7,"x":0.7,"y":0,"z":0}},{"gyro":{},"orientation":{"real":1,"i":0,"j":0,'
+            b'"k":0}}]\n'),
     }
     broken = {
         'nan': b'{"accel":{"x":NaN}}\n{"gyro":{"y":Infinity}}\n{"Temp":-Infinity}\n',
         'huge': b'{"accel":{"x":1e400}}\n{"Temp":' + b'9' * 400 + b'}\n',
         'bool': b'{"accel":{"x":true,"y":false}}\n{"Temp":true}\n',
         'strings': b'{"accel":{"x":"0.5"}}\n{"Temp":"41"}\n',
-        'wrong-shapes': b'{"accel":[1,2,3]}\n{"gyro":5}\n{"accel":{"x":[1]}}\n[1,2]\n"x"\n',
+        'wrong-shapes': b'{"accel":[1,2]}\n{"gyro":5}\n{"accel":{"x":[1]}}\n[1,2]\n"x"\n'
+                        b'{"gyro":{},"mag":"n"}\n{"gyro":{},"orientation":[0,0,0,0]}\n'
+                        b'{"gyro":{},"orientation":{"w":1,"x":true}}\n',
         'garbage': b'\x00\xffnoise {"a":1} trailing\n}{\n{{{\n}}}\n\n \t\r\n',
         'utf8': b'{"Temp":1,"n":"\xc3\xa9"}\n{"n":"\xff\xfe"}\n{"\xed\xa0\x80":1}\n',
         'escapes': b'{"accel":{"\\u0078":1},"k":"\\ud800\\u0000"}\n',
@@ -479,7 +538,8 @@ def seeds() -> Dict[str, bytes]:
     return {'seed-' + name: data for name, data in corpus.items()}
 
 
-DICTIONARY = [b'"accel"', b'"gyro"', b'"Temp"', b'"x"', b'"y"', b'"z"', b'{"x":', b'":', b'{',
+DICTIONARY = [b'"accel"', b'"gyro"', b'"Temp"', b'"mag"', b'"orientation"', b'"real"',
+              b'"x"', b'"y"', b'"z"', b'{"x":', b'":', b'{',
               b'}', b'[', b']', b',', b':', b'"', b'\n', b'\r\n', b'\x00', b'\xff', b'\xc3\xa9',
               b'NaN', b'Infinity', b'-Infinity', b'1e400', b'-1e400', b'1e308', b'-0.0', b'true',
               b'false', b'null', b'"1.5"', b'\\u0000', b'\\ud800', b'\\"', b'9' * 40,

@@ -14,9 +14,17 @@
 
 """The shared parser: the seed's JSON in, a validated reading or a counted ParseError out."""
 
+import json
+import math
+import re
+
 from harness import SEED_LINE
-from imu_bridge.imu_parser import ImuReading, Message, parse_message, parse_reading, ParseError
+from hypothesis import given, strategies as st
+from imu_bridge.imu_parser import (BAD_QUATERNION, check_fields, DEFAULT_FIELDS, Fields,
+                                   ImuReading, Message, parse_message, parse_reading, ParseError)
 import pytest
+
+_ZERO = (0.0, 0.0, 0.0)
 
 
 def test_seed_message():
@@ -58,7 +66,9 @@ def test_valid(text, expected):
     (b'{"accel":{"x":true}}', 'wrong_type'),
     (b'{"accel":{"x":false}}', 'wrong_type'),
     (b'{"accel":{"x":[1]}}', 'wrong_type'),
-    (b'{"accel":[1,2,3]}', 'wrong_type'),
+    (b'{"accel":[1,2]}', 'wrong_type'),
+    (b'{"accel":[1,2,3,4]}', 'wrong_type'),
+    (b'{"mag":{"x":"1"},"gyro":{}}', 'wrong_type'),
     (b'{"accel":5}', 'wrong_type'),
     (b'{"gyro":"fast"}', 'wrong_type'),
     (b'{"gyro":{},"Temp":"hot"}', 'wrong_type'),
@@ -155,3 +165,88 @@ def test_batch_limit_is_a_parameter():
     assert len(parse_message(batch, max_samples=5).readings) == 5
     with pytest.raises(ParseError):
         parse_message(batch, max_samples=4)
+
+
+# -- where the values sit: fields.*, arrays, magnetometer and orientation --------------------
+FLAT = Fields(accel=('ax', 'ay', 'az'), gyro=('gx', 'gy', 'gz'), temperature='temp',
+              mag=('mx', 'my', 'mz'), orientation=('qw', 'qx', 'qy', 'qz'))
+
+
+@pytest.mark.parametrize('text, fields, expected', [
+    # Vectors as arrays, the default keys.
+    (b'{"accel":[0.5,-1,9.8],"gyro":[0,0.25,null],"mag":[20,0,-40]}', DEFAULT_FIELDS,
+     ImuReading((0.5, -1.0, 9.8), (0.0, 0.25, 0.0), None, None, (20.0, 0.0, -40.0))),
+    # Today's format is read as before; no mag key: no field.
+    (SEED_LINE, DEFAULT_FIELDS, parse_reading(SEED_LINE)),
+    # Flat keys, as many sketches print them; a missing one of three reads 0.0.
+    (b'{"ax":1,"ay":2,"az":3,"gx":0.1,"gz":0.3,"temp":30.5,"mx":5,"my":6,"mz":7,'
+     b'"qw":1,"qx":0,"qy":0,"qz":0}', FLAT,
+     ImuReading((1.0, 2.0, 3.0), (0.1, 0.0, 0.3), 30.5, None, (5.0, 6.0, 7.0),
+                (1.0, 0.0, 0.0, 0.0))),
+    # None of the three keys: the vector is absent (here gyro, which reads 0.0; mag: none).
+    (b'{"ax":1,"ay":2,"az":3}', FLAT, ImuReading((1.0, 2.0, 3.0), _ZERO, None)),
+    # Orientation forms: an array in the order, {w,x,y,z}, {real,i,j,k}.
+    (b'{"gyro":{},"orientation":[0.5,0.5,0.5,0.5]}', Fields(orientation=('orientation',)),
+     ImuReading(_ZERO, _ZERO, None, None, None, (0.5, 0.5, 0.5, 0.5))),
+    (b'{"gyro":{},"q":[0.1,0.2,0.3,0.9]}', Fields(orientation=('q',), order='xyzw'),
+     ImuReading(_ZERO, _ZERO, None, None, None, (0.9, 0.1, 0.2, 0.3))),
+    (b'{"gyro":{},"q":{"x":0.1,"w":0.9,"z":0.3,"y":0.2}}', Fields(orientation=('q',)),
+     ImuReading(_ZERO, _ZERO, None, None, None, (0.9, 0.1, 0.2, 0.3))),
+    (b'{"gyro":{},"rot":{"i":0.1,"j":0.2,"k":0.3,"real":0.9}}', Fields(orientation=('rot',)),
+     ImuReading(_ZERO, _ZERO, None, None, None, (0.9, 0.1, 0.2, 0.3))),
+    # An orientation that is no quaternion is the sample's only loss: its vectors stay.
+    (b'{"accel":[0,0,9.8],"q":[1,0,0]}', Fields(orientation=('q',)),
+     ImuReading((0.0, 0.0, 9.8), _ZERO, None, None, None, BAD_QUATERNION)),
+    (b'{"accel":[0,0,9.8],"q":{"w":1,"x":"0"}}', Fields(orientation=('q',)),
+     ImuReading((0.0, 0.0, 9.8), _ZERO, None, None, None, BAD_QUATERNION)),
+    (b'{"accel":[0,0,9.8],"q":[1e999999,0,0,0]}', Fields(orientation=('q',)),
+     ImuReading((0.0, 0.0, 9.8), _ZERO, None, None, None, (math.inf, 0.0, 0.0, 0.0))),
+    (b'{"accel":[0,0,9.8],"q":[' + b'9' * 400 + b',0,0,0]}', Fields(orientation=('q',)),
+     ImuReading((0.0, 0.0, 9.8), _ZERO, None, None, None, BAD_QUATERNION)),
+    # Without orientation keys (use_orientation false) or mag keys (publish_mag false), none.
+    (b'{"gyro":{},"orientation":[1,0,0,0],"mag":[1,2,3]}', Fields(mag=()),
+     ImuReading(_ZERO, _ZERO, None)),
+], ids=repr)
+def test_where_the_values_sit(text, fields, expected):
+    # repr: a refused orientation is NaNs, which compare unequal to themselves.
+    assert repr(parse_reading(text, fields=fields)) == repr(expected)
+
+
+def test_a_batch_carries_mag_and_orientation_per_sample():
+    fields = Fields(orientation=('q',))
+    message = parse_message(b'[{"gyro":{},"mag":[1,2,3],"q":[1,0,0,0],"t":1},'
+                            b'{"gyro":{},"t":2},{"gyro":{},"mag":{"z":4},"q":[0,0,0,1],"t":3}]',
+                            fields=fields)
+    assert [(r.mag, r.orientation, r.device_time) for r in message.readings] == [
+        ((1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), 1), (None, None, 2),
+        ((0.0, 0.0, 4.0), (0.0, 0.0, 0.0, 1.0), 3)]
+
+
+@pytest.mark.parametrize('fields, time_field, reason', [
+    (Fields(accel=('ax', 'ay')), 't', 'fields.accel needs 1 or 3 keys'),
+    (Fields(orientation=('a', 'b', 'c')), 't', 'fields.orientation needs 0 or 1 or 4 keys'),
+    (Fields(gyro=('accel',)), 't', "key 'accel' is also fields.accel"),
+    (Fields(mag=('t',)), 't', "key 't' is also device_time.field"),
+    (Fields(temperature='samples'), 't', "'samples' cannot be a key"),
+    (Fields(accel=('', 'y', 'z')), 't', "'' cannot be a key"),
+    (Fields(order='zyxw'), 't', 'order must be one of wxyz, xyzw'),
+])
+def test_a_layout_that_cannot_be_read_is_refused(fields, time_field, reason):
+    with pytest.raises(ValueError, match=re.escape(reason)):
+        check_fields(fields, time_field)
+    check_fields(DEFAULT_FIELDS)
+    check_fields(FLAT)
+
+
+@given(values=st.lists(st.floats(-1e6, 1e6), min_size=10, max_size=10),
+       order=st.sampled_from(['wxyz', 'xyzw']))
+def test_flat_keys_read_what_the_nested_form_reads(values, order):
+    ax, ay, az, gx, gy, gz, qa, qb, qc, qd = values
+    nested = json.dumps({'accel': {'x': ax, 'y': ay, 'z': az}, 'gyro': [gx, gy, gz],
+                         'orientation': [qa, qb, qc, qd]})
+    flat = json.dumps({'a_x': ax, 'a_y': ay, 'a_z': az, 'g_x': gx, 'g_y': gy, 'g_z': gz,
+                       'q1': qa, 'q2': qb, 'q3': qc, 'q4': qd})
+    flat_fields = Fields(accel=('a_x', 'a_y', 'a_z'), gyro=('g_x', 'g_y', 'g_z'),
+                         orientation=('q1', 'q2', 'q3', 'q4'), order=order)
+    assert parse_reading(flat, fields=flat_fields) == \
+        parse_reading(nested, fields=Fields(orientation=('orientation',), order=order))
