@@ -59,11 +59,15 @@ from typing import (Callable, Dict, IO, Iterable, Iterator, List, Mapping, Named
                     Sequence, Tuple, Union)
 
 from .gyro_bias import STANDARD_GRAVITY
+from .orientation import MAG_SCALE, multiply, NED_TO_ENU, Quaternion, quaternion_from_matrix
+from .orientation import rotate as rotate_vector
 
 UNIT_NS = {'us': 1_000, 'ms': 1_000_000, 's': 1_000_000_000}
 GRAVITY = STANDARD_GRAVITY
 BATCH_FORMS = ('array', 'object')
+ORIENTATION_FORMS = ('wxyz', 'xyzw', 'object', 'real-ijk')
 Vector = Tuple[float, float, float]
+_ENU_TO_NED = quaternion_from_matrix(NED_TO_ENU)      # its own inverse: a half turn
 
 
 def sample(t: float) -> dict:
@@ -170,17 +174,6 @@ class Crystal:
         return ticks & self._mask if self._mask else ticks
 
 
-def _rotate(v: Vector, axis: Vector, angle: float) -> Vector:
-    # Rodrigues: v rotated by ``angle`` about the unit vector ``axis``.
-    c, s = math.cos(angle), math.sin(angle)
-    kx, ky, kz = axis
-    vx, vy, vz = v
-    dot = (kx * vx + ky * vy + kz * vz) * (1 - c)
-    return (vx * c + (ky * vz - kz * vy) * s + kx * dot,
-            vy * c + (kz * vx - kx * vz) * s + ky * dot,
-            vz * c + (kx * vy - ky * vx) * s + kz * dot)
-
-
 class Board:
     """
     The IMU on the board: one sample object per call, with device time from its ``Crystal``.
@@ -193,15 +186,36 @@ class Board:
     from ``gyro_bias`` at a constant rate since power-on (a warming board). ``seq=True`` puts the
     sample's sequence number in ``accel.x`` (an integer) for matching messages. ``crystal=None``
     sends no device time.
+
+    A still board may also sense Earth's field and report its own orientation: ``attitude`` is
+    its orientation at power-on (``(w, x, y, z)``, body to East-North-Up), ``field_ut`` the
+    field's strength (0: no ``mag``) at ``inclination_deg`` below north, sent in ``mag_units``;
+    ``orientation`` the form of the quaternion sent under ``orientation`` (an array ``wxyz`` or
+    ``xyzw``, an ``object`` ``{w,x,y,z}``, ``real-ijk`` ``{real,i,j,k}``; '' sends none), in the
+    ``orientation_frame`` ``enu`` or ``ned``. :meth:`true_orientation` is the truth.
     """
 
     def __init__(self, crystal: Optional[Crystal] = None, time_field: str = 't',
                  motion: str = 'wobble', rotate: Vector = (0.0, 0.0, 0.0),
                  gyro_bias: Vector = (0.0, 0.0, 0.0), gyro_noise: float = 0.0,
                  accel_noise: float = 0.0, seq: bool = False, temperature: bool = True,
-                 seed: int = 1, gyro_drift: Vector = (0.0, 0.0, 0.0)) -> None:
+                 seed: int = 1, gyro_drift: Vector = (0.0, 0.0, 0.0),
+                 attitude: Quaternion = (1.0, 0.0, 0.0, 0.0), field_ut: float = 0.0,
+                 inclination_deg: float = 60.0, mag_units: str = 'uT', orientation: str = '',
+                 orientation_frame: str = 'enu') -> None:
         if motion not in ('wobble', 'still'):
             raise ValueError(f"motion must be 'wobble' or 'still', not {motion!r}")
+        if (field_ut or orientation or attitude != (1.0, 0.0, 0.0, 0.0)) and motion != 'still':
+            raise ValueError("a field, an orientation or an attitude needs motion='still'")
+        if orientation and orientation not in ORIENTATION_FORMS:
+            raise ValueError(f'orientation must be one of {ORIENTATION_FORMS}, not '
+                             f'{orientation!r}')
+        if orientation_frame not in ('enu', 'ned') or mag_units not in MAG_SCALE:
+            raise ValueError('orientation_frame is enu or ned; mag_units one of '
+                             f'{tuple(MAG_SCALE)}')
+        norm = math.sqrt(sum(v * v for v in attitude))
+        if not 0.5 < norm < 2.0:
+            raise ValueError(f'attitude {attitude} is no rotation quaternion')
         rate = math.sqrt(sum(w * w for w in rotate))
         if rate and motion != 'still':
             raise ValueError("rotate needs motion='still' (the rotation starts from rest)")
@@ -220,6 +234,13 @@ class Board:
         self.seed = seed
         self._rate = rate
         self._axis = tuple(w / rate for w in rotate) if rate else (0.0, 0.0, 1.0)
+        self.attitude = tuple(float(v) / norm for v in attitude)
+        self.orientation, self.orientation_frame = orientation, orientation_frame
+        dip = math.radians(inclination_deg)
+        to_units = 1e-6 / MAG_SCALE[mag_units]
+        # Earth's field in ENU: north and, in the northern hemisphere, down.
+        self._field = (0.0, field_ut * math.cos(dip) * to_units,
+                       -field_ut * math.sin(dip) * to_units) if field_ut else None
         self._plain = (motion == 'wobble' and not any(self.gyro_bias) and not any(gyro_drift)
                        and not gyro_noise and not accel_noise)
         self.start(0)
@@ -244,12 +265,17 @@ class Board:
                                             (0.0, 0.0, 0.0))
                 obj['gyro'] = self._vector(obj['gyro'].values(), self.gyro_noise, bias)
         else:
-            gravity: Vector = (0.0, 0.0, GRAVITY)
-            if self._rate:
-                # The body turned by rate * elapsed; gravity, fixed in the world, turns back.
-                gravity = _rotate(gravity, self._axis, -self._rate * elapsed)
+            # What is fixed in the world (gravity, the field) turns back in the turning body.
+            q = self._orientation_at(elapsed)
+            to_body = (q[0], -q[1], -q[2], -q[3])
+            gravity = rotate_vector(to_body, (0.0, 0.0, GRAVITY))
             obj = {'accel': self._vector(gravity, self.accel_noise, (0.0, 0.0, 0.0)),
                    'gyro': self._vector(self.rotate, self.gyro_noise, bias)}
+            if self._field is not None:           # 7 significant digits, whatever the units
+                obj['mag'] = dict(zip('xyz', (float(f'{v:.7g}') for v in
+                                              rotate_vector(to_body, self._field))))
+            if self.orientation:
+                obj['orientation'] = self._quaternion(q)
             if self.temperature:
                 obj['Temp'] = round(41.0 + 0.5 * math.sin(elapsed / 600), 2)
         if not self.temperature:
@@ -259,6 +285,30 @@ class Board:
         if self.crystal is not None:
             obj[self.time_field] = self.crystal.ticks(true_ns)
         return obj
+
+    def true_orientation(self, true_ns: int) -> Quaternion:
+        """Return the board's orientation at host time ``true_ns``: ``(w, x, y, z)``, to ENU."""
+        return self._orientation_at((true_ns - self.start_ns) * 1e-9)
+
+    def _orientation_at(self, elapsed: float) -> Quaternion:
+        # A constant body-frame rate: the turn since power-on follows the attitude.
+        half = 0.5 * self._rate * elapsed
+        s = math.sin(half)
+        turn = (math.cos(half), self._axis[0] * s, self._axis[1] * s, self._axis[2] * s)
+        return multiply(self.attitude, turn)
+
+    def _quaternion(self, q: Quaternion):
+        if self.orientation_frame == 'ned':
+            q = multiply(_ENU_TO_NED, q)
+        w, x, y, z = (round(v, 7) for v in q)
+        form = self.orientation
+        if form == 'wxyz':
+            return [w, x, y, z]
+        if form == 'xyzw':
+            return [x, y, z, w]
+        if form == 'object':
+            return {'w': w, 'x': x, 'y': y, 'z': z}
+        return {'real': w, 'i': x, 'j': y, 'k': z}
 
     def _vector(self, values: Iterable[float], noise: float, bias: Sequence[float]) -> dict:
         gauss = self._rng.gauss
@@ -833,6 +883,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help='accel white noise standard deviation in m/s^2')
     g.add_argument('--seq', action='store_true',
                    help='put the sample sequence number (0, 1, ...) in accel.x')
+    g.add_argument('--mag', type=float, nargs='?', const=50.0, default=0.0, metavar='UT',
+                   help="send Earth's field as mag, UT microtesla strong (default 50; implies "
+                   '--still)')
+    g.add_argument('--inclination-deg', type=float, default=60.0, metavar='DEG',
+                   help='the field points this far below north (default 60)')
+    g.add_argument('--mag-units', choices=tuple(MAG_SCALE), default='uT',
+                   help='units the field is sent in (default uT)')
+    g.add_argument('--orientation', choices=ORIENTATION_FORMS, metavar='FORM',
+                   help='send the true orientation under orientation, as an array wxyz or '
+                   'xyzw, an object (w,x,y,z) or real-ijk (real,i,j,k) (implies --still)')
+    g.add_argument('--orientation-frame', choices=('enu', 'ned'), default='enu',
+                   help='world frame of the orientation sent (default enu)')
+    g.add_argument('--attitude', type=lambda text: _floats(text, 4), metavar='W,X,Y,Z',
+                   help='orientation at power-on, body to ENU (default 1,0,0,0; implies '
+                   '--still)')
     g.add_argument('--devices', type=int, default=1, metavar='N',
                    help='play N boards imu01..imuNN on MQTT, one topic and crystal each')
     return p
@@ -855,11 +920,15 @@ def schedules_from_args(args: argparse.Namespace) -> List[Schedule]:
         crystal = None
         if timed:
             crystal = Crystal(skews[i], offsets[i], args.time_units or 'us', args.wrap_bits or 0)
-        board = Board(crystal, args.time_field or 't',
-                      'still' if args.still or args.rotate else 'wobble',
+        still = args.still or args.rotate or args.mag or args.orientation or args.attitude
+        board = Board(crystal, args.time_field or 't', 'still' if still else 'wobble',
                       args.rotate or (0.0, 0.0, 0.0), args.gyro_bias, args.gyro_noise,
                       args.accel_noise, args.seq, seed=args.seed * 1000 + i,
-                      gyro_drift=args.gyro_drift)
+                      gyro_drift=args.gyro_drift,
+                      attitude=tuple(args.attitude or (1.0, 0.0, 0.0, 0.0)),
+                      field_ut=args.mag, inclination_deg=args.inclination_deg,
+                      mag_units=args.mag_units, orientation=args.orientation or '',
+                      orientation_frame=args.orientation_frame)
         out.append(Schedule(board, args.rate, seconds=args.seconds, batch=args.batch,
                             batch_form=args.batch_form, bunch_ms=args.bunch_ms,
                             delay_ms=args.delay_ms, faults=args.faults,

@@ -148,6 +148,38 @@ def test_a_rotating_board_turns_gravity_in_its_body_frame():
         Board(rotate=(0, 0, 1))                               # a wobble does not rotate
 
 
+def test_a_turning_board_in_earths_field_reports_its_true_orientation():
+    # Worked by hand, not with the bridge's quaternion code: 90 degrees about z (yaw left) from
+    # level, after 1 s at pi/2 rad/s. The board's x then points north, its y west.
+    board = Board(motion='still', rotate=(0.0, 0.0, math.pi / 2), field_ut=50.0,
+                  inclination_deg=60.0, orientation='wxyz')
+    board.start(0)
+    turned = board.reading(S)
+    half = math.sqrt(0.5)
+    assert turned['orientation'] == pytest.approx([half, 0.0, 0.0, half], abs=1e-7)
+    assert board.true_orientation(S) == pytest.approx((half, 0.0, 0.0, half))
+    # The field points north (the board's +x) and down: 25 uT across, 43.3 uT down.
+    assert (turned['mag']['x'], turned['mag']['y'], turned['mag']['z']) == \
+        pytest.approx((25.0, 0.0, -50.0 * math.sin(math.radians(60))), abs=1e-5)
+    assert turned['accel']['z'] == pytest.approx(GRAVITY, abs=1e-6)
+    # NED: that board's x is north, y west (-east), z up (-down): half a turn about north.
+    ned = Board(motion='still', rotate=(0.0, 0.0, math.pi / 2), orientation='object',
+                orientation_frame='ned')
+    ned.start(0)
+    q = ned.reading(S)['orientation']
+    assert (abs(q['w']), abs(q['x']), abs(q['y']), abs(q['z'])) == \
+        pytest.approx((0.0, 1.0, 0.0, 0.0), abs=1e-7)
+    gauss = Board(motion='still', field_ut=50.0, inclination_deg=0.0, mag_units='gauss')
+    assert gauss.reading(0)['mag'] == {'x': 0.0, 'y': 0.5, 'z': 0.0}
+    args = build_parser().parse_args(['--mag', '45', '--orientation', 'xyzw', '--attitude',
+                                      '0,0,0,1', '--inclination-deg', '70'])
+    board, = [s.board for s in schedules_from_args(args)]
+    q = board.reading(0)['orientation']
+    assert q == [0.0, 0.0, 1.0, 0.0]                          # xyzw: w last; 180 deg about z
+    with pytest.raises(ValueError):
+        Board(field_ut=50.0)                                  # a wobble has no attitude
+
+
 def test_seq_goes_in_accel_x_as_an_integer():
     board = Board(seq=True)
     assert board.reading(0, seq=41)['accel']['x'] == 41
