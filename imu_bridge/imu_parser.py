@@ -193,6 +193,10 @@ def _getter(keys: Sequence[str]) -> Callable[[dict], object]:
 
 
 def _orientation(value: object, order: str) -> Quaternion:
+    if type(value) is list and len(value) == 4:       # the common case: four floats
+        a, b, c, d = value
+        if type(a) is float and type(b) is float and type(c) is float and type(d) is float:
+            return (a, b, c, d) if order == 'wxyz' else (d, a, b, c)
     try:
         return quaternion_of(value, order)
     except (ValueError, OverflowError):
