@@ -26,6 +26,8 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 from .gyro_bias import STANDARD_GRAVITY
 from .hardware_interface import InterfaceConfig, MqttSettings
+from .imu_parser import check_fields, Fields
+from .orientation import is_reflection
 
 Getter = Callable[[str], Any]
 AxisMap = Tuple[Tuple[int, float], Tuple[int, float], Tuple[int, float]]
@@ -153,8 +155,23 @@ def interface_config(p: Getter) -> InterfaceConfig:
         baud_rate=p('serial.baud_rate'), reconnect_min=p('serial.reconnect_min_s'),
         reconnect_max=p('serial.reconnect_max_s'), max_line_bytes=p('max_line_bytes'),
         max_batch_samples=p('max_batch_samples'), time_field=p('device_time.field'),
-        time_limit=1 << (p('device_time.wrap_bits') or 64),
+        time_limit=1 << (p('device_time.wrap_bits') or 64), fields=sample_fields(p),
         mqtt=mqtt, command_topic=command_topic, fleet_level=level)
+
+
+def sample_fields(p: Getter) -> Fields:
+    """Return where the values sit in a sample (``fields.*``); unread ones have no key."""
+    fields = Fields(
+        accel=tuple(p('fields.accel')), gyro=tuple(p('fields.gyro')),
+        temperature=p('fields.temperature'),
+        mag=tuple(p('fields.mag')) if p('publish_mag') else (),
+        orientation=tuple(p('fields.orientation')) if p('use_orientation') else (),
+        order=p('orientation.order'))
+    try:
+        check_fields(fields, p('device_time.field'))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return fields
 
 
 @dataclass(frozen=True)
@@ -172,6 +189,11 @@ class StreamConfig:
     clock: Optional[dict]                 # DeviceClock's keyword arguments; None: receive time
     temperature_topic: Optional[str]      # None: no Temperature messages
     temperature_period_ns: int            # 0: one per sample
+    mag_topic: Optional[str] = None       # None: no MagneticField messages
+    mag_units: str = 'uT'
+    mag_covariance: List[float] = (0.0,) * 9
+    orientation_frame: Optional[str] = None   # the device's world, 'enu' or 'ned'; None: off
+    orientation_covariance: List[float] = (0.0,) * 9
 
 
 def stream_config(p: Getter, device: str = '') -> StreamConfig:
@@ -188,9 +210,20 @@ def stream_config(p: Getter, device: str = '') -> StreamConfig:
     except ValueError as exc:
         raise ConfigError(f'covariance parameters: {exc}') from None
     try:
-        parse_axes(p('axes'))
+        mag_cov = covariance([0.0] * 9, p('magnetic_field_stddev'))
+        orientation_cov = covariance([0.0] * 9, p('orientation_stddev'))
+    except ValueError as exc:
+        raise ConfigError(f'magnetic_field_stddev or orientation_stddev: {exc}') from None
+    try:
+        mapping = parse_axes(p('axes'))
     except ValueError as exc:
         raise ConfigError(f'axes: {exc}') from None
+    orientation = p('use_orientation')
+    if orientation and is_reflection(mapping):
+        raise ConfigError(f'axes {list(p("axes"))} mirror the board (an odd number of sign '
+                          'flips and swaps), so use_orientation cannot follow them: a mirrored '
+                          'orientation is no rotation. Flip one more sign (e.g. [+x, -y, -z] '
+                          'rather than [+x, +y, -z]) or set use_orientation to false')
     frame = p('frame_id')
     if device:
         if frame == FRAME_ID:
@@ -207,7 +240,11 @@ def stream_config(p: Getter, device: str = '') -> StreamConfig:
         gyro_units=p('gyro_units'), axes=list(p('axes')), accel_covariance=accel_cov,
         gyro_covariance=gyro_cov, time_source=source, clock=clock,
         temperature_topic=prefix + p('temperature_topic') if p('publish_temperature') else None,
-        temperature_period_ns=int(1e9 / rate) if rate > 0 else 0)
+        temperature_period_ns=int(1e9 / rate) if rate > 0 else 0,
+        mag_topic=prefix + p('mag_topic') if p('publish_mag') else None,
+        mag_units=p('mag_units'), mag_covariance=mag_cov,
+        orientation_frame=p('orientation.frame') if orientation else None,
+        orientation_covariance=orientation_cov)
 
 
 @dataclass(frozen=True)

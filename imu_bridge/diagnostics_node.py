@@ -54,14 +54,17 @@ class DiagnosticsManager:
     def health(self) -> Health:
         """Return the bridge's health now."""
         link, now, bias = self._hw.health(), time.time_ns(), self._bias
-        extra = self._stream.time_values(now) if self._stream is not None else {}
+        stream = self._stream
+        extra = stream.diagnostic_values(now) if stream is not None else {}
         extra['batch samples'] = str(link.batch_samples)
         if self._fleet is not None:
             extra.update(self._fleet.summary())
         if bias is not None:
             extra.update(bias.diagnostic_values(now / 1e9))
+        warning = (bias.warning() if bias is not None else '') or \
+            (stream.warning if stream is not None else '')
         return bridge_health(link, self._state(), self._published(), self.rate.rate_hz, now,
-                             extra, bias.warning() if bias is not None else '')
+                             extra, warning)
 
     def publish(self) -> None:
         """Publish one ``DiagnosticArray`` (the timer's callback)."""

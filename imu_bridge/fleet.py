@@ -254,7 +254,7 @@ class Fleet:
         out = []
         for device in sorted(self.devices.values(), key=lambda d: d.name):
             stream = device.stream
-            extra = stream.time_values(now_ns)
+            extra = stream.diagnostic_values(now_ns)
             extra['device id'] = device.device_id
             extra['topic'] = stream.publishers[0].topic_name
             errors = dict(device.parse_errors)
@@ -265,7 +265,8 @@ class Fleet:
                 published=stream.published, dropped=sum(errors.values()),
                 bytes_discarded=0, reconnects=base.reconnects, rate_hz=device.rate.rate_hz,
                 age_s=(now_ns - device.last_ns) / 1e9,
-                parse_errors={k: v for k, v in errors.items() if k != 'oversize'}, extra=extra)
+                parse_errors={k: v for k, v in errors.items() if k != 'oversize'}, extra=extra,
+                warning=stream.warning)
             out.append(status(health, f'{node_name}: {device.name}',
                               settings.hardware_id or f'{base.transport}:{device.device_id}',
                               settings))

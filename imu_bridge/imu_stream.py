@@ -17,9 +17,14 @@ One device's stream: its clock, its message builders, its publishers and its cou
 
 The node owns one :class:`ImuStream` for a single board. :meth:`ImuStream.publish` runs on the
 reader thread for every message: it stamps the message's samples (device clock or receive time,
-see :mod:`imu_bridge.device_clock`), then publishes an ``Imu`` per sample and a ``Temperature``
-within the temperature rate. The publishers are passed in; :func:`make_stream` creates them on a
-node from a :class:`~imu_bridge.config.StreamConfig`.
+see :mod:`imu_bridge.device_clock`), then publishes an ``Imu`` per sample, a ``MagneticField``
+per sample that carries a field (same stamp and frame) and a ``Temperature`` within the
+temperature rate. The publishers are passed in; :func:`make_stream` creates them on a node from a
+:class:`~imu_bridge.config.StreamConfig`.
+
+A board's own orientation that is no unit quaternion is refused for its sample (counted, one
+warning line); a field whose strength cannot be Earth's (usually a wrong ``mag_units``) is
+reported once in the log and stays a warning in diagnostics while it lasts.
 
 Gyro bias: the builder subtracts ``imu.gyro_bias``, or, while :attr:`ImuStream.tracker` (a
 :class:`~imu_bridge.gyro_bias.BiasTracker`) is set, the bias the tracker holds after it took the
@@ -29,12 +34,15 @@ each sample is also fed to it in SI and output axes, before the bias.
 
 from typing import Dict, Optional, Sequence, Tuple
 
-from sensor_msgs.msg import Imu, Temperature
+from sensor_msgs.msg import Imu, MagneticField, Temperature
 
 from .config import StreamConfig
 from .device_clock import DeviceClock, Stamper
 from .imu_parser import ImuReading
-from .messages import ImuMessageBuilder, TemperatureMessageBuilder
+from .messages import ImuMessageBuilder, MagneticFieldBuilder, TemperatureMessageBuilder
+from .orientation import EARTH_FIELD_T, PLAUSIBLE_FIELD_T
+
+_PLAUSIBLE_SQUARED = (PLAUSIBLE_FIELD_T[0] ** 2, PLAUSIBLE_FIELD_T[1] ** 2)
 
 
 class ImuStream:
@@ -43,7 +51,8 @@ class ImuStream:
     def __init__(self, imu_pub, imu: ImuMessageBuilder, stamper: Stamper, logger,
                  temp_pub=None, temp: Optional[TemperatureMessageBuilder] = None,
                  temp_period_ns: int = 0, depth: int = 0,
-                 gyro_bias: Tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+                 gyro_bias: Tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 mag_pub=None, mag: Optional[MagneticFieldBuilder] = None) -> None:
         """
         Keep what the stream publishes with.
 
@@ -57,6 +66,8 @@ class ImuStream:
         :param depth: the publishers' history depth; a batch larger than it is a burst that a
             reliable subscriber may not acknowledge in time (warned about once). 0: no warning.
         :param gyro_bias: rad/s (output axes) subtracted from every ``angular_velocity``.
+        :param mag_pub: publisher of ``MagneticField`` (CDR bytes), or None.
+        :param mag: the ``MagneticField`` builder, or None to publish no field.
         """
         self.stamper = stamper
         self._imu_pub = imu_pub
@@ -65,6 +76,12 @@ class ImuStream:
         self._temp = temp if temp_pub is not None else None
         self._temp_period_ns = temp_period_ns
         self._temp_due_ns = 0
+        self._mag_pub = mag_pub
+        self._mag = mag if mag_pub is not None else None
+        self.mag_published = 0
+        self.mag_implausible = 0             # fields whose strength cannot be Earth's
+        self.implausible_t: Optional[float] = None     # the last field's strength, while odd
+        self.orientation_refused = 0
         self._log = logger
         self._resyncs_seen = 0
         self._depth = depth
@@ -85,7 +102,8 @@ class ImuStream:
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
         imu = self._imu
         imu_publish, si, pack = self._imu_pub.publish, imu.si, imu.pack
-        temp = self._temp
+        orientation = imu.orientation
+        temp, mag = self._temp, self._mag
         calibration, tracker = self.calibration, self._tracker
         for reading, stamp in zip(readings, stamps):
             if stamp is None:
@@ -99,7 +117,19 @@ class ImuStream:
                 (gx, gy, gz), (ax, ay, az) = gyro, accel
                 tracker.step(gx, gy, gz, ax, ay, az)   # six numbers: no tuple per sample
                 bias = (tracker.bias_x, tracker.bias_y, tracker.bias_z)
-            imu_publish(pack(gyro, accel, bias, stamp))
+            q = reading.orientation
+            if q is not None and orientation is not None:
+                q = orientation.publish(q)
+                if q is None:
+                    self._refused_orientation(reading.orientation)
+            else:
+                q = None
+            imu_publish(pack(gyro, accel, bias, stamp, q))
+            if mag is not None and reading.mag is not None:
+                field = mag.tesla(reading.mag)
+                self._watch(field)
+                self._mag_pub.publish(mag.pack(field, stamp))
+                self.mag_published += 1
             if temp is not None and reading.temperature is not None \
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
@@ -109,6 +139,41 @@ class ImuStream:
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
 
+    def _refused_orientation(self, q) -> None:
+        self.orientation_refused += 1
+        if self.orientation_refused == 1:
+            self._log.warning(f'refused the orientation of a sample, {q!r}: not a unit '
+                              'quaternion (zero, NaN, not numbers, or a norm off by more than '
+                              '10%); its accel and gyro are published with '
+                              'orientation_covariance[0] = -1, and further ones are counted in '
+                              'diagnostics')
+
+    def _watch(self, field: Tuple[float, float, float]) -> None:
+        # A field Earth cannot give is counted and said once; the warning lasts while it does.
+        x, y, z = field
+        squared = x * x + y * y + z * z
+        if _PLAUSIBLE_SQUARED[0] <= squared <= _PLAUSIBLE_SQUARED[1]:
+            self.implausible_t = None
+            return
+        self.implausible_t = squared ** 0.5
+        self.mag_implausible += 1
+        if self.mag_implausible == 1:
+            self._log.warning(self.mag_warning() + '; further ones are counted in diagnostics')
+
+    def mag_warning(self) -> str:
+        """Return why the last field looks wrong, or '' (none, or one Earth could give)."""
+        strength = self.implausible_t
+        if strength is None:
+            return ''
+        low, high = (v * 1e6 for v in EARTH_FIELD_T)
+        return (f"magnetic field of {strength * 1e6:.4g} uT is far outside Earth's "
+                f'{low:g}-{high:g} uT: check mag_units (it is {self._mag.units})')
+
+    @property
+    def warning(self) -> str:
+        """Return a warning of the stream for diagnostics, or ''."""
+        return self.mag_warning() if self._mag is not None else ''
+
     @property
     def published(self) -> int:
         """Return how many ``Imu`` messages the stream published: one per sample stamped."""
@@ -116,8 +181,8 @@ class ImuStream:
 
     @property
     def publishers(self) -> tuple:
-        """Return the stream's publishers: ``Imu``'s first, then ``Temperature``'s if any."""
-        return tuple(p for p in (self._imu_pub, self._temp_pub) if p is not None)
+        """Return the stream's publishers: ``Imu``'s first, then the others it has."""
+        return tuple(p for p in (self._imu_pub, self._temp_pub, self._mag_pub) if p is not None)
 
     @property
     def tracker(self):
@@ -156,11 +221,22 @@ class ImuStream:
         tracker = self.tracker
         return tracker.bias if tracker is not None else self._imu.gyro_bias
 
-    def time_values(self, now_ns: int) -> Dict[str, str]:
-        """Return the diagnostics key-values of the sample time."""
+    def diagnostic_values(self, now_ns: int) -> Dict[str, str]:
+        """Return the diagnostics key-values of the sample time, field and orientation."""
         stamper = self.stamper
         offset, skew = stamper.offset_s, stamper.skew_ppm
         delay = stamper.transport_delay_ms(now_ns)
+        values = {}
+        if self._mag is not None:
+            strength = self.implausible_t
+            values.update({
+                'magnetic fields published': str(self.mag_published),
+                'magnetic fields implausible': str(self.mag_implausible),
+            })
+            if strength is not None:
+                values['implausible field (uT)'] = f'{strength * 1e6:.4g}'
+        if self._imu.orientation is not None:
+            values['orientations refused'] = str(self.orientation_refused)
         return {
             'time source': stamper.source,
             'clock offset (s)': 'unknown' if offset is None else f'{offset:.6f}',
@@ -169,18 +245,25 @@ class ImuStream:
             'clock resyncs': str(stamper.resyncs),
             'samples without time': str(stamper.no_time),
             'time went backwards': str(stamper.backwards),
+            **values,
         }
 
 
 def make_stream(node, c: StreamConfig, qos) -> ImuStream:
     """Create one device's builders, clock and lifecycle publishers on ``node``."""
     imu = ImuMessageBuilder(c.frame_id, c.accel_units, c.gyro_units, c.axes,
-                            c.accel_covariance, c.gyro_covariance)
+                            c.accel_covariance, c.gyro_covariance, c.orientation_frame,
+                            c.orientation_covariance)
     clock = DeviceClock(**c.clock) if c.clock is not None else None
     imu_pub = node.create_lifecycle_publisher(Imu, c.imu_topic, qos)
     temp = temp_pub = None
     if c.temperature_topic is not None:
         temp = TemperatureMessageBuilder(c.frame_id)
         temp_pub = node.create_lifecycle_publisher(Temperature, c.temperature_topic, qos)
+    mag = mag_pub = None
+    if c.mag_topic is not None:
+        mag = MagneticFieldBuilder(c.frame_id, c.mag_units, c.axes, c.mag_covariance)
+        mag_pub = node.create_lifecycle_publisher(MagneticField, c.mag_topic, qos)
     return ImuStream(imu_pub, imu, Stamper(c.time_source, clock), node.get_logger(),
-                     temp_pub, temp, c.temperature_period_ns, qos.depth)
+                     temp_pub, temp, c.temperature_period_ns, qos.depth, mag_pub=mag_pub,
+                     mag=mag)

@@ -32,8 +32,9 @@ from .framer import DEFAULT_MAX_LINE_BYTES
 from .gyro_bias import CALIBRATION_ACCEL_TOLERANCE, CALIBRATION_DURATION_S
 from .gyro_bias import CALIBRATION_MAX_GYRO_STDDEV, TRACK_ALPHA
 from .hardware_interface import InterfaceConfig
-from .imu_parser import DEFAULT_MAX_BATCH_SAMPLES
+from .imu_parser import DEFAULT_FIELDS, DEFAULT_MAX_BATCH_SAMPLES
 from .mqtt_link import MqttSettings
+from .orientation import FRAMES, MAG_SCALE, ORDERS
 
 # Each default has one home: the configuration the pure modules take. The table names them.
 _IF = InterfaceConfig
@@ -111,6 +112,19 @@ def _vector3(values) -> None:
         raise ValueError(f'needs 3 finite values (x, y, z), got {list(values)}')
 
 
+def _keys(*counts: int) -> Callable[[Any], None]:
+    def check(keys) -> None:
+        if len(keys) not in counts or not all(keys):
+            raise ValueError(f'needs {" or ".join(map(str, counts))} non-empty keys, got '
+                             f'{list(keys)}')
+    return check
+
+
+def _key(key: str) -> None:
+    if not key:
+        raise ValueError('needs a key')
+
+
 def _wrap_bits(bits: int) -> None:
     if 0 < bits < 8:
         raise ValueError(f'must be 0 (no wrap) or 8..64, not {bits}')
@@ -127,7 +141,8 @@ PARAMETERS: List[Spec] = [
     Spec('gyro_units', 'rad/s', 'Unit of the gyro values the device sends; published in rad/s.',
          choices=tuple(GYRO_SCALE)),
     Spec('axes', ['x', 'y', 'z'], 'Device axis for each published x, y, z, with a sign, for a '
-         'rotated mounting (e.g. [+x, -y, -z] for upside down); applied to accel and gyro. In a '
+         'rotated mounting (e.g. [+x, -y, -z] for upside down); applied to accel, gyro, the '
+         'magnetic field and the orientation. In a '
          'parameter file write each with its sign: a bare y is read as a boolean.',
          validate=parse_axes),
     Spec('linear_acceleration_covariance', [0.0] * 9, 'Row-major 3x3 covariance of '
@@ -138,6 +153,38 @@ PARAMETERS: List[Spec] = [
          'angular_velocity in (rad/s)^2; all zeros means unknown.', validate=_covariance9),
     Spec('angular_velocity_stddev', [0.0] * 3, 'Standard deviations of x, y, z in rad/s; '
          'when set, the covariance diagonal is their squares.', validate=_stddev3),
+    Spec('fields.accel', list(DEFAULT_FIELDS.accel), 'Where a sample holds accel: one key '
+         '(an object {x, y, z} or an array [x, y, z]), or three top-level keys x, y, z (e.g. '
+         '[ax, ay, az]).', validate=_keys(1, 3)),
+    Spec('fields.gyro', list(DEFAULT_FIELDS.gyro), 'Where a sample holds gyro, as fields.accel '
+         '(e.g. [gx, gy, gz]).', validate=_keys(1, 3)),
+    Spec('fields.temperature', DEFAULT_FIELDS.temperature, 'Key of the chip temperature '
+         '(a number, degrees Celsius).', validate=_key),
+    Spec('fields.mag', list(DEFAULT_FIELDS.mag), 'Where a sample holds the magnetic field, as '
+         'fields.accel (e.g. [mx, my, mz]).', validate=_keys(1, 3)),
+    Spec('fields.orientation', ['orientation'], "Where a sample holds the board's own "
+         'orientation quaternion (with use_orientation): one key (an object {w, x, y, z} or '
+         '{real, i, j, k}, or an array in orientation.order), or four top-level keys in '
+         'orientation.order (e.g. [quat_w, quat_x, quat_y, quat_z]).', validate=_keys(1, 4)),
+    Spec('publish_mag', True, "Publish a sample's magnetic field as sensor_msgs/MagneticField "
+         '(only samples that carry one).'),
+    Spec('mag_topic', 'mag', 'Topic of the sensor_msgs/MagneticField messages (in fleet mode '
+         'under <device>/).'),
+    Spec('mag_units', 'uT', 'Unit of the field the device sends; published in Tesla.',
+         choices=tuple(MAG_SCALE)),
+    Spec('magnetic_field_stddev', [0.0] * 3, 'Standard deviations of the field x, y, z in '
+         'Tesla; the covariance diagonal is their squares (all zero: unknown).',
+         validate=_stddev3),
+    Spec('use_orientation', False, "Publish the board's own orientation (a BNO055/BNO08x "
+         'fusion, a DMP) in Imu.orientation; off: orientation_covariance[0] is -1. The axes '
+         'mapping must then be a rotation, not a mirror.'),
+    Spec('orientation.order', DEFAULT_FIELDS.order, 'Order of an orientation array (and of '
+         'four fields.orientation keys).', choices=ORDERS),
+    Spec('orientation.frame', FRAMES[0], "World frame of the device's orientation; ned is "
+         'turned into ENU (REP-103).', choices=FRAMES),
+    Spec('orientation_stddev', [0.0] * 3, 'Standard deviations of roll, pitch, yaw in rad; the '
+         'orientation covariance diagonal is their squares (all zero: unknown).',
+         validate=_stddev3),
     Spec('gyro_bias', [0.0] * 3, 'Gyro bias in rad/s (x, y, z, published axes) subtracted from '
          'every angular_velocity; set by ~/calibrate, applied at once in any state.',
          validate=_vector3, live=True),

@@ -73,16 +73,33 @@ def require_programs(*names: str) -> List[str]:
         path = shutil.which(name) or shutil.which(name, path='/usr/sbin:/sbin')
         (found if path else missing).append(path or name)
     if missing:
-        reason = (f'{", ".join(missing)} not installed (`rosdep install --from-paths src` '
-                  'installs the test_depends of package.xml)')
-        if 'pytest' not in sys.modules:
-            raise RuntimeError(reason)
-        import pytest
-        if os.environ.get('IMU_BRIDGE_REQUIRE_ALL') == '1':
-            pytest.fail(f'{reason}; IMU_BRIDGE_REQUIRE_ALL is set, so this is an error',
-                        pytrace=False)
-        pytest.skip(reason, allow_module_level=True)
+        _unavailable(f'{", ".join(missing)} not installed (`rosdep install --from-paths src` '
+                     'installs the test_depends of package.xml)')
     return found
+
+
+def require_module(name: str, how: str):
+    """
+    Import and return the module ``name``, which rosdep cannot install; ``how`` says what does.
+
+    Under pytest a missing module skips the caller, or fails under ``IMU_BRIDGE_REQUIRE_ALL=1``
+    (``make test``, whose venv has it pinned), as :func:`require_programs` does.
+    """
+    import importlib
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        _unavailable(f'the Python module {name} is not installed ({how})')
+
+
+def _unavailable(reason: str) -> None:
+    if 'pytest' not in sys.modules:
+        raise RuntimeError(reason)
+    import pytest
+    if os.environ.get('IMU_BRIDGE_REQUIRE_ALL') == '1':
+        pytest.fail(f'{reason}; IMU_BRIDGE_REQUIRE_ALL is set, so this is an error',
+                    pytrace=False)
+    pytest.skip(reason, allow_module_level=True)
 
 
 def open_fds(pid: Optional[int] = None) -> List[str]:

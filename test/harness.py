@@ -24,7 +24,8 @@ from typing import Callable
 
 from imu_bridge_testing.mosquitto import Mosquitto
 from imu_bridge_testing.processes import (bridge_command, BridgeProcess, end_process, free_port,
-                                          open_fds, REPO, require_programs, wait_until)
+                                          open_fds, REPO, require_module, require_programs,
+                                          wait_until)
 from imu_bridge_testing.ros import RosContext as RosHarness
 from imu_bridge_testing.streams import (Collector, error_lines, imu_values, mqtt_params,
                                         MqttPublisher, probe_and_settle, probe_until_received,
@@ -34,8 +35,8 @@ from imu_bridge_testing.streams import (Collector, error_lines, imu_values, mqtt
 __all__ = ['bridge_command', 'BridgeProcess', 'Collector', 'end_process', 'error_lines',
            'free_port', 'imu_values', 'Mosquitto', 'mqtt_params', 'MqttPublisher', 'open_fds',
            'probe_and_settle', 'probe_until_received', 'quiet', 'reading_line', 'REPO',
-           'require_programs', 'RosHarness', 'SEED_LINE', 'SEED_VALUES', 'settle', 'stamp_ns',
-           'wait_until', 'defaults_getter']
+           'require_module', 'require_programs', 'RosHarness', 'SEED_LINE', 'SEED_VALUES',
+           'settle', 'stamp_ns', 'wait_until', 'defaults_getter']
 
 
 def defaults_getter(specs: dict, **overrides) -> Callable[[str], object]:

@@ -23,6 +23,7 @@ from hypothesis import given, strategies as st
 from imu_bridge.config import (ConfigError, covariance, FLEET_COMMAND_TOPIC, interface_config,
                                mqtt_protocol, parse_axes, stream_config)
 from imu_bridge.hardware_interface import InterfaceConfig
+from imu_bridge.imu_parser import Fields
 from imu_bridge.mqtt_link import MqttSettings
 from imu_bridge.parameters import SPECS
 import pytest
@@ -97,6 +98,37 @@ def test_stream_config_for_one_device_and_for_a_fleet_device():
     custom = stream_config(getter(frame_id='base/{device}', time_source='receive',
                                   publish_temperature=False, temperature_rate_hz=0.0), 'imu02')
     assert (custom.frame_id, custom.clock, custom.temperature_topic) == ('base/imu02', None, None)
+
+
+def test_magnetometer_and_orientation_settings():
+    one = stream_config(getter())
+    assert (one.mag_topic, one.mag_units, one.orientation_frame) == ('mag', 'uT', None)
+    assert stream_config(getter(), 'imu01').mag_topic == 'imu01/mag'
+    assert stream_config(getter(publish_mag=False)).mag_topic is None
+    on = stream_config(getter(use_orientation=True, orientation__frame='ned',
+                              orientation_stddev=[0.01, 0.02, 0.03],
+                              magnetic_field_stddev=[1e-6, 1e-6, 2e-6]))
+    assert on.orientation_frame == 'ned'
+    assert on.orientation_covariance[::4] == pytest.approx([1e-4, 4e-4, 9e-4])
+    assert on.mag_covariance[::4] == pytest.approx([1e-12, 1e-12, 4e-12])
+    # What the interface reads: today's keys by default; orientation only when used.
+    assert interface_config(getter()).fields == Fields()
+    fields = interface_config(getter(use_orientation=True, fields__accel=['ax', 'ay', 'az'],
+                                     fields__orientation=['q'],
+                                     orientation__order='xyzw')).fields
+    assert fields == Fields(accel=('ax', 'ay', 'az'), orientation=('q',), order='xyzw')
+    assert interface_config(getter(publish_mag=False)).fields.mag == ()
+    with pytest.raises(ConfigError, match="key 'accel' is also fields.accel"):
+        interface_config(getter(fields__mag=['accel']))
+
+
+@pytest.mark.parametrize('axes', [['x', 'y', '-z'], ['y', 'x', 'z'], ['-x', '-y', '-z']])
+def test_a_mirroring_mapping_is_refused_only_with_an_orientation(axes):
+    assert stream_config(getter(axes=axes)).orientation_frame is None
+    with pytest.raises(ConfigError, match=r'mirror the board.*use_orientation'):
+        stream_config(getter(axes=axes, use_orientation=True))
+    rotated = axes[:2] + [('-' + axes[2]).replace('--', '')]
+    assert stream_config(getter(axes=rotated, use_orientation=True)).orientation_frame == 'enu'
 
 
 def test_bad_covariances_and_axes_are_configuration_errors():

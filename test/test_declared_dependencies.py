@@ -44,6 +44,9 @@ MODULE_KEYS = {
     'serial': 'python3-serial',
     'yaml': 'python3-yaml',
 }
+# Python modules that no rosdep key installs: a test loads each with require_module (it skips
+# without it in a ROS workspace, and fails under make test), and requirements.txt pins it.
+PIP_ONLY = {'ahrs'}       # test_orientation_oracle.py: an orientation filter from outside
 # Programs and the rosdep key that installs them (rosdep/base.yaml, rosdep/python.yaml, or a ROS
 # package); None: part of every Ubuntu and Debian system (Essential), nothing to declare.
 PROGRAM_KEYS = {
@@ -104,7 +107,8 @@ def modules_and_programs(path: Path) -> Tuple[Set[str], Set[str]]:
         elif isinstance(node, ast.Call):
             name = _call_name(node)
             args = [_string(arg) for arg in node.args]
-            if name in ('importorskip', 'find_spec', 'import_module') and args and args[0]:
+            if name in ('importorskip', 'find_spec', 'import_module', 'require_module') \
+                    and args and args[0]:
                 modules.add(args[0].split('.')[0])
             elif name in ('which', 'require_programs'):
                 programs |= {arg for arg in args if arg}
@@ -135,12 +139,27 @@ def test_every_module_the_tests_import_is_declared():
     exec_depends, test_depends = declared()
     missing = {}
     for path in suite_sources():
-        for key in keys_of(third_party(modules_and_programs(path)[0])):
+        for key in keys_of(third_party(modules_and_programs(path)[0]) - PIP_ONLY):
             if key not in exec_depends | test_depends:
                 missing.setdefault(key, []).append(path.name)
     assert not missing, (
         f'package.xml lacks a <test_depend> for {missing} (the key of a Python library: '
         'python3-NAME in rosdistro rosdep/python.yaml; add the import name to MODULE_KEYS)')
+
+
+def test_what_rosdep_cannot_install_is_pinned_and_required_softly():
+    pins = {line.split('==')[0].lower() for line in (REPO / 'requirements.txt').read_text()
+            .splitlines() if '==' in line}
+    for module in PIP_ONLY:
+        assert module in pins, f'{module} is not pinned in requirements.txt'
+        for path in suite_sources():
+            tree = ast.parse(path.read_text())
+            imported = {alias.name.split('.')[0] for node in ast.walk(tree)
+                        if isinstance(node, ast.Import) for alias in node.names} | \
+                {node.module.split('.')[0] for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom) and node.level == 0}
+            assert module not in imported, \
+                f'{path.name} imports {module}: load it with require_module, which skips'
 
 
 def test_every_program_the_tests_run_is_declared():

@@ -262,7 +262,7 @@ def test_ten_thousand_made_up_ids_stay_bounded(ros, tmp_path, make_bridge):
                           60), (len(fleet.devices), fleet.refused)
         assert len(fleet.devices) == 64
         assert fleet.refused[REFUSED_FULL] == 10_000 - 64
-        assert len(list(node.publishers)) == publishers_before + 2 * 64
+        assert len(list(node.publishers)) == publishers_before + 3 * 64   # imu, temp, mag
         assert len(list(node.subscriptions)) == subscriptions_before + 64
         assert len(fleet._named_refusals) <= NAMED_REFUSALS + 1
     finally:

@@ -127,6 +127,10 @@ def test_the_bad_messages_the_document_names_are_refused():
     [SAMPLE] * 100,
     {'samples': [SAMPLE] * 100, 'id': 'imu01'},
     [{'accel': {}}, {'gyro': {'z': 0.5}}],
+    {'accel': [0, 0, 9.8], 'gyro': [0.1, None, 0], 'mag': [20, -3, -42]},
+    dict(SAMPLE, mag={'x': 20}, orientation=[1, 0, 0, 0]),
+    dict(SAMPLE, orientation={'real': 1, 'i': 0, 'j': 0, 'k': 0}),
+    dict(SAMPLE, orientation={'w': 0.7, 'x': 0.7, 'y': 0, 'z': 0}),
 ], ids=repr)
 def test_the_schema_accepts(message):
     VALIDATOR.validate(message)
@@ -140,7 +144,11 @@ def test_the_schema_accepts(message):
     '{"x":0,"y":0,"z":0}',
     '{"accel":null,"gyro":null,"Temp":20}',
     '[{"accel":{}},{"t":5}]',
-    '{"accel":[0,0,9.8]}',                        # a vector as an array
+    '{"accel":[0,9.8]}',                          # a vector of two
+    '{"accel":[0,0,9.8,1]}',
+    '{"gyro":{},"mag":"north"}',
+    '{"gyro":{},"orientation":[1,0,0]}',          # the form the board should not send
+    '{"gyro":{},"orientation":{"w":1,"x":0}}',
     '{"accel":5}',
     '{"accel":{"x":1e400}}',                      # out of range (inf once parsed)
     '{"accel":{"x":NaN}}',                        # not JSON at all
@@ -190,6 +198,12 @@ MODES = {
                            '0.002', '--accel-noise', '0.05', '--time-units', 'us'],
     'rotate': ['--rotate', '0,0,0.3', '--gyro-noise', '0.001'],
     'wobble noisy': ['--gyro-noise', '0.01', '--accel-noise', '0.1'],
+    'mag': ['--mag', '--rotate', '0.1,0.2,0.3'],
+    'mag gauss, orientation wxyz': ['--mag', '45', '--mag-units', 'gauss', '--orientation',
+                                    'wxyz', '--attitude', '0.8,0.2,-0.3,0.4'],
+    'orientation object ned': ['--orientation', 'object', '--orientation-frame', 'ned',
+                               '--batch', '5', '--time-units', 'us'],
+    'orientation real-ijk': ['--orientation', 'real-ijk', '--mag', '--inclination-deg', '-30'],
     'fleet': ['--mqtt', '127.0.0.1:1', '--devices', '3', '--batch', '4'],
 }
 
