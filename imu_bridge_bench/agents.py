@@ -294,9 +294,10 @@ class RosSubscriber(Observer):
     """
     A subscriber on ``imu_data`` in its own process: raw CDR, taken in a loop of its own.
 
-    The stock ``SingleThreadedExecutor`` takes about 3,000 messages/s here, less than the bridge
-    publishes; this take loop (an rclpy wait set, then every waiting message) keeps up with
-    40,000/s, so that a loss it counts is the bridge's.
+    It also takes (and counts) ``mag``, so that a bridge's ``MagneticField`` publishes reach a
+    matched reader, as they would on a robot. The stock ``SingleThreadedExecutor`` takes about
+    3,000 messages/s here, less than the bridge publishes; this take loop (an rclpy wait set,
+    then every waiting message) keeps up with 40,000/s, so that a loss it counts is the bridge's.
     """
 
     def __init__(self, reliability: str = 'reliable') -> None:
@@ -308,9 +309,14 @@ class RosSubscriber(Observer):
         self.ros = _Ros('imu_bench_subscriber')
         self.imu = Imu
         self.offsets = wire.cdr_offsets()
-        self.sub = self.ros.node.create_subscription(
-            Imu, 'imu_data', lambda _: None,
-            QoSProfile(depth=SUBSCRIBER_DEPTH, reliability=policy), raw=True)
+        from sensor_msgs.msg import MagneticField
+        qos = QoSProfile(depth=SUBSCRIBER_DEPTH, reliability=policy)
+        self.sub = self.ros.node.create_subscription(Imu, 'imu_data', lambda _: None, qos,
+                                                     raw=True)
+        self.mag = MagneticField
+        self.mag_sub = self.ros.node.create_subscription(MagneticField, 'mag', lambda _: None,
+                                                         qos, raw=True)
+        self.mag_count = 0
         self._running = True
         self._thread = threading.Thread(target=self._take_loop, name='take', daemon=True)
         self._thread.start()
@@ -318,20 +324,27 @@ class RosSubscriber(Observer):
     def hello(self) -> dict:
         return {'offsets': self.offsets}
 
+    def cmd_mag_taken(self) -> dict:
+        """Return how many ``MagneticField`` messages were taken."""
+        return {'count': self.mag_count}
+
     def _take_loop(self) -> None:
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         read_x = struct.Struct('<d').unpack_from
         read_u32 = struct.Struct('<I').unpack_from
         off_x, off_sec, off_ns = (self.offsets[k] for k in ('accel_x', 'sec', 'nanosec'))
         imu, add, now_ns = self.imu, self.add, time.time_ns
-        handle = self.sub.handle
+        handle, mag_handle = self.sub.handle, self.mag_sub.handle
         context = self.ros.node.context.handle
-        with handle, context:
-            wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context)
+        with handle, mag_handle, context:
+            wait_set = _rclpy.WaitSet(2, 0, 0, 0, 0, 0, context)
             while self._running:
                 wait_set.clear_entities()
                 wait_set.add_subscription(handle)
+                wait_set.add_subscription(mag_handle)
                 wait_set.wait(100_000_000)
+                while mag_handle.take_message(self.mag, True) is not None:
+                    self.mag_count += 1
                 while True:
                     taken = handle.take_message(imu, True)
                     if taken is None:

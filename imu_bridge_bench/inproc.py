@@ -36,6 +36,9 @@ from .procs import Agent, Bench, BenchError
 from .report import row
 
 LINES = [wire.line(seq) for seq in range(64)]
+# The same lines from a board with a magnetometer that fuses its own orientation.
+MAG_LINES = [text[:-1] + b',"mag":[21.4,-3.1,-42.7],"orientation":[0.999,0.006,-0.003,0.044]}'
+             for text in LINES]
 BIAS = (0.021, -0.013, 0.0072)
 PIECES = ('json.loads', 'parse_reading', 'ImuMessageBuilder.fill', 'LineFramer.feed (1 line)',
           'lifecycle publish', 'temperature publish', 'plain publish', 'time.time_ns')
@@ -78,7 +81,10 @@ def active_bridge(bench: Bench, name: str):
     import yaml
 
     device = wire.PtyWire()
-    overrides = [Parameter('serial.port', value=device.path)]
+    # use_orientation: the cost case of mag and orientation lines needs it; today's lines carry
+    # no orientation, so for them it is one dictionary look-up more.
+    overrides = [Parameter('serial.port', value=device.path),
+                 Parameter('use_orientation', value=True)]
     overrides += [Parameter(key, value=yaml.safe_load(value))     # ROS's YAML syntax
                   for key, value in bench.plan.bridge_params.items()]
     node = ImuBridgeNode(name, context=bench.ros.context, parameter_overrides=overrides)
@@ -147,6 +153,20 @@ def cost(bench: Bench) -> Dict:
             for i in range(n):
                 on_line(LINES[i & 63], stamp)
 
+        def mag_orientation(n: int) -> None:
+            for i in range(n):
+                on_line(MAG_LINES[i & 63], stamp)
+
+        # What a field per sample cannot avoid: today's path, then one more publish, of prebuilt
+        # MagneticField bytes, on the bridge's own mag publisher.
+        mag_publish = stream._mag_pub.publish
+        prebuilt_mag = stream._mag.pack((21.4e-6, -3.1e-6, -42.7e-6), stamp)
+
+        def plus_mag_publish(n: int) -> None:
+            for i in range(n):
+                on_line(LINES[i & 63], stamp)
+                mag_publish(prebuilt_mag)
+
         def floor(n: int) -> None:
             for i in range(n):
                 loads(LINES[i & 63])
@@ -164,8 +184,12 @@ def cost(bench: Bench) -> Dict:
                     publish(prebuilt)
 
         bias = _bias_cases(stream, on_line, stamp)
+        mag_before = bench.subscriber.call('mag_taken')['count']
         main = turns({'bridge': bridge, 'floor': floor, 'bridge_read': bridge_read,
-                      'floor_read': floor_read, **bias}, plan.cost_rounds, plan.cost_batch)
+                      'floor_read': floor_read, 'mag_orientation': mag_orientation,
+                      'plus_mag_publish': plus_mag_publish, **bias},
+                     plan.cost_rounds, plan.cost_batch)
+        mag_taken = bench.subscriber.call('mag_taken')['count'] - mag_before
         reading = parse_reading(LINES[0])
         builder = ImuMessageBuilder('imu_link')
         life_pub = getattr(node, '_imu_pub', None) or floor_pub
@@ -186,7 +210,9 @@ def cost(bench: Bench) -> Dict:
                                                        for _ in range(n)]
         parts = turns(pieces, max(3, plan.cost_rounds // 2), plan.cost_batch)
     bench.say(f'cost per message: bridge {main["bridge"]["us"]:.1f} us, floor '
-              f'{main["floor"]["us"]:.1f} us')
+              f'{main["floor"]["us"]:.1f} us; with mag and orientation '
+              f'{main["mag_orientation"]["us"]:.1f} us ({mag_taken} MagneticField taken by the '
+              'subscriber)')
 
     def us(case: str, key: str = 'us'):
         return main.get(case, {}).get(key)
@@ -198,10 +224,16 @@ def cost(bench: Bench) -> Dict:
                 us('floor_read'), 'split + json.loads + publish(prebuilt)'),
             row('cost per message, still board: gyro bias correction + tracking on', 'us',
                 us('bias_on'), us('bias_off'), 'same lines, bias and tracking off',
-                ratio_most=1.1)]
+                ratio_most=1.1),
+            row('cost per message with mag and orientation: + MagneticField published', 'us',
+                us('mag_orientation'), us('bridge'), 'the same lines without them',
+                ratio_most=1.15),
+            row('  same, against the unavoidable second publish', 'us', us('mag_orientation'),
+                us('plus_mag_publish'), 'the lines without them + publish(prebuilt field)',
+                ratio_most=1.15)]
     rows += [row(f'  piece: {name}', 'us', parts.get(name, {}).get('us')) for name in PIECES]
     return {'path': 'HardwareInterface._on_line -> ImuStream.publish', 'main': main,
-            'pieces': parts, 'rows': rows,
+            'pieces': parts, 'rows': rows, 'mag_taken': mag_taken,
             'published': getattr(node, 'published', None)}
 
 
