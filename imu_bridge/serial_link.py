@@ -22,10 +22,17 @@ exponential backoff until :meth:`SerialLink.stop` is called. The backoff wait en
 path turns into something new (the adapter was plugged back in), so a replug is picked up within
 :data:`PATH_POLL_S` whatever the backoff has grown to; a path that stays as it is but does not open
 is retried at the backoff's pace.
+
+Each wake-up of the reader takes everything the tty has: one ``select`` and one ``read`` of up to
+:data:`READ_CHUNK` bytes, then the framer cuts that into messages, all stamped with the time of
+that read. (pyserial's own ``read(n)`` waits for ``n`` bytes; ``read(in_waiting or 1)`` woke twice
+for a message that arrived alone, the first time for its first byte, with five more system
+calls.) The wait includes pyserial's abort pipe, so :meth:`SerialLink.stop` still ends it at once.
 """
 
 import errno
 import os
+import select
 import threading
 import time
 from typing import Callable, Optional
@@ -44,6 +51,7 @@ PATH_POLL_S = 0.05      # how often the device path is looked at while waiting t
 WRITE_TIMEOUT_S = 2.0   # a device that stops reading must not hold the port lock for ever
 RECONNECT_MIN_S = 0.1    # first wait before reopening a lost device; doubles up to the max
 RECONNECT_MAX_S = 2.0
+READ_CHUNK = 65536      # the most taken in one read; the tty has at most 4 KiB ready anyway
 
 
 class SerialLink:
@@ -201,7 +209,7 @@ class SerialLink:
                 self._guarded(self._reopen)
                 continue
             try:
-                data = port.read(port.in_waiting or 1)
+                data = _read_available(port)
             except Exception as exc:        # pyserial raises SerialException, OSError, TypeError
                 if self._stop.is_set():
                     break
@@ -260,6 +268,30 @@ class SerialLink:
         self.reconnects += 1
         self._on_link(True, f'serial device {self.port} back after '
                             f'{time.monotonic() - self._lost_at:.1f} s')
+
+
+def _read_available(port: serial.Serial) -> bytes:
+    """
+    Wait until the device has bytes, and return all of them; b'' when the wait was cancelled.
+
+    :raises serial.SerialException: for a device that is ready but gives nothing (unplugged).
+    :raises OSError: for a read error (EIO: the adapter or pty is gone).
+    """
+    fd, abort = getattr(port, 'fd', None), getattr(port, 'pipe_abort_read_r', None)
+    if fd is None or abort is None:          # not pyserial's POSIX port: its own read
+        return port.read(port.in_waiting or 1)
+    ready, _, _ = select.select([fd, abort], [], [])
+    if abort in ready:                       # cancel_read(): stop() wants the thread back
+        os.read(abort, 1000)
+        return b''
+    try:
+        data = os.read(fd, READ_CHUNK)
+    except BlockingIOError:                  # the port is non-blocking; nothing after all
+        return b''
+    if not data:
+        raise serial.SerialException('device reports readiness to read but returned no data '
+                                     '(device disconnected?)')
+    return data
 
 
 def _identity(path: str) -> Optional[tuple]:

@@ -87,3 +87,53 @@ def test_the_mqtt_link_keeps_the_contract(broker):
         esp32.close()
         listener.close()
     assert link.closed_detail == f'disconnected from MQTT broker tcp://127.0.0.1:{broker.port}'
+
+
+def test_the_serial_reader_wakes_once_per_message_and_takes_bursts_whole(device):
+    """
+    One wake-up takes all the tty holds: a message that arrives alone is one read, not two.
+
+    Every read the reader makes is one call of its deliver step; a line written alone (and
+    received before the next is written) must be exactly one, and a burst of many lines a few.
+    """
+    received, reads = [], []
+    on_line, on_link, log = links(received)
+    link = SerialLink(device.link, 115200, LineFramer(), on_line, on_link, log)
+    deliver = link._deliver
+    link._deliver = lambda data, stamp: (reads.append(data), deliver(data, stamp))
+    link.open()
+    link.start()
+    try:
+        for i in range(20):
+            device.write(reading_line(i) + b'\n')
+            assert wait_until(lambda: len(received) == i + 1, 5)
+        assert reads == [reading_line(i) + b'\n' for i in range(20)]
+        reads.clear()
+        device.write(b''.join(reading_line(i) + b'\n' for i in range(20, 50)))
+        assert wait_until(lambda: len(received) == 50, 5)
+        assert [line for line, _ in received] == [reading_line(i) for i in range(50)]
+        assert len(reads) < 10, f'{len(reads)} reads for a burst of 30 lines'
+        # Stopping while the board streams: stop() returns, and nothing is delivered after it.
+        streaming = threading.Event()
+
+        def stream():                    # as fast as the reader takes it, never dropping
+            i = 50
+            while not streaming.is_set():
+                try:
+                    device.write(reading_line(i) + b'\n', timeout=0.5)
+                except TimeoutError:         # nobody reads any more: stop() has returned
+                    return
+                i += 1
+
+        writer = threading.Thread(target=stream)
+        writer.start()
+        assert wait_until(lambda: len(received) > 60, 5)
+        link.stop()
+        count = len(received)
+        assert not wait_until(lambda: len(received) > count, 0.3), 'delivered after stop()'
+        streaming.set()
+        writer.join()
+        lines = [line for line, _ in received]
+        assert lines == [reading_line(i) for i in range(len(lines))], 'a line lost or cut'
+    finally:
+        link.close()
