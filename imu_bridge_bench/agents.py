@@ -393,6 +393,31 @@ class SerialSource:
         self.port.close()
 
 
+class WakeSource(SerialSource):
+    """
+    The least a serial reader can do: one ``select`` and one ``read`` of all there is per wake-up.
+
+    The tty is opened by pyserial (the bridge's settings); then each wake-up takes every byte
+    waiting and hands on the complete lines, as the bridge's reader does, without its framer.
+    """
+
+    def _read_loop(self) -> None:
+        import select
+        fd, abort, buf = self.port.fd, self.port.pipe_abort_read_r, b''
+        while self._running:
+            ready, _, _ = select.select([fd, abort], [], [])
+            if abort in ready:
+                return
+            try:
+                data = os.read(fd, 65536)
+            except OSError:
+                return
+            now = time.time_ns()
+            lines = (buf + data).split(b'\n')
+            buf = lines.pop()
+            self._on_lines(lines, now)
+
+
 class PahoSource:
     """Subscribe with paho and hand on every payload (as a list of one) with its time."""
 
@@ -442,7 +467,11 @@ class Relay(Role):
     def __init__(self, name: str, source: Callable[..., object]) -> None:
         self.ros, self.pub, self.msg = _imu_publisher(name)
         self.received = 0
+        self.prepare()
         self.source = source(self.relay)
+
+    def prepare(self) -> None:
+        """Make ready what :meth:`relay` needs, before the first line can come."""
 
     def hello(self) -> dict:
         return {'pid': os.getpid()}
@@ -468,6 +497,36 @@ class Relay(Role):
     def close(self) -> None:
         self.source.close()
         self.ros.close()
+
+
+class Forwarder(Relay):
+    """
+    The process floor: each line that arrives becomes one publish of prebuilt ``Imu`` bytes.
+
+    No parsing: only the sequence number (a slice of the line, for the subscriber's count) and
+    the stamp are written into the bytes, with two ``pack_into``.
+    """
+
+    def prepare(self) -> None:
+        from rclpy.serialization import serialize_message
+        offsets = wire.cdr_offsets()
+        self.cdr = bytearray(serialize_message(self.msg))
+        self.x_at, self.stamp_at = offsets['accel_x'], offsets['sec']
+
+    def relay(self, lines: List[bytes], stamp_ns: int) -> None:
+        buf, publish, seq_of = self.cdr, self.pub.publish, wire.seq_of
+        _STAMP.pack_into(buf, self.stamp_at, *divmod(stamp_ns, 1_000_000_000))
+        self.received += len(lines)
+        for text in lines:
+            try:
+                _X.pack_into(buf, self.x_at, seq_of(text))
+            except ValueError:
+                continue
+            publish(bytes(buf))
+
+
+_STAMP = struct.Struct('<iI')
+_X = struct.Struct('<d')
 
 
 class _Ros:

@@ -28,12 +28,16 @@ import sys
 from typing import Callable
 
 from . import agents_time
-from .agents import (BareReader, MqttWriter, PahoSource, PtyWriter, Relay, RosFleetTalker,
-                     RosSubscriber, RosTalker, SerialSource)
+from .agents import (BareReader, Forwarder, MqttWriter, PahoSource, PtyWriter, Relay,
+                     RosFleetTalker, RosSubscriber, RosTalker, SerialSource, WakeSource)
 
 
 def _serial(a):
     return lambda sink: SerialSource(a.path, sink)
+
+
+def _wake(a):
+    return lambda sink: WakeSource(a.path, sink)
 
 
 def _paho(a):
@@ -50,6 +54,8 @@ ROLES = {
     'paho-reader': lambda a: BareReader(_paho(a)),
     'serial-relay': lambda a: Relay('imu_bench_serial_relay', _serial(a)),
     'mqtt-relay': lambda a: Relay('imu_bench_mqtt_relay', _paho(a)),
+    'serial-floor': lambda a: Forwarder('imu_bench_serial_floor', _wake(a)),
+    'mqtt-floor': lambda a: Forwarder('imu_bench_mqtt_floor', _paho(a)),
     **agents_time.ROLES,          # the devices of the sample-time figures
 }
 

@@ -15,6 +15,11 @@
 """
 The threads section: where the bridge's process spends its CPU, beside the minimal relay's.
 
+Beside both, the floor (``serial-floor``, ``mqtt-floor``): a process that does only what cannot
+be avoided, one wake-up per read of whatever arrived (one ``select`` and one ``read`` on
+serial; paho's own on MQTT) and one publish of prebuilt ``Imu`` bytes per message, with no
+parsing. Where the bridge cannot reach the relay target, this floor says why, measured.
+
 At 100 Hz and 1 kHz, over serial and MQTT, each thread's CPU time (``schedstat``, in
 nanoseconds) and its context switches (each voluntary one is a wake-up) are read from /proc
 before and after a window. The bridge names its threads for the system (``imu-serial``,
@@ -33,6 +38,7 @@ from .streams import Rig
 RATES = (100.0, 1000.0)
 GROUPS = ('reader', 'executor', 'DDS', 'main', 'other')
 TARGETS = {100.0: 0.8, 1000.0: 0.6}         # issue targets: process CPU vs the minimal relay
+FLOOR_TARGET = 1.1                          # and vs the floor
 
 
 def _group(pid: int, tid: int, comm: str) -> str:
@@ -103,7 +109,7 @@ def section(bench: Bench) -> Dict:
     out: Dict = {}
     broker = procs.broker()
     for link in ('serial', 'mqtt'):
-        for who in ('relay', 'bridge'):
+        for who in ('relay', 'floor', 'bridge'):
             say(f'threads: {link} {who}')
             mark = procs.mark()
             topic = f'bench/threads-{who}'
@@ -113,8 +119,8 @@ def section(bench: Bench) -> Dict:
                       '--qos', '1', name=f'threads-{link}-{who}')
             source = ['--path', writer.hello['path']] if link == 'serial' else \
                 ['--port', str(broker.port), '--topic', topic, '--qos', '1']
-            if who == 'relay':
-                relay = Agent(procs, f'{link}-relay', *source, name=f'threads-{link}-relay')
+            if who in ('relay', 'floor'):
+                relay = Agent(procs, f'{link}-{who}', *source, name=f'threads-{link}-{who}')
                 rig, pid = Rig(writer, bench.subscriber, say, relay=relay), relay.pid
             else:
                 params = {'serial.port': writer.hello['path']} if link == 'serial' else {
@@ -137,9 +143,14 @@ def _rows(out: Dict) -> List[Dict]:
             key, hz = str(int(rate)), '1 kHz' if rate == 1000 else '100 Hz'
             bridge = ((out.get(link) or {}).get('bridge') or {}).get(key) or {}
             relay = ((out.get(link) or {}).get('relay') or {}).get(key) or {}
+            floor = ((out.get(link) or {}).get('floor') or {}).get(key) or {}
             rows.append(row(f'{link} {hz}: process CPU', '% of a core', bridge.get('total'),
                             relay.get('total'), 'minimal relay, same stream', scale=100.0,
                             ratio_most=TARGETS[rate]))
+            rows.append(row(f'{link} {hz}: process CPU against the floor', '% of a core',
+                            bridge.get('total'), floor.get('total'),
+                            'one wake-up per read + publish(prebuilt bytes)', scale=100.0,
+                            ratio_most=FLOOR_TARGET))
             for group in GROUPS:
                 rows.append(row(f'{link} {hz}: thread {group}', '% of a core',
                                 (bridge.get('share') or {}).get(group),
@@ -149,4 +160,6 @@ def _rows(out: Dict) -> List[Dict]:
                             sum((bridge.get('wakeups_per_msg') or {}).values()) or None,
                             sum((relay.get('wakeups_per_msg') or {}).values()) or None,
                             'minimal relay'))
+            rows.append(row(f'{link} {hz}: wake-ups per message, the floor', 'wake-ups',
+                            sum((floor.get('wakeups_per_msg') or {}).values()) or None))
     return rows
