@@ -184,3 +184,27 @@ def test_over_mqtt_each_fleet_device_has_its_field_and_orientation(ros, broker, 
     finally:
         for board in boards.values():
             board.close()
+
+
+def test_over_mqtt_flat_key_firmware_is_received_exactly(ros, broker, make_bridge):
+    make_bridge(**mqtt_params(broker.port, fields__accel=['ax', 'ay', 'az'],
+                              fields__gyro=['gx', 'gy', 'gz'], fields__mag=['mx', 'my', 'mz'],
+                              fields__orientation=['qw', 'qx', 'qy', 'qz'], **ORIENTED))
+    board = MqttPublisher(broker.port)
+    try:
+        imu, mag = ros.subscribe(Imu, 'imu_data'), ros.subscribe(MagneticField, 'mag')
+        assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+        assert probe_and_settle(lambda text: board.send(flat(text)), imu)
+        board.send(b'{"ax":-0.125,"ay":0.5,"az":9.75,"gx":0.25,"gy":0,"gz":-0.5,'
+                   b'"mx":12.5,"my":-20,"mz":-37.5,"qw":0,"qx":0,"qy":0,"qz":1}')
+        assert imu.wait_count(1) and mag.wait_count(1)
+        m, f = imu.messages[0], mag.messages[0]
+        assert (m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z,
+                m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z) == \
+            (-0.125, 0.5, 9.75, 0.25, 0.0, -0.5)
+        assert (m.orientation.z, m.orientation.w) == (1.0, 0.0)
+        assert (f.magnetic_field.x, f.magnetic_field.y, f.magnetic_field.z) == \
+            pytest.approx((12.5e-6, -20e-6, -37.5e-6), rel=1e-12)
+        assert stamp_ns(f) == stamp_ns(m)
+    finally:
+        board.close()
