@@ -33,7 +33,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, Temperature
 from std_msgs.msg import Header
 
@@ -188,7 +188,9 @@ class DatabaseWriterNode(ManagedNode):
         msg_type, to_row = (Temperature, temperature_row) if temperature else (Imu, imu_row)
         reliability = ReliabilityPolicy.BEST_EFFORT \
             if self._config.reliability == 'best_effort' else ReliabilityPolicy.RELIABLE
-        qos = QoSProfile(depth=self._config.depth, reliability=reliability)
+        durability = DurabilityPolicy.TRANSIENT_LOCAL \
+            if self._config.durability == 'transient_local' else DurabilityPolicy.VOLATILE
+        qos = QoSProfile(depth=self._config.depth, reliability=reliability, durability=durability)
 
         # No QoS event handlers: an rmw wakes the executor for every message of a subscription
         # that has them. Incompatible publishers are looked for once a second instead.
@@ -230,22 +232,30 @@ class DatabaseWriterNode(ManagedNode):
     # -- diagnostics ---------------------------------------------------------------------------
     def _check_publishers(self) -> None:
         """Count (and name, once each) the publishers whose QoS the subscriptions cannot take."""
-        ours = self._config.reliability
+        config = self._config
         count = 0
         for topic in list(self._subs):
             for info in self.get_publishers_info_by_topic(topic):
-                offered = 'best_effort' if info.qos_profile.reliability == \
-                    ReliabilityPolicy.BEST_EFFORT else 'reliable'
-                if not offers_enough(offered, ours):
-                    count += 1
-                    key = (topic, info.node_namespace, info.node_name)
-                    if key not in self._warned:
-                        self._warned.add(key)
-                        self.get_logger().warning(
-                            f'{topic}: publisher {info.node_namespace.rstrip("/")}/'
-                            f'{info.node_name} offers QoS this subscription cannot take '
-                            f'(RELIABILITY {offered}, qos.reliability {ours}): its messages are '
-                            'not stored')
+                qos = info.qos_profile
+                offered = (
+                    ('reliability', 'best_effort' if qos.reliability ==
+                     ReliabilityPolicy.BEST_EFFORT else 'reliable', config.reliability),
+                    ('durability', 'transient_local' if qos.durability ==
+                     DurabilityPolicy.TRANSIENT_LOCAL else 'volatile', config.durability))
+                short = [(name, have, want) for name, have, want in offered
+                         if not offers_enough(have, want)]
+                if not short:
+                    continue
+                count += 1
+                key = (topic, info.node_namespace, info.node_name)
+                if key not in self._warned:
+                    self._warned.add(key)
+                    name, have, want = short[0]
+                    self.get_logger().warning(
+                        f'{topic}: publisher {info.node_namespace.rstrip("/")}/'
+                        f'{info.node_name} offers QoS this subscription cannot take '
+                        f'({name.upper()} {have}, qos.{name} {want}): its messages are '
+                        'not stored')
         self._incompatible = count
 
     def _publish_diagnostics(self) -> None:

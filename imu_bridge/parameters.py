@@ -210,11 +210,16 @@ PARAMETERS: List[Spec] = [
     Spec('temperature_rate_hz', 10.0, 'Most Temperature messages per second (each with the stamp '
          'of its Imu message); 0 publishes one per reading. A chip temperature changes slowly, '
          'and a publish per reading costs as much as the Imu one.', float_range=(0.0, 100000.0)),
-    Spec('qos.reliability', 'reliable', 'Reliability of the imu_data and temperature '
+    Spec('qos.reliability', 'reliable', 'Reliability of the imu_data, temperature and mag '
          'publishers (best_effort matches the sensor-data profile).',
          choices=('reliable', 'best_effort')),
-    Spec('qos.depth', 10, 'History depth of the imu_data and temperature publishers.',
-         int_range=(1, 10000)),
+    Spec('qos.durability', 'volatile', 'Durability of the imu_data, temperature and mag '
+         'publishers: transient_local keeps the last qos.depth messages for a subscriber that '
+         'comes (back) later, such as a restarted database writer (about 0.5 KB per Imu '
+         'message held).', choices=('volatile', 'transient_local')),
+    Spec('qos.depth', 10, 'History depth of the imu_data, temperature and mag publishers; with '
+         'qos.durability transient_local, the outage it covers (e.g. 6000 for 60 s at 100 Hz).',
+         int_range=(1, 1_000_000)),
     Spec('command_topic', 'imu_command', 'std_msgs/String topic whose text is sent to the device '
          '(a line on serial, a message on mqtt.command_topic).'),
     Spec('diagnostics.hardware_id', '', 'hardware_id in /diagnostics; empty: the transport and '
@@ -330,11 +335,13 @@ def declare_all(node, table: Optional[List[Spec]] = None) -> Dict[str, str]:
 
 
 def qos_profile(p: Callable[[str], Any]):
-    """Return the publishers' QoS profile from ``qos.depth`` and ``qos.reliability``."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    """Return the publishers' QoS profile from ``qos.depth``, ``.reliability``, ``.durability``."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     reliability = {'reliable': ReliabilityPolicy.RELIABLE,
                    'best_effort': ReliabilityPolicy.BEST_EFFORT}[p('qos.reliability')]
-    return QoSProfile(depth=p('qos.depth'), reliability=reliability)
+    durability = {'volatile': DurabilityPolicy.VOLATILE,
+                  'transient_local': DurabilityPolicy.TRANSIENT_LOCAL}[p('qos.durability')]
+    return QoSProfile(depth=p('qos.depth'), reliability=reliability, durability=durability)
 
 
 def refused_change(names_values, node_state: str,

@@ -53,6 +53,7 @@ class WriterConfig:
     flush_timeout_s: float = 10.0
     connect_timeout_s: float = 5.0
     reliability: str = 'reliable'
+    durability: str = 'volatile'
     depth: int = 1000
     hardware_id: str = ''
 
@@ -93,6 +94,11 @@ WRITER_PARAMETERS: List[Spec] = [
     Spec('qos.reliability', _W.reliability, 'Reliability of the subscriptions; best_effort also '
          'takes best-effort publishers (a reliable subscription cannot, and says so).',
          choices=('reliable', 'best_effort')),
+    Spec('qos.durability', _W.durability, 'Durability of the subscriptions: transient_local '
+         'takes, when the writer starts or comes back, the history a bridge with '
+         'qos.durability transient_local kept meanwhile (rows already stored are not stored '
+         'twice); it matches no volatile publisher (said once, and in diagnostics).',
+         choices=('volatile', 'transient_local')),
     Spec('qos.depth', _W.depth, 'History depth of the subscriptions: how many messages DDS '
          'holds for a burst before the writer takes them.', int_range=(1, 100000)),
     Spec('diagnostics.hardware_id', '', 'hardware_id in /diagnostics; empty: the database URL.'),
@@ -127,7 +133,8 @@ def writer_config(p: Callable[[str], Any], environ=os.environ) -> WriterConfig:
         commit_interval_s=p('commit.interval_s'), commit_max_rows=p('commit.max_rows'),
         queue_max_rows=p('queue.max_rows'), flush_timeout_s=p('commit.flush_timeout_s'),
         connect_timeout_s=p('database.connect_timeout_s'), reliability=p('qos.reliability'),
-        depth=p('qos.depth'), hardware_id=p('diagnostics.hardware_id'))
+        durability=p('qos.durability'), depth=p('qos.depth'),
+        hardware_id=p('diagnostics.hardware_id'))
 
 
 def discovered(names_and_types, patterns: Tuple[str, ...],
@@ -150,8 +157,13 @@ def discovered(names_and_types, patterns: Tuple[str, ...],
 
 
 def offers_enough(offered: str, requested: str) -> bool:
-    """Return whether a publisher's reliability can be taken by a subscription's (DDS rule)."""
-    return offered == 'reliable' or requested == 'best_effort'
+    """
+    Return whether a publisher's reliability or durability meets a subscription's (DDS rule).
+
+    The stronger offer serves the weaker request: reliable serves best_effort, transient_local
+    serves volatile; not the other way round.
+    """
+    return offered in ('reliable', 'transient_local') or requested in ('best_effort', 'volatile')
 
 
 def writer_status(stats: WriterStats, state: str, rows_per_s: float, streams: int,
@@ -180,7 +192,8 @@ def writer_status(stats: WriterStats, state: str, rows_per_s: float, streams: in
     if stats.dropped:
         return WARN, dropped[2:], values
     if incompatible:
-        return WARN, 'a publisher offers incompatible QoS (see qos.reliability)', values
+        return WARN, 'a publisher offers incompatible QoS (see qos.reliability and durability)', \
+            values
     if stalled:
         return WARN, f'commits are behind, {stats.depth} rows waiting', values
     return OK, 'storing' if state == 'active' else state, values

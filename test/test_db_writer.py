@@ -311,6 +311,49 @@ def test_sigkill_loses_at_most_the_commit_interval(ros, make_bridge, device, dat
     assert len(have) == len(set(have))
 
 
+def test_a_writer_killed_and_restarted_takes_the_history_the_bridge_kept(ros, make_bridge,
+                                                                          device, sqlite_db,
+                                                                          writers):
+    # Issue 21's ROS hop: the bridge's publishers keep 20 s (transient_local, depth 2000 at
+    # 100 Hz); each new writer takes that history when it matches, and stores what it lacks.
+    durable = {'qos__durability': 'transient_local', 'qos__depth': 2000}
+    timed = Timed(ros)
+    writers.append(Writer(ros, sqlite_db.url, **durable))
+    writers[0].to_active()
+    bridge_to_active(ros, make_bridge, device, **durable)
+    connect(device, sqlite_db)
+    feeder = Feeder(device)
+    for _ in range(3):                   # 3 kills, each about 2 s down, SIGKILL: nothing flushed
+        time.sleep(2.0)
+        writers[-1].proc.kill()
+        writers[-1].proc.wait(timeout=10)
+        time.sleep(2.0)
+        writers.append(Writer(ros, sqlite_db.url, **durable))
+        writers[-1].to_active()
+    time.sleep(1.0)
+    feeder.stop()
+    sent = timed.rows()
+    assert len(sent) > 1000
+    assert wait_until(lambda: len(stored(sqlite_db)) >= len(sent), 20), \
+        (len(stored(sqlite_db)), len(sent))
+    assert stored(sqlite_db) == sent                    # every sample, each once
+    with sqlite3.connect(str(sqlite_db.path)) as db:
+        assert db.execute('SELECT count(*) FROM imu').fetchone()[0] == \
+            db.execute('SELECT count(DISTINCT stamp_ns) FROM imu').fetchone()[0]
+
+
+def test_a_durable_writer_says_a_volatile_bridge_cannot_serve_it(ros, make_bridge, device,
+                                                                   sqlite_db, writers):
+    writers.append(Writer(ros, sqlite_db.url, qos__durability='transient_local'))
+    writers[0].to_active()
+    diag = diagnostics(ros)
+    bridge_to_active(ros, make_bridge, device)             # volatile, as by default
+    assert wait_until(lambda: int(diag().get('incompatible QoS', 0)) > 0, 10), diag()
+    assert 'durability' in diag()['_message']
+    assert wait_until(lambda: 'DURABILITY volatile, qos.durability transient_local' in
+                      writers[0].output, 5), writers[0].output
+
+
 # -- the database away or slow -----------------------------------------------------------------
 def test_postgres_restarts_during_a_stream_lose_nothing(ros, make_bridge, device, postgres,
                                                         tmp_path, writers):

@@ -20,8 +20,9 @@ from harness import defaults_getter
 from hypothesis import given, strategies as st
 from imu_bridge.batch_writer import WriterStats
 from imu_bridge.config import ConfigError
-from imu_bridge.writer_config import (discovered, ERROR, IMU_TYPE, OK, TEMPERATURE_TYPE, WARN,
-                                      writer_config, WRITER_SPECS, writer_status)
+from imu_bridge.writer_config import (discovered, ERROR, IMU_TYPE, offers_enough, OK,
+                                      TEMPERATURE_TYPE, WARN, writer_config, WRITER_SPECS,
+                                      writer_status)
 import pytest
 
 
@@ -57,6 +58,21 @@ def test_a_password_comes_from_its_file_only(tmp_path):
         with pytest.raises(ConfigError, match=words) as raised:
             writer_config(getter(**overrides))
         assert 'hunter2' not in str(raised.value)
+
+
+@pytest.mark.parametrize('offered, requested, taken', [
+    ('reliable', 'reliable', True), ('reliable', 'best_effort', True),
+    ('best_effort', 'best_effort', True), ('best_effort', 'reliable', False),
+    ('transient_local', 'transient_local', True), ('transient_local', 'volatile', True),
+    ('volatile', 'volatile', True), ('volatile', 'transient_local', False)])
+def test_a_stronger_offer_serves_a_weaker_request_not_the_reverse(offered, requested, taken):
+    assert offers_enough(offered, requested) is taken
+
+
+def test_durability_is_volatile_unless_asked():
+    assert writer_config(getter()).durability == 'volatile'
+    assert writer_config(getter(qos__durability='transient_local')).durability == \
+        'transient_local'
 
 
 def test_discovery_follows_matching_imu_and_temperature_topics_once():
