@@ -20,6 +20,12 @@ has no ``CallbackAPIVersion``). :meth:`MqttLink.connect` waits for the broker's 
 configure fails at once, with the reason, when the broker is away or refuses us; afterwards paho's
 network thread reconnects with a backoff, and the subscription is renewed in ``on_connect`` so that
 it survives a broker restart and a clean session.
+
+A session that is not clean (``clean_session: false``) outlives the bridge at the broker: its
+subscription stays, and what the board sends meanwhile is queued for it. The next bridge gets
+that backlog right after it connects, at configure, before it reads; those messages are held
+(up to :data:`BACKLOG_LIMIT`) and handed on first at the first start, in order, instead of
+being dropped (and acknowledged) as a message that comes while not reading is.
 """
 
 from dataclasses import dataclass
@@ -37,6 +43,8 @@ import paho.mqtt.client as mqtt
 from .errors import TransportError
 from .threads import name_this_thread
 from .transport import CLOSED, OPEN, STARTED
+
+BACKLOG_LIMIT = 100_000     # messages of a resumed session held until the first start
 
 PayloadSink = Callable[[bytes, int, str], None]     # payload, receive ns, topic
 LinkSink = Callable[[bool, str], None]
@@ -191,6 +199,11 @@ class MqttLink:
         self._first_error = ''                       # paho's first error line while connecting
         self._first_done = threading.Event()
         self._subscribed = False                     # dispatching wanted (active)
+        # A resumed session's messages before the first start; None: none are held. The lock
+        # keeps them before any live message (held ones go first, then dispatching begins).
+        self._backlog: Optional[list] = None
+        self.backlog_dropped = 0
+        self._dispatch = threading.Lock()
         self._quiet = threading.Event()              # the broker routes nothing to us
         self._quiet.set()
         self._refusal_told = False                   # a refused reconnect is said once per outage
@@ -275,6 +288,8 @@ class MqttLink:
             self.configure()
         s = self.settings
         client = self._client
+        if not s.clean_session and not self._ever_connected:
+            self._backlog = []
         self._first_done.clear()
         self._first_result = None
         self._first_error = ''
@@ -309,7 +324,14 @@ class MqttLink:
     # -- dispatch -----------------------------------------------------------------------------
     def subscribe(self) -> None:
         """Subscribe now and after every reconnect, and hand payloads to the sink."""
-        self._subscribed = True
+        with self._dispatch:
+            held, self._backlog = self._backlog, None
+            for payload, stamp, topic in held or ():
+                self._deliver(payload, stamp, topic)
+            if held:
+                self._log.info(f'{len(held)} messages of the resumed MQTT session, received '
+                               'before activate, handed on first')
+            self._subscribed = True
         if self._client is not None and self._connected.is_set():
             self._quiet.clear()
             self._client.subscribe(self.settings.topic, self.settings.qos)
@@ -440,11 +462,29 @@ class MqttLink:
             self._quiet.set()
 
     def _on_message(self, client, userdata, message) -> None:
-        if not self._subscribed:
-            return
         stamp = time.time_ns()
+        if not self._subscribed:
+            with self._dispatch:
+                if not self._subscribed:
+                    self._hold(message.payload, stamp, message.topic)
+                    return
+        self._deliver(message.payload, stamp, message.topic)
+
+    def _hold(self, payload: bytes, stamp: int, topic: str) -> None:
+        backlog = self._backlog
+        if backlog is None:
+            return                    # not reading, and no resumed session: dropped
+        if len(backlog) < BACKLOG_LIMIT:
+            backlog.append((payload, stamp, topic))
+            return
+        self.backlog_dropped += 1
+        if self.backlog_dropped == 1:
+            self._log.warning(f'the resumed MQTT session brought more than {BACKLOG_LIMIT} '
+                              'messages before activate; further ones are dropped')
+
+    def _deliver(self, payload: bytes, stamp: int, topic: str) -> None:
         try:
-            self._on_payload(message.payload, stamp, message.topic)
+            self._on_payload(payload, stamp, topic)
         except Exception as exc:    # noqa: B902 -- an escaping exception kills paho's thread
             self._log.error(f'dropping MQTT message, handler failed: {exc!r}')
 

@@ -25,7 +25,9 @@ import re
 import threading
 import time
 
-from harness import mqtt_params, MqttPublisher, probe_until_received, reading_line, wait_until
+from harness import (BridgeProcess, mqtt_params, MqttPublisher, probe_until_received, REPO,
+                     reading_line, wait_until)
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import Imu
 
 
@@ -170,3 +172,54 @@ def test_cleanup_and_shutdown_while_the_broker_is_away(ros, broker, make_bridge)
     broker.stop()
     assert ros.change_state(NODE, 'shutdown')
     assert wait_until(lambda: threading.active_count() == threads, 5), 'a thread was left behind'
+
+
+def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker):
+    """
+    The durable profile (config/mqtt_durable.yaml): SIGKILL the bridge during a 100 Hz stream.
+
+    Its session (fixed client id, clean_session false, QoS 1) lives on in the broker, which
+    queues the board's messages; the next bridge resumes it and publishes the backlog, which a
+    transient_local subscription takes even though it matches the new publisher late. Every
+    sample arrives; a message in flight at the kill (not acknowledged) may arrive twice.
+    """
+    args = ['--params-file', str(REPO / 'config' / 'mqtt_durable.yaml'),
+            '-p', 'mqtt.host:=127.0.0.1', '-p', f'mqtt.port:={broker.port}',
+            '-p', 'mqtt.client_id:=durable-bridge', '-p', 'autostart:=true']
+    sub = ros.subscribe(Imu, 'imu_data', QoSProfile(
+        depth=10000, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    bridges = [BridgeProcess(ros.env, *args)]
+    board = MqttPublisher(broker.port, qos=1)
+    sending = threading.Event()
+    sent = []
+
+    def stream():
+        i = 0
+        while not sending.is_set():
+            board.send(reading_line(i), wait=False)
+            sent.append(i)
+            i += 1
+            time.sleep(0.01)
+    try:
+        assert probe_until_received(lambda: board.send(reading_line(-1)), sub, 30), \
+            bridges[0].output
+        feeder = threading.Thread(target=stream)
+        feeder.start()
+        time.sleep(2.0)
+        bridges[0].kill()                                # SIGKILL: no goodbye to the broker
+        time.sleep(2.0)                                  # about 200 samples queued meanwhile
+        bridges.append(BridgeProcess(ros.env, *args))
+        assert wait_until(lambda: len(sub) > len(sent) - 10, 30), bridges[-1].output
+        time.sleep(1.0)
+        sending.set()
+        feeder.join()
+        expected = set(sent)
+        assert wait_until(lambda: expected <= set(sub.values()), 20), \
+            sorted(expected - set(sub.values()))[:20]
+        got = [v for v in sub.values() if v >= 0]
+        assert len(got) - len(set(got)) <= 25, 'more redelivered than paho keeps in flight'
+    finally:
+        sending.set()
+        board.close()
+        for bridge in bridges:
+            bridge.end()

@@ -137,3 +137,37 @@ def test_the_serial_reader_wakes_once_per_message_and_takes_bursts_whole(device)
         assert lines == [reading_line(i) for i in range(len(lines))], 'a line lost or cut'
     finally:
         link.close()
+
+
+def test_a_resumed_mqtt_session_holds_its_backlog_until_the_first_start(broker):
+    """
+    A session that is not clean keeps its subscription at the broker when the bridge dies.
+
+    The next link gets the queued messages as soon as it connects (configure), before it
+    reads: they are held, and handed on first, in order, at the first start, not dropped.
+    """
+    settings = MqttSettings(host='127.0.0.1', port=broker.port, client_id='resumed',
+                            clean_session=False)
+    received = []
+    on_payload, on_link, log = links(received)
+    first = MqttLink(settings, on_payload, on_link, log)
+    first.open()
+    first.start()
+    assert broker.wait_log(r'resumed 1 esp32/imu')
+    first._drop_client()                     # dies: no UNSUBSCRIBE, no DISCONNECT
+    assert broker.wait_log(r'Client resumed .*(closed its connection|disconnected)')
+    board = MqttPublisher(broker.port)
+    try:
+        for i in range(30):
+            board.send(reading_line(i))
+    finally:
+        board.close()
+    second = MqttLink(settings, on_payload, on_link, log)
+    try:
+        second.open()
+        assert wait_until(lambda: len(second._backlog or ()) == 30, 5)
+        assert received == []                # not reading yet
+        second.start()
+        assert [payload for payload, *_ in received] == [reading_line(i) for i in range(30)]
+    finally:
+        second.close()
