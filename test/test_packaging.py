@@ -55,7 +55,8 @@ def test_install_layout(workspace):
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' /
             'imu_bridge').is_file()
     assert (prefix / 'share' / 'imu_bridge' / 'package.xml').is_file()
-    for name in ('serial.yaml', 'mqtt.yaml', 'db_writer.yaml'):
+    for name in ('serial.yaml', 'mqtt.yaml', 'db_writer.yaml', 'mqtt_durable.yaml',
+                 'db_writer_durable.yaml'):
         assert (prefix / 'share' / 'imu_bridge' / 'config' / name).is_file()
     for name in ('imu_bridge.launch.py', 'two_imus.launch.py',      # ros2 launch imu_bridge NAME
                  'bridge_and_writer.launch.py'):

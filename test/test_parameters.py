@@ -164,7 +164,7 @@ def test_config_files_use_declared_names_and_wildcard_node():
                 else:
                     yield f'{prefix}{key}'
         names = set(flatten(data['/**']['ros__parameters']))
-        table = WRITER_PARAMETERS if path.name == 'db_writer.yaml' else PARAMETERS
+        table = WRITER_PARAMETERS if path.name.startswith('db_writer') else PARAMETERS
         assert names <= {spec.name for spec in table}, (path.name, names)
 
 

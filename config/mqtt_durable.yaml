@@ -1,0 +1,19 @@
+# imu_bridge over MQTT, durable: what the board handed to the broker waits there while the bridge
+# is away, and what the bridge published waits in it while the writer is away. Use with
+# config/db_writer_durable.yaml, and a broker with persistence (README: "Nothing lost on the way").
+# ros2 run imu_bridge lifecycle_node --ros-args --params-file config/mqtt_durable.yaml
+/**:
+  ros__parameters:
+    transport: mqtt
+    frame_id: imu_link
+    mqtt:
+      host: localhost
+      port: 1883
+      topic: esp32/imu
+      qos: 1                      # the broker keeps QoS 1 messages for a session that is away
+      keepalive: 20
+      clean_session: false        # ... this one: it lives on while the bridge is down
+      client_id: imu_bridge_1     # fixed, so that the next bridge resumes the same session
+    qos:
+      durability: transient_local # the last qos.depth messages wait for a writer that restarts
+      depth: 6000                 # 60 s at 100 Hz, about 3 MB per topic
