@@ -86,6 +86,7 @@ class Fields(NamedTuple):
 
 
 DEFAULT_FIELDS = Fields()
+ORIENTATION_KEY = 'orientation'          # fields.orientation's key, once use_orientation is on
 
 
 def check_fields(fields: Fields, time_field: str = 't') -> None:

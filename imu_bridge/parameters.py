@@ -32,7 +32,7 @@ from .framer import DEFAULT_MAX_LINE_BYTES
 from .gyro_bias import CALIBRATION_ACCEL_TOLERANCE, CALIBRATION_DURATION_S
 from .gyro_bias import CALIBRATION_MAX_GYRO_STDDEV, TRACK_ALPHA
 from .hardware_interface import InterfaceConfig
-from .imu_parser import DEFAULT_FIELDS, DEFAULT_MAX_BATCH_SAMPLES
+from .imu_parser import DEFAULT_FIELDS, DEFAULT_MAX_BATCH_SAMPLES, ORIENTATION_KEY
 from .mqtt_link import MqttSettings
 from .orientation import FRAMES, MAG_SCALE, ORDERS
 
@@ -162,7 +162,7 @@ PARAMETERS: List[Spec] = [
          '(a number, degrees Celsius).', validate=_key),
     Spec('fields.mag', list(DEFAULT_FIELDS.mag), 'Where a sample holds the magnetic field, as '
          'fields.accel (e.g. [mx, my, mz]).', validate=_keys(1, 3)),
-    Spec('fields.orientation', ['orientation'], "Where a sample holds the board's own "
+    Spec('fields.orientation', [ORIENTATION_KEY], "Where a sample holds the board's own "
          'orientation quaternion (with use_orientation): one key (an object {w, x, y, z} or '
          '{real, i, j, k}, or an array in orientation.order), or four top-level keys in '
          'orientation.order (e.g. [quat_w, quat_x, quat_y, quat_z]).', validate=_keys(1, 4)),
