@@ -311,9 +311,8 @@ def test_sigkill_loses_at_most_the_commit_interval(ros, make_bridge, device, dat
     assert len(have) == len(set(have))
 
 
-def test_a_writer_killed_and_restarted_takes_the_history_the_bridge_kept(ros, make_bridge,
-                                                                          device, sqlite_db,
-                                                                          writers):
+def test_a_writer_killed_and_restarted_takes_the_history_the_bridge_kept(
+        ros, make_bridge, device, sqlite_db, writers):
     # Issue 21's ROS hop: the bridge's publishers keep 20 s (transient_local, depth 2000 at
     # 100 Hz); each new writer takes that history when it matches, and stores what it lacks.
     durable = {'qos__durability': 'transient_local', 'qos__depth': 2000}
@@ -342,8 +341,8 @@ def test_a_writer_killed_and_restarted_takes_the_history_the_bridge_kept(ros, ma
             db.execute('SELECT count(DISTINCT stamp_ns) FROM imu').fetchone()[0]
 
 
-def test_a_durable_writer_says_a_volatile_bridge_cannot_serve_it(ros, make_bridge, device,
-                                                                   sqlite_db, writers):
+def test_a_durable_writer_says_a_volatile_bridge_cannot_serve_it(
+        ros, make_bridge, device, sqlite_db, writers):
     writers.append(Writer(ros, sqlite_db.url, qos__durability='transient_local'))
     writers[0].to_active()
     diag = diagnostics(ros)

@@ -25,8 +25,8 @@ import re
 import threading
 import time
 
-from harness import (BridgeProcess, mqtt_params, MqttPublisher, probe_until_received, REPO,
-                     reading_line, wait_until)
+from harness import (BridgeProcess, mqtt_params, MqttPublisher, probe_until_received,
+                     reading_line, REPO, wait_until)
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import Imu
 
