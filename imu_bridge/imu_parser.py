@@ -46,6 +46,9 @@ _isfinite = math.isfinite
 # A device orientation that is there but no quaternion (not numbers, a key missing): it is
 # refused for its sample, as a NaN one is, while the sample's accel and gyro still count.
 BAD_QUATERNION: Quaternion = (math.nan, math.nan, math.nan, math.nan)
+# The same for a magnetic field that is no vector: its sample is kept, the field is refused
+# (firmware that sent some other "mag", a heading or a magnitude, must not lose its IMU data).
+BAD_FIELD: Vector = (math.nan, math.nan, math.nan)
 
 
 class ParseError(ValueError):
@@ -193,6 +196,13 @@ def _getter(keys: Sequence[str]) -> Callable[[dict], object]:
     return gather
 
 
+def _field(value: object) -> Vector:
+    try:
+        return _vector(value, 'mag')
+    except ParseError:
+        return BAD_FIELD
+
+
 def _orientation(value: object, order: str) -> Quaternion:
     if type(value) is list and len(value) == 4:       # the common case: four floats
         a, b, c, d = value
@@ -237,7 +247,7 @@ def sample_reader(fields: Fields = DEFAULT_FIELDS, time_field: str = 't',
                           None if temp is None else _number(temp, temp_key),
                           None if stamp is None else _device_time(stamp, time_field,
                                                                   time_limit),
-                          None if mag is None else _vector(mag, 'mag'),
+                          None if mag is None else _field(mag),
                           None if quat is None else _orientation(quat, order))
     return read
 

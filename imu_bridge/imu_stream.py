@@ -38,7 +38,7 @@ from sensor_msgs.msg import Imu, MagneticField, Temperature
 
 from .config import StreamConfig
 from .device_clock import DeviceClock, Stamper
-from .imu_parser import ImuReading
+from .imu_parser import BAD_FIELD, ImuReading
 from .messages import ImuMessageBuilder, MagneticFieldBuilder, TemperatureMessageBuilder
 from .orientation import EARTH_FIELD_T, PLAUSIBLE_FIELD_T
 
@@ -82,6 +82,7 @@ class ImuStream:
         self.mag_implausible = 0             # fields whose strength cannot be Earth's
         self.implausible_t: Optional[float] = None     # the last field's strength, while odd
         self.orientation_refused = 0
+        self.mag_refused = 0                 # fields that were no vector of three numbers
         self._log = logger
         self._resyncs_seen = 0
         self._depth = depth
@@ -102,7 +103,7 @@ class ImuStream:
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
         imu = self._imu
         imu_publish, si, pack = self._imu_pub.publish, imu.si, imu.pack
-        orientation = imu.orientation
+        orientation, published_orientation = imu.orientation, imu.published_orientation
         temp, mag = self._temp, self._mag
         calibration, tracker = self.calibration, self._tracker
         for reading, stamp in zip(readings, stamps):
@@ -117,19 +118,20 @@ class ImuStream:
                 (gx, gy, gz), (ax, ay, az) = gyro, accel
                 tracker.step(gx, gy, gz, ax, ay, az)   # six numbers: no tuple per sample
                 bias = (tracker.bias_x, tracker.bias_y, tracker.bias_z)
-            q = reading.orientation
-            if q is not None and orientation is not None:
-                q = orientation.publish(q)
+            q = None
+            if reading.orientation is not None and orientation is not None:
+                q = published_orientation(reading)
                 if q is None:
                     self._refused_orientation(reading.orientation)
-            else:
-                q = None
             imu_publish(pack(gyro, accel, bias, stamp, q))
             if mag is not None and reading.mag is not None:
-                field = mag.tesla(reading.mag)
-                self._watch(field)
-                self._mag_pub.publish(mag.pack(field, stamp))
-                self.mag_published += 1
+                if reading.mag is BAD_FIELD:
+                    self._refused_field()
+                else:
+                    field = mag.tesla(reading.mag)
+                    self._watch(field)
+                    self._mag_pub.publish(mag.pack(field, stamp))
+                    self.mag_published += 1
             if temp is not None and reading.temperature is not None \
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
@@ -146,6 +148,14 @@ class ImuStream:
                               'quaternion (zero, NaN, not numbers, or a norm off by more than '
                               '10%); its accel and gyro are published with '
                               'orientation_covariance[0] = -1, and further ones are counted in '
+                              'diagnostics')
+
+    def _refused_field(self) -> None:
+        self.mag_refused += 1
+        if self.mag_refused == 1:
+            self._log.warning('refused the magnetic field of a sample: not an object or array '
+                              'of three finite numbers (see fields.mag, or publish_mag: false); '
+                              'its Imu is published, and further ones are counted in '
                               'diagnostics')
 
     def _watch(self, field: Tuple[float, float, float]) -> None:
@@ -232,6 +242,7 @@ class ImuStream:
             values.update({
                 'magnetic fields published': str(self.mag_published),
                 'magnetic fields implausible': str(self.mag_implausible),
+                'magnetic fields refused': str(self.mag_refused),
             })
             if strength is not None:
                 values['implausible field (uT)'] = f'{strength * 1e6:.4g}'

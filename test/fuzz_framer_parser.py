@@ -312,7 +312,8 @@ class Checker:
         if not readings and not message.batch:
             self.fail('bad-reading', f'{show(payload)} gave no sample and no error')
         samples = tuple(tuple(r.accel) + tuple(r.gyro) +
-                        (r.temperature, r.device_time, r.mag, _comparable(r.orientation))
+                        (r.temperature, r.device_time, _comparable(r.mag),
+                         _comparable(r.orientation))
                         for r in readings)
         return ('ok', (samples, len(refused)))
 
@@ -321,7 +322,8 @@ class Checker:
         if type(reading) is not self.ImuReading:
             return False
         accel, gyro, temperature, device_time, mag, orientation = reading
-        for vector in (accel, gyro) if mag is None else (accel, gyro, mag):
+        refused_field = mag is not None and all(v != v for v in mag)      # NaNs: refused
+        for vector in (accel, gyro) if mag is None or refused_field else (accel, gyro, mag):
             if type(vector) is not tuple or len(vector) != 3:
                 return False
             if not all(type(v) is float and math.isfinite(v) for v in vector):
@@ -336,9 +338,9 @@ class Checker:
                                        and math.isfinite(temperature))
 
 
-def _comparable(orientation: Optional[tuple]) -> Optional[tuple]:
-    # NaN is unequal to itself: compare its text instead.
-    return None if orientation is None else tuple(repr(v) for v in orientation)
+def _comparable(values: Optional[tuple]) -> Optional[tuple]:
+    # NaN (a refused field or orientation) is unequal to itself: compare the text instead.
+    return None if values is None else tuple(repr(v) for v in values)
 
 
 def _reference_vector(value: object) -> Tuple[str, Optional[list]]:
@@ -449,12 +451,10 @@ def reference_sample(obj: object) -> Tuple[str, Optional[tuple]]:
     mag = obj.get('mag')
     if mag is None:
         values.append(None)
-    else:
+    else:                               # a field that is no vector is refused, not the sample
         state, numbers = _reference_vector(mag)
-        if state == 'invalid':
-            return ('invalid', None)
         verdict = 'unsure' if state == 'unsure' else verdict
-        values.append(None if numbers is None else tuple(numbers))
+        values.append(_comparable((math.nan,) * 3 if state == 'invalid' else tuple(numbers)))
     quaternion = obj.get('orientation')
     values.append(None if quaternion is None else _reference_orientation(quaternion))
     return (verdict, tuple(values) if verdict == 'valid' else None)

@@ -35,7 +35,6 @@ CASES = [
     ('true for a number', b'{"accel":{"x":true,"y":0,"z":9.8}}', 'wrong_type'),
     ('number as a string', b'{"accel":{"x":"0.5","y":0,"z":9.8}}', 'wrong_type'),
     ('accel is a list of 2', b'{"accel":[0.1,9.8]}', 'wrong_type'),
-    ('mag is a string', b'{"accel":{},"mag":"north"}', 'wrong_type'),
     ('accel is a number', b'{"accel":9.8}', 'wrong_type'),
     ('Temp is an object', b'{"accel":{},"Temp":{"c":40}}', 'wrong_type'),
     ('an empty object', b'{}', 'no_imu_data'),

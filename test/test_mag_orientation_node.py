@@ -37,6 +37,17 @@ def line(i: int, **extra) -> bytes:
     return json.dumps({**sample, **extra}).encode()
 
 
+def mag_matched(ros, stream, topic: str = 'mag') -> bool:
+    """
+    Wait until the stream's mag publisher and the test's subscription have matched both ways.
+
+    The probes match imu_data only: DDS matches each pair of endpoints on its own, and a field
+    sent before its reader knows the writer would be missed.
+    """
+    return wait_until(lambda: stream._mag_pub.get_subscription_count() >= 1 and
+                      ros.client.count_publishers(topic) >= 1, 10)
+
+
 def flat(text: bytes) -> bytes:
     """Return a ``reading_line`` (a probe) as flat-key firmware prints it."""
     sample = json.loads(text)
@@ -53,6 +64,7 @@ def serial_bridge(ros, device, make_bridge):
         assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
         assert probe_and_settle(lambda text: device.write(form(text) + b'\n'), imu,
                                 lambda: node.published)
+        assert mag_matched(ros, node._stream)
         return node, imu, mag
     return start
 
@@ -111,6 +123,19 @@ def test_samples_without_mag_publish_no_magnetic_field(serial_bridge, device):
     assert imu.wait_count(12) and imu.messages[-1].orientation_covariance[0] == -1.0
 
 
+def test_a_field_that_is_no_vector_costs_only_the_field(serial_bridge, device, capfd):
+    # Firmware that already sent a "mag" of its own (a heading, a magnitude) keeps its IMU data.
+    node, imu, mag = serial_bridge()
+    for i, field in enumerate(['N', 48.2, [1, 2], {'x': 'one'}, [20.0, 0.0, -40.0]]):
+        device.write(line(i, mag=field) + b'\n')
+    assert imu.wait_count(5) and imu.values() == [0, 1, 2, 3, 4]
+    assert mag.wait_count(1) and quiet(mag, 0.3) and len(mag) == 1
+    assert stamp_ns(mag.messages[0]) == stamp_ns(imu.messages[4])
+    assert node._stream.mag_refused == 4 and node.hardware.counters.dropped == 0
+    warnings = [w for w in capfd.readouterr().err.splitlines() if 'magnetic field of a' in w]
+    assert len(warnings) == 1, warnings
+
+
 def test_flat_key_firmware_is_received_exactly(serial_bridge, device):
     node, imu, mag = serial_bridge(
         flat, fields__accel=['ax', 'ay', 'az'], fields__gyro=['gx', 'gy', 'gz'],
@@ -162,7 +187,7 @@ def test_a_field_in_the_wrong_units_is_a_warning_once(ros, serial_bridge, device
 
 
 def test_over_mqtt_each_fleet_device_has_its_field_and_orientation(ros, broker, make_bridge):
-    make_bridge(**mqtt_params(broker.port, mqtt__topic='esp32/+/imu', **ORIENTED))
+    node = make_bridge(**mqtt_params(broker.port, mqtt__topic='esp32/+/imu', **ORIENTED))
     boards = {name: MqttPublisher(broker.port, f'esp32/{name}/imu') for name in ('a1', 'b2')}
     try:
         subs = {name: (ros.subscribe(Imu, f'{name}/imu_data'),
@@ -170,7 +195,8 @@ def test_over_mqtt_each_fleet_device_has_its_field_and_orientation(ros, broker, 
         assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
         for name, board in boards.items():
             imu = subs[name][0]
-            assert probe_and_settle(board.send, imu)
+            assert probe_and_settle(board.send, imu)     # the probe creates the device's stream
+            assert mag_matched(ros, node._fleet.devices[name].stream, f'{name}/mag')
         for i in range(10):
             boards['a1'].send(line(i, mag=[10.0, 20.0, -40.0], orientation=[0, 1, 0, 0]))
             boards['b2'].send(line(i, orientation={'real': 0, 'i': 0, 'j': 1, 'k': 0}))
@@ -187,14 +213,16 @@ def test_over_mqtt_each_fleet_device_has_its_field_and_orientation(ros, broker, 
 
 
 def test_over_mqtt_flat_key_firmware_is_received_exactly(ros, broker, make_bridge):
-    make_bridge(**mqtt_params(broker.port, fields__accel=['ax', 'ay', 'az'],
-                              fields__gyro=['gx', 'gy', 'gz'], fields__mag=['mx', 'my', 'mz'],
-                              fields__orientation=['qw', 'qx', 'qy', 'qz'], **ORIENTED))
+    node = make_bridge(**mqtt_params(
+        broker.port, fields__accel=['ax', 'ay', 'az'], fields__gyro=['gx', 'gy', 'gz'],
+        fields__mag=['mx', 'my', 'mz'], fields__orientation=['qw', 'qx', 'qy', 'qz'],
+        **ORIENTED))
     board = MqttPublisher(broker.port)
     try:
         imu, mag = ros.subscribe(Imu, 'imu_data'), ros.subscribe(MagneticField, 'mag')
         assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
         assert probe_and_settle(lambda text: board.send(flat(text)), imu)
+        assert mag_matched(ros, node._stream)
         board.send(b'{"ax":-0.125,"ay":0.5,"az":9.75,"gx":0.25,"gy":0,"gz":-0.5,'
                    b'"mx":12.5,"my":-20,"mz":-37.5,"qw":0,"qx":0,"qy":0,"qz":1}')
         assert imu.wait_count(1) and mag.wait_count(1)

@@ -20,8 +20,9 @@ import re
 
 from harness import SEED_LINE
 from hypothesis import given, strategies as st
-from imu_bridge.imu_parser import (BAD_QUATERNION, check_fields, DEFAULT_FIELDS, Fields,
-                                   ImuReading, Message, parse_message, parse_reading, ParseError)
+from imu_bridge.imu_parser import (BAD_FIELD, BAD_QUATERNION, check_fields, DEFAULT_FIELDS,
+                                   Fields, ImuReading, Message, parse_message, parse_reading,
+                                   ParseError)
 import pytest
 
 _ZERO = (0.0, 0.0, 0.0)
@@ -68,7 +69,6 @@ def test_valid(text, expected):
     (b'{"accel":{"x":[1]}}', 'wrong_type'),
     (b'{"accel":[1,2]}', 'wrong_type'),
     (b'{"accel":[1,2,3,4]}', 'wrong_type'),
-    (b'{"mag":{"x":"1"},"gyro":{}}', 'wrong_type'),
     (b'{"accel":5}', 'wrong_type'),
     (b'{"gyro":"fast"}', 'wrong_type'),
     (b'{"gyro":{},"Temp":"hot"}', 'wrong_type'),
@@ -203,6 +203,15 @@ FLAT = Fields(accel=('ax', 'ay', 'az'), gyro=('gx', 'gy', 'gz'), temperature='te
      ImuReading((0.0, 0.0, 9.8), _ZERO, None, None, None, (math.inf, 0.0, 0.0, 0.0))),
     (b'{"accel":[0,0,9.8],"q":[' + b'9' * 400 + b',0,0,0]}', Fields(orientation=('q',)),
      ImuReading((0.0, 0.0, 9.8), _ZERO, None, None, None, BAD_QUATERNION)),
+    # A field that is no vector is the sample's only loss too (a heading, a magnitude).
+    (b'{"gyro":{"z":1},"mag":"N"}', DEFAULT_FIELDS,
+     ImuReading(_ZERO, (0.0, 0.0, 1.0), None, None, BAD_FIELD)),
+    (b'{"gyro":{"z":1},"mag":48.2}', DEFAULT_FIELDS,
+     ImuReading(_ZERO, (0.0, 0.0, 1.0), None, None, BAD_FIELD)),
+    (b'{"gyro":{"z":1},"mag":{"x":"1"}}', DEFAULT_FIELDS,
+     ImuReading(_ZERO, (0.0, 0.0, 1.0), None, None, BAD_FIELD)),
+    (b'{"gyro":{"z":1},"mag":[1,NaN,2]}', DEFAULT_FIELDS,
+     ImuReading(_ZERO, (0.0, 0.0, 1.0), None, None, BAD_FIELD)),
     # Without orientation keys (use_orientation false) or mag keys (publish_mag false), none.
     (b'{"gyro":{},"orientation":[1,0,0,0],"mag":[1,2,3]}', Fields(mag=()),
      ImuReading(_ZERO, _ZERO, None)),
