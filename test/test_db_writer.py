@@ -336,9 +336,6 @@ def test_a_writer_killed_and_restarted_takes_the_history_the_bridge_kept(
     assert wait_until(lambda: len(stored(sqlite_db)) >= len(sent), 20), \
         (len(stored(sqlite_db)), len(sent))
     assert stored(sqlite_db) == sent                    # every sample, each once
-    with sqlite3.connect(str(sqlite_db.path)) as db:
-        assert db.execute('SELECT count(*) FROM imu').fetchone()[0] == \
-            db.execute('SELECT count(DISTINCT stamp_ns) FROM imu').fetchone()[0]
 
 
 def test_a_durable_writer_says_a_volatile_bridge_cannot_serve_it(

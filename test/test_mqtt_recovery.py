@@ -192,6 +192,7 @@ def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker):
     board = MqttPublisher(broker.port, qos=1)
     sending = threading.Event()
     sent = []
+    feeder = None
 
     def stream():
         i = 0
@@ -220,6 +221,8 @@ def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker):
         assert len(got) - len(set(got)) <= 25, 'more redelivered than paho keeps in flight'
     finally:
         sending.set()
+        if feeder is not None:
+            feeder.join()
         board.close()
         for bridge in bridges:
             bridge.end()

@@ -25,7 +25,7 @@ turning that into REP-103's East-North-Up is a quarter turn about z.
 
 import math
 
-from harness import probe_and_settle, require_module, stamp_ns
+from harness import probe_and_settle, require_module, stamp_ns, wait_until
 from imu_bridge.simulator import Board, Crystal, Player, Schedule
 import numpy as np
 import pytest
@@ -88,6 +88,9 @@ def test_madgwick_on_the_published_data_finds_the_published_orientation(ros, dev
     imu, mag = ros.subscribe(Imu, 'imu_data'), ros.subscribe(MagneticField, 'mag')
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     assert probe_and_settle(lambda text: device.write(text + b'\n'), imu, lambda: node.published)
+    # The probes match imu_data only; the field's endpoints match on their own.
+    assert wait_until(lambda: node._stream._mag_pub.get_subscription_count() >= 1 and
+                      ros.client.count_publishers('mag') >= 1, 10)
     player = Player(Schedule(board, RATE_HZ, seconds=SECONDS), device)
     player.start()
     try:

@@ -127,12 +127,14 @@ def test_the_serial_reader_wakes_once_per_message_and_takes_bursts_whole(device)
 
         writer = threading.Thread(target=stream)
         writer.start()
-        assert wait_until(lambda: len(received) > 60, 5)
-        link.stop()
-        count = len(received)
-        assert not wait_until(lambda: len(received) > count, 0.3), 'delivered after stop()'
-        streaming.set()
-        writer.join()
+        try:
+            assert wait_until(lambda: len(received) > 60, 5)
+            link.stop()
+            count = len(received)
+            assert not wait_until(lambda: len(received) > count, 0.3), 'delivered after stop()'
+        finally:
+            streaming.set()
+            writer.join()
         lines = [line for line, _ in received]
         assert lines == [reading_line(i) for i in range(len(lines))], 'a line lost or cut'
     finally:
