@@ -12,7 +12,7 @@
       topic: esp32/imu
       qos: 1                      # the broker keeps QoS 1 messages for a session that is away
       keepalive: 20
-      clean_session: false        # ... this one: it lives on while the bridge is down
+      clean_session: false        # ... this one: it outlives a crashed or killed bridge
       client_id: imu_bridge_1     # fixed, so that the next bridge resumes the same session
     qos:
       durability: transient_local # the last qos.depth messages wait for a writer that restarts
