@@ -410,6 +410,8 @@ class WakeSource(SerialSource):
                 return
             try:
                 data = os.read(fd, 65536)
+            except BlockingIOError:         # a wake-up with nothing after all
+                continue
             except OSError:
                 return
             now = time.time_ns()
