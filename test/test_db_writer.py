@@ -24,6 +24,7 @@ import signal
 import sqlite3
 import threading
 import time
+from typing import Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from harness import BridgeProcess, error_lines, MqttPublisher, reading_line, stamp_ns, wait_until
@@ -83,16 +84,20 @@ def sqlite_db(tmp_path):
 class Writer(BridgeProcess):
     """``db_writer`` in a process of its own."""
 
-    def __init__(self, ros, url: str, **params) -> None:
+    def __init__(self, ros, url: str, env: Optional[dict] = None, **params) -> None:
         args = ['-p', f'database.url:={url}']
         for key, value in params.items():
             args += ['-p', f'{key.replace("__", ".")}:={value}']
-        super().__init__(ros.env, *args, module='imu_bridge.db_writer', node=WRITER)
+        super().__init__(dict(ros.env, **(env or {})), *args, module='imu_bridge.db_writer',
+                         node=WRITER)
         self.ros = ros
 
     def to_active(self) -> None:
-        assert self.ros.change_state(WRITER, 'configure', timeout=30), self.output
-        assert self.ros.change_state(WRITER, 'activate'), self.output
+        try:
+            assert self.ros.change_state(WRITER, 'configure', timeout=30), self.output
+            assert self.ros.change_state(WRITER, 'activate'), self.output
+        except TimeoutError as exc:
+            raise AssertionError(f'{exc}; the writer said:\n{self.output}') from None
 
 
 @pytest.fixture
@@ -315,22 +320,28 @@ def test_a_writer_killed_and_restarted_takes_the_history_the_bridge_kept(
         ros, make_bridge, device, sqlite_db, writers):
     # Issue 21's ROS hop: the bridge's publishers keep 20 s (transient_local, depth 2000 at
     # 100 Hz); each new writer takes that history when it matches, and stores what it lacks.
+    # The writers talk UDP only: Fast DDS 2.14's shared-memory transport can leave a process
+    # that follows a SIGKILLed one unable to communicate (eProsima/Fast-DDS #5053, #5469); one
+    # clean-clone run saw the fourth writer never answer get_state.
     durable = {'qos__durability': 'transient_local', 'qos__depth': 2000}
+    udp = {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
     timed = Timed(ros)
-    writers.append(Writer(ros, sqlite_db.url, **durable))
+    writers.append(Writer(ros, sqlite_db.url, env=udp, **durable))
     writers[0].to_active()
     bridge_to_active(ros, make_bridge, device, **durable)
     connect(device, sqlite_db)
     feeder = Feeder(device)
-    for _ in range(3):                   # 3 kills, each about 2 s down, SIGKILL: nothing flushed
-        time.sleep(2.0)
-        writers[-1].proc.kill()
-        writers[-1].proc.wait(timeout=10)
-        time.sleep(2.0)
-        writers.append(Writer(ros, sqlite_db.url, **durable))
-        writers[-1].to_active()
-    time.sleep(1.0)
-    feeder.stop()
+    try:
+        for _ in range(3):               # 3 kills, each about 2 s down, SIGKILL: nothing flushed
+            time.sleep(2.0)
+            writers[-1].proc.kill()
+            writers[-1].proc.wait(timeout=10)
+            time.sleep(2.0)
+            writers.append(Writer(ros, sqlite_db.url, env=udp, **durable))
+            writers[-1].to_active()
+        time.sleep(1.0)
+    finally:
+        feeder.stop()                    # also when a step fails: no writing to a closed pty
     sent = timed.rows()
     assert len(sent) > 1000
     assert wait_until(lambda: len(stored(sqlite_db)) >= len(sent), 20), \
