@@ -32,6 +32,7 @@ sample. While :attr:`ImuStream.calibration` (any object with ``add(gyro, accel, 
 each sample is also fed to it in SI and output axes, before the bias.
 """
 
+import math
 from typing import Dict, Optional, Sequence, Tuple
 
 from sensor_msgs.msg import Imu, MagneticField, Temperature
@@ -40,9 +41,7 @@ from .config import StreamConfig
 from .device_clock import DeviceClock, Stamper
 from .imu_parser import BAD_FIELD, ImuReading
 from .messages import ImuMessageBuilder, MagneticFieldBuilder, TemperatureMessageBuilder
-from .orientation import EARTH_FIELD_T, PLAUSIBLE_FIELD_T
-
-_PLAUSIBLE_SQUARED = (PLAUSIBLE_FIELD_T[0] ** 2, PLAUSIBLE_FIELD_T[1] ** 2)
+from .orientation import EARTH_FIELD_T, field_is_plausible
 
 
 class ImuStream:
@@ -160,12 +159,10 @@ class ImuStream:
 
     def _watch(self, field: Tuple[float, float, float]) -> None:
         # A field Earth cannot give is counted and said once; the warning lasts while it does.
-        x, y, z = field
-        squared = x * x + y * y + z * z
-        if _PLAUSIBLE_SQUARED[0] <= squared <= _PLAUSIBLE_SQUARED[1]:
+        if field_is_plausible(field):
             self.implausible_t = None
             return
-        self.implausible_t = squared ** 0.5
+        self.implausible_t = math.sqrt(sum(v * v for v in field))
         self.mag_implausible += 1
         if self.mag_implausible == 1:
             self._log.warning(self.mag_warning() + '; further ones are counted in diagnostics')

@@ -167,7 +167,10 @@ def _number(value) -> float:
     return float(value)
 
 
+_PLAUSIBLE_SQUARED = (PLAUSIBLE_FIELD_T[0] ** 2, PLAUSIBLE_FIELD_T[1] ** 2)
+
+
 def field_is_plausible(tesla: Sequence[float]) -> bool:
     """Tell whether a field's strength (in Tesla) could be Earth's, give or take a magnet."""
-    strength = math.sqrt(sum(v * v for v in tesla))
-    return PLAUSIBLE_FIELD_T[0] <= strength <= PLAUSIBLE_FIELD_T[1]
+    x, y, z = tesla                        # once per published field: no root, no generator
+    return _PLAUSIBLE_SQUARED[0] <= x * x + y * y + z * z <= _PLAUSIBLE_SQUARED[1]
