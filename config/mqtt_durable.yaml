@@ -14,6 +14,8 @@
       keepalive: 20
       clean_session: false        # ... this one: it outlives a crashed or killed bridge
       client_id: imu_bridge_1     # fixed, so that the next bridge resumes the same session
+    device_time:                  # a board that sends its time ("t") keeps it across restarts:
+      state_file: ~/.ros/imu_bridge/device_clocks.json  # replayed samples keep true stamps
     qos:
       durability: transient_local # the last qos.depth messages wait for a writer that restarts
       depth: 6000                 # 60 s at 100 Hz, about 3 MB per topic

@@ -22,6 +22,7 @@ cannot configure the bridge raises :class:`ConfigError`, naming the parameter.
 
 from dataclasses import dataclass
 import math
+import os
 from typing import Any, Callable, List, Optional, Sequence, Tuple
 
 from .gyro_bias import STANDARD_GRAVITY
@@ -245,6 +246,21 @@ def stream_config(p: Getter, device: str = '') -> StreamConfig:
         mag_units=p('mag_units'), mag_covariance=mag_cov,
         orientation_frame=p('orientation.frame') if orientation else None,
         orientation_covariance=orientation_cov)
+
+
+def clock_state_file(p: Getter) -> Optional[str]:
+    """Return the path of ``device_time.state_file``, or None when no clock is kept."""
+    path = p('device_time.state_file')
+    if not path or p('time_source') == 'receive':
+        return None
+    return os.path.expanduser(path)
+
+
+def clock_address(config: InterfaceConfig) -> str:
+    """Return where the devices whose clocks a state file keeps are read from."""
+    if config.transport == 'serial':
+        return f'serial {config.serial_port}'
+    return f'mqtt {config.mqtt.address} {config.mqtt.topic}'
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,8 @@ Resync, each counted with a sentence in ``last_resync_reason``, a new epoch star
 sample that triggered it: (1) device time went back by more than ``max_jump_s``; (2) it went
 forward more than the receive time allows; (3) samples were dropped as out of order for more
 than ``max_jump_s``; (4) every sample for more than ``max_jump_s`` was later than the line by
-more than ``max_jump_s / 4``; (5) the host clock went back by more than ``max_jump_s``.
+more than ``max_jump_s / 4``, and device time did not run ahead of host time meanwhile (a
+replayed backlog catching up does); (5) the host clock went back by more than ``max_jump_s``.
 
 Stamps are never later than their receive time and the stamps of one :class:`Stamper` strictly
 increase; where both cannot hold, increasing wins (counted in ``late_stamps``).
@@ -61,6 +62,7 @@ TYPICAL_SHARE = 0.8         # the share of boards that the typical spread is for
 SLOPE_NOISE = 2.0           # slope uncertainty = SLOPE_NOISE * floor spread / baseline
 REBASE_S = 0.05             # a point this far below the line discards the points above it
 LATE_FRACTION = 0.25        # rule 4: late by more than max_jump_s * LATE_FRACTION
+CATCH_UP = 1.5              # rule 4 waits while device time runs this much faster than host
 DELAY_HISTORY = 4096        # samples kept for transport_delay_ms (the last second, at most these)
 
 Number = Union[int, float]
@@ -159,6 +161,67 @@ class DeviceClock:
         self.last_resync_reason = reason
         self._clear()
 
+    def state(self) -> Optional[dict]:
+        """
+        Return what continues this mapping in another process, as JSON-able numbers.
+
+        The epoch (origin, last device time, unwrap position), the line and its prior, and the
+        window's bucket points: a clock given it by :meth:`restore` maps the samples that follow
+        as this one would. ``None`` before the first sample of an epoch. Counters are not kept.
+        """
+        if self._origin_raw is None:
+            return None
+        return {
+            'units': self.units, 'wrap_bits': self.wrap_bits,
+            'origin_raw': self._origin_raw, 'origin_ns': self._origin_ns,
+            'raw_last': self._raw_last, 'ticks_last': self._ticks_last,
+            'x_last': self._x_last, 'h_last': self._h_last, 'a': self._a, 's': self._s,
+            'fitted': self._fitted, 'prior_s': self._prior_s,
+            'typical_share': self._typical_share,
+            'buckets': [list(b) for b in self._buckets], 'bucket_k': self._bucket_k,
+            'bx': self._bx, 'by': self._by, 'bq': self._bq, 'refit_wait': self._refit_wait,
+        }
+
+    def restore(self, state: dict) -> None:
+        """
+        Continue the mapping that :meth:`state` gave (from this process or an earlier one).
+
+        :raises ValueError: ``state`` is not one, or it was kept with other ``units`` or
+            ``wrap_bits`` (its device times would mean something else here).
+        """
+        try:
+            if (state['units'], state['wrap_bits']) != (self.units, self.wrap_bits):
+                raise ValueError(
+                    f'it was kept with device_time.units {state["units"]!r} and wrap_bits '
+                    f'{state["wrap_bits"]!r}, not {self.units!r} and {self.wrap_bits!r}')
+            ints = [state[k] for k in ('origin_raw', 'origin_ns', 'raw_last', 'ticks_last',
+                                       'bucket_k', 'refit_wait')]
+            floats = [float(state[k]) for k in (
+                'x_last', 'h_last', 'a', 's', 'prior_s', 'typical_share', 'bx', 'by', 'bq')]
+            buckets = [(float(x), float(y)) for x, y in state['buckets']]
+            fitted = state['fitted']
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f'not a device clock state ({exc!r})') from None
+        if any(type(v) is not int for v in ints) or type(fitted) is not bool \
+                or not all(map(math.isfinite, floats + [v for b in buckets for v in b])) \
+                or any(b[0] >= c[0] for b, c in zip(buckets, buckets[1:])) \
+                or abs(floats[3]) > MAX_RATE_ERROR or abs(floats[4]) > MAX_RATE_ERROR:
+            raise ValueError('not a device clock state (a value of the wrong kind or range)')
+        self._clear()
+        (self._origin_raw, self._origin_ns, self._raw_last, self._ticks_last, self._bucket_k,
+         self._refit_wait) = ints
+        (self._x_last, self._h_last, self._a, self._s, self._prior_s, self._typical_share,
+         self._bx, self._by, self._bq) = floats
+        self._buckets.extend(buckets)
+        self._fitted = fitted
+
+    @property
+    def last_host_ns(self) -> Optional[int]:
+        """Return the receive time (ns) of the last sample taken, ``None`` before any."""
+        if self._origin_raw is None:
+            return None
+        return self._origin_ns + int(self._h_last * 1e9)
+
     def _keep_rate(self) -> None:
         """Make the rate estimated so far the prior of the fits to come, with the wide spread."""
         self._prior_s = self._s
@@ -181,6 +244,7 @@ class DeviceClock:
         self._bq = 0.0
         self._refit_wait = 0
         self._late_since: Optional[int] = None
+        self._late_x = 0.0                          # device time (x) at _late_since
         self._drop_since: Optional[int] = None
 
     # -- the per-sample work --------------------------------------------------------------------
@@ -240,6 +304,7 @@ class DeviceClock:
         y = h - x
         q = y - self._s * x                 # y detrended by the current slope
         r = q - self._a                     # how far this point lies above the line
+        late = False
         if x <= self._x_last:
             return self._behind(t, receive_ns, x, r, out, pending)
         if r < 0.0:
@@ -253,12 +318,13 @@ class DeviceClock:
             if r < -(REBASE_S + slack):
                 self._rebase(x, y, q)
         elif r > self._late_s:
-            if self._late_too_long(receive_ns):
+            if self._late_too_long(receive_ns, x):
                 return self._resync(
                     t, receive_ns, out, pending,
                     f'device time fell {r:.3f} s behind host time and stayed behind for over '
                     f'{self.max_jump_s:g} s: device rebooted after a short uptime (or the host '
                     f'clock jumped ahead)')
+            late = True
         else:
             self._late_since = None
         self._drop_since = None
@@ -267,6 +333,8 @@ class DeviceClock:
         if self._modulus:
             self._raw_last = t
             self._ticks_last = ticks
+        if late:        # far above the floor, it says nothing of where the floor is (a backlog)
+            return x
         k = int(x / self._bucket_s)
         if k != self._bucket_k:
             self._close_bucket(k, x, y)
@@ -292,7 +360,7 @@ class DeviceClock:
                 f'{(receive_ns - self._drop_since) * 1e-9:.3f} s (samples dropped as out of '
                 f'order): device rebooted after a short uptime')
         if r > self._late_s:
-            self._late_too_long(receive_ns)
+            self._late_too_long(receive_ns, x)
         else:
             self._late_since = None
         self.backwards += 1
@@ -308,12 +376,26 @@ class DeviceClock:
         self._by = y
         self._bq = q
 
-    def _late_too_long(self, receive_ns: int) -> bool:
-        """Rule 4, for a late sample: return True once samples have been late for too long."""
-        if self._late_since is None:
+    def _late_too_long(self, receive_ns: int, x: float) -> bool:
+        """
+        Rule 4, for a late sample: return True once samples have been late for too long.
+
+        Late samples whose device time runs ahead of host time by half again or more are
+        catching up, not behind: a backlog being replayed (a broker's queue after a restart
+        that kept the mapping). Then the rule's clock starts again.
+        """
+        since = self._late_since
+        if since is None:
             self._late_since = receive_ns
+            self._late_x = x
             return False
-        return receive_ns - self._late_since > self._jump_ns
+        if receive_ns - since <= self._jump_ns:
+            return False
+        if x - self._late_x > CATCH_UP * (receive_ns - since) * 1e-9:
+            self._late_since = receive_ns
+            self._late_x = x
+            return False
+        return True
 
     def _unwrap(self, t: Number, receive_ns: int) -> Number:
         modulus = self._modulus
@@ -359,8 +441,11 @@ class DeviceClock:
         oldest = x - self.window_s
         while buckets and buckets[0][0] < oldest:
             buckets.popleft()
-        if not buckets and self._fitted:
-            self._keep_rate()               # a silence longer than the window
+        if self._fitted and (not buckets or x - buckets[-1][0] > HULL_GAP_S):
+            # A silence longer than the window, or a gap in the points (a silence, or a late
+            # backlog, which adds none): the few points after it cannot tell a slope yet, so
+            # the one fitted before it is their prior.
+            self._keep_rate()
         self._bucket_k = k
         self._bx = x
         self._by = y
@@ -593,6 +678,34 @@ class Stamper:
         self.samples += n - out.count(None)
         self._last = last
         return out
+
+    def state(self) -> Optional[dict]:
+        """
+        Return what continues these stamps in another process, as JSON-able numbers.
+
+        The clock's :meth:`DeviceClock.state`, the last stamp (stamps keep increasing) and the
+        receive time of the last sample (``last_sample_ns``, how old the state is). ``None``
+        without a device clock or before its first sample. Call it from the stamping thread.
+        """
+        clock = self.clock.state() if self.clock is not None else None
+        if clock is None:
+            return None
+        return {'clock': clock, 'last_stamp': self._last,
+                'last_sample_ns': self.clock.last_host_ns}
+
+    def restore(self, state: dict) -> None:
+        """
+        Continue from :meth:`state` (of this process or an earlier one); before any sample.
+
+        :raises ValueError: it is not one, or not one for this clock's settings.
+        """
+        if self.clock is None:
+            raise ValueError('this stream stamps receive times: it has no device clock')
+        if not isinstance(state, dict) or type(state.get('last_stamp')) is not int \
+                or not isinstance(state.get('clock'), dict):
+            raise ValueError('not a device clock state')
+        self.clock.restore(state['clock'])
+        self._last = state['last_stamp']
 
     def _host_stepped_back(self, step_s: float) -> None:
         reason = f'host clock stepped back {step_s:.3f} s: stamps restart from the new host time'

@@ -30,6 +30,10 @@ Gyro bias: the builder subtracts ``imu.gyro_bias``, or, while :attr:`ImuStream.t
 :class:`~imu_bridge.gyro_bias.BiasTracker`) is set, the bias the tracker holds after it took the
 sample. While :attr:`ImuStream.calibration` (any object with ``add(gyro, accel, t_s)``) is set,
 each sample is also fed to it in SI and output axes, before the bias.
+
+With a state file (``device_time.state_file``), :meth:`ImuStream.keep_clock_state` has the reader
+thread take the clock's state every :data:`STATE_EVERY_NS` into :attr:`ImuStream.clock_state`,
+which the node writes (:mod:`imu_bridge.clock_state`).
 """
 
 import math
@@ -42,6 +46,8 @@ from .device_clock import DeviceClock, Stamper
 from .imu_parser import BAD_FIELD, ImuReading
 from .messages import ImuMessageBuilder, MagneticFieldBuilder, TemperatureMessageBuilder
 from .orientation import EARTH_FIELD_T, field_is_plausible
+
+STATE_EVERY_NS = 2_000_000_000     # how often a kept clock's state is taken
 
 
 class ImuStream:
@@ -86,6 +92,9 @@ class ImuStream:
         self._resyncs_seen = 0
         self._depth = depth
         self._burst_limit = depth or float('inf')
+        # The clock's state, taken on the reader thread every few seconds for a state file.
+        self.clock_state: Optional[dict] = None
+        self._state_due_ns = float('inf')
         # Set and cleared by the executor thread, read once per message by the reader thread.
         self.calibration = None
         self._tracker = None
@@ -100,6 +109,9 @@ class ImuStream:
                               f'{self._depth}: a reliable subscriber may miss samples of '
                               'a batch; set qos.depth to at least the batch size')
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
+        if receive_ns >= self._state_due_ns:   # every few seconds, while the clock is kept
+            self._state_due_ns = receive_ns + STATE_EVERY_NS
+            self.clock_state = stamper.state()
         imu = self._imu
         imu_publish, si, pack = self._imu_pub.publish, imu.si, imu.pack
         orientation, published_orientation = imu.orientation, imu.published_orientation
@@ -139,6 +151,10 @@ class ImuStream:
             self._resyncs_seen = stamper.resyncs
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
+
+    def keep_clock_state(self) -> None:
+        """Take the clock's state into :attr:`clock_state` every few seconds from now on."""
+        self._state_due_ns = 0
 
     def _refused_orientation(self, q) -> None:
         self.orientation_refused += 1

@@ -31,7 +31,9 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 
-from .config import ConfigError, diagnostics_settings, interface_config, stream_config
+from .clock_state import ClockFile
+from .config import clock_address, clock_state_file, ConfigError, diagnostics_settings, \
+    interface_config, stream_config
 from .diagnostics import Health
 from .diagnostics_node import DiagnosticsManager
 from .errors import TransportError
@@ -44,6 +46,7 @@ from .parameters import declare_all, qos_profile, refused_change
 from .process import run_node
 
 NODE_NAME = 'hardware_interface'
+CLOCK_SAVE_PERIOD_S = 2.0        # how often a kept device clock is written to its state file
 
 
 class ImuBridgeNode(ManagedNode):
@@ -58,6 +61,8 @@ class ImuBridgeNode(ManagedNode):
         self._owned: List[tuple] = []        # (destroy, entity) created at configure
         self._gyro_bias: Optional[GyroBiasManager] = None
         self._diagnostics: Optional[DiagnosticsManager] = None
+        self._clocks: Optional[ClockFile] = None       # device_time.state_file, if kept
+        self._saved_clocks: dict = {}
         self._state = 'unconfigured'
         self._published_before = 0           # by the streams of earlier configures
         super().__init__(node_name, **kwargs)
@@ -86,15 +91,30 @@ class ImuBridgeNode(ManagedNode):
                 raise ConfigError('; '.join(self._refused.values()))
             config = interface_config(p)
             qos = qos_profile(p)
+            path = clock_state_file(p)
+            if path is not None:
+                self._clocks = ClockFile(path, clock_address(config),
+                                         p('device_time.window_s'), time.time_ns())
+                self.get_logger().info(self._clocks.summary)
+                self._owned.append((self.destroy_timer, self.create_timer(
+                    CLOCK_SAVE_PERIOD_S, self._save_clocks)))
+
+            def new_stream(device: str = '') -> ImuStream:
+                stream = make_stream(self, stream_config(p, device), qos)
+                if self._clocks is not None:
+                    self.get_logger().info(
+                        self._clocks.restore(device, stream.stamper, time.time_ns()))
+                    stream.keep_clock_state()
+                return stream
             if config.fleet:
                 self._fleet = Fleet(
-                    self, lambda name: make_stream(self, stream_config(p, name), qos),
+                    self, new_stream,
                     lambda text, topic: self._hw.send(text, topic), p('command_topic'),
                     config.command_topic, p('fleet.max_devices'), p('fleet.forget_after_s'),
                     config.fleet_level)
                 sink, on_link = self._fleet.publish, None
             else:
-                self._stream = make_stream(self, stream_config(p), qos)
+                self._stream = new_stream()
                 self._owned += [(self.destroy_lifecycle_publisher, pub)
                                 for pub in self._stream.publishers]
                 sink, on_link = self._stream.publish, self._stream.link_changed
@@ -142,6 +162,7 @@ class ImuBridgeNode(ManagedNode):
             if self._gyro_bias is not None:
                 self._gyro_bias.on_deactivate()
             self._hw.stop()
+            self._save_clocks(final=True)
         except Exception as exc:    # noqa: B902
             # FAILURE would leave it 'active' with dispatching already off: an error instead,
             # and on_error releases everything (DESIGN.md, lifecycle contract).
@@ -172,6 +193,8 @@ class ImuBridgeNode(ManagedNode):
                 hw.close()
             except Exception as exc:    # noqa: B902 -- releasing must go on
                 self.get_logger().error(f'closing the device failed: {exc}')
+        self._save_clocks(final=True)
+        self._clocks, self._saved_clocks = None, {}
         for name in ('_diagnostics', '_gyro_bias'):
             part = getattr(self, name)
             setattr(self, name, None)
@@ -184,6 +207,31 @@ class ImuBridgeNode(ManagedNode):
         while self._owned:
             destroy, entity = self._owned.pop()
             destroy(entity)
+
+    def _save_clocks(self, final: bool = False) -> None:
+        """
+        Write the device clocks to their state file (the executor thread, or a transition).
+
+        Periodically, the states the reader thread last took; ``final`` (the reader stopped):
+        the clocks' states now. Nothing is written while nothing changed.
+        """
+        clocks = self._clocks
+        if clocks is None:
+            return
+        if self._fleet is not None:
+            streams = {d.name: d.stream for d in self._fleet.devices.values()}
+        else:
+            streams = {'': self._stream} if self._stream is not None else {}
+        states = {k: s.stamper.state() if final else s.clock_state for k, s in streams.items()}
+        if states.keys() == self._saved_clocks.keys() and all(
+                v is self._saved_clocks[k] for k, v in states.items()):
+            return
+        try:
+            clocks.save(states, time.time_ns())
+        except OSError as exc:
+            self.get_logger().warning(f'could not write device_time.state_file: {exc}',
+                                      throttle_duration_sec=60.0)
+        self._saved_clocks = states
 
     @property
     def published(self) -> int:

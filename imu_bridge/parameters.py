@@ -244,6 +244,10 @@ PARAMETERS: List[Spec] = [
          'this (backward, or forward beyond the elapsed receive time) is a device reboot: '
          'the clock is resynchronised; a smaller backward step is a sample out of order, '
          'dropped.', float_range=(0.01, 3600.0)),
+    Spec('device_time.state_file', '', 'File that keeps the device clock mapping across '
+         'restarts (written atomically every few seconds and at deactivate, read at '
+         'configure), so that samples a broker replays after a restart keep their true stamps; '
+         'empty: not kept. See docs/device_clock.md.'),
     Spec('max_batch_samples', DEFAULT_MAX_BATCH_SAMPLES, 'Most samples in one batch message; a '
          'longer batch is dropped whole and counted.', int_range=(1, 10000)),
     Spec('max_line_bytes', DEFAULT_MAX_LINE_BYTES, 'Longest message accepted; longer lines or '

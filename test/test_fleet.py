@@ -14,6 +14,7 @@
 
 """Fleet mode against a real mosquitto: many boards, one bridge, one topic tree per device."""
 
+import json
 import subprocess
 import sys
 import threading
@@ -296,6 +297,31 @@ def test_deactivate_activate_cleanup(ros, broker, make_bridge, boards):
     again = matched(ros, boards, 'imu01')
     boards['imu01'].send(reading_line(8))
     assert again.wait_count(1)
+
+
+def test_each_device_keeps_its_own_clock_in_the_state_file(ros, broker, make_bridge, boards,
+                                                           tmp_path, capfd):
+    path = tmp_path / 'clocks.json'
+    node = start(ros, broker, make_bridge, device_time__state_file=str(path))
+    ids = ['imu01', 'imu02']
+    subs = {d: matched(ros, boards, d) for d in ids}
+    for i in range(20):
+        for n, d in enumerate(ids):         # imu02's counter is ahead of imu01's by 10 s
+            boards[d].send(b'{"accel":{"x":%d},"t":%d}' % (i, (n + 1) * 10 ** 7 + i * 10 ** 4),
+                           wait=False)
+    for d in ids:
+        assert subs[d].wait_count(20, 10), d
+    assert ros.change_state(NODE, 'deactivate')
+    address = f'mqtt tcp://127.0.0.1:{broker.port} esp32/+/imu'
+    entries = json.loads(path.read_text())['devices']
+    assert sorted(entries) == [f'{address} imu01', f'{address} imu02']
+    origins = [entries[f'{address} {d}']['clock']['origin_raw'] for d in ids]
+    assert origins == [10 ** 7, 2 * 10 ** 7]
+    assert ros.change_state(NODE, 'cleanup') and ros.change_state(NODE, 'configure')
+    assert ros.change_state(NODE, 'activate')
+    matched(ros, boards, 'imu02')           # its stream is made anew, from its own entry
+    assert f'continued the device clock of {address} imu02' in capfd.readouterr().err
+    assert node._fleet.devices['imu02'].stream.stamper.offset_s is not None
 
 
 def test_single_device_topic_is_unchanged(ros, broker, make_bridge):

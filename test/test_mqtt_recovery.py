@@ -26,7 +26,8 @@ import threading
 import time
 
 from harness import (BridgeProcess, mqtt_params, MqttPublisher, probe_until_received,
-                     reading_line, REPO, wait_until)
+                     reading_line, REPO, stamp_ns, wait_until)
+import pytest
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import Imu
 
@@ -174,7 +175,7 @@ def test_cleanup_and_shutdown_while_the_broker_is_away(ros, broker, make_bridge)
     assert wait_until(lambda: threading.active_count() == threads, 5), 'a thread was left behind'
 
 
-def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker):
+def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker, tmp_path):
     """
     The durable profile (config/mqtt_durable.yaml): SIGKILL the bridge during a 100 Hz stream.
 
@@ -185,7 +186,8 @@ def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker):
     """
     args = ['--params-file', str(REPO / 'config' / 'mqtt_durable.yaml'),
             '-p', 'mqtt.host:=127.0.0.1', '-p', f'mqtt.port:={broker.port}',
-            '-p', 'mqtt.client_id:=durable-bridge', '-p', 'autostart:=true']
+            '-p', 'mqtt.client_id:=durable-bridge', '-p', 'autostart:=true',
+            '-p', f'device_time.state_file:={tmp_path / "clocks.json"}']
     sub = ros.subscribe(Imu, 'imu_data', QoSProfile(
         depth=10000, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     bridges = [BridgeProcess(ros.env, *args)]
@@ -222,6 +224,77 @@ def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker):
     finally:
         sending.set()
         if feeder is not None:
+            feeder.join()
+        board.close()
+        for bridge in bridges:
+            bridge.end()
+
+
+@pytest.mark.parametrize('kept', [True, False], ids=['state_file', 'no_state_file'])
+def test_a_restarted_bridge_stamps_the_replayed_backlog_with_its_true_time(
+        ros, broker, tmp_path, kept):
+    """
+    Stamp what the broker replays after a SIGKILL as the board sampled it, given the state.
+
+    The durable profile with device time: SIGKILL the bridge, let the broker queue 3 s of a
+    100 Hz board, start a new bridge. With ``device_time.state_file`` it continues the clock
+    mapping, and the backlog it replays is stamped within 2 ms of when the board sampled it;
+    without one its mapping starts at the oldest queued message's arrival, seconds late.
+    """
+    state_file = tmp_path / 'clocks.json'
+    args = ['--params-file', str(REPO / 'config' / 'mqtt_durable.yaml'),
+            '-p', 'mqtt.host:=127.0.0.1', '-p', f'mqtt.port:={broker.port}',
+            '-p', 'mqtt.client_id:=durable-clock', '-p', 'autostart:=true',
+            '-p', 'time_source:=device',
+            '-p', 'device_time.state_file:=' + (str(state_file) if kept else "''")]
+    sub = ros.subscribe(Imu, 'imu_data', QoSProfile(
+        depth=10000, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    bridges = [BridgeProcess(ros.env, *args)]
+    board = MqttPublisher(broker.port, qos=1)
+    boot_ns = time.monotonic_ns() - 7_000_000_000       # the board has been up for 7 s
+    sending = threading.Event()
+    true_ns = {}
+
+    def stream():
+        i = 0
+        while not sending.is_set():
+            true_ns[i] = time.time_ns()                  # sampled now, by the board's clock:
+            t_us = (time.monotonic_ns() - boot_ns) // 1000
+            board.send(b'{"accel":{"x":%d,"y":0,"z":9.81},"gyro":{"x":0,"y":0,"z":0},'
+                       b'"t":%d}' % (i, t_us), wait=False)
+            i += 1
+            time.sleep(0.01)
+    feeder = threading.Thread(target=stream)
+    try:
+        feeder.start()
+        assert wait_until(lambda: len(sub) > 0, 30), bridges[0].output
+        time.sleep(4.5)                                  # the state is written every 2 s
+        bridges[0].kill()
+        killed_ns = time.time_ns()
+        time.sleep(3.0)
+        bridges.append(BridgeProcess(ros.env, *args))
+        assert wait_until(lambda: len(sub) and true_ns[int(
+            sub.messages[-1].linear_acceleration.x)] > time.time_ns() - 10 ** 9, 30), \
+            bridges[-1].output
+        sending.set()
+        feeder.join()
+        restarted = '\n'.join(bridges[-1].lines)
+        assert ('continued the device clock of mqtt tcp://127.0.0.1' in restarted) == kept, \
+            restarted
+        errors_ms = {}
+        for m in sub.messages:
+            i = int(m.linear_acceleration.x)
+            if killed_ns <= true_ns[i] <= killed_ns + 2.5e9:         # queued while down
+                errors_ms[i] = (stamp_ns(m) - true_ns[i]) * 1e-6
+        assert len(errors_ms) > 150, 'the broker should have queued ~300 samples'
+        worst = max(errors_ms.values(), key=abs)
+        if kept:
+            assert abs(worst) < 2.0, f'a replayed stamp off by {worst:.3f} ms'
+        else:
+            assert worst > 1000.0, f'without the state, stamps of the backlog are late: {worst}'
+    finally:
+        sending.set()
+        if feeder.is_alive():
             feeder.join()
         board.close()
         for bridge in bridges:

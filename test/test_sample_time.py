@@ -23,7 +23,9 @@ strictly increasing stamps, no sample lost to a wrap, a reboot or a batch, and t
 """
 
 import itertools
+import json
 import statistics
+import time
 
 from harness import probe_until_received, quiet, stamp_ns, wait_until
 from imu_bridge.simulator import Board, Crystal, MqttDevice, Player, Schedule
@@ -252,3 +254,47 @@ def test_mqtt_batches_with_random_delay(ros, broker, make_bridge, form):
     assert_increasing(rows)
     assert p90(dt_errors_ms(rows)) < 1.0
     assert node._stream.stamper.resyncs == 0
+
+
+def test_the_state_file_carries_the_clock_across_cleanup_and_configure(
+        ros, device, make_bridge, tmp_path, capfd):
+    """
+    Keep the clock in the state file from deactivate to the next configure.
+
+    Written at deactivate, read at configure: the board's clock mapping, skew included, goes
+    on where it was, and the stamps after the new configure are as right as before it.
+    """
+    path = tmp_path / 'clocks.json'
+    node, sub = start(ros, make_bridge, serial__port=device.link, time_source='device',
+                      device_time__state_file=str(path))
+    boot_ns = time.monotonic_ns() - 3_000_000_000
+    true_ns = {}
+
+    def send(first: int, n: int) -> None:
+        for i in range(first, first + n):
+            true_ns[i] = time.time_ns()
+            device.write(b'{"accel":{"x":%d},"t":%d}\n' % (
+                i, (time.monotonic_ns() - boot_ns) // 1000))
+            time.sleep(0.005)
+        assert wait_until(lambda: len(sub) and sub.messages[-1].linear_acceleration.x
+                          == first + n - 1, 10)
+    send(0, 500)                                 # 2.5 s: long enough for a fitted skew
+    assert ros.change_state(NODE, 'deactivate')
+    entries = json.loads(path.read_text())['devices']
+    key = f'serial {device.link}'
+    assert list(entries) == [key]
+    kept = node._stream.stamper
+    assert ros.change_state(NODE, 'cleanup') and ros.change_state(NODE, 'configure')
+    assert f'continued the device clock of {key} from {path}' in capfd.readouterr().err
+    restored = node._stream.stamper
+    assert restored is not kept and restored.offset_s == kept.offset_s
+    assert restored.skew_ppm == kept.skew_ppm is not None
+    assert ros.change_state(NODE, 'activate')
+    sub.clear()
+    send(500, 200)
+    errors_ms = [(stamp_ns(m) - true_ns[int(m.linear_acceleration.x)]) * 1e-6
+                 for m in sub.messages]
+    assert restored.resyncs == 0 and max(map(abs, errors_ms)) < 2.0, max(errors_ms, key=abs)
+    assert ros.change_state(NODE, 'shutdown')            # writes the file once more
+    assert json.loads(path.read_text())['devices'][key]['last_sample_ns'] > \
+        entries[key]['last_sample_ns']

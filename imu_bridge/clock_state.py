@@ -1,0 +1,157 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The device clocks that a bridge keeps across its restarts (``device_time.state_file``).
+
+One small JSON file per bridge, one entry per device: the single board's key is its address
+(``serial /dev/ttyUSB0``, ``mqtt tcp://host:1883 esp32/imu``), a fleet device's its ROS name
+under that address. Each entry is a :meth:`~imu_bridge.device_clock.Stamper.state`, which
+holds the receive time of its last sample. The file is written atomically (a temporary file in
+the same directory, flushed and fsynced, renamed over the old one, the directory fsynced): a
+bridge killed
+while it writes leaves the old file or the new one, never a part of either.
+
+What a new bridge may use, :class:`ClockFile` decides at configure, with one sentence for the
+log: a missing file is a first start; an unreadable file, one of another format or version, or
+one written in the future (the host clock went back since) is ignored whole; an entry for
+another device is simply not looked up; an entry whose last sample is older than the clock's
+``window_s`` is stale (the points that made its line have left the window) and is ignored;
+an entry kept with other ``device_time`` units or wrap is ignored. Whether the board rebooted
+meanwhile only its next samples can tell: the device clock's resync rules see it
+(docs/device_clock.md). No ROS here; every time is passed in.
+"""
+
+from contextlib import suppress
+import json
+import os
+import tempfile
+from typing import Dict, Mapping, Optional, Tuple
+
+FORMAT = 'imu_bridge device clocks'
+VERSION = 1
+
+
+def save(path: str, entries: Mapping[str, dict], now_ns: int) -> None:
+    """
+    Write ``entries`` (key -> entry) to ``path`` atomically, making its directory if need be.
+
+    :raises OSError: the directory cannot be made or written (nothing is left behind).
+    """
+    text = json.dumps({'format': FORMAT, 'version': VERSION, 'saved_ns': now_ns,
+                       'devices': dict(entries)}, separators=(',', ':'), allow_nan=False)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{os.path.basename(path)}.', dir=directory)
+    try:
+        with os.fdopen(fd, 'w', encoding='utf-8') as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    dir_fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)            # the rename itself survives a power loss
+    finally:
+        os.close(dir_fd)
+
+
+def load(path: str, now_ns: int) -> Tuple[Dict[str, dict], str]:
+    """
+    Read the entries of ``path``.
+
+    :return: key -> entry (empty when the file is missing or ignored) and a sentence saying
+        what was read or why nothing was.
+    """
+    try:
+        with open(path, encoding='utf-8') as f:
+            document = json.load(f)
+    except FileNotFoundError:
+        return {}, f'no device clock state in {path} yet: the clock mapping starts anew'
+    except (OSError, ValueError) as exc:
+        return {}, f'ignored device clock state {path}: unreadable ({exc})'
+    if not isinstance(document, dict) or document.get('format') != FORMAT \
+            or not isinstance(document.get('devices'), dict):
+        return {}, f'ignored device clock state {path}: not a file of {FORMAT}'
+    if document.get('version') != VERSION:
+        return {}, (f'ignored device clock state {path}: version {document.get("version")!r}, '
+                    f'this bridge reads version {VERSION}')
+    saved = document.get('saved_ns')
+    if type(saved) is not int or saved > now_ns:
+        return {}, (f'ignored device clock state {path}: written in the future (the host clock '
+                    'went back since)')
+    entries = {k: v for k, v in document['devices'].items()
+               if isinstance(v, dict) and type(v.get('last_sample_ns')) is int}
+    return entries, (f'read device clock state {path}: {len(entries)} device(s), written '
+                     f'{(now_ns - saved) * 1e-9:.1f} s ago')
+
+
+class ClockFile:
+    """The state file of one configured bridge: what it read, and what it writes."""
+
+    def __init__(self, path: str, address: str, window_s: float, now_ns: int) -> None:
+        """
+        Read ``path``; :attr:`summary` says what was read, for the log.
+
+        :param address: the transport's address, the key of the single device's entry and the
+            start of the fleet devices' keys.
+        """
+        self.path = path
+        self.address = address
+        self.window_ns = int(window_s * 1e9)
+        self._read, self.summary = load(path, now_ns)
+
+    def key(self, device: str = '') -> str:
+        """Return the entry key of ``device`` (a fleet device's name; '' for the single one)."""
+        return f'{self.address} {device}' if device else self.address
+
+    def restore(self, device: str, stamper, now_ns: int) -> str:
+        """
+        Continue ``stamper`` from the entry of ``device``, if there is a usable one.
+
+        :return: a sentence for the log: continued, or why not.
+        """
+        key = self.key(device)
+        entry = self._read.get(key)
+        if entry is None:
+            return f'no device clock of {key} in {self.path}: its mapping starts anew'
+        age_s = (now_ns - entry['last_sample_ns']) * 1e-9
+        if not 0.0 <= age_s * 1e9 <= self.window_ns:
+            return (f'ignored the device clock of {key} in {self.path}: its last sample was '
+                    f'{age_s:.1f} s ago, beyond device_time.window_s '
+                    f'{self.window_ns * 1e-9:g} s (stale): its mapping starts anew')
+        try:
+            stamper.restore(entry)
+        except ValueError as exc:
+            return f'ignored the device clock of {key} in {self.path}: {exc}'
+        return (f'continued the device clock of {key} from {self.path} (last sample '
+                f'{age_s:.1f} s ago); if the board rebooted meanwhile, its next samples '
+                'resynchronise it')
+
+    def save(self, states: Mapping[str, Optional[dict]], now_ns: int) -> None:
+        """
+        Write the streams' states (device -> :meth:`Stamper.state`, or None: none yet).
+
+        An entry read at configure stays while it is fresh and its device has no newer state (a
+        fleet device that has not spoken since, a board not read yet).
+        :raises OSError: as :func:`save`.
+        """
+        entries = {k: v for k, v in self._read.items()
+                   if now_ns - v['last_sample_ns'] <= self.window_ns}
+        entries.update((self.key(d), v) for d, v in states.items() if v is not None)
+        save(self.path, entries, now_ns)

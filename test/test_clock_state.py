@@ -1,0 +1,261 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The device clock kept across a restart: state, restore, the state file, plain numbers.
+
+A simulated board samples at 100 Hz on its own crystal; its link adds a delay that is never
+negative (exponential, 0.3 ms mean, like loopback MQTT). A "restart" hands one clock's state,
+through JSON, to a new clock. The claims: the restored clock maps what follows exactly as the
+uninterrupted one would; a broker's backlog replayed after the restart gets stamps within 2 ms
+of the true sample times, however long the replay takes; a board that rebooted meanwhile is
+resynchronised, not continued; a file that cannot be trusted is ignored with a reason.
+"""
+
+import json
+import os
+import random
+
+from hypothesis import given, settings, strategies as st
+from imu_bridge.clock_state import ClockFile, FORMAT, load, save, VERSION
+from imu_bridge.device_clock import DeviceClock, Stamper
+import pytest
+
+HOST0_NS = 1_700_000_000_000_000_000
+PERIOD_S = 0.01
+ADDRESS = 'mqtt tcp://127.0.0.1:1883 esp32/imu'
+
+
+def board(n, skew_ppm=0.0, boot_s=5.0, start_ns=HOST0_NS, seed=0, delay_s=0.0003, units='us',
+          wrap_bits=0):
+    """Return ``(device time, receive ns, true ns)`` of ``n`` samples at 100 Hz."""
+    rng = random.Random(seed)
+    scale = {'us': 1e6, 'ms': 1e3}[units]
+    out = []
+    for i in range(n):
+        device_s = boot_s + i * PERIOD_S                      # on the board's crystal
+        true_ns = start_ns + int(i * PERIOD_S / (1 + skew_ppm * 1e-6) * 1e9)
+        ticks = int(round(device_s * scale))
+        if wrap_bits:
+            ticks %= 1 << wrap_bits
+        out.append((ticks, true_ns + int(rng.expovariate(1 / delay_s) * 1e9), true_ns))
+    return out
+
+
+def stamper(units='us', wrap_bits=0):
+    return Stamper('device', DeviceClock(units, wrap_bits))
+
+
+def run(s, samples):
+    return [s.stamps([t], receive)[0] for t, receive, _ in samples]
+
+
+def restarted(s, units='us', wrap_bits=0):
+    """Return a new stamper continued from ``s``'s state, as a file would carry it."""
+    new = stamper(units, wrap_bits)
+    new.restore(json.loads(json.dumps(s.state())))
+    return new
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-300, 300), st.integers(300, 3000), st.sampled_from([('us', 0), ('us', 32),
+                                                                      ('ms', 16)]),
+       st.integers(0, 2 ** 16))
+def test_a_restored_clock_maps_what_follows_as_the_first_would(skew, split, clock, seed):
+    units, wrap = clock
+    samples = board(split + 1000, skew, seed=seed, units=units, wrap_bits=wrap)
+    first = stamper(units, wrap)
+    run(first, samples[:split])
+    second = restarted(first, units, wrap)
+    assert run(second, samples[split:]) == run(first, samples[split:])
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-100, 100), st.floats(0.5, 40.0), st.floats(0.05, 5.0),
+       st.integers(0, 2 ** 16))
+def test_a_replayed_backlog_gets_its_true_stamps(skew, outage_s, replay_ms, seed):
+    """
+    Replay a broker's backlog into a restored clock: every stamp within 2 ms, no resync.
+
+    The bridge dies after 30 s; the broker queues ``outage_s`` of samples; the new bridge,
+    restored from the state, gets them one per ``replay_ms`` (the board sampled one per 10 ms),
+    so a 40 s backlog may take 20 s of host time, far longer than max_jump_s; the samples the
+    board takes meanwhile queue behind it and come when it has drained.
+    """
+    live = 3000
+    down = int(outage_s / PERIOD_S)
+    samples = board(live + down + 500, skew, seed=seed)
+    before = stamper()
+    run(before, samples[:live])
+    after = restarted(before)
+    back_ns = samples[live + down][1]                        # the new bridge is up
+    replay_end = back_ns + int(down * replay_ms * 1e6)
+    errors = []
+    for j, (t, receive, true_ns) in enumerate(samples[live:]):
+        if j < down:
+            receive = back_ns + int(j * replay_ms * 1e6)
+        errors.append(after.stamps([t], max(receive, replay_end if j >= down else 0))[0]
+                      - true_ns)
+    assert after.resyncs == 0, after.last_resync_reason
+    worst = max(errors, key=abs)
+    assert abs(worst) < 2e6, f'a stamp is off by {worst * 1e-6:.3f} ms'
+    assert after.samples == len(samples) - live
+
+
+def test_without_the_state_a_backlog_is_stamped_late():
+    """What the state buys: a fresh clock stamps the replayed backlog near its receive time."""
+    samples = board(3000 + 1000)
+    back_ns = samples[-1][1]
+    fresh = stamper()
+    late = [fresh.stamps([t], back_ns + j * 10_000)[0] - true_ns
+            for j, (t, _, true_ns) in enumerate(samples[3000:])]
+    assert late[0] > 9e9, 'the oldest replayed sample is about 10 s old'
+
+
+def test_a_board_that_rebooted_meanwhile_is_resynchronised():
+    samples = board(3000)
+    before = stamper()
+    run(before, samples)
+    # Rebooted: its counter starts again from a few seconds.
+    rebooted = board(500, boot_s=2.0, start_ns=samples[-1][2] + 20 * 10 ** 9, seed=1)
+    after = restarted(before)
+    stamps = run(after, rebooted)
+    assert after.resyncs == 1 and 'rebooted' in after.last_resync_reason
+    assert abs(stamps[-1] - rebooted[-1][2]) < 2e6
+
+
+def test_a_board_that_rebooted_and_ran_past_its_old_uptime_is_resynchronised():
+    """
+    Resynchronise a board whose new counter is beyond the kept one, within max_jump_s.
+
+    Only the pace tells it from a backlog: its live samples stay late, while a backlog's catch
+    up.
+    """
+    samples = board(1000, boot_s=5.0)
+    before = stamper()
+    run(before, samples)
+    # The board rebooted 60 s later and has run for 40 s: its counter reads 40 s, beyond 15 s.
+    rebooted = board(400, boot_s=40.0, start_ns=samples[-1][2] + 60 * 10 ** 9, seed=2)
+    after = restarted(before)
+    stamps = run(after, rebooted)
+    assert after.resyncs == 1, 'the old mapping was kept for a rebooted board'
+    assert 'behind host time' in after.last_resync_reason
+    resynced = next(i for i, (s, (_, _, true)) in enumerate(zip(stamps, rebooted))
+                    if abs(s - true) < 2e6)
+    assert resynced <= 1.2 / PERIOD_S, 'detected within max_jump_s of samples'
+    after = zip(stamps[resynced:], rebooted[resynced:])
+    assert all(abs(s - true) < 2e6 for s, (_, _, true) in after)
+
+
+def test_restore_refuses_what_is_not_a_state_of_this_clock():
+    s = stamper()
+    run(s, board(100))
+    state = s.state()
+    with pytest.raises(ValueError, match='units'):
+        stamper('ms').restore(state)
+    with pytest.raises(ValueError, match='wrap_bits'):
+        stamper('us', 32).restore(state)
+    with pytest.raises(ValueError, match='receive times'):
+        Stamper('receive').restore(state)
+    for broken in ({}, {'clock': {}, 'last_stamp': 1}, {'clock': state['clock']},
+                   {**state, 'clock': {**state['clock'], 'a': float('nan')}},
+                   {**state, 'clock': {**state['clock'], 's': 0.5}},
+                   {**state, 'clock': {**state['clock'], 'origin_raw': 'x'}}):
+        with pytest.raises(ValueError, match='not a device clock state'):
+            stamper().restore(broken)
+    assert stamper().state() is None and Stamper('receive').state() is None
+
+
+# -- the file ---------------------------------------------------------------------------------
+def kept(samples=3000):
+    s = stamper()
+    run(s, board(samples))
+    return s, s.state()
+
+
+def test_the_file_carries_a_clock_to_the_next_bridge(tmp_path):
+    path = str(tmp_path / 'clocks.json')
+    first, state = kept()
+    now = state['last_sample_ns'] + 10 ** 9
+    ClockFile(path, ADDRESS, 60.0, now).save({'': state}, now)
+    assert os.listdir(tmp_path) == ['clocks.json'], 'no temporary file left behind'
+    clocks = ClockFile(path, ADDRESS, 60.0, now + 10 ** 9)
+    assert 'read device clock state' in clocks.summary and '1 device' in clocks.summary
+    second = stamper()
+    assert 'continued the device clock of ' + ADDRESS in clocks.restore('', second, now)
+    follow = board(3500)[3000:]
+    assert run(second, follow) == run(first, follow)
+
+
+def test_fleet_devices_have_their_own_entries_and_quiet_ones_are_kept(tmp_path):
+    path = str(tmp_path / 'clocks.json')
+    _, state = kept()
+    now = state['last_sample_ns'] + 10 ** 9
+    ClockFile(path, ADDRESS, 60.0, now).save({'imu01': state, 'imu02': state, 'imu03': None},
+                                             now)
+    clocks = ClockFile(path, ADDRESS, 60.0, now)
+    assert 'continued' in clocks.restore('imu01', stamper(), now)
+    assert 'no device clock of ' + ADDRESS + ' imu03' in clocks.restore('imu03', stamper(), now)
+    clocks.save({'imu01': None}, now)       # imu02 has not spoken: its entry stays, fresh
+    assert sorted(load(path, now)[0]) == [f'{ADDRESS} imu01', f'{ADDRESS} imu02']
+    clocks.save({}, now + 61 * 10 ** 9)     # stale entries are not carried on
+    assert load(path, now + 61 * 10 ** 9)[0] == {}
+
+
+@pytest.mark.parametrize('content, reason', [
+    (None, 'no device clock state'),
+    ('{"format": "imu_bridge device', 'unreadable'),
+    ('[]', 'not a file of'),
+    (json.dumps({'format': 'something else', 'devices': {}}), 'not a file of'),
+    (json.dumps({'format': FORMAT, 'version': VERSION + 1, 'saved_ns': 1, 'devices': {}}),
+     'version 2'),
+    (json.dumps({'format': FORMAT, 'version': VERSION, 'saved_ns': HOST0_NS * 2,
+                 'devices': {}}), 'in the future'),
+])
+def test_a_file_that_cannot_be_trusted_is_ignored_with_its_reason(tmp_path, content, reason):
+    path = tmp_path / 'clocks.json'
+    if content is not None:
+        path.write_text(content)
+    clocks = ClockFile(str(path), ADDRESS, 60.0, HOST0_NS)
+    assert reason in clocks.summary
+    assert 'starts anew' in clocks.restore('', stamper(), HOST0_NS)
+
+
+def test_stale_foreign_and_mismatched_entries_are_ignored(tmp_path):
+    path = str(tmp_path / 'clocks.json')
+    _, state = kept()
+    last = state['last_sample_ns']
+    save(path, {ADDRESS: state, 'serial /dev/ttyUSB0': state}, last)
+    stale = ClockFile(path, ADDRESS, 60.0, last + 61 * 10 ** 9)
+    assert 'stale' in stale.restore('', stamper(), last + 61 * 10 ** 9)
+    other = ClockFile(path, 'serial /dev/ttyUSB1', 60.0, last)
+    assert 'no device clock of serial /dev/ttyUSB1' in other.restore('', stamper(), last)
+    units = ClockFile(path, ADDRESS, 60.0, last)
+    assert 'device_time.units' in units.restore('', stamper('ms'), last)
+    fresh = stamper('ms')
+    assert fresh.state() is None, 'an ignored entry leaves the clock untouched'
+
+
+def test_a_write_that_fails_leaves_the_old_file(tmp_path):
+    path = tmp_path / 'clocks.json'
+    _, state = kept()
+    save(str(path), {ADDRESS: state}, state['last_sample_ns'])
+    before = path.read_bytes()
+    with pytest.raises(ValueError):
+        save(str(path), {ADDRESS: {'last_sample_ns': 1, 'x': float('nan')}}, 2)
+    with pytest.raises(OSError):        # a directory that cannot be: under a file
+        save(str(path / 'clocks.json'), {ADDRESS: state}, 2)
+    assert path.read_bytes() == before and os.listdir(tmp_path) == ['clocks.json']
+    save(str(tmp_path / 'new' / 'clocks.json'), {ADDRESS: state}, 2)
+    assert load(str(tmp_path / 'new' / 'clocks.json'), 2)[0] == {ADDRESS: state}
