@@ -30,14 +30,24 @@ another device is simply not looked up; an entry whose last sample is older than
 ``window_s`` is stale (the points that made its line have left the window) and is ignored;
 an entry kept with other ``device_time`` units or wrap is ignored. Whether the board rebooted
 meanwhile only its next samples can tell: the device clock's resync rules see it
-(docs/device_clock.md). No ROS here; every time is passed in.
+(docs/device_clock.md).
+
+Beside the file, ``<state_file>.marks`` (:class:`Marks`) holds the device time of each device's
+last published sample, stored per sample into shared memory: the state is up to 2 s old when a
+bridge is killed, but the broker redelivers the message that was in flight (published, not yet
+acknowledged), which the next bridge must know for a repeat. No ROS here; every time is passed
+in.
 """
 
 from contextlib import suppress
+from functools import partial
+import hashlib
 import json
+import mmap
 import os
 import tempfile
-from typing import Dict, Mapping, Optional, Tuple
+import threading
+from typing import Callable, Dict, Mapping, Optional, Tuple
 
 FORMAT = 'imu_bridge device clocks'
 VERSION = 1
@@ -101,20 +111,90 @@ def load(path: str, now_ns: int) -> Tuple[Dict[str, dict], str]:
                      f'{(now_ns - saved) * 1e-9:.1f} s ago')
 
 
+class Marks:
+    """
+    The device time of each device's last published sample, in a memory-mapped file.
+
+    A slot is two unsigned 64-bit words: the hash of the device's key (0: a free slot) and its
+    mark (:data:`NO_MARK`: none yet). The stream stores into its slot once per published
+    sample, a plain memory store; the kernel keeps a shared mapping's pages when the process
+    dies, so the next bridge reads the last one even after a SIGKILL (not after a power loss;
+    the state file is then older anyway).
+    """
+
+    NO_MARK = (1 << 64) - 1
+
+    def __init__(self, path: str, slots: int) -> None:
+        """
+        Open or make ``path`` with room for ``slots`` devices.
+
+        :raises OSError: it cannot be made or mapped.
+        """
+        size = 16 * max(slots, 1)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            if os.fstat(fd).st_size != size:
+                os.ftruncate(fd, size)      # another size: the slots it keeps stay valid
+            self._map = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        self._view = memoryview(self._map)
+        self._words = self._view.cast('Q')
+        self._lock = threading.Lock()       # slots are taken on the thread that makes a stream
+
+    def slot(self, key: str) -> Optional[int]:
+        """Return the word index of ``key``'s mark, taking a free slot; None when none is."""
+        h = int.from_bytes(hashlib.blake2b(key.encode(), digest_size=8).digest(), 'little') or 1
+        words = self._words
+        with self._lock:
+            free = None
+            for i in range(0, len(words), 2):
+                if words[i] == h:
+                    return i + 1
+                if words[i] == 0 and free is None:
+                    free = i
+            if free is None:
+                return None
+            words[free + 1] = self.NO_MARK
+            words[free] = h
+            return free + 1
+
+    def mark(self, index: int) -> Optional[int]:
+        """Return the mark at ``index``, or None when none was stored."""
+        value = self._words[index]
+        return None if value == self.NO_MARK else value
+
+    def setter(self, index: int) -> Callable[[int], None]:
+        """Return ``store(device_time)`` for the slot at ``index`` (the reader thread)."""
+        return partial(self._words.__setitem__, index)
+
+    def close(self) -> None:
+        """Unmap the file (its content stays)."""
+        self._words.release()
+        self._view.release()
+        self._map.close()
+
+
 class ClockFile:
     """The state file of one configured bridge: what it read, and what it writes."""
 
-    def __init__(self, path: str, address: str, window_s: float, now_ns: int) -> None:
+    def __init__(self, path: str, address: str, window_s: float, now_ns: int,
+                 slots: int = 1) -> None:
         """
-        Read ``path``; :attr:`summary` says what was read, for the log.
+        Read ``path`` and open its marks; :attr:`summary` says what was read, for the log.
 
         :param address: the transport's address, the key of the single device's entry and the
             start of the fleet devices' keys.
+        :param slots: most devices to keep a mark for (the fleet's ``max_devices``).
+        :raises OSError: the marks file cannot be made or mapped.
         """
         self.path = path
         self.address = address
         self.window_ns = int(window_s * 1e9)
         self._read, self.summary = load(path, now_ns)
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        self._marks = Marks(path + '.marks', slots)
+        self._slots: Dict[str, Optional[int]] = {}
 
     def key(self, device: str = '') -> str:
         """Return the entry key of ``device`` (a fleet device's name; '' for the single one)."""
@@ -127,6 +207,7 @@ class ClockFile:
         :return: a sentence for the log: continued, or why not.
         """
         key = self.key(device)
+        self._slots[device] = slot = self._marks.slot(key)
         entry = self._read.get(key)
         if entry is None:
             return f'no device clock of {key} in {self.path}: its mapping starts anew'
@@ -139,9 +220,22 @@ class ClockFile:
             stamper.restore(entry)
         except ValueError as exc:
             return f'ignored the device clock of {key} in {self.path}: {exc}'
+        mark = self._marks.mark(slot) if slot is not None else None
+        repeats = ''
+        if mark is not None and stamper.clock.published_through(mark):
+            repeats = f'; samples up to device time {mark} were published: repeats'
         return (f'continued the device clock of {key} from {self.path} (last sample '
-                f'{age_s:.1f} s ago); if the board rebooted meanwhile, its next samples '
-                'resynchronise it')
+                f'{age_s:.1f} s ago{repeats}); if the board rebooted meanwhile, its next '
+                'samples resynchronise it')
+
+    def marker(self, device: str = '') -> Optional[Callable[[int], None]]:
+        """Return what stores ``device``'s published device times (after :meth:`restore`)."""
+        slot = self._slots.get(device)
+        return self._marks.setter(slot) if slot is not None else None
+
+    def close(self) -> None:
+        """Unmap the marks."""
+        self._marks.close()
 
     def save(self, states: Mapping[str, Optional[dict]], now_ns: int) -> None:
         """

@@ -215,6 +215,33 @@ class DeviceClock:
         self._buckets.extend(buckets)
         self._fitted = fitted
 
+    def published_through(self, t: Number) -> bool:
+        """
+        Take device time ``t`` as published already: it and earlier ones are repeats, dropped.
+
+        For a restored clock, whose state is a few seconds older than the last sample the
+        process before published (the broker redelivers the message that was in flight).
+        Nothing is done (False) before an epoch, or when ``t`` is not within a window after
+        the last sample taken (it is of another epoch: the board rebooted).
+        """
+        if self._origin_raw is None:
+            return False
+        try:
+            if self._modulus:
+                ticks = self._ticks_last + (t - self._raw_last) % self._modulus
+            else:
+                ticks = t - self._origin_raw
+            x = float(ticks * self._scale)
+        except (ArithmeticError, TypeError, ValueError):
+            return False
+        if not self._x_last <= x <= self._x_last + self.window_s:
+            return False
+        self._x_last = x
+        if self._modulus:
+            self._raw_last = t
+            self._ticks_last = ticks
+        return True
+
     @property
     def last_host_ns(self) -> Optional[int]:
         """Return the receive time (ns) of the last sample taken, ``None`` before any."""
@@ -245,6 +272,7 @@ class DeviceClock:
         self._refit_wait = 0
         self._late_since: Optional[int] = None
         self._late_x = 0.0                          # device time (x) at _late_since
+        self._quiet_until = -1.0                    # x before which points stay out (a tail)
         self._drop_since: Optional[int] = None
 
     # -- the per-sample work --------------------------------------------------------------------
@@ -314,7 +342,7 @@ class DeviceClock:
                                     f'device time jumped ahead {-r:.3f} s more than host time: '
                                     f'device clock reset or device rebooted')
             self._a += r                    # a new lowest point: the line goes below it
-            self._late_since = None
+            self._late_since = None         # (and it is no backlog's: it joins the points)
             if r < -(REBASE_S + slack):
                 self._rebase(x, y, q)
         elif r > self._late_s:
@@ -325,15 +353,19 @@ class DeviceClock:
                     f'{self.max_jump_s:g} s: device rebooted after a short uptime (or the host '
                     f'clock jumped ahead)')
             late = True
-        else:
+        elif self._late_since is not None:
+            # A late run ends. If it was a backlog catching up, the samples right after it are
+            # the backlog's last, less late and less each (their receive times bunched): none
+            # is at the floor, and a line through them would tilt. Leave them out a while.
             self._late_since = None
+            self._quiet_until = x + 2.0 * self._late_s
         self._drop_since = None
         self._x_last = x
         self._h_last = h
         if self._modulus:
             self._raw_last = t
             self._ticks_last = ticks
-        if late:        # far above the floor, it says nothing of where the floor is (a backlog)
+        if late or x < self._quiet_until:   # a backlog's: it says nothing of the floor
             return x
         k = int(x / self._bucket_s)
         if k != self._bucket_k:
@@ -509,7 +541,8 @@ def _slope_noise(points: List[tuple], s: float, span: float) -> float:
     The slope rests on the lowest points of the older and the newer part of the window, whose own
     delays are unknown; but how far the second-lowest point of each outer third lies above the
     line tells how sparse the points near the floor are there (for any delay distribution, the
-    lowest of n points lies above the floor by about the gap to the next one).
+    lowest of n points lies above the floor by about the gap to the next one). An outer third
+    with a single point (the first after a gap) has no second: the slope is then unknown.
 
     :param points: the bucket points ``(x, y)``, increasing x.
     :param s: the fitted slope.
@@ -521,6 +554,8 @@ def _slope_noise(points: List[tuple], s: float, span: float) -> float:
     xs = list(map(_first, points))
     older = bisect_right(xs, points[0][0] + third)
     newer = bisect_left(xs, points[-1][0] - third)
+    if older < 2 or len(points) - newer < 2:
+        return 1.0      # a third of one point (after a gap) tells nothing of its spread
     a = min(q)
     spread = sorted(q[:older])[:2][-1] + sorted(q[newer:])[:2][-1] - 2.0 * a
     return SLOPE_NOISE * (spread / 2.0) / (2.0 * third)

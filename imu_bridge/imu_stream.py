@@ -33,11 +33,12 @@ each sample is also fed to it in SI and output axes, before the bias.
 
 With a state file (``device_time.state_file``), :meth:`ImuStream.keep_clock_state` has the reader
 thread take the clock's state every :data:`STATE_EVERY_NS` into :attr:`ImuStream.clock_state`,
-which the node writes (:mod:`imu_bridge.clock_state`).
+which the node writes, and store each published sample's device time as its mark
+(:mod:`imu_bridge.clock_state`).
 """
 
 import math
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 
 from sensor_msgs.msg import Imu, MagneticField, Temperature
 
@@ -47,7 +48,8 @@ from .imu_parser import BAD_FIELD, ImuReading
 from .messages import ImuMessageBuilder, MagneticFieldBuilder, TemperatureMessageBuilder
 from .orientation import EARTH_FIELD_T, field_is_plausible
 
-STATE_EVERY_NS = 2_000_000_000     # how often a kept clock's state is taken
+STATE_EVERY_NS = 1_000_000_000     # how often a kept clock's state is taken ...
+STATE_AFTER_S = 0.5                # ... once its epoch is this old (a line of one point is not)
 
 
 class ImuStream:
@@ -92,9 +94,10 @@ class ImuStream:
         self._resyncs_seen = 0
         self._depth = depth
         self._burst_limit = depth or float('inf')
-        # The clock's state, taken on the reader thread every few seconds for a state file.
+        # The clock's state, taken on the reader thread every second for a state file.
         self.clock_state: Optional[dict] = None
         self._state_due_ns = float('inf')
+        self._mark: Optional[Callable[[int], None]] = None
         # Set and cleared by the executor thread, read once per message by the reader thread.
         self.calibration = None
         self._tracker = None
@@ -109,13 +112,15 @@ class ImuStream:
                               f'{self._depth}: a reliable subscriber may miss samples of '
                               'a batch; set qos.depth to at least the batch size')
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
-        if receive_ns >= self._state_due_ns:   # every few seconds, while the clock is kept
+        if receive_ns >= self._state_due_ns:   # every second, while the clock is kept
             self._state_due_ns = receive_ns + STATE_EVERY_NS
-            self.clock_state = stamper.state()
+            state = stamper.state()
+            if state is not None and state['clock']['h_last'] >= STATE_AFTER_S:
+                self.clock_state = state
         imu = self._imu
         imu_publish, si, pack = self._imu_pub.publish, imu.si, imu.pack
         orientation, published_orientation = imu.orientation, imu.published_orientation
-        temp, mag = self._temp, self._mag
+        temp, mag, mark = self._temp, self._mag, self._mark
         calibration, tracker = self.calibration, self._tracker
         for reading, stamp in zip(readings, stamps):
             if stamp is None:
@@ -135,6 +140,8 @@ class ImuStream:
                 if q is None:
                     self._refused_orientation(reading.orientation)
             imu_publish(pack(gyro, accel, bias, stamp, q))
+            if mark is not None and reading.device_time is not None:
+                mark(reading.device_time)      # after the publish: a kill between repeats it
             if mag is not None and reading.mag is not None:
                 if reading.mag is BAD_FIELD:
                     self._refused_field()
@@ -152,9 +159,14 @@ class ImuStream:
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
 
-    def keep_clock_state(self) -> None:
-        """Take the clock's state into :attr:`clock_state` every few seconds from now on."""
+    def keep_clock_state(self, mark: Optional[Callable[[int], None]] = None) -> None:
+        """
+        Take the clock's state into :attr:`clock_state` every second from now on.
+
+        :param mark: called with the device time of each sample published, or None.
+        """
         self._state_due_ns = 0
+        self._mark = mark
 
     def _refused_orientation(self, q) -> None:
         self.orientation_refused += 1

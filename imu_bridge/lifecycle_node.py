@@ -46,7 +46,7 @@ from .parameters import declare_all, qos_profile, refused_change
 from .process import run_node
 
 NODE_NAME = 'hardware_interface'
-CLOCK_SAVE_PERIOD_S = 2.0        # how often a kept device clock is written to its state file
+CLOCK_SAVE_PERIOD_S = 1.0        # how often a kept device clock is written to its state file
 
 
 class ImuBridgeNode(ManagedNode):
@@ -93,8 +93,9 @@ class ImuBridgeNode(ManagedNode):
             qos = qos_profile(p)
             path = clock_state_file(p)
             if path is not None:
-                self._clocks = ClockFile(path, clock_address(config),
-                                         p('device_time.window_s'), time.time_ns())
+                self._clocks = ClockFile(
+                    path, clock_address(config), p('device_time.window_s'), time.time_ns(),
+                    p('fleet.max_devices') if config.fleet else 1)
                 self.get_logger().info(self._clocks.summary)
                 self._owned.append((self.destroy_timer, self.create_timer(
                     CLOCK_SAVE_PERIOD_S, self._save_clocks)))
@@ -104,7 +105,7 @@ class ImuBridgeNode(ManagedNode):
                 if self._clocks is not None:
                     self.get_logger().info(
                         self._clocks.restore(device, stream.stamper, time.time_ns()))
-                    stream.keep_clock_state()
+                    stream.keep_clock_state(self._clocks.marker(device))
                 return stream
             if config.fleet:
                 self._fleet = Fleet(
@@ -194,6 +195,8 @@ class ImuBridgeNode(ManagedNode):
             except Exception as exc:    # noqa: B902 -- releasing must go on
                 self.get_logger().error(f'closing the device failed: {exc}')
         self._save_clocks(final=True)
+        if self._clocks is not None:
+            self._clocks.close()
         self._clocks, self._saved_clocks = None, {}
         for name in ('_diagnostics', '_gyro_bias'):
             part = getattr(self, name)

@@ -245,7 +245,7 @@ PARAMETERS: List[Spec] = [
          'the clock is resynchronised; a smaller backward step is a sample out of order, '
          'dropped.', float_range=(0.01, 3600.0)),
     Spec('device_time.state_file', '', 'File that keeps the device clock mapping across '
-         'restarts (written atomically every few seconds and at deactivate, read at '
+         'restarts (written atomically every second and at deactivate, read at '
          'configure), so that samples a broker replays after a restart keep their true stamps; '
          'empty: not kept. See docs/device_clock.md.'),
     Spec('max_batch_samples', DEFAULT_MAX_BATCH_SAMPLES, 'Most samples in one batch message; a '

@@ -29,7 +29,7 @@ import random
 
 from hypothesis import given, settings, strategies as st
 from imu_bridge.clock_state import ClockFile, FORMAT, load, save, VERSION
-from imu_bridge.device_clock import DeviceClock, Stamper
+from imu_bridge.device_clock import DeviceClock, MIN_SPAN_S, Stamper
 import pytest
 
 HOST0_NS = 1_700_000_000_000_000_000
@@ -81,19 +81,20 @@ def test_a_restored_clock_maps_what_follows_as_the_first_would(skew, split, cloc
     assert run(second, samples[split:]) == run(first, samples[split:])
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.floats(-100, 100), st.floats(0.5, 40.0), st.floats(0.05, 5.0),
-       st.integers(0, 2 ** 16))
-def test_a_replayed_backlog_gets_its_true_stamps(skew, outage_s, replay_ms, seed):
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-100, 100), st.sampled_from([1.2, 5.0, 30.0]), st.floats(0.5, 40.0),
+       st.floats(0.0, 5.0), st.integers(0, 2 ** 16))
+def test_a_replayed_backlog_gets_its_true_stamps(skew, history_s, outage_s, replay_ms, seed):
     """
     Replay a broker's backlog into a restored clock: every stamp within 2 ms, no resync.
 
-    The bridge dies after 30 s; the broker queues ``outage_s`` of samples; the new bridge,
-    restored from the state, gets them one per ``replay_ms`` (the board sampled one per 10 ms),
-    so a 40 s backlog may take 20 s of host time, far longer than max_jump_s; the samples the
-    board takes meanwhile queue behind it and come when it has drained.
+    The bridge dies after ``history_s`` (1.2 s: no slope fitted yet); the broker queues
+    ``outage_s`` of samples; the new bridge, restored from the state, gets them one per
+    ``replay_ms`` (the board sampled one per 10 ms; 0: all at once, as a backlog held until
+    activate), so a 40 s backlog may take 20 s of host time, far longer than max_jump_s; the
+    samples the board takes meanwhile queue behind it and come when it has drained.
     """
-    live = 3000
+    live = int(history_s / PERIOD_S)
     down = int(outage_s / PERIOD_S)
     samples = board(live + down + 500, skew, seed=seed)
     before = stamper()
@@ -109,7 +110,11 @@ def test_a_replayed_backlog_gets_its_true_stamps(skew, outage_s, replay_ms, seed
                       - true_ns)
     assert after.resyncs == 0, after.last_resync_reason
     worst = max(errors, key=abs)
-    assert abs(worst) < 2e6, f'a stamp is off by {worst * 1e-6:.3f} ms'
+    if history_s >= MIN_SPAN_S:
+        assert abs(worst) < 2e6, f'a stamp is off by {worst * 1e-6:.3f} ms'
+    else:   # no slope was known at the kill: the skew runs on over the outage, no more
+        span_s = (samples[-1][2] - samples[0][2]) * 1e-9
+        assert abs(worst) < 1e6 + abs(skew) * 1e-6 * span_s * 1e9, worst
     assert after.samples == len(samples) - live
 
 
@@ -189,7 +194,8 @@ def test_the_file_carries_a_clock_to_the_next_bridge(tmp_path):
     first, state = kept()
     now = state['last_sample_ns'] + 10 ** 9
     ClockFile(path, ADDRESS, 60.0, now).save({'': state}, now)
-    assert os.listdir(tmp_path) == ['clocks.json'], 'no temporary file left behind'
+    assert sorted(os.listdir(tmp_path)) == ['clocks.json', 'clocks.json.marks'], \
+        'no temporary file left behind'
     clocks = ClockFile(path, ADDRESS, 60.0, now + 10 ** 9)
     assert 'read device clock state' in clocks.summary and '1 device' in clocks.summary
     second = stamper()
@@ -259,3 +265,61 @@ def test_a_write_that_fails_leaves_the_old_file(tmp_path):
     assert path.read_bytes() == before and os.listdir(tmp_path) == ['clocks.json']
     save(str(tmp_path / 'new' / 'clocks.json'), {ADDRESS: state}, 2)
     assert load(str(tmp_path / 'new' / 'clocks.json'), 2)[0] == {ADDRESS: state}
+
+
+# -- the marks --------------------------------------------------------------------------------
+def test_a_redelivery_after_the_restart_is_a_repeat_not_a_second_stamp(tmp_path):
+    """
+    The state is 2 s old at the kill; the mark says what was published after it.
+
+    The broker redelivers the message in flight (published, not acknowledged): with the mark
+    it is dropped as a repeat; what the board sent after it is stamped as before.
+    """
+    path = str(tmp_path / 'clocks.json')
+    samples = board(3200)
+    first = stamper()
+    run(first, samples[:3000])
+    clocks = ClockFile(path, ADDRESS, 60.0, samples[2999][1])
+    clocks.restore('', first, samples[2999][1])
+    clocks.save({'': first.state()}, samples[2999][1])       # the last state written
+    mark = clocks.marker('')
+    published = run(first, samples[3000:3100])                # 1 s more, each marked
+    for t, _, _ in samples[3000:3100]:
+        mark(t)
+    clocks.close()                                            # the process dies
+    again = ClockFile(path, ADDRESS, 60.0, samples[3100][1])
+    second = stamper()
+    said = again.restore('', second, samples[3100][1])
+    assert f'samples up to device time {samples[3099][0]} were published' in said
+    redelivered = samples[3099]
+    assert second.stamps([redelivered[0]], samples[3100][1]) == [None]
+    assert second.backwards == 1
+    assert run(second, samples[3100:]) == run(first, samples[3100:])
+    assert published[-1] < second.state()['last_stamp']
+    again.close()
+
+
+def test_marks_keep_a_slot_per_device_and_survive_reopening(tmp_path):
+    from imu_bridge.clock_state import Marks
+    path = str(tmp_path / 'marks')
+    marks = Marks(path, 3)
+    slots = [marks.slot(k) for k in ('a', 'b', 'c')]
+    assert len(set(slots)) == 3 and marks.slot('d') is None and marks.slot('b') == slots[1]
+    assert marks.mark(slots[0]) is None
+    marks.setter(slots[2])(2 ** 64 - 2)
+    marks.close()
+    reopened = Marks(path, 3)
+    assert reopened.slot('c') == slots[2] and reopened.mark(slots[2]) == 2 ** 64 - 2
+    reopened.close()
+    assert os.path.getsize(path) == 48
+
+
+def test_a_mark_of_another_epoch_is_not_taken():
+    s = stamper()
+    run(s, board(500))
+    clock = s.clock
+    last = clock.state()['raw_last'] if clock.wrap_bits else board(500)[-1][0]
+    assert not clock.published_through(last - 10 ** 6)        # before the last sample
+    assert not clock.published_through(last + 61 * 10 ** 6)   # beyond a window: a reboot's
+    assert clock.published_through(last + 10 ** 4)
+    assert not stamper().clock.published_through(5)           # no epoch yet

@@ -289,7 +289,7 @@ def test_a_restarted_bridge_stamps_the_replayed_backlog_with_its_true_time(
         assert len(errors_ms) > 150, 'the broker should have queued ~300 samples'
         worst = max(errors_ms.values(), key=abs)
         if kept:
-            assert abs(worst) < 2.0, f'a replayed stamp off by {worst:.3f} ms'
+            assert abs(worst) < 2.0, f'a replayed stamp off by {worst:.3f} ms:\n{restarted}'
         else:
             assert worst > 1000.0, f'without the state, stamps of the backlog are late: {worst}'
     finally:
