@@ -25,7 +25,7 @@ to :data:`SECTIONS`.
 
 from typing import Callable, Dict, NamedTuple
 
-from . import batch, database, fleet, inproc, links, recovery, stamp, threads
+from . import batch, chaos, database, fleet, inproc, links, recovery, stamp, threads
 from .procs import Bench
 
 
@@ -46,4 +46,5 @@ SECTIONS = (
     Section('stamp', stamp.section),
     Section('fleet', fleet.section),
     Section('database', database.section),
+    Section('chaos', chaos.section),
 )

@@ -14,6 +14,7 @@
 
 """A mosquitto of the caller's own: a written config, a free loopback port, a log file."""
 
+import os
 from pathlib import Path
 import re
 import subprocess
@@ -26,21 +27,26 @@ class Mosquitto:
     """
     A mosquitto broker on 127.0.0.1, started from a config file written into ``directory``.
 
-    :meth:`stop` kills it; :meth:`start` again brings it back on the same port (a restart).
+    :meth:`stop` kills it (or, ``graceful``, ends it as a service manager would, so that it
+    saves what it persists); :meth:`start` again brings it back on the same port (a restart).
 
     :param extra: more config lines (TLS listeners, queue limits, ...).
     :param log_types: what it logs (``all`` for the tests, which read connections from the log).
     :param nodelay: ``set_tcp_nodelay true``: without it the first message after a SUBSCRIBE
         waits 20-40 ms for the subscriber's delayed ACK (Nagle's algorithm).
+    :param persistence: a directory where it keeps sessions and their queued messages across
+        its restarts (``persistence true``), or None.
     """
 
     def __init__(self, directory: Path, port: Optional[int] = None, extra: str = '',
-                 log_types: Sequence[str] = ('all',), nodelay: bool = True) -> None:
+                 log_types: Sequence[str] = ('all',), nodelay: bool = True,
+                 persistence: Optional[Path] = None) -> None:
         self.directory = Path(directory)
         self.port = port or free_port()
         self.extra = extra
         self.log_types = tuple(log_types)
         self.nodelay = nodelay
+        self.persistence = persistence
         self.log_path = self.directory / f'mosquitto-{self.port}.log'
         self.proc: Optional[subprocess.Popen] = None
 
@@ -51,8 +57,11 @@ class Mosquitto:
     def config(self) -> str:
         return (f'listener {self.port} 127.0.0.1\n'
                 'allow_anonymous true\n'
-                'persistence false\n'
-                'log_dest stderr\n'
+                + (f'persistence true\npersistence_location {self.persistence}/\n'
+                   # as root it would write its store as the user mosquitto: denied here
+                   + ('user root\n' if os.geteuid() == 0 else '')
+                   if self.persistence else 'persistence false\n')
+                + 'log_dest stderr\n'
                 + ''.join(f'log_type {kind}\n' for kind in self.log_types)
                 + ('connection_messages true\n' if 'all' in self.log_types else '')
                 + ('set_tcp_nodelay true\n' if self.nodelay else '')
@@ -76,9 +85,16 @@ class Mosquitto:
             raise RuntimeError(f'mosquitto exited: {self.log()[-500:]}')
         return listening(self.port)
 
-    def stop(self) -> None:
+    def stop(self, graceful: bool = False) -> None:
         if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
+            if graceful:
+                self.proc.terminate()
+                try:
+                    self.proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    pass
+            if self.proc.poll() is None:
+                self.proc.kill()
             self.proc.wait(timeout=10)
         self.proc = None
 
