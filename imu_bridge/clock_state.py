@@ -40,6 +40,7 @@ in.
 """
 
 from contextlib import suppress
+import fcntl
 from functools import partial
 import hashlib
 import json
@@ -90,7 +91,7 @@ def load(path: str, now_ns: int) -> Tuple[Dict[str, dict], str]:
     """
     try:
         with open(path, encoding='utf-8') as f:
-            document = json.load(f)
+            document = json.load(f, parse_constant=_no_constant)
     except FileNotFoundError:
         return {}, f'no device clock state in {path} yet: the clock mapping starts anew'
     except (OSError, ValueError) as exc:
@@ -102,13 +103,20 @@ def load(path: str, now_ns: int) -> Tuple[Dict[str, dict], str]:
         return {}, (f'ignored device clock state {path}: version {document.get("version")!r}, '
                     f'this bridge reads version {VERSION}')
     saved = document.get('saved_ns')
-    if type(saved) is not int or saved > now_ns:
+    if type(saved) is not int:
+        return {}, f'ignored device clock state {path}: it says not when it was written'
+    if saved > now_ns:
         return {}, (f'ignored device clock state {path}: written in the future (the host clock '
                     'went back since)')
     entries = {k: v for k, v in document['devices'].items()
-               if isinstance(v, dict) and type(v.get('last_sample_ns')) is int}
+               if isinstance(v, dict) and type(v.get('last_sample_ns')) is int
+               and 0 <= v['last_sample_ns'] <= now_ns}
     return entries, (f'read device clock state {path}: {len(entries)} device(s), written '
                      f'{(now_ns - saved) * 1e-9:.1f} s ago')
+
+
+def _no_constant(name: str):
+    raise ValueError(f'{name} is not a number a clock state holds')
 
 
 class Marks:
@@ -133,17 +141,30 @@ class Marks:
         size = 16 * max(slots, 1)
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
+            try:                            # held while mapped: one bridge per file
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise OSError(f'{path} is in use by another bridge: give each bridge a '
+                              'device_time.state_file of its own') from None
             if os.fstat(fd).st_size != size:
                 os.ftruncate(fd, size)      # another size: the slots it keeps stay valid
             self._map = mmap.mmap(fd, size)
-        finally:
+        except BaseException:
             os.close(fd)
+            raise
+        self._fd = fd
         self._view = memoryview(self._map)
         self._words = self._view.cast('Q')
         self._lock = threading.Lock()       # slots are taken on the thread that makes a stream
 
-    def slot(self, key: str) -> Optional[int]:
-        """Return the word index of ``key``'s mark, taking a free slot; None when none is."""
+    def slot(self, key: str, in_use=()) -> Optional[int]:
+        """
+        Return the word index of ``key``'s mark, taking a free slot.
+
+        With none free, the first slot not ``in_use`` (indices this process holds) is taken
+        over: its device has not been seen since (another port, or a fleet's old device).
+        None when every slot is in use.
+        """
         h = int.from_bytes(hashlib.blake2b(key.encode(), digest_size=8).digest(), 'little') or 1
         words = self._words
         with self._lock:
@@ -153,6 +174,8 @@ class Marks:
                     return i + 1
                 if words[i] == 0 and free is None:
                     free = i
+            if free is None:
+                free = next((i for i in range(0, len(words), 2) if i + 1 not in in_use), None)
             if free is None:
                 return None
             words[free + 1] = self.NO_MARK
@@ -169,10 +192,14 @@ class Marks:
         return partial(self._words.__setitem__, index)
 
     def close(self) -> None:
-        """Unmap the file (its content stays)."""
+        """Unmap the file (its content stays) and release its lock; idempotent."""
+        if self._fd < 0:
+            return
         self._words.release()
         self._view.release()
         self._map.close()
+        os.close(self._fd)              # and with it the lock
+        self._fd = -1
 
 
 class ClockFile:
@@ -207,7 +234,8 @@ class ClockFile:
         :return: a sentence for the log: continued, or why not.
         """
         key = self.key(device)
-        self._slots[device] = slot = self._marks.slot(key)
+        self._slots[device] = slot = self._marks.slot(
+            key, {i for d, i in self._slots.items() if d != device})
         entry = self._read.get(key)
         if entry is None:
             return f'no device clock of {key} in {self.path}: its mapping starts anew'
@@ -218,7 +246,8 @@ class ClockFile:
                     f'{self.window_ns * 1e-9:g} s (stale): its mapping starts anew')
         try:
             stamper.restore(entry)
-        except ValueError as exc:
+        except Exception as exc:    # noqa: B902 -- a file may hold anything: never fatal
+            self._read.pop(key, None)       # and not written again
             return f'ignored the device clock of {key} in {self.path}: {exc}'
         mark = self._marks.mark(slot) if slot is not None else None
         repeats = ''

@@ -67,6 +67,7 @@ DELAY_HISTORY = 4096        # samples kept for transport_delay_ms (the last seco
 
 Number = Union[int, float]
 _BIG = 1e15                 # seconds: beyond this a device time is not a time (and floats lose ns)
+_BIG_NS = 1 << 64           # a kept integer (ns, ticks, raw time) beyond 64 bits is not one
 _NEVER = -(1 << 63)         # "no stamp yet": below any stamp
 _first = itemgetter(0)
 
@@ -114,6 +115,7 @@ class DeviceClock:
         self.backwards = 0
         self.invalid = 0
         self.last_resync_reason = ''
+        self._messages = 0
         self._prior_s = 0.0
         self._typical_share = TYPICAL_SHARE     # 0 once the prior is this board's own estimate
         self._clear()
@@ -180,6 +182,9 @@ class DeviceClock:
             'typical_share': self._typical_share,
             'buckets': [list(b) for b in self._buckets], 'bucket_k': self._bucket_k,
             'bx': self._bx, 'by': self._by, 'bq': self._bq, 'refit_wait': self._refit_wait,
+            'x_points': self._x_points, 'quiet_until': self._quiet_until,
+            'late_since': self._late_since, 'late_x': self._late_x,
+            'drop_since': self._drop_since,
         }
 
     def restore(self, state: dict) -> None:
@@ -197,21 +202,33 @@ class DeviceClock:
             ints = [state[k] for k in ('origin_raw', 'origin_ns', 'raw_last', 'ticks_last',
                                        'bucket_k', 'refit_wait')]
             floats = [float(state[k]) for k in (
-                'x_last', 'h_last', 'a', 's', 'prior_s', 'typical_share', 'bx', 'by', 'bq')]
+                'x_last', 'h_last', 'a', 's', 'prior_s', 'typical_share', 'bx', 'by', 'bq',
+                'x_points', 'quiet_until', 'late_x')]
+            optional = [state[k] for k in ('late_since', 'drop_since')]
             buckets = [(float(x), float(y)) for x, y in state['buckets']]
             fitted = state['fitted']
-        except (KeyError, TypeError) as exc:
+        except (KeyError, TypeError, ValueError, ArithmeticError) as exc:
+            if isinstance(exc, ValueError) and 'was kept with' in str(exc):
+                raise
             raise ValueError(f'not a device clock state ({exc!r})') from None
-        if any(type(v) is not int for v in ints) or type(fitted) is not bool \
-                or not all(map(math.isfinite, floats + [v for b in buckets for v in b])) \
+        x_last, h_last, a, s, prior, share, bx = floats[:7]
+        if any(type(v) is not int or not -_BIG_NS < v < _BIG_NS for v in ints) \
+                or any(v is not None and (type(v) is not int or not -_BIG_NS < v < _BIG_NS)
+                       for v in optional) \
+                or type(fitted) is not bool \
+                or not all(-_BIG < v < _BIG for v in floats + [v for b in buckets for v in b]) \
                 or any(b[0] >= c[0] for b, c in zip(buckets, buckets[1:])) \
-                or abs(floats[3]) > MAX_RATE_ERROR or abs(floats[4]) > MAX_RATE_ERROR:
+                or buckets and buckets[-1][0] > bx or not 0.0 <= bx <= x_last \
+                or h_last < 0.0 or not 0.0 <= share <= 1.0 \
+                or abs(s) > MAX_RATE_ERROR or abs(prior) > MAX_RATE_ERROR or abs(a) > 1e6:
             raise ValueError('not a device clock state (a value of the wrong kind or range)')
         self._clear()
         (self._origin_raw, self._origin_ns, self._raw_last, self._ticks_last, self._bucket_k,
          self._refit_wait) = ints
         (self._x_last, self._h_last, self._a, self._s, self._prior_s, self._typical_share,
-         self._bx, self._by, self._bq) = floats
+         self._bx, self._by, self._bq, self._x_points, self._quiet_until,
+         self._late_x) = floats
+        self._late_since, self._drop_since = optional
         self._buckets.extend(buckets)
         self._fitted = fitted
 
@@ -273,6 +290,8 @@ class DeviceClock:
         self._late_since: Optional[int] = None
         self._late_x = 0.0                          # device time (x) at _late_since
         self._quiet_until = -1.0                    # x before which points stay out (a tail)
+        self._late_message = -1                     # self._messages when the late run began
+        self._x_points = 0.0                        # x of the last point taken into a bucket
         self._drop_since: Optional[int] = None
 
     # -- the per-sample work --------------------------------------------------------------------
@@ -287,6 +306,7 @@ class DeviceClock:
         """
         out: list = []
         pending: list = []          # index in out, x, ... of accepted samples, mapped at the end
+        self._messages += 1
         if len(times) == 1:         # the common case, without the batch bookkeeping
             t = times[0]
             x = NO_TIME if t is None else self._add(t, receive_ns, out, pending)
@@ -332,7 +352,7 @@ class DeviceClock:
         y = h - x
         q = y - self._s * x                 # y detrended by the current slope
         r = q - self._a                     # how far this point lies above the line
-        late = False
+        late = low = False
         if x <= self._x_last:
             return self._behind(t, receive_ns, x, r, out, pending)
         if r < 0.0:
@@ -342,7 +362,8 @@ class DeviceClock:
                                     f'device time jumped ahead {-r:.3f} s more than host time: '
                                     f'device clock reset or device rebooted')
             self._a += r                    # a new lowest point: the line goes below it
-            self._late_since = None         # (and it is no backlog's: it joins the points)
+            self._late_since = None
+            low = True                      # no backlog's: it joins the points, quiet or not
             if r < -(REBASE_S + slack):
                 self._rebase(x, y, q)
         elif r > self._late_s:
@@ -354,22 +375,27 @@ class DeviceClock:
                     f'clock jumped ahead)')
             late = True
         elif self._late_since is not None:
-            # A late run ends. If it was a backlog catching up, the samples right after it are
-            # the backlog's last, less late and less each (their receive times bunched): none
-            # is at the floor, and a line through them would tilt. Leave them out a while.
+            # A late run ends. If it spanned messages, it was a backlog catching up, and the
+            # samples right after it are the backlog's last, less late and less each (their
+            # receive times bunched): none is at the floor, and a line through them would
+            # tilt. Leave them out a while. (Within one message it was a batch's older
+            # samples, late only by the batch's own span.)
+            if self._messages != self._late_message:
+                self._quiet_until = x + 2.0 * self._late_s
             self._late_since = None
-            self._quiet_until = x + 2.0 * self._late_s
         self._drop_since = None
         self._x_last = x
         self._h_last = h
         if self._modulus:
             self._raw_last = t
             self._ticks_last = ticks
-        if late or x < self._quiet_until:   # a backlog's: it says nothing of the floor
-            return x
+        if late or x < self._quiet_until and not low:   # a backlog's: it says nothing of
+            return x                                      # where the floor is
+        gap = x - self._x_points
+        self._x_points = x
         k = int(x / self._bucket_s)
         if k != self._bucket_k:
-            self._close_bucket(k, x, y)
+            self._close_bucket(k, x, y, gap)
         elif q < self._bq:                  # the bucket keeps its least delayed point
             self._bx = x
             self._by = y
@@ -420,6 +446,7 @@ class DeviceClock:
         if since is None:
             self._late_since = receive_ns
             self._late_x = x
+            self._late_message = self._messages
             return False
         if receive_ns - since <= self._jump_ns:
             return False
@@ -459,6 +486,7 @@ class DeviceClock:
         self._bx = 0.0
         self._by = 0.0
         self._bq = 0.0
+        self._x_points = 0.0
         return 0.0
 
     def _resync(self, t: Number, receive_ns: int, out: list, pending: list,
@@ -467,13 +495,13 @@ class DeviceClock:
         self.restart(reason)
         return self._start(t, receive_ns)
 
-    def _close_bucket(self, k: int, x: float, y: float) -> None:
+    def _close_bucket(self, k: int, x: float, y: float, gap: float = 0.0) -> None:
         buckets = self._buckets
         buckets.append((self._bx, self._by))
         oldest = x - self.window_s
         while buckets and buckets[0][0] < oldest:
             buckets.popleft()
-        if self._fitted and (not buckets or x - buckets[-1][0] > HULL_GAP_S):
+        if self._fitted and (not buckets or gap > HULL_GAP_S):
             # A silence longer than the window, or a gap in the points (a silence, or a late
             # backlog, which adds none): the few points after it cannot tell a slope yet, so
             # the one fitted before it is their prior.
@@ -736,7 +764,8 @@ class Stamper:
         """
         if self.clock is None:
             raise ValueError('this stream stamps receive times: it has no device clock')
-        if not isinstance(state, dict) or type(state.get('last_stamp')) is not int \
+        last = state.get('last_stamp') if isinstance(state, dict) else None
+        if type(last) is not int or not _NEVER <= last < _BIG_NS \
                 or not isinstance(state.get('clock'), dict):
             raise ValueError('not a device clock state')
         self.clock.restore(state['clock'])

@@ -231,7 +231,7 @@ class ImuBridgeNode(ManagedNode):
             return
         try:
             clocks.save(states, time.time_ns())
-        except OSError as exc:
+        except Exception as exc:    # noqa: B902 -- the executor's timer, or release(): go on
             self.get_logger().warning(f'could not write device_time.state_file: {exc}',
                                       throttle_duration_sec=60.0)
         self._saved_clocks = states

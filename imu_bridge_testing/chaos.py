@@ -113,9 +113,10 @@ class Board:
     """
     An ESP32 at 100 Hz over MQTT QoS 1, with its device time, on a thread of its own.
 
-    Like firmware with a sample buffer, it keeps what it samples while the broker is away and
-    sends it when the broker is back. Its record: when each sample was taken (:attr:`true_ns`)
-    and which ones the broker acknowledged (:attr:`acked`, handed over for good).
+    paho keeps what is published while the broker is away and sends it when the broker is back
+    (1.6 and 2.x: ``MQTT_ERR_NO_CONN``, queued), as firmware with a sample buffer would. Its
+    record: when each sample was taken (:attr:`true_ns`) and which ones the broker acknowledged
+    (:attr:`acked`, handed over for good).
     """
 
     def __init__(self, port: int, topic: str = 'esp32/imu') -> None:
@@ -129,7 +130,6 @@ class Board:
         self._mids: Dict[int, int] = {}
         self._early: set = set()
         self._lock = threading.Lock()
-        self._waiting: List[Tuple[int, bytes]] = []     # sampled while the broker was away
         self._boot_ns = time.monotonic_ns() - 5_000_000_000
         self._stop = threading.Event()
         self.client.connect('127.0.0.1', port, keepalive=20)
@@ -144,21 +144,9 @@ class Board:
         with self._lock:
             seq = self._mids.pop(mid, None)
             if seq is None:
-                self._early.add(mid)     # acknowledged before _send learnt its mid
+                self._early.add(mid)     # acknowledged before _run learnt its mid
             else:
                 self.acked.add(seq)
-
-    def _send(self, seq: int, payload: bytes) -> bool:
-        info = self.client.publish(self.topic, payload, qos=1)
-        if info.rc != 0:
-            return False
-        with self._lock:
-            if info.mid in self._early:
-                self._early.discard(info.mid)
-                self.acked.add(seq)
-            else:
-                self._mids[info.mid] = seq
-        return True
 
     def _run(self) -> None:
         i = 0
@@ -166,23 +154,21 @@ class Board:
         while not self._stop.is_set():
             self.true_ns[i] = time.time_ns()
             t_us = (time.monotonic_ns() - self._boot_ns) // 1000
-            self._waiting.append((i, b'{"accel":{"x":%d,"y":0,"z":9.81},"gyro":{"x":0,'
-                                     b'"y":0,"z":0},"t":%d}' % (i, t_us)))
-            if self.client.is_connected():
-                while self._waiting and self._send(*self._waiting[0]):
-                    self._waiting.pop(0)
+            info = self.client.publish(self.topic, b'{"accel":{"x":%d,"y":0,"z":9.81},'
+                                       b'"gyro":{"x":0,"y":0,"z":0},"t":%d}' % (i, t_us), qos=1)
+            with self._lock:
+                if info.mid in self._early:
+                    self._early.discard(info.mid)
+                    self.acked.add(i)
+                else:
+                    self._mids[info.mid] = i
             i += 1
             next_s += PERIOD_S
             self._stop.wait(max(0.0, next_s - time.monotonic()))
 
     def drain(self, timeout: float = 30.0) -> bool:
-        """Send what still waits and return once every sample is acknowledged (or timeout)."""
-        def done() -> bool:
-            if self._waiting and self.client.is_connected():
-                while self._waiting and self._send(*self._waiting[0]):
-                    self._waiting.pop(0)
-            return not self._waiting and len(self.acked) == len(self.true_ns)
-        return wait_until(done, timeout, 0.05)
+        """Return once the broker acknowledged every sample (or at ``timeout``)."""
+        return wait_until(lambda: len(self.acked) == len(self.true_ns), timeout, 0.05)
 
     def stop(self) -> None:
         self._stop.set()

@@ -193,7 +193,9 @@ def test_the_file_carries_a_clock_to_the_next_bridge(tmp_path):
     path = str(tmp_path / 'clocks.json')
     first, state = kept()
     now = state['last_sample_ns'] + 10 ** 9
-    ClockFile(path, ADDRESS, 60.0, now).save({'': state}, now)
+    written = ClockFile(path, ADDRESS, 60.0, now)
+    written.save({'': state}, now)
+    written.close()                     # the bridge ends
     assert sorted(os.listdir(tmp_path)) == ['clocks.json', 'clocks.json.marks'], \
         'no temporary file left behind'
     clocks = ClockFile(path, ADDRESS, 60.0, now + 10 ** 9)
@@ -202,14 +204,19 @@ def test_the_file_carries_a_clock_to_the_next_bridge(tmp_path):
     assert 'continued the device clock of ' + ADDRESS in clocks.restore('', second, now)
     follow = board(3500)[3000:]
     assert run(second, follow) == run(first, follow)
+    with pytest.raises(OSError, match='in use by another bridge'):
+        ClockFile(path, ADDRESS, 60.0, now)
+    clocks.close()
+    clocks.close()                      # idempotent
 
 
 def test_fleet_devices_have_their_own_entries_and_quiet_ones_are_kept(tmp_path):
     path = str(tmp_path / 'clocks.json')
     _, state = kept()
     now = state['last_sample_ns'] + 10 ** 9
-    ClockFile(path, ADDRESS, 60.0, now).save({'imu01': state, 'imu02': state, 'imu03': None},
-                                             now)
+    written = ClockFile(path, ADDRESS, 60.0, now)
+    written.save({'imu01': state, 'imu02': state, 'imu03': None}, now)
+    written.close()
     clocks = ClockFile(path, ADDRESS, 60.0, now)
     assert 'continued' in clocks.restore('imu01', stamper(), now)
     assert 'no device clock of ' + ADDRESS + ' imu03' in clocks.restore('imu03', stamper(), now)
@@ -217,6 +224,7 @@ def test_fleet_devices_have_their_own_entries_and_quiet_ones_are_kept(tmp_path):
     assert sorted(load(path, now)[0]) == [f'{ADDRESS} imu01', f'{ADDRESS} imu02']
     clocks.save({}, now + 61 * 10 ** 9)     # stale entries are not carried on
     assert load(path, now + 61 * 10 ** 9)[0] == {}
+    clocks.close()
 
 
 @pytest.mark.parametrize('content, reason', [
@@ -236,6 +244,7 @@ def test_a_file_that_cannot_be_trusted_is_ignored_with_its_reason(tmp_path, cont
     clocks = ClockFile(str(path), ADDRESS, 60.0, HOST0_NS)
     assert reason in clocks.summary
     assert 'starts anew' in clocks.restore('', stamper(), HOST0_NS)
+    clocks.close()
 
 
 def test_stale_foreign_and_mismatched_entries_are_ignored(tmp_path):
@@ -245,10 +254,13 @@ def test_stale_foreign_and_mismatched_entries_are_ignored(tmp_path):
     save(path, {ADDRESS: state, 'serial /dev/ttyUSB0': state}, last)
     stale = ClockFile(path, ADDRESS, 60.0, last + 61 * 10 ** 9)
     assert 'stale' in stale.restore('', stamper(), last + 61 * 10 ** 9)
+    stale.close()
     other = ClockFile(path, 'serial /dev/ttyUSB1', 60.0, last)
     assert 'no device clock of serial /dev/ttyUSB1' in other.restore('', stamper(), last)
+    other.close()
     units = ClockFile(path, ADDRESS, 60.0, last)
     assert 'device_time.units' in units.restore('', stamper('ms'), last)
+    units.close()
     fresh = stamper('ms')
     assert fresh.state() is None, 'an ignored entry leaves the clock untouched'
 
@@ -263,8 +275,9 @@ def test_a_write_that_fails_leaves_the_old_file(tmp_path):
     with pytest.raises(OSError):        # a directory that cannot be: under a file
         save(str(path / 'clocks.json'), {ADDRESS: state}, 2)
     assert path.read_bytes() == before and os.listdir(tmp_path) == ['clocks.json']
-    save(str(tmp_path / 'new' / 'clocks.json'), {ADDRESS: state}, 2)
-    assert load(str(tmp_path / 'new' / 'clocks.json'), 2)[0] == {ADDRESS: state}
+    later = state['last_sample_ns'] + 1
+    save(str(tmp_path / 'new' / 'clocks.json'), {ADDRESS: state}, later)
+    assert load(str(tmp_path / 'new' / 'clocks.json'), later)[0] == {ADDRESS: state}
 
 
 # -- the marks --------------------------------------------------------------------------------
@@ -304,9 +317,12 @@ def test_marks_keep_a_slot_per_device_and_survive_reopening(tmp_path):
     path = str(tmp_path / 'marks')
     marks = Marks(path, 3)
     slots = [marks.slot(k) for k in ('a', 'b', 'c')]
-    assert len(set(slots)) == 3 and marks.slot('d') is None and marks.slot('b') == slots[1]
+    assert len(set(slots)) == 3 and marks.slot('b') == slots[1]
+    assert marks.slot('d', set(slots)) is None, 'every slot in use'
     assert marks.mark(slots[0]) is None
     marks.setter(slots[2])(2 ** 64 - 2)
+    assert marks.slot('d', {slots[1], slots[2]}) == slots[0], "a device gone: 'a' gives way"
+    assert marks.mark(slots[0]) is None
     marks.close()
     reopened = Marks(path, 3)
     assert reopened.slot('c') == slots[2] and reopened.mark(slots[2]) == 2 ** 64 - 2
@@ -323,3 +339,51 @@ def test_a_mark_of_another_epoch_is_not_taken():
     assert not clock.published_through(last + 61 * 10 ** 6)   # beyond a window: a reboot's
     assert clock.published_through(last + 10 ** 4)
     assert not stamper().clock.published_through(5)           # no epoch yet
+
+
+@pytest.mark.parametrize('text', ['NaN', '1e999', '-Infinity'])
+def test_a_number_json_allows_but_a_state_cannot_hold_is_refused(tmp_path, text):
+    _, state = kept()
+    path = tmp_path / 'clocks.json'
+    document = json.dumps({'format': FORMAT, 'version': VERSION,
+                           'saved_ns': state['last_sample_ns'], 'devices': {ADDRESS: state}})
+    path.write_text(document.replace(repr(state['clock']['a']), text, 1))
+    clocks = ClockFile(str(path), ADDRESS, 60.0, state['last_sample_ns'])
+    said = clocks.summary + clocks.restore('', stamper(), state['last_sample_ns'])
+    assert 'unreadable' in said or 'not a device clock state' in said, said
+    clocks.save({}, state['last_sample_ns'])     # what was refused is not written again
+    assert load(str(path), state['last_sample_ns'])[0] == {}
+    clocks.close()
+
+
+@pytest.mark.parametrize('key, value', [('a', 1e300), ('h_last', -1.0), ('origin_ns', 1 << 70),
+                                        ('typical_share', 2.0), ('bx', 1e9),
+                                        ('late_since', 'soon')])
+def test_restore_refuses_values_out_of_range(key, value):
+    _, state = kept()
+    broken = {**state, 'clock': {**state['clock'], key: value}}
+    with pytest.raises(ValueError, match='not a device clock state'):
+        stamper().restore(broken)
+
+
+@pytest.mark.parametrize('batch', [30, 60])
+def test_batches_longer_than_a_quarter_of_max_jump_still_feed_the_line(batch):
+    """
+    Keep fitting from batches whose older samples look late by the batch's own span.
+
+    A batch of 30 samples at 100 Hz spans 0.29 s, more than max_jump_s / 4: its oldest
+    samples are 'late' and its newest are not, in every message. That is no backlog: the
+    window must keep its points (it starved once: unfitted, 45 ms off after 10 minutes).
+    """
+    rng = random.Random(batch)
+    s = stamper()
+    skew = -80e-6
+    errors = []
+    for k in range(0, 60_000, batch):                 # 10 minutes at 100 Hz
+        times = [int((5 + i * PERIOD_S) * 1e6) for i in range(k, k + batch)]
+        true_last = HOST0_NS + int((k + batch - 1) * PERIOD_S / (1 + skew) * 1e9)
+        receive = true_last + int(rng.expovariate(1 / 0.002) * 1e9)
+        stamps = s.stamps(times, receive)
+        errors.append(stamps[-1] - true_last)
+    assert s.clock._fitted and abs(s.skew_ppm + 80) < 5, s.skew_ppm
+    assert max(abs(e) for e in errors[len(errors) // 2:]) < 5e6

@@ -268,7 +268,7 @@ def test_a_restarted_bridge_stamps_the_replayed_backlog_with_its_true_time(
     try:
         feeder.start()
         assert wait_until(lambda: len(sub) > 0, 30), bridges[0].output
-        time.sleep(4.5)                                  # the state is written every 2 s
+        time.sleep(4.5)                                  # the state is written every second
         bridges[0].kill()
         killed_ns = time.time_ns()
         time.sleep(3.0)
