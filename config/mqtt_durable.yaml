@@ -1,6 +1,6 @@
 # imu_bridge over MQTT, durable: what the board handed to the broker waits there while the bridge
 # is away, and what the bridge published waits in it while the writer is away. Use with
-# config/db_writer_durable.yaml, and a broker with persistence (README: "Nothing lost on the way").
+# config/db_writer_durable.yaml, and a broker with persistence (docs/durable.md).
 # ros2 run imu_bridge lifecycle_node --ros-args --params-file config/mqtt_durable.yaml
 /**:
   ros__parameters:
