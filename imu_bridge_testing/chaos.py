@@ -166,6 +166,23 @@ class Board:
             next_s += PERIOD_S
             self._stop.wait(max(0.0, next_s - time.monotonic()))
 
+    def probe(self, stored: Callable[[], int], timeout: float = 30.0) -> None:
+        """
+        Send probes (``accel.x`` -1) until one is stored: the whole chain is up.
+
+        "active" does not mean subscribed (paho connects in the background, and a fresh
+        session's SUBSCRIBE may come after the first sample, which the broker then drops),
+        nor a writer matched: the record starts after this.
+        """
+        deadline = time.monotonic() + timeout
+        while not stored():
+            if time.monotonic() > deadline:
+                raise AssertionError(f'no probe stored within {timeout:g} s')
+            t_us = (time.monotonic_ns() - self._boot_ns) // 1000
+            self.client.publish(self.topic, b'{"accel":{"x":-1,"y":0,"z":9.81},"t":%d}' % t_us,
+                                qos=1)
+            time.sleep(0.05)
+
     def drain(self, timeout: float = 30.0) -> bool:
         """Return once the broker acknowledged every sample (or at ``timeout``)."""
         return wait_until(lambda: len(self.acked) == len(self.true_ns), timeout, 0.05)
@@ -271,6 +288,11 @@ def run(env: dict, workdir: Path, database_url: str, rows: Callable[[str], list]
         bridge = chain.start_bridge()
         assert _active(writer) and _active(bridge), chain.logs()
         board = Board(chain.broker.port)
+
+        def probes() -> int:
+            found = rows('SELECT count(*) FROM imu WHERE ax < 0')
+            return found[0][0] if found else 0
+        board.probe(probes)
         board.start()
         for event in plan.events:
             time.sleep(plan.gap_s)

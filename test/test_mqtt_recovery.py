@@ -21,6 +21,7 @@ fails when nothing comes for :data:`HANG_S`: a hang, not a slow machine. The nod
 along, says once that the broker is gone, and resubscribes by itself (subscribe on connect).
 """
 
+import json
 import re
 import threading
 import time
@@ -230,6 +231,15 @@ def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker, tmp
             bridge.end()
 
 
+def kept_seconds(path) -> float:
+    """Return how many seconds of its epoch the clock in the state file at ``path`` holds."""
+    try:
+        devices = json.loads(path.read_text())['devices']
+    except (OSError, ValueError, KeyError):
+        return 0.0
+    return max((entry['clock']['h_last'] for entry in devices.values()), default=0.0)
+
+
 @pytest.mark.parametrize('kept', [True, False], ids=['state_file', 'no_state_file'])
 def test_a_restarted_bridge_stamps_the_replayed_backlog_with_its_true_time(
         ros, broker, tmp_path, kept):
@@ -268,7 +278,9 @@ def test_a_restarted_bridge_stamps_the_replayed_backlog_with_its_true_time(
     try:
         feeder.start()
         assert wait_until(lambda: len(sub) > 0, 30), bridges[0].output
-        time.sleep(4.5)                                  # the state is written every second
+        time.sleep(2.0)                                  # a stream of a few seconds
+        if kept:                                         # ... whose clock is in the file
+            assert wait_until(lambda: kept_seconds(state_file) >= 2.0, 20), bridges[0].output
         bridges[0].kill()
         killed_ns = time.time_ns()
         time.sleep(3.0)
