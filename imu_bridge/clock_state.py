@@ -274,7 +274,7 @@ class ClockFile:
         fleet device that has not spoken since, a board not read yet).
         :raises OSError: as :func:`save`.
         """
-        entries = {k: v for k, v in self._read.items()
+        entries = {k: v for k, v in dict(self._read).items()     # a fleet restores meanwhile
                    if now_ns - v['last_sample_ns'] <= self.window_ns}
         entries.update((self.key(d), v) for d, v in states.items() if v is not None)
         save(self.path, entries, now_ns)

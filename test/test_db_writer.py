@@ -30,6 +30,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from harness import BridgeProcess, error_lines, MqttPublisher, reading_line, stamp_ns, wait_until
 from hypothesis import given, settings, strategies as st
 from imu_bridge.imu_rows import imu_row, temperature_row
+from imu_bridge_testing.chaos import sqlite_rows
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -56,13 +57,7 @@ class Database:
 
     def rows(self, sql: str) -> list:
         if self.kind == 'sqlite':
-            if not self.path.exists():
-                return []
-            with sqlite3.connect(f'file:{self.path}?mode=ro', uri=True) as db:
-                try:
-                    return db.execute(sql).fetchall()
-                except sqlite3.OperationalError:
-                    return []           # no schema yet
+            return sqlite_rows(self.path)(sql)
         return self.server.rows(sql, self.name)
 
     def count(self, where: str = 'ax >= 0') -> int:
