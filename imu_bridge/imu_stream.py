@@ -97,6 +97,7 @@ class ImuStream:
         # The clock's state, taken on the reader thread every second for a state file.
         self.clock_state: Optional[dict] = None
         self._state_due_ns = float('inf')
+        self._state_taken_ns = float('-inf')
         self._mark: Optional[Callable[[int], None]] = None
         # Set and cleared by the executor thread, read once per message by the reader thread.
         self.calibration = None
@@ -112,7 +113,9 @@ class ImuStream:
                               f'{self._depth}: a reliable subscriber may miss samples of '
                               'a batch; set qos.depth to at least the batch size')
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
-        if receive_ns >= self._state_due_ns:   # every second, while the clock is kept
+        # Every second while the clock is kept, and at once after the host clock went back.
+        if receive_ns >= self._state_due_ns or receive_ns < self._state_taken_ns:
+            self._state_taken_ns = receive_ns
             self._state_due_ns = receive_ns + STATE_EVERY_NS
             state = stamper.state()
             if state is not None and state['clock']['h_last'] >= STATE_AFTER_S:

@@ -24,6 +24,7 @@ resynchronised, not continued; a file that cannot be trusted is ignored with a r
 """
 
 import json
+import logging
 import os
 import random
 
@@ -387,3 +388,32 @@ def test_batches_longer_than_a_quarter_of_max_jump_still_feed_the_line(batch):
         errors.append(stamps[-1] - true_last)
     assert s.clock._fitted and abs(s.skew_ppm + 80) < 5, s.skew_ppm
     assert max(abs(e) for e in errors[len(errors) // 2:]) < 5e6
+
+
+def test_the_stream_takes_the_state_every_second_and_when_the_host_clock_goes_back():
+    from imu_bridge.imu_parser import ImuReading
+    from imu_bridge.imu_stream import ImuStream, STATE_EVERY_NS
+    from imu_bridge.messages import ImuMessageBuilder
+
+    class Publisher:
+        def publish(self, data) -> None:
+            pass
+
+    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper(),
+                       logging.getLogger('test_clock_state'))
+    stream.keep_clock_state()
+    taken = []
+
+    def feed(start_s: float, seconds: float, host_ns: int) -> None:
+        for i in range(int(seconds / PERIOD_S)):
+            reading = ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), None,
+                                 int((start_s + i * PERIOD_S) * 1e6))
+            before = stream.clock_state
+            stream.publish([reading], host_ns + int(i * PERIOD_S * 1e9))
+            if stream.clock_state is not before:
+                taken.append(stream.clock_state['clock']['h_last'])
+    feed(5.0, 3.0, HOST0_NS)
+    assert len(taken) == 2, taken                      # at 1 s and 2 s (0 s: too young)
+    # The host steps back 10 s: a state within the next 1.5 s, not 10 s later.
+    feed(8.0, 1.5, HOST0_NS + 3 * 10**9 - 10 * STATE_EVERY_NS)
+    assert len(taken) == 3, 'no state taken after the host clock went back'
