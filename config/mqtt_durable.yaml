@@ -19,3 +19,5 @@
     qos:
       durability: transient_local # the last qos.depth messages wait for a writer that restarts
       depth: 6000                 # 60 s at 100 Hz, about 3 MB per topic
+      wait_for_subscriber: true   # read once the writer hears imu_data: a bridge killed before
+                                  # that has taken nothing from the broker

@@ -256,6 +256,21 @@ def clock_state_file(p: Getter) -> Optional[str]:
     return os.path.expanduser(path)
 
 
+def waits_for_subscriber(p: Getter, config: InterfaceConfig) -> bool:
+    """
+    Return ``qos.wait_for_subscriber``: whether activate reads only once imu_data is heard.
+
+    :raises ConfigError: in fleet mode, whose publishers appear with their devices.
+    """
+    if not p('qos.wait_for_subscriber'):
+        return False
+    if config.fleet:
+        raise ConfigError('qos.wait_for_subscriber needs a single device: in fleet mode '
+                          f'(mqtt.topic {config.mqtt.topic}) the publishers appear with their '
+                          'devices, after reading began')
+    return True
+
+
 def clock_address(config: InterfaceConfig) -> str:
     """Return where the devices whose clocks a state file keeps are read from."""
     if config.transport == 'serial':

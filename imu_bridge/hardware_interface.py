@@ -185,11 +185,16 @@ class HardwareInterface:
         self._link.start()
 
     def stop(self) -> None:
-        """Stop delivering readings; when this returns no sink call is running or will run."""
-        with self._gate:
-            self._dispatching = False
+        """
+        Stop delivering readings; when this returns no sink call is running or will run.
+
+        The link stops first, so that what it hands on until then is published (an MQTT
+        message it acknowledges after that), and the gate then waits out a publish under way.
+        """
         if self._link is not None:
             self._link.stop()
+        with self._gate:
+            self._dispatching = False
 
     def close(self) -> None:
         """Release the device or the broker connection (cleanup, shutdown); safe in any state."""
@@ -339,27 +344,29 @@ class HardwareInterface:
                               f'{errors[kind]} so far')
 
     def publish_imu_data(self, readings: Sequence[ImuReading], stamp_ns: int,
-                         topic: Optional[str] = None, refused: Sequence[str] = ()) -> None:
-        """Hand one message to the sink, unless reading has been stopped."""
+                         topic: Optional[str] = None, refused: Sequence[str] = ()) -> bool:
+        """Hand one message to the sink, unless reading has been stopped (then: False)."""
         with self._gate:
-            if self._dispatching:
-                if topic is None:
-                    self._sink(readings, stamp_ns)
-                else:
-                    self._sink(readings, stamp_ns, topic, refused)
+            if not self._dispatching:
+                return False
+            if topic is None:
+                self._sink(readings, stamp_ns)
+            else:
+                self._sink(readings, stamp_ns, topic, refused)
+            return True
 
-    def _on_line(self, data: bytes, stamp_ns: int, topic: Optional[str] = None) -> None:
+    def _on_line(self, data: bytes, stamp_ns: int, topic: Optional[str] = None) -> bool:
+        """Count, parse and publish one message; False if reading stopped before it went in."""
         counters = self.counters
         counters.received += 1
         counters.last_stamp_ns = stamp_ns
         message, refused = self._parse(data)
         readings = message.readings if message is not None else ()
         if topic is not None:           # fleet: every message of a device, for its counts
-            self.publish_imu_data(readings, stamp_ns, topic, refused)
-        elif readings:
-            self.publish_imu_data(readings, stamp_ns)
+            return self.publish_imu_data(readings, stamp_ns, topic, refused)
+        return self.publish_imu_data(readings, stamp_ns) if readings else True
 
-    def _on_payload(self, data: bytes, stamp_ns: int, topic: str) -> None:
+    def _on_payload(self, data: bytes, stamp_ns: int, topic: str) -> bool:
         topic = topic if self.config.fleet else None
         if len(data) > self.config.max_line_bytes:
             self.counters.received += 1
@@ -369,8 +376,8 @@ class HardwareInterface:
             if self._throttle.ready('oversize'):
                 self._log.warning(f'dropped an MQTT payload of {len(data)} bytes '
                                   f'(max_line_bytes is {self.config.max_line_bytes})')
-            return
-        self._on_line(data, stamp_ns, topic)
+            return True
+        return self._on_line(data, stamp_ns, topic)
 
     def _closed(self, detail: str) -> None:
         # A deliberate close is news, not a warning.

@@ -33,7 +33,7 @@ from std_msgs.msg import String
 
 from .clock_state import ClockFile
 from .config import clock_address, clock_state_file, ConfigError, diagnostics_settings, \
-    interface_config, stream_config
+    interface_config, stream_config, waits_for_subscriber
 from .diagnostics import Health
 from .diagnostics_node import DiagnosticsManager
 from .errors import TransportError
@@ -47,6 +47,7 @@ from .process import run_node
 
 NODE_NAME = 'hardware_interface'
 CLOCK_SAVE_PERIOD_S = 1.0        # how often a kept device clock is written to its state file
+SUBSCRIBER_POLL_S = 0.05         # qos.wait_for_subscriber: how often imu_data's matches are asked
 
 
 class ImuBridgeNode(ManagedNode):
@@ -63,6 +64,8 @@ class ImuBridgeNode(ManagedNode):
         self._diagnostics: Optional[DiagnosticsManager] = None
         self._clocks: Optional[ClockFile] = None       # device_time.state_file, if kept
         self._saved_clocks: dict = {}
+        self._wait_for_subscriber = False    # qos.wait_for_subscriber, read at configure
+        self._waiting = None                 # the timer that starts reading once heard
         self._state = 'unconfigured'
         self._published_before = 0           # by the streams of earlier configures
         super().__init__(node_name, **kwargs)
@@ -91,6 +94,7 @@ class ImuBridgeNode(ManagedNode):
                 raise ConfigError('; '.join(self._refused.values()))
             config = interface_config(p)
             qos = qos_profile(p)
+            self._wait_for_subscriber = waits_for_subscriber(p, config)
             path = clock_state_file(p)
             if path is not None:
                 self._clocks = ClockFile(
@@ -127,7 +131,7 @@ class ImuBridgeNode(ManagedNode):
                 self._gyro_bias = GyroBiasManager(self, self._stream)
             self._diagnostics = DiagnosticsManager(
                 self, diagnostics_settings(p), self._hw, self._stream, self._fleet,
-                self._gyro_bias, lambda: self.published, lambda: self._state)
+                self._gyro_bias, lambda: self.published, self._state_label)
         except Exception as exc:    # noqa: B902 -- report every failure, leave nothing open
             self.get_logger().error(f'configure failed: {exc}')
             self._released('cleaning up after the failed configure')
@@ -142,9 +146,13 @@ class ImuBridgeNode(ManagedNode):
         try:
             if self._fleet is not None:
                 self._fleet.activated(time.time_ns())
-            self._hw.start()
+            if self._wait_for_subscriber and not self._imu_pub.get_subscription_count():
+                self._waiting = self.create_timer(SUBSCRIBER_POLL_S, self._start_when_heard)
+            else:
+                self._hw.start()
         except Exception as exc:    # noqa: B902
             self.get_logger().error(f'activate failed: {exc}')
+            self._stop_waiting()
             self._hw.stop()
             super().on_deactivate(state)
             return FAILURE
@@ -154,14 +162,41 @@ class ImuBridgeNode(ManagedNode):
         self._diagnostics.activated()
         topic = self._imu_pub.topic_name if self._imu_pub is not None else \
             f'<device>/imu_data for {self._hw.config.mqtt.topic}'
-        self.get_logger().info(f'active: publishing {topic}')
+        waiting = ', reading once a subscriber is matched (qos.wait_for_subscriber)' \
+            if self._waiting is not None else ''
+        self.get_logger().info(f'active: publishing {topic}{waiting}')
         return result
+
+    def _start_when_heard(self) -> None:
+        """Start reading once imu_data has a subscriber (the executor's timer, while active)."""
+        if self._waiting is None or not self._imu_pub.get_subscription_count():
+            return
+        try:
+            self._hw.start()
+        except Exception as exc:    # noqa: B902 -- the executor's timer: try again next tick
+            self.get_logger().error(f'could not start reading: {exc}', throttle_duration_sec=5.0)
+            return
+        self._stop_waiting()
+        self.get_logger().info(f'a subscriber on {self._imu_pub.topic_name}: reading '
+                               f'{self._hw.config.address}')
+
+    def _state_label(self) -> str:
+        """Return the lifecycle state for diagnostics, and whether activate still waits."""
+        if self._waiting is not None:
+            return f'{self._state} (waiting for a subscriber: qos.wait_for_subscriber)'
+        return self._state
+
+    def _stop_waiting(self) -> None:
+        timer, self._waiting = self._waiting, None
+        if timer is not None:
+            self.destroy_timer(timer)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop reading; no message is published once this returns."""
         try:
             if self._gyro_bias is not None:
                 self._gyro_bias.on_deactivate()
+            self._stop_waiting()
             self._hw.stop()
             self._save_clocks(final=True)
         except Exception as exc:    # noqa: B902
@@ -188,6 +223,7 @@ class ImuBridgeNode(ManagedNode):
 
     def release(self) -> None:
         """Stop and close whatever is open, and destroy the publishers; safe in any state."""
+        self._stop_waiting()
         hw, self._hw = self._hw, None
         if hw is not None:
             try:

@@ -22,10 +22,15 @@ network thread reconnects with a backoff, and the subscription is renewed in ``o
 it survives a broker restart and a clean session.
 
 A session that is not clean (``clean_session: false``) outlives the bridge at the broker: its
-subscription stays, and what the board sends meanwhile is queued for it. The next bridge gets
-that backlog right after it connects, at configure, before it reads; those messages are held
-(up to :data:`BACKLOG_LIMIT`) and handed on first at the first start, in order, instead of
-being dropped (and acknowledged) as a message that comes while not reading is.
+subscription stays, and what the board sends meanwhile is queued for it. Such a session subscribes
+as it connects, at configure, so that the broker keeps what comes from then on, and is never
+unsubscribed (a deactivate or a clean stop keeps it, so a planned restart loses nothing either),
+and a QoS 1 message is acknowledged only once it was handed on (paho's ``manual_ack``; paho 1.6,
+which has none, acknowledges as ``on_message`` returns, so :class:`_ManualAck16` adds it). What
+the broker sends while the bridge does not read (the resumed backlog at configure, or messages
+after a deactivate) is held unacknowledged, up to the broker's in-flight window, and handed on
+first, in order, at the next start; a bridge that dies first leaves it at the broker, which
+sends it again to the next one.
 """
 
 from dataclasses import dataclass
@@ -44,9 +49,10 @@ from .errors import TransportError
 from .threads import name_this_thread
 from .transport import CLOSED, OPEN, STARTED
 
-BACKLOG_LIMIT = 100_000     # messages of a resumed session held until the first start
+BACKLOG_LIMIT = 100_000     # messages of a session that is not clean held while not reading
 
-PayloadSink = Callable[[bytes, int, str], None]     # payload, receive ns, topic
+# payload, receive ns, topic; returns False when it did not take the message (not reading)
+PayloadSink = Callable[[bytes, int, str], Optional[bool]]
 LinkSink = Callable[[bool, str], None]
 
 try:                                      # paho-mqtt >= 2.0
@@ -60,32 +66,54 @@ PAHO_MAJOR = 1 if CallbackAPIVersion is None else 2
 PROTOCOLS = {'3.1.1': mqtt.MQTTv311, '5': mqtt.MQTTv5}
 
 
-def new_client(client_id: str, clean_session: bool = True,
-               protocol: str = '3.1.1') -> mqtt.Client:
+class _ManualAck16(mqtt.Client):
+    """
+    paho-mqtt 1.6 with the ``manual_ack`` of 2.x: a QoS 1 message is acknowledged by :meth:`ack`.
+
+    1.6 sends the PUBACK as soon as ``on_message`` returns (``_handle_publish``, the one caller
+    of ``_send_puback``); 1.6.1 is the last 1.x release, so that private name stays as it is.
+    """
+
+    def _send_puback(self, mid):
+        return mqtt.MQTT_ERR_SUCCESS
+
+    def ack(self, mid: int, qos: int):
+        """Acknowledge the QoS 1 message ``mid``, as 2.x's ``Client.ack``."""
+        return super()._send_puback(mid) if qos == 1 else mqtt.MQTT_ERR_SUCCESS
+
+
+def new_client(client_id: str, clean_session: bool = True, protocol: str = '3.1.1',
+               manual_ack: bool = False) -> mqtt.Client:
     """
     Return an MQTT client with the 2.x callback signatures under 2.x, as 1.6 has.
 
-    MQTT 5 has no clean session flag on the client: it is ``clean_start`` at connect.
+    MQTT 5 has no clean session flag on the client: it is ``clean_start`` at connect. With
+    ``manual_ack`` a QoS 1 message is acknowledged only by ``client.ack(mid, qos)``, in 1.6 too.
     """
     kwargs = {'client_id': client_id, 'protocol': PROTOCOLS[protocol]}
     if protocol != '5':
         kwargs['clean_session'] = clean_session
     if CallbackAPIVersion is not None:
-        return mqtt.Client(CallbackAPIVersion.VERSION2, **kwargs)
-    return mqtt.Client(**kwargs)
+        return mqtt.Client(CallbackAPIVersion.VERSION2, manual_ack=manual_ack, **kwargs)
+    return _ManualAck16(**kwargs) if manual_ack else mqtt.Client(**kwargs)
 
 
-def connect_properties(max_packet_bytes: int):
+def connect_properties(max_packet_bytes: int, session_kept: bool = False):
     """
-    Return MQTT 5 CONNECT properties that announce the largest packet this client accepts.
+    Return MQTT 5 CONNECT properties: the largest packet we accept, and whether the session stays.
 
     A broker must not send a larger packet to the client (MQTT 5.0, 3.1.2.11.4): it drops the
-    message for this client, so paho never reads its payload into memory.
+    message for this client, so paho never reads its payload into memory. An MQTT 5 session
+    ends with its connection unless it has a session expiry interval (3.1.2.11.2): a session
+    that is kept gets 0xFFFFFFFF, "never", as a 3.1.1 session that is not clean.
     """
     from paho.mqtt.packettypes import PacketTypes
     from paho.mqtt.properties import Properties
     properties = Properties(PacketTypes.CONNECT)
-    properties.MaximumPacketSize = max_packet_bytes
+    if max_packet_bytes:
+        properties.MaximumPacketSize = max_packet_bytes
+    if session_kept:
+        properties.SessionExpiryInterval = 0xFFFFFFFF
     return properties
 
 
@@ -126,6 +154,13 @@ class MqttSettings:
 def unique_client_id() -> str:
     """Return a client id unique to this process and call, so two bridges never collide."""
     return f'imu_bridge-{socket.gethostname()[:16]}-{os.getpid()}-{uuid.uuid4().hex[:8]}'
+
+
+def _session_present(flags) -> bool:
+    """Return the CONNACK's session present flag: a dict in paho 1.6, ConnectFlags in 2.x."""
+    if isinstance(flags, dict):
+        return bool(flags.get('session present'))
+    return bool(getattr(flags, 'session_present', False))
 
 
 def _code(rc) -> int:
@@ -199,8 +234,10 @@ class MqttLink:
         self._first_error = ''                       # paho's first error line while connecting
         self._first_done = threading.Event()
         self._subscribed = False                     # dispatching wanted (active)
-        # A resumed session's messages before the first start; None: none are held. The lock
-        # keeps them before any live message (held ones go first, then dispatching begins).
+        self._kept = not settings.clean_session      # the broker keeps the session for us
+        self._manual_ack = settings.qos == 1         # acknowledged once handed on
+        # What a kept session brings while we do not read, unacknowledged; None: nothing is
+        # held. The lock keeps it before any live message (held ones go first, then live).
         self._backlog: Optional[list] = None
         self.backlog_dropped = 0
         self._dispatch = threading.Lock()
@@ -225,7 +262,7 @@ class MqttLink:
         context = self._tls_context() if s.tls_enabled else None
         if s.protocol not in PROTOCOLS:
             raise TransportError(f'unknown MQTT protocol {s.protocol!r}; use 3.1.1 or 5')
-        client = new_client(self.client_id, s.clean_session, s.protocol)
+        client = new_client(self.client_id, s.clean_session, s.protocol, self._manual_ack)
         if s.username:
             client.username_pw_set(s.username, s.password or None)
         if context is not None:
@@ -288,7 +325,7 @@ class MqttLink:
             self.configure()
         s = self.settings
         client = self._client
-        if not s.clean_session and not self._ever_connected:
+        if self._kept and not self._subscribed:
             self._backlog = []
         self._first_done.clear()
         self._first_result = None
@@ -299,8 +336,8 @@ class MqttLink:
             if s.protocol == '5':
                 client.connect(s.host, s.port, keepalive=s.keepalive,
                                clean_start=s.clean_session,
-                               properties=connect_properties(s.max_packet_bytes)
-                               if s.max_packet_bytes else None)
+                               properties=connect_properties(s.max_packet_bytes, self._kept)
+                               if s.max_packet_bytes or self._kept else None)
             else:
                 client.connect(s.host, s.port, keepalive=s.keepalive)
         except ssl.SSLCertVerificationError as exc:
@@ -326,20 +363,32 @@ class MqttLink:
         """Subscribe now and after every reconnect, and hand payloads to the sink."""
         with self._dispatch:
             held, self._backlog = self._backlog, None
-            for payload, stamp, topic in held or ():
-                self._deliver(payload, stamp, topic)
+            # Handed on as received now: the rest of the backlog, which the broker sends once
+            # these are acknowledged, comes after them, and a device clock must not take the
+            # time they waited here (while activate waited) for lateness that persists.
+            for payload, topic, mid, qos in held or ():
+                self._deliver(payload, time.time_ns(), topic)
+                self._ack(self._client, mid, qos)     # (a mid of a lost connection: None)
             if held:
-                self._log.info(f'{len(held)} messages of the resumed MQTT session, received '
-                               'before activate, handed on first')
+                self._log.info(f'{len(held)} messages of the kept MQTT session, received '
+                               'while not reading, handed on first')
             self._subscribed = True
-        if self._client is not None and self._connected.is_set():
-            self._quiet.clear()
+        if not self._kept and self._client is not None and self._connected.is_set():
+            self._quiet.clear()      # (a kept session subscribed as it connected)
             self._client.subscribe(self.settings.topic, self.settings.qos)
 
     def unsubscribe(self) -> None:
-        """Stop dispatching at once and drop the subscription; keep the connection."""
-        was, self._subscribed = self._subscribed, False
-        if was and self._client is not None and self._connected.is_set():
+        """
+        Stop dispatching at once; drop the subscription unless the session is kept.
+
+        A kept session's subscription stays: what arrives is held unacknowledged for the next
+        start, and after a close the broker queues it for the next bridge.
+        """
+        with self._dispatch:
+            was, self._subscribed = self._subscribed, False
+            if self._kept and self._backlog is None:
+                self._backlog = []
+        if was and not self._kept and self._client is not None and self._connected.is_set():
             self._client.unsubscribe(self.settings.topic)     # _quiet is set by its UNSUBACK
 
     def publish(self, topic: str, payload: bytes, qos: int = 0) -> None:
@@ -393,8 +442,10 @@ class MqttLink:
             return
         if self._connected.is_set():
             # Until the UNSUBACK, messages routed to us may sit unread in the socket: closing it
-            # then sends a TCP reset, which can reach the broker before our DISCONNECT does.
-            self._quiet.wait(1.0)
+            # then sends a TCP reset, which can reach the broker before our DISCONNECT does. A
+            # kept session is not unsubscribed: what was not acknowledged is sent again.
+            if not self._kept:
+                self._quiet.wait(1.0)
             self._gone.clear()
             client.disconnect()
             # paho's thread sends DISCONNECT; stopping it first would just drop the socket.
@@ -432,11 +483,14 @@ class MqttLink:
             return
         self._connected.set()
         self._refusal_told = False
+        if self._backlog and _session_present(flags):
+            with self._dispatch:      # the broker sends the unacknowledged ones again
+                self._backlog = [h for h in self._backlog or () if h[2] is not None or h[3] != 1]
         if self._ever_connected:
             self.reconnects += 1
         self._ever_connected = True
         self._first_done.set()
-        if self._subscribed:
+        if self._subscribed or self._kept:
             self._quiet.clear()
             client.subscribe(self.settings.topic, self.settings.qos)
         self._on_link(True, f'connected to MQTT broker {self.settings.address} as '
@@ -445,6 +499,11 @@ class MqttLink:
     def _on_disconnect(self, client, userdata, *args) -> None:
         was_up = self._connected.is_set()
         self._connected.clear()
+        with self._dispatch:          # their mids mean nothing on the next connection
+            if self._backlog and self._manual_ack:
+                self._backlog = [(payload, topic, None, qos) if qos == 1 else
+                                 (payload, topic, mid, qos)
+                                 for payload, topic, mid, qos in self._backlog]
         self._quiet.set()             # clean session: the subscription ended with the connection
         self._gone.set()
         if not self._first_done.is_set():
@@ -463,30 +522,40 @@ class MqttLink:
 
     def _on_message(self, client, userdata, message) -> None:
         stamp = time.time_ns()
-        if not self._subscribed:
-            with self._dispatch:
+        if not (self._subscribed and self._deliver(message.payload, stamp, message.topic)):
+            with self._dispatch:      # not reading, or it stopped as this one went in
                 if not self._subscribed:
-                    self._hold(message.payload, stamp, message.topic)
+                    self._hold(client, message)
                     return
-        self._deliver(message.payload, stamp, message.topic)
+            # Started meanwhile, after the held ones: now, as received now.
+            self._deliver(message.payload, time.time_ns(), message.topic)
+        self._ack(client, message.mid, message.qos)
 
-    def _hold(self, payload: bytes, stamp: int, topic: str) -> None:
+    def _hold(self, client, message) -> None:
         backlog = self._backlog
-        if backlog is None:
-            return                    # not reading, and no resumed session: dropped
-        if len(backlog) < BACKLOG_LIMIT:
-            backlog.append((payload, stamp, topic))
-            return
-        self.backlog_dropped += 1
-        if self.backlog_dropped == 1:
-            self._log.warning(f'the resumed MQTT session brought more than {BACKLOG_LIMIT} '
-                              'messages before activate; further ones are dropped')
+        if backlog is None:           # not reading, and the session is not kept: dropped
+            self._ack(client, message.mid, message.qos)
+        elif len(backlog) < BACKLOG_LIMIT:
+            backlog.append((message.payload, message.topic, message.mid, message.qos))
+        else:                         # QoS 1: not acknowledged, sent again on a reconnect
+            self.backlog_dropped += 1
+            if self.backlog_dropped == 1:
+                self._log.warning(f'the kept MQTT session brought more than {BACKLOG_LIMIT} '
+                                  'messages while not reading; further ones are not held '
+                                  '(QoS 1: the broker sends them again when the bridge '
+                                  'reconnects; QoS 0: lost)')
 
-    def _deliver(self, payload: bytes, stamp: int, topic: str) -> None:
+    def _ack(self, client, mid: Optional[int], qos: int) -> None:
+        if self._manual_ack and client is not None and mid is not None:
+            client.ack(mid, qos)
+
+    def _deliver(self, payload: bytes, stamp: int, topic: str) -> bool:
+        """Hand one message to the sink; return False if it did not take it (not reading)."""
         try:
-            self._on_payload(payload, stamp, topic)
+            return self._on_payload(payload, stamp, topic) is not False
         except Exception as exc:    # noqa: B902 -- an escaping exception kills paho's thread
             self._log.error(f'dropping MQTT message, handler failed: {exc!r}')
+            return True
 
     # -- what went wrong, in words a user can act on -----------------------------------------
     def _refusal(self, code: int, rc) -> str:

@@ -220,6 +220,10 @@ PARAMETERS: List[Spec] = [
     Spec('qos.depth', 10, 'History depth of the imu_data, temperature and mag publishers; with '
          'qos.durability transient_local, the outage it covers (e.g. 6000 for 60 s at 100 Hz).',
          int_range=(1, 1_000_000)),
+    Spec('qos.wait_for_subscriber', False, 'Activate starts reading once a subscriber (the '
+         'database writer, or any) is matched on imu_data, so that a bridge killed before anyone '
+         'heard it has taken nothing from a kept MQTT session (docs/durable.md). One device '
+         'only, not fleet mode.'),
     Spec('command_topic', 'imu_command', 'std_msgs/String topic whose text is sent to the device '
          '(a line on serial, a message on mqtt.command_topic).'),
     Spec('diagnostics.hardware_id', '', 'hardware_id in /diagnostics; empty: the transport and '
@@ -269,7 +273,10 @@ PARAMETERS: List[Spec] = [
          'published on; {device} becomes the device id (fleet default esp32/{device}/cmd).'),
     Spec('mqtt.qos', _MQ.qos, 'Subscription QoS.', int_range=(0, 2)),
     Spec('mqtt.keepalive', _MQ.keepalive, 'Keep-alive interval in seconds.', int_range=(1, 65535)),
-    Spec('mqtt.clean_session', _MQ.clean_session, 'Start a clean MQTT session on every connect.'),
+    Spec('mqtt.clean_session', _MQ.clean_session,
+         'Start a clean MQTT session on every connect. false: the broker keeps the session, '
+         'its subscription and QoS 1 messages while the bridge is away or inactive '
+         '(with a fixed client_id; docs/durable.md).'),
     Spec('mqtt.client_id', '', 'MQTT client id; empty means unique per process (a fixed id '
          'makes two bridges kick each other off the broker).'),
     Spec('mqtt.username', '', 'Broker user name; empty for anonymous.'),

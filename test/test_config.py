@@ -21,7 +21,7 @@ import sys
 from harness import defaults_getter, REPO
 from hypothesis import given, strategies as st
 from imu_bridge.config import (ConfigError, covariance, FLEET_COMMAND_TOPIC, interface_config,
-                               mqtt_protocol, parse_axes, stream_config)
+                               mqtt_protocol, parse_axes, stream_config, waits_for_subscriber)
 from imu_bridge.hardware_interface import InterfaceConfig
 from imu_bridge.imu_parser import Fields
 from imu_bridge.mqtt_link import MqttSettings
@@ -63,6 +63,15 @@ def test_fleet_topic_rules():
     assert interface_config(getter(mqtt__topic='esp32/+/imu')).fleet_level == -1   # serial
     with pytest.raises(ConfigError, match='more than one \\+ level'):
         interface_config(getter(transport='mqtt', mqtt__topic='+/+/imu'))
+
+
+def test_waiting_for_a_subscriber_needs_a_single_device():
+    one = getter(transport='mqtt', qos__wait_for_subscriber=True)
+    assert waits_for_subscriber(one, interface_config(one))
+    assert not waits_for_subscriber(getter(), interface_config(getter()))
+    fleet = getter(transport='mqtt', mqtt__topic='esp32/+/imu', qos__wait_for_subscriber=True)
+    with pytest.raises(ConfigError, match='qos.wait_for_subscriber needs a single device'):
+        waits_for_subscriber(fleet, interface_config(fleet))
 
 
 def test_password_file(tmp_path):

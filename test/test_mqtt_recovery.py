@@ -26,6 +26,7 @@ import re
 import threading
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from harness import (BridgeProcess, mqtt_params, MqttPublisher, probe_until_received,
                      reading_line, REPO, stamp_ns, wait_until)
 import pytest
@@ -226,6 +227,48 @@ def test_a_killed_bridge_resumes_its_session_and_misses_nothing(ros, broker, tmp
         sending.set()
         if feeder is not None:
             feeder.join()
+        board.close()
+        for bridge in bridges:
+            bridge.end()
+
+
+def test_a_bridge_that_waits_for_its_subscriber_takes_nothing_before_it_is_heard(
+        ros, broker, tmp_path):
+    """
+    qos.wait_for_subscriber (the durable profile): activate reads once imu_data is heard.
+
+    Until then the kept session's messages are held unacknowledged or stay queued at the
+    broker, so a bridge SIGKILLed before the writer matched it (DDS discovery takes seconds)
+    has taken nothing: the next bridge publishes all of it once a subscriber comes.
+    """
+    args = ['--params-file', str(REPO / 'config' / 'mqtt_durable.yaml'),
+            '-p', 'mqtt.host:=127.0.0.1', '-p', f'mqtt.port:={broker.port}',
+            '-p', 'mqtt.client_id:=waiting-bridge', '-p', 'autostart:=true',
+            '-p', f'device_time.state_file:={tmp_path / "clocks.json"}']
+    waiting = 'reading once a subscriber is matched (qos.wait_for_subscriber)'
+    bridges = [BridgeProcess(ros.env, *args)]
+    board = MqttPublisher(broker.port, qos=1)
+    try:
+        assert wait_until(lambda: waiting in bridges[0].output, 30), bridges[0].output
+        assert broker.wait_log(r'waiting-bridge 1 esp32/imu'), 'a kept session subscribes'
+        for i in range(30):
+            board.send(reading_line(i))
+        assert broker.wait_log(r'Sending PUBLISH to waiting-bridge')
+        time.sleep(0.5)                        # were it to acknowledge, it would have by now
+        assert 'PUBACK from waiting-bridge' not in broker.log(), bridges[0].output
+        bridges[0].kill()
+        bridges.append(BridgeProcess(ros.env, *args))
+        assert wait_until(lambda: waiting in bridges[1].output, 30), bridges[1].output
+        diagnostics = ros.subscribe(DiagnosticArray, '/diagnostics')
+        assert wait_until(lambda: any(
+            'waiting for a subscriber' in status.message
+            for array in diagnostics.messages for status in array.status), 10), 'diagnostics'
+        sub = ros.subscribe(Imu, 'imu_data', QoSProfile(
+            depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        assert wait_until(lambda: len(sub) >= 30, 30), (sub.values(), bridges[1].output)
+        assert sub.values() == [float(i) for i in range(30)]
+        assert 'a subscriber on /imu_data: reading' in bridges[1].output
+    finally:
         board.close()
         for bridge in bridges:
             bridge.end()

@@ -16,13 +16,16 @@
 
 import logging
 import threading
+import time
 
 from harness import MqttPublisher, reading_line, wait_until
 from imu_bridge.errors import TransportError
 from imu_bridge.framer import LineFramer
+from imu_bridge.hardware_interface import HardwareInterface, InterfaceConfig
 from imu_bridge.mqtt_link import MqttLink, MqttSettings
 from imu_bridge.serial_link import SerialLink
 from imu_bridge.transport import CLOSED, OPEN, STARTED, Transport
+from imu_bridge_testing.mosquitto import Mosquitto
 import pytest
 
 CONTRACT = [name for name in vars(Transport) if not name.startswith('_')] + ['reconnects']
@@ -141,35 +144,185 @@ def test_the_serial_reader_wakes_once_per_message_and_takes_bursts_whole(device)
         link.close()
 
 
-def test_a_resumed_mqtt_session_holds_its_backlog_until_the_first_start(broker):
+def kept_session(broker, client_id: str, **settings) -> MqttSettings:
+    """Return settings of a session the broker keeps, subscribed once by a link that died."""
+    settings = MqttSettings(host='127.0.0.1', port=broker.port, client_id=client_id,
+                            clean_session=False, **settings)
+    first = MqttLink(settings, *links([])[:2], logging.getLogger('test_transport'))
+    first.open()
+    first.start()
+    assert broker.wait_log(rf'{client_id} 1 esp32/imu')
+    first._drop_client()                     # dies: no UNSUBSCRIBE, no DISCONNECT
+    assert broker.wait_log(rf'Client {client_id} .*(closed its connection|disconnected)')
+    return settings
+
+
+def board_sends(broker, numbers) -> None:
+    board = MqttPublisher(broker.port)
+    try:
+        for i in numbers:
+            board.send(reading_line(i))
+    finally:
+        board.close()
+
+
+@pytest.mark.parametrize('protocol', ['3.1.1', '5'])
+def test_a_kept_session_holds_its_backlog_unacknowledged_until_the_first_start(broker, protocol):
     """
     A session that is not clean keeps its subscription at the broker when the bridge dies.
 
     The next link gets the queued messages as soon as it connects (configure), before it
-    reads: they are held, and handed on first, in order, at the first start, not dropped.
+    reads: they are held, not acknowledged, so a link that dies before its first start leaves
+    them at the broker; the one after it hands them on first, in order, at its start.
     """
-    settings = MqttSettings(host='127.0.0.1', port=broker.port, client_id='resumed',
-                            clean_session=False)
+    settings = kept_session(broker, f'kept-{protocol[0]}', protocol=protocol)
+    board_sends(broker, range(30))
     received = []
     on_payload, on_link, log = links(received)
-    first = MqttLink(settings, on_payload, on_link, log)
-    first.open()
-    first.start()
-    assert broker.wait_log(r'resumed 1 esp32/imu')
-    first._drop_client()                     # dies: no UNSUBSCRIBE, no DISCONNECT
-    assert broker.wait_log(r'Client resumed .*(closed its connection|disconnected)')
-    board = MqttPublisher(broker.port)
-    try:
-        for i in range(30):
-            board.send(reading_line(i))
-    finally:
-        board.close()
     second = MqttLink(settings, on_payload, on_link, log)
+    second.open()
+    assert wait_until(lambda: len(second._backlog or ()) >= 10, 5), 'nothing held'
+    assert received == []                    # not reading yet
+    assert 'Received PUBACK from kept' not in broker.log(), 'acknowledged before handed on'
+    second._drop_client()                    # killed between configure and activate
+    third = MqttLink(settings, on_payload, on_link, log)
     try:
-        second.open()
-        assert wait_until(lambda: len(second._backlog or ()) == 30, 5)
-        assert received == []                # not reading yet
-        second.start()
+        third.open()
+        assert wait_until(lambda: len(third._backlog or ()) >= 10, 5), 'nothing held'
+        time.sleep(0.2)
+        started = time.time_ns()
+        third.start()
+        assert wait_until(lambda: len(received) == 30, 5), len(received)
         assert [payload for payload, *_ in received] == [reading_line(i) for i in range(30)]
+        # Held ones are handed on as received at the start, not while they waited (a device
+        # clock would take that wait for lateness the backlog after them keeps).
+        assert all(stamp >= started for _, stamp, _ in received)
+        assert broker.wait_log(r'Received PUBACK from kept')
     finally:
-        second.close()
+        third.close()
+
+
+def test_a_message_that_meets_a_stop_is_held_not_acknowledged(broker):
+    """
+    A message under way when the interface stops (deactivate) is not published: it is held.
+
+    Its parse is made to wait until stop() has returned; the sink then refuses it (not
+    reading), so the link holds it unacknowledged and hands it on at the next start, first.
+    """
+    settings = kept_session(broker, 'gated')
+    published = []
+    hw = HardwareInterface(InterfaceConfig(transport='mqtt', mqtt=settings),
+                           lambda readings, stamp: published.append(readings[0].accel[0]),
+                           logging.getLogger('test_transport'))
+    parse, entered, release = hw._parse, threading.Event(), threading.Event()
+
+    def slow_parse(data):
+        if data == reading_line(1):
+            entered.set()
+            release.wait(5)
+        return parse(data)
+    hw._parse = slow_parse
+    hw.connect()
+    hw.start()
+    try:
+        board_sends(broker, range(3))
+        assert entered.wait(5)
+        hw.stop()                            # returns while message 1 is still being parsed
+        release.set()
+        assert wait_until(lambda: len(hw._link._backlog or ()) == 2, 5), 'message 1, 2 held'
+        assert published == [0.0]
+        hw.start()
+        assert wait_until(lambda: len(published) == 3, 5)
+        assert published == [0.0, 1.0, 2.0]
+    finally:
+        release.set()
+        hw.close()
+
+
+def test_a_kept_session_stopped_before_it_ever_started_keeps_what_it_held(broker):
+    """A deactivate while activate waited (for a subscriber) keeps the held ones, in order."""
+    settings = kept_session(broker, 'unstarted')
+    board_sends(broker, range(10))
+    received = []
+    on_payload, on_link, log = links(received)
+    link = MqttLink(settings, on_payload, on_link, log)
+    try:
+        link.open()
+        assert wait_until(lambda: len(link._backlog or ()) == 10, 5)
+        link.stop()                          # never started: nothing is thrown away
+        link.start()
+        board_sends(broker, range(10, 40))   # more than the broker's in-flight window
+        assert wait_until(lambda: len(received) == 40, 5), len(received)
+        assert [payload for payload, *_ in received] == [reading_line(i) for i in range(40)]
+    finally:
+        link.close()
+
+
+@pytest.mark.parametrize('kept', [True, False], ids=['session_kept', 'session_lost'])
+def test_held_messages_survive_a_reconnect_whether_the_broker_kept_the_session(
+        tmp_path, kept):
+    """
+    Held (unacknowledged) messages, and the broker restarts while the link does not read.
+
+    A broker that kept the session sends them again: the stale copies are dropped, each comes
+    once. One that lost it (no persistence) sends nothing again: the held copies are handed
+    on, and their old message ids never acknowledged on the new connection.
+    """
+    store = tmp_path / 'store'
+    store.mkdir()
+    broker = Mosquitto(tmp_path, persistence=store if kept else None).start()
+    try:
+        settings = kept_session(broker, 'restarting')
+        board_sends(broker, range(10))
+        received = []
+        on_payload, on_link, log = links(received)
+        link = MqttLink(settings, on_payload, on_link, log)
+        link.open()
+        try:
+            assert wait_until(lambda: len(link._backlog or ()) == 10, 5)
+            broker.stop(graceful=True)
+            broker.start()
+            assert wait_until(link.is_connected, 10)
+            link.start()
+            assert wait_until(lambda: len(received) >= 10, 5)
+            assert not wait_until(lambda: len(received) > 10, 0.5), 'a message came twice'
+            assert [payload for payload, *_ in received] == [reading_line(i) for i in range(10)]
+        finally:
+            link.close()
+    finally:
+        broker.stop()
+
+
+def test_a_kept_session_loses_nothing_across_a_stop_or_a_planned_restart(broker):
+    """
+    A deactivate or a clean stop keeps a kept session's subscription (no UNSUBSCRIBE).
+
+    What the board sends while the link is stopped waits for its next start; what it sends
+    after a clean close waits at the broker for the next link.
+    """
+    settings = kept_session(broker, 'planned')
+    received = []
+    on_payload, on_link, log = links(received)
+    link = MqttLink(settings, on_payload, on_link, log)
+    link.open()
+    link.start()
+    try:
+        board_sends(broker, range(10))
+        assert wait_until(lambda: len(received) == 10, 5)
+        link.stop()
+        board_sends(broker, range(10, 40))
+        assert not wait_until(lambda: len(received) > 10, 0.3), 'delivered after stop()'
+        link.start()
+        assert wait_until(lambda: len(received) == 40, 5), len(received)
+    finally:
+        link.close()
+    board_sends(broker, range(40, 70))
+    after = MqttLink(settings, on_payload, on_link, log)
+    try:
+        after.open()
+        after.start()
+        assert wait_until(lambda: len(received) == 70, 5), len(received)
+    finally:
+        after.close()
+    assert [payload for payload, *_ in received] == [reading_line(i) for i in range(70)]
+    assert 'UNSUBSCRIBE' not in broker.log()
