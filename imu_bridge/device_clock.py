@@ -25,7 +25,9 @@ point is ``(x, y = h - x)`` in seconds from the first sample of the epoch, the l
 weighed against a prior rate.
 
 Resync, each counted with a sentence in ``last_resync_reason``, a new epoch starting at the
-sample that triggered it: (1) device time went back by more than ``max_jump_s``; (2) it went
+sample that triggered it: (1) device time went back by more than ``max_jump_s`` to a time
+that is not one of the last :data:`RECENT_SAMPLES` taken (those are repeats: what a broker
+restored from its last save sends again); (2) it went
 forward more than the receive time allows; (3) samples were dropped as out of order for more
 than ``max_jump_s``; (4) every sample for more than ``max_jump_s`` was later than the line by
 more than ``max_jump_s / 4``, and device time did not run ahead of host time meanwhile (a
@@ -64,6 +66,7 @@ REBASE_S = 0.05             # a point this far below the line discards the point
 LATE_FRACTION = 0.25        # rule 4: late by more than max_jump_s * LATE_FRACTION
 CATCH_UP = 1.5              # rule 4 waits while device time runs this much faster than host
 DELAY_HISTORY = 4096        # samples kept for transport_delay_ms (the last second, at most these)
+RECENT_SAMPLES = 1024       # device times of the last samples taken: a fall to one is a repeat
 
 Number = Union[int, float]
 _BIG = 1e15                 # seconds: beyond this a device time is not a time (and floats lose ns)
@@ -118,6 +121,8 @@ class DeviceClock:
         self._messages = 0
         self._prior_s = 0.0
         self._typical_share = TYPICAL_SHARE     # 0 once the prior is this board's own estimate
+        self._recent: deque = deque(maxlen=RECENT_SAMPLES)    # raw, across resyncs
+        self._remember = self._recent.append
         self._clear()
 
     # -- what diagnostics read ------------------------------------------------------------------
@@ -386,6 +391,7 @@ class DeviceClock:
         self._drop_since = None
         self._x_last = x
         self._h_last = h
+        self._remember(t)
         if self._modulus:
             self._raw_last = t
             self._ticks_last = ticks
@@ -406,7 +412,7 @@ class DeviceClock:
                 pending: list) -> Union[float, Unmapped]:
         """Handle a device time at or before the last one: a reboot, or a sample to drop."""
         back = self._x_last - x
-        if back > self.max_jump_s:
+        if back > self.max_jump_s and t not in self._recent:
             return self._resync(t, receive_ns, out, pending,
                                 f'device time jumped back {back:.3f} s: device rebooted')
         if self._drop_since is None:
@@ -478,6 +484,7 @@ class DeviceClock:
         self._origin_raw = t
         self._origin_ns = receive_ns
         self._raw_last = t
+        self._remember(t)
         self._ticks_last = 0
         self._x_last = 0.0
         self._h_last = 0.0

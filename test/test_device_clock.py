@@ -316,6 +316,34 @@ def test_drops_that_go_on_are_a_reboot():
     assert out[-20:].count(None) < 20
 
 
+def test_samples_taken_already_are_repeats_however_far_back():
+    """
+    A broker restored from a save 1.5 s old sends again what was published since (a burst).
+
+    Their device times are among the last ones taken: dropped as repeats, the mapping kept,
+    though they fall by more than max_jump_s (rule 1 took that for a reboot, and stamped one
+    of them anew: stored twice).
+    """
+    stamper = stamper_for(units='s')
+    _feed(stamper, [(5.0 + 0.01 * i, 0.01 * i + 0.001) for i in range(1000)])   # 10 s, 100 Hz
+    burst = _feed(stamper, [(5.0 + 0.01 * i, 12.0 + 1e-5 * i) for i in range(850, 1000)])
+    assert burst == [None] * 150 and stamper.resyncs == 0
+    after = _feed(stamper, [(5.0 + 0.01 * i, 0.01 * i + 0.001) for i in range(1200, 1300)])
+    errors = [abs(a - s_to_ns(0.01 * i + 0.001)) for i, a in zip(range(1200, 1300), after)]
+    assert max(errors) < 100_000, 'the mapping goes on as if nothing had happened'
+
+
+def test_a_reboot_is_told_at_its_first_sample_even_among_repeats():
+    # A board that rebooted (counter from 0.2 s, a time it never sent) resyncs at once,
+    # also right after a burst of repeats.
+    stamper = stamper_for(units='s')
+    _feed(stamper, [(5.0 + 0.01 * i, 0.01 * i) for i in range(1000)])
+    assert _feed(stamper, [(5.0 + 0.01 * i, 12.0) for i in range(900, 1000)]) == [None] * 100
+    out = _feed(stamper, [(0.2 + 0.01 * i, 12.0 + 0.01 * i) for i in range(300)])
+    assert stamper.resyncs == 1 and 'jumped back' in stamper.last_resync_reason
+    assert None not in out
+
+
 def test_a_short_uptime_reboot_recovers():
     # The board ran 0.6 s, rebooted and samples again from counter 0.7 s at host 1.4 s: its
     # counter is ahead of the old one, but 0.6 s later than the line allows; rule 4 resyncs it.
