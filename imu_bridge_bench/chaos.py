@@ -13,15 +13,17 @@
 # limitations under the License.
 
 """
-The chaos section: the whole chain under faults (imu_bridge_testing.chaos), three ways.
+The chaos section: the whole chain under faults (imu_bridge_testing.chaos), five ways.
 
 The durable profile (device time with its state file, transient_local publishers) through the
-bridge killed 3 times, the writer 3 times, the broker and PostgreSQL restarted once each (SQLite
-when no PostgreSQL is installed); then the same chain with receive-time stamps, and with
-volatile publishers, through the bridge and writer kills only: what each part of the profile
-buys. The floor of a chaos run is the board's own record: every sample it handed to the broker,
-each stored once, at the time it was sampled. Its processes run in a ROS domain of their own,
-so that the bench's subscriber on ``imu_data`` hears none of it.
+bridge killed 3 times and restarted once (SIGTERM), the writer killed 3 times, the broker and
+PostgreSQL restarted once each (SQLite when no PostgreSQL is installed); then the same chain
+with receive-time stamps, and with volatile publishers, through the bridge and writer kills
+only: what each part of the profile buys; and the broker SIGKILLed twice, with mosquitto's
+default autosave (every 30 minutes) and with one every second. The floor of a chaos run
+is the board's own record: every sample it handed to the broker, each stored once, at the
+time it was sampled. Its processes run in a ROS domain of their own, so that the bench's
+subscriber on ``imu_data`` hears none of it.
 """
 
 import os
@@ -37,12 +39,17 @@ from .procs import Bench
 from .report import row
 
 FULL_EVENTS = (chaos.BRIDGE_EVENT, chaos.WRITER_EVENT, chaos.BROKER_EVENT, chaos.BRIDGE_EVENT,
-               chaos.POSTGRES_EVENT, chaos.WRITER_EVENT, chaos.BRIDGE_EVENT, chaos.WRITER_EVENT)
+               chaos.POSTGRES_EVENT, chaos.RESTART_EVENT, chaos.WRITER_EVENT, chaos.BRIDGE_EVENT,
+               chaos.WRITER_EVENT)
 SHORT_EVENTS = (chaos.BRIDGE_EVENT, chaos.WRITER_EVENT, chaos.BRIDGE_EVENT, chaos.WRITER_EVENT)
+BROKER_KILLS = (chaos.BROKER_KILL_EVENT, chaos.BROKER_KILL_EVENT)
+SAVE_EVERY_SECOND = 'autosave_interval 1\n'
 VARIANTS = (
     ('durable profile', {}, FULL_EVENTS),
     ('receive-time stamps', {'time_source': 'receive', 'state_file': False}, SHORT_EVENTS),
     ('volatile publishers', {'durability': 'volatile'}, SHORT_EVENTS),
+    ('broker SIGKILLed, default autosave', {}, BROKER_KILLS),
+    ('broker SIGKILLed, autosave every second', {'broker_conf': SAVE_EVERY_SECOND}, BROKER_KILLS),
 )
 
 

@@ -18,9 +18,11 @@ The whole chain under faults: board -> mosquitto -> bridge -> writer -> database
 A board publishes 100 Hz at QoS 1 with its device time and keeps its own record (sequence
 number, when it sampled). The bridge runs the durable profile (config/mqtt_durable.yaml), the
 writer config/db_writer_durable.yaml, the broker with persistence. Then, one at a time with a few
-seconds down: the bridge is SIGKILLed and started again, the writer likewise, the broker ended
-and started again (as a service manager restarts it: it saves what it persists), PostgreSQL
-stopped at once (``pg_ctl -m immediate``, a crash for its clients) and started again. At the end
+seconds down: the bridge is SIGKILLed and started again (or, ``restart``, stopped as a service
+manager does, SIGTERM: a planned restart), the writer SIGKILLed likewise, the broker ended
+and started again (as a service manager restarts it: it saves what it persists; or,
+``broker-kill``, SIGKILLed: what it had not saved is gone), PostgreSQL stopped at once
+(``pg_ctl -m immediate``, a crash for its clients) and started again. At the end
 the database is compared with the board's record: every sample stored once, and the stamps of
 the samples the broker held while the bridge was down against when they were sampled.
 
@@ -33,6 +35,7 @@ Every process is ended here, by PID, whatever fails.
 from dataclasses import dataclass, field
 from pathlib import Path
 import random
+import signal
 import sqlite3
 import threading
 import time
@@ -42,6 +45,8 @@ from .mosquitto import Mosquitto
 from .processes import BridgeProcess, REPO, wait_until
 
 BRIDGE_EVENT, WRITER_EVENT, BROKER_EVENT, POSTGRES_EVENT = 'bridge', 'writer', 'broker', 'postgres'
+RESTART_EVENT = 'restart'          # the bridge stopped as a service manager does (SIGTERM)
+BROKER_KILL_EVENT = 'broker-kill'  # the broker SIGKILLed: it keeps what it saved, no more
 PERIOD_S = 0.01
 UDP_ONLY = {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}   # a SIGKILLed SHM peer can mute the next
 
@@ -56,6 +61,7 @@ class Plan:
     time_source: str = 'device'
     durability: str = 'transient_local'
     state_file: bool = True
+    broker_conf: str = ''               # more mosquitto.conf lines (autosave_interval, ...)
 
 
 @dataclass
@@ -210,7 +216,8 @@ class Chain:
         self.database_url = database_url
         store = self.workdir / 'mosquitto-store'
         store.mkdir(parents=True, exist_ok=True)
-        self.broker = Mosquitto(self.workdir, extra='max_queued_messages 100000\n',
+        self.broker = Mosquitto(self.workdir,
+                                extra='max_queued_messages 100000\n' + plan.broker_conf,
                                 persistence=store, log_types=('error', 'warning'))
         self.bridges: List[BridgeProcess] = []
         self.writers: List[BridgeProcess] = []
@@ -298,8 +305,11 @@ def run(env: dict, workdir: Path, database_url: str, rows: Callable[[str], list]
             time.sleep(plan.gap_s)
             result.events.append((time.monotonic() - started, event))
             log(f'chaos: {event} down for {plan.down_s:g} s')
-            if event == BRIDGE_EVENT:
-                chain.bridges[-1].kill()
+            if event in (BRIDGE_EVENT, RESTART_EVENT):
+                if event == BRIDGE_EVENT:
+                    chain.bridges[-1].kill()
+                else:
+                    chain.bridges[-1].end(signal.SIGTERM)
                 killed = time.time_ns()
                 time.sleep(plan.down_s)
                 bridge = chain.start_bridge()
@@ -310,8 +320,8 @@ def run(env: dict, workdir: Path, database_url: str, rows: Callable[[str], list]
                 chain.writers[-1].kill()
                 time.sleep(plan.down_s)
                 assert _active(chain.start_writer()), chain.logs()
-            elif event == BROKER_EVENT:
-                chain.broker.stop(graceful=True)
+            elif event in (BROKER_EVENT, BROKER_KILL_EVENT):
+                chain.broker.stop(graceful=event == BROKER_EVENT)
                 time.sleep(plan.down_s)
                 chain.broker.start()
             elif event == POSTGRES_EVENT:

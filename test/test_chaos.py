@@ -24,25 +24,26 @@ the broker held while the bridge was down stamped within 2 ms of when they were 
 
 import os
 
-from imu_bridge_testing.chaos import BRIDGE_EVENT, BROKER_EVENT, Plan, POSTGRES_EVENT, run, \
-    sqlite_rows, WRITER_EVENT
+from imu_bridge_testing.chaos import BRIDGE_EVENT, BROKER_EVENT, Plan, POSTGRES_EVENT, \
+    RESTART_EVENT, run, sqlite_rows, WRITER_EVENT
 import pytest
 
 
 def check(result):
     assert result.sent > 1000, result.summary()
     assert (result.lost, result.duplicated) == (0, 0), result.summary()
-    assert result.replayed > 100 * len([e for _, e in result.events if e == BRIDGE_EVENT]), \
+    bridge_down = [e for _, e in result.events if e in (BRIDGE_EVENT, RESTART_EVENT)]
+    assert result.replayed > 100 * len(bridge_down), \
         result.summary()
     assert result.error_ms(1.0) < 2.0, result.summary()
 
 
 @pytest.mark.mqtt          # paho 1.6 and 2.x acknowledge and resume differently: both runs
 def test_every_sample_stored_once_through_kills_of_each_part(tmp_path, capsys):
-    """Bridge x3, writer x3, broker x1, one at a time, 2.5 s down each: SQLite."""
+    """Bridge x3, writer x3, broker x1, a planned restart, one at a time, 2.5 s down: SQLite."""
     db = tmp_path / 'imu.sqlite3'
     events = [BRIDGE_EVENT, WRITER_EVENT, BROKER_EVENT, BRIDGE_EVENT, WRITER_EVENT,
-              BRIDGE_EVENT, WRITER_EVENT]
+              RESTART_EVENT, BRIDGE_EVENT, WRITER_EVENT]
     result = run(os.environ, tmp_path, f'sqlite://{db}', sqlite_rows(db),
                  Plan(events, gap_s=3.0, down_s=2.5))
     with capsys.disabled():
@@ -59,7 +60,7 @@ def test_minutes_of_faults_with_postgresql(tmp_path, postgres, capsys):
     postgres.psql('CREATE DATABASE chaos OWNER imu')
     url = f'postgresql://imu@127.0.0.1:{postgres.port}/chaos'
     events = [BRIDGE_EVENT, WRITER_EVENT, BROKER_EVENT, BRIDGE_EVENT, POSTGRES_EVENT,
-              WRITER_EVENT, BRIDGE_EVENT, WRITER_EVENT]
+              RESTART_EVENT, WRITER_EVENT, BRIDGE_EVENT, WRITER_EVENT]
     gap_s = max(3.0, minutes * 60.0 / (len(events) + 1) - 5.0)
     result = run(os.environ, tmp_path, url, lambda sql: postgres.rows(sql, 'chaos'),
                  Plan(events, gap_s=gap_s, down_s=3.0), postgres=postgres)
