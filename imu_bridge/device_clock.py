@@ -31,7 +31,8 @@ restored from its last save sends again); (2) it went
 forward more than the receive time allows; (3) samples were dropped as out of order for more
 than ``max_jump_s``; (4) every sample for more than ``max_jump_s`` was later than the line by
 more than ``max_jump_s / 4``, and device time did not run ahead of host time meanwhile (a
-replayed backlog catching up does); (5) the host clock went back by more than ``max_jump_s``.
+replayed backlog catching up does; a gap of over ``2 * max_jump_s`` in arrivals starts the
+count again); (5) the host clock went back by more than ``max_jump_s``.
 
 Stamps are never later than their receive time and the stamps of one :class:`Stamper` strictly
 increase; where both cannot hold, increasing wins (counted in ``late_stamps``).
@@ -446,10 +447,13 @@ class DeviceClock:
 
         Late samples whose device time runs ahead of host time by half again or more are
         catching up, not behind: a backlog being replayed (a broker's queue after a restart
-        that kept the mapping). Then the rule's clock starts again.
+        that kept the mapping). Then the rule's clock starts again; so it does after a gap of
+        more than twice ``max_jump_s`` since the last sample taken, in which none came to be
+        late (a replay cut short by a kill or a lost link, resumed later).
         """
         since = self._late_since
-        if since is None:
+        if since is None or \
+                (receive_ns - self._origin_ns) * 1e-9 - self._h_last > 2.0 * self.max_jump_s:
             self._late_since = receive_ns
             self._late_x = x
             self._late_message = self._messages

@@ -119,6 +119,30 @@ def test_a_replayed_backlog_gets_its_true_stamps(skew, history_s, outage_s, repl
     assert after.samples == len(samples) - live
 
 
+@pytest.mark.parametrize('restart', [True, False], ids=['killed_mid_replay', 'link_lost'])
+def test_a_replay_cut_short_by_a_gap_is_no_reboot(restart):
+    """
+    A replay that stops (the bridge killed, or the link lost) and resumes seconds later.
+
+    The samples were late when the replay stopped; rule 4 must not count the gap, in which
+    none came, as lateness (it resynced once, 6 s off, in the chaos run: a bridge killed 0.2 s
+    into its backlog, the next one restored mid-run).
+    """
+    samples = board(3000)
+    s = stamper()
+    run(s, samples[:1000])                            # 10 s live, then 3 s away
+    resumed_ns = samples[1300][1]
+    errors = [s.stamps([t], resumed_ns + k * 10_000)[0] - true
+              for k, (t, _, true) in enumerate(samples[1000:1020])]   # 20 of the backlog
+    if restart:
+        s = restarted(s)
+    again_ns = resumed_ns + 4 * 10**9                  # 4 s later the rest, all at once
+    for k, (t, receive, true) in enumerate(samples[1020:]):
+        errors.append(s.stamps([t], max(receive, again_ns + k * 10_000))[0] - true)
+    assert s.resyncs == 0, s.last_resync_reason
+    assert max(abs(e) for e in errors) < 2e6
+
+
 def test_without_the_state_a_backlog_is_stamped_late():
     """What the state buys: a fresh clock stamps the replayed backlog near its receive time."""
     samples = board(3000 + 1000)
