@@ -96,8 +96,10 @@ class RawReceiver:
         # The subscriptions' handles are held while the set is unchanged (entering them is the
         # dearer part of a wake-up); a change, or the stop, wakes the wait and lets them go.
         while not self._stopping:
-            subs = self._subs
+            # The flag first: a subscription added after the list is read sets it again and
+            # ends the wait; read first, such an add was lost, and its messages never taken.
             self._changed = False
+            subs = self._subs
             try:
                 with ExitStack() as held:
                     for sub, _ in subs:
