@@ -26,13 +26,13 @@ weighed against a prior rate.
 
 Resync, each counted with a sentence in ``last_resync_reason``, a new epoch starting at the
 sample that triggered it: (1) device time went back by more than ``max_jump_s`` to a time
-that is not one of the last :data:`RECENT_SAMPLES` taken (those are repeats: what a broker
-restored from its last save sends again); (2) it went
-forward more than the receive time allows; (3) samples were dropped as out of order for more
-than ``max_jump_s``; (4) every sample for more than ``max_jump_s`` was later than the line by
-more than ``max_jump_s / 4``, and device time did not run ahead of host time meanwhile (a
-replayed backlog catching up does; a gap of over ``2 * max_jump_s`` in arrivals starts the
-count again); (5) the host clock went back by more than ``max_jump_s``.
+that is not one of the last :data:`RECENT_SAMPLES` of the epoch taken (those are repeats: what
+a broker restored from its last save sends again); (2) it went forward more than the receive
+time allows; (3) samples were dropped as out of order for more than ``max_jump_s``; (4) every
+sample for more than ``max_jump_s`` was later than the line by more than ``max_jump_s / 4``,
+and device time did not run ahead of host time meanwhile (a replayed backlog catching up does;
+a gap in arrivals in which host time ran ahead of device time by over ``2 * max_jump_s``
+starts the count again); (5) the host clock went back by more than ``max_jump_s``.
 
 Stamps are never later than their receive time and the stamps of one :class:`Stamper` strictly
 increase; where both cannot hold, increasing wins (counted in ``late_stamps``).
@@ -67,7 +67,7 @@ REBASE_S = 0.05             # a point this far below the line discards the point
 LATE_FRACTION = 0.25        # rule 4: late by more than max_jump_s * LATE_FRACTION
 CATCH_UP = 1.5              # rule 4 waits while device time runs this much faster than host
 DELAY_HISTORY = 4096        # samples kept for transport_delay_ms (the last second, at most these)
-RECENT_SAMPLES = 1024       # device times of the last samples taken: a fall to one is a repeat
+RECENT_SAMPLES = 1024       # the epoch's last times taken (unwrapped): a fall to one is a repeat
 
 Number = Union[int, float]
 _BIG = 1e15                 # seconds: beyond this a device time is not a time (and floats lose ns)
@@ -122,7 +122,7 @@ class DeviceClock:
         self._messages = 0
         self._prior_s = 0.0
         self._typical_share = TYPICAL_SHARE     # 0 once the prior is this board's own estimate
-        self._recent: deque = deque(maxlen=RECENT_SAMPLES)    # raw, across resyncs
+        self._recent: deque = deque(maxlen=RECENT_SAMPLES)    # x of the epoch's last samples
         self._remember = self._recent.append
         self._clear()
 
@@ -299,6 +299,7 @@ class DeviceClock:
         self._late_message = -1                     # self._messages when the late run began
         self._x_points = 0.0                        # x of the last point taken into a bucket
         self._drop_since: Optional[int] = None
+        self._recent.clear()
 
     # -- the per-sample work --------------------------------------------------------------------
     def map_batch(self, times: Sequence[Optional[Number]], receive_ns: int) -> list:
@@ -392,7 +393,7 @@ class DeviceClock:
         self._drop_since = None
         self._x_last = x
         self._h_last = h
-        self._remember(t)
+        self._remember(x)
         if self._modulus:
             self._raw_last = t
             self._ticks_last = ticks
@@ -413,7 +414,7 @@ class DeviceClock:
                 pending: list) -> Union[float, Unmapped]:
         """Handle a device time at or before the last one: a reboot, or a sample to drop."""
         back = self._x_last - x
-        if back > self.max_jump_s and t not in self._recent:
+        if back > self.max_jump_s and x not in self._recent:
             return self._resync(t, receive_ns, out, pending,
                                 f'device time jumped back {back:.3f} s: device rebooted')
         if self._drop_since is None:
@@ -447,13 +448,14 @@ class DeviceClock:
 
         Late samples whose device time runs ahead of host time by half again or more are
         catching up, not behind: a backlog being replayed (a broker's queue after a restart
-        that kept the mapping). Then the rule's clock starts again; so it does after a gap of
-        more than twice ``max_jump_s`` since the last sample taken, in which none came to be
-        late (a replay cut short by a kill or a lost link, resumed later).
+        that kept the mapping). Then the rule's clock starts again; so it does when host time
+        ran ahead of device time by more than twice ``max_jump_s`` since the last sample taken:
+        a gap in which none came (a replay cut short by a kill or a lost link, resumed later),
+        not a sparse stream, whose device time moves on with host time.
         """
         since = self._late_since
-        if since is None or \
-                (receive_ns - self._origin_ns) * 1e-9 - self._h_last > 2.0 * self.max_jump_s:
+        if since is None or (receive_ns - self._origin_ns) * 1e-9 - self._h_last \
+                - (x - self._x_last) > 2.0 * self.max_jump_s:
             self._late_since = receive_ns
             self._late_x = x
             self._late_message = self._messages
@@ -488,7 +490,7 @@ class DeviceClock:
         self._origin_raw = t
         self._origin_ns = receive_ns
         self._raw_last = t
-        self._remember(t)
+        self._remember(0.0)
         self._ticks_last = 0
         self._x_last = 0.0
         self._h_last = 0.0

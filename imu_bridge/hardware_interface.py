@@ -191,10 +191,12 @@ class HardwareInterface:
         The link stops first, so that what it hands on until then is published (an MQTT
         message it acknowledges after that), and the gate then waits out a publish under way.
         """
-        if self._link is not None:
-            self._link.stop()
-        with self._gate:
-            self._dispatching = False
+        try:
+            if self._link is not None:
+                self._link.stop()
+        finally:
+            with self._gate:
+                self._dispatching = False
 
     def close(self) -> None:
         """Release the device or the broker connection (cleanup, shutdown); safe in any state."""

@@ -156,13 +156,6 @@ def unique_client_id() -> str:
     return f'imu_bridge-{socket.gethostname()[:16]}-{os.getpid()}-{uuid.uuid4().hex[:8]}'
 
 
-def _session_present(flags) -> bool:
-    """Return the CONNACK's session present flag: a dict in paho 1.6, ConnectFlags in 2.x."""
-    if isinstance(flags, dict):
-        return bool(flags.get('session present'))
-    return bool(getattr(flags, 'session_present', False))
-
-
 def _code(rc) -> int:
     """Return a paho result/reason code as an int (2.x passes ReasonCode objects)."""
     value = getattr(rc, 'value', rc)
@@ -483,9 +476,6 @@ class MqttLink:
             return
         self._connected.set()
         self._refusal_told = False
-        if self._backlog and _session_present(flags):
-            with self._dispatch:      # the broker sends the unacknowledged ones again
-                self._backlog = [h for h in self._backlog or () if h[2] is not None or h[3] != 1]
         if self._ever_connected:
             self.reconnects += 1
         self._ever_connected = True
@@ -499,7 +489,10 @@ class MqttLink:
     def _on_disconnect(self, client, userdata, *args) -> None:
         was_up = self._connected.is_set()
         self._connected.clear()
-        with self._dispatch:          # their mids mean nothing on the next connection
+        # Held ones stay held, their message ids forgotten (they mean nothing on the next
+        # connection): a broker that kept the session sends them again, repeats that a device
+        # clock drops; one that lost them (restored from an older save, or none) does not.
+        with self._dispatch:
             if self._backlog and self._manual_ack:
                 self._backlog = [(payload, topic, None, qos) if qos == 1 else
                                  (payload, topic, mid, qos)
@@ -521,14 +514,17 @@ class MqttLink:
             self._quiet.set()
 
     def _on_message(self, client, userdata, message) -> None:
-        stamp = time.time_ns()
-        if not (self._subscribed and self._deliver(message.payload, stamp, message.topic)):
+        # Stamped once known to be live: one stamped while the held ones were handed on
+        # (fresh stamps) would go out after them with an older one.
+        if not (self._subscribed and
+                self._deliver(message.payload, time.time_ns(), message.topic)):
             with self._dispatch:      # not reading, or it stopped as this one went in
                 if not self._subscribed:
                     self._hold(client, message)
                     return
-            # Started meanwhile, after the held ones: now, as received now.
-            self._deliver(message.payload, time.time_ns(), message.topic)
+                # Started meanwhile, after the held ones: now, as received now. (A stop waits
+                # for this lock before the interface's gate closes: the sink takes it.)
+                self._deliver(message.payload, time.time_ns(), message.topic)
         self._ack(client, message.mid, message.qos)
 
     def _hold(self, client, message) -> None:

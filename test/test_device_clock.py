@@ -355,6 +355,17 @@ def test_a_short_uptime_reboot_recovers():
     assert max(late[int(1.3 / 0.005):]) < 0.1, 'after the resync, stamps are right again'
 
 
+def test_a_short_uptime_reboot_of_a_sparse_board_recovers():
+    # As above, one sample every 2.5 s (0.4 Hz): the gaps between arrivals are host and device
+    # time alike, so rule 4's count goes on across them (it restarts only when host time ran
+    # ahead of device time: a replay cut short).
+    stamper = stamper_for(units='s')
+    _feed(stamper, [(0.3 + 2.5 * i, 2.5 * i) for i in range(8)])            # 17.5 s
+    out = _feed(stamper, [(18.0 + 2.5 * i, 18.4 + 2.5 * i) for i in range(6)])  # 0.6 s late
+    assert stamper.resyncs == 1 and 'behind host time' in stamper.last_resync_reason
+    assert abs(out[-1] - s_to_ns(18.4 + 2.5 * 5)) < 1_000_000
+
+
 def test_host_clock_stepping_back_restarts_the_stamps():
     stamper = stamper_for(units='s')
     _feed(stamper, [(1.0 + 0.01 * i, 0.01 * i) for i in range(100)])

@@ -264,9 +264,10 @@ def test_held_messages_survive_a_reconnect_whether_the_broker_kept_the_session(
     """
     Held (unacknowledged) messages, and the broker restarts while the link does not read.
 
-    A broker that kept the session sends them again: the stale copies are dropped, each comes
-    once. One that lost it (no persistence) sends nothing again: the held copies are handed
-    on, and their old message ids never acknowledged on the new connection.
+    The held copies are handed on first, in order, whatever the broker kept, their old message
+    ids never acknowledged on the new connection. A broker that kept the session sends them
+    again (repeats, which a device clock drops); one that lost it (no persistence, or restored
+    from an older save) does not, and nothing is lost.
     """
     store = tmp_path / 'store'
     store.mkdir()
@@ -284,9 +285,11 @@ def test_held_messages_survive_a_reconnect_whether_the_broker_kept_the_session(
             broker.start()
             assert wait_until(link.is_connected, 10)
             link.start()
-            assert wait_until(lambda: len(received) >= 10, 5)
-            assert not wait_until(lambda: len(received) > 10, 0.5), 'a message came twice'
-            assert [payload for payload, *_ in received] == [reading_line(i) for i in range(10)]
+            expected = 20 if kept else 10
+            assert wait_until(lambda: len(received) >= expected, 5), len(received)
+            assert not wait_until(lambda: len(received) > expected, 0.5), len(received)
+            lines = [reading_line(i) for i in range(10)]
+            assert [payload for payload, *_ in received] == lines * (expected // 10)
         finally:
             link.close()
     finally:
