@@ -228,7 +228,9 @@ class MqttLink:
         self._first_done = threading.Event()
         self._subscribed = False                     # dispatching wanted (active)
         self._kept = not settings.clean_session      # the broker keeps the session for us
-        self._manual_ack = settings.qos == 1         # acknowledged once handed on
+        # Acknowledged once handed on; a clean session's messages die with its connection
+        # anyway, so paho's own acknowledgement (as on_message returns) serves it.
+        self._manual_ack = self._kept and settings.qos == 1
         # What a kept session brings while we do not read, unacknowledged; None: nothing is
         # held. The lock keeps it before any live message (held ones go first, then live).
         self._backlog: Optional[list] = None

@@ -254,8 +254,7 @@ def test_a_bridge_that_waits_for_its_subscriber_takes_nothing_before_it_is_heard
         for i in range(30):
             board.send(reading_line(i))
         assert broker.wait_log(r'Sending PUBLISH to waiting-bridge')
-        time.sleep(0.5)                        # were it to acknowledge, it would have by now
-        assert 'PUBACK from waiting-bridge' not in broker.log(), bridges[0].output
+        assert not broker.wait_log(r'PUBACK from waiting-bridge', 0.5), bridges[0].output
         bridges[0].kill()
         bridges.append(BridgeProcess(ros.env, *args))
         assert wait_until(lambda: waiting in bridges[1].output, 30), bridges[1].output

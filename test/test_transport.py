@@ -189,8 +189,7 @@ def test_a_kept_session_holds_its_backlog_unacknowledged_until_the_first_start(b
     try:
         third.open()
         assert wait_until(lambda: len(third._backlog or ()) >= 10, 5), 'nothing held'
-        time.sleep(0.2)
-        started = time.time_ns()
+        started = time.time_ns()                # after the held ones arrived
         third.start()
         assert wait_until(lambda: len(received) == 30, 5), len(received)
         assert [payload for payload, *_ in received] == [reading_line(i) for i in range(30)]
