@@ -27,21 +27,24 @@ weighed against a prior rate.
 Resync, each counted with a sentence in ``last_resync_reason``, a new epoch starting at the
 sample that triggered it: (1) device time went back by more than ``max_jump_s`` to a time
 that is not one of the last :data:`RECENT_SAMPLES` of the epoch taken (those are repeats: what
-a broker restored from its last save sends again); (2) it went forward more than the receive
-time allows; (3) samples were dropped as out of order for more than ``max_jump_s``; (4) every
-sample for more than ``max_jump_s`` was later than the line by more than ``max_jump_s / 4``,
-and device time did not run ahead of host time meanwhile (a replayed backlog catching up does;
-a gap in arrivals in which host time ran ahead of device time by over ``2 * max_jump_s``
-starts the count again); (5) the host clock went back by more than ``max_jump_s``.
+a broker restored from its last save sends again) and not in a gap between them (a late
+arrival: the board sent it after later ones; mapped on the line, not a point of it); (2) it
+went forward more than the receive time allows; (3) samples were dropped as out of order for
+more than ``max_jump_s``; (4) every sample for more than ``max_jump_s`` was later than the line
+by more than ``max_jump_s / 4``, and device time did not run ahead of host time meanwhile (a
+replayed backlog catching up does; a gap in arrivals in which host time ran ahead of device
+time by over ``2 * max_jump_s`` starts the count again); (5) the host clock went back by more
+than ``max_jump_s``.
 
 Stamps are never later than their receive time and the stamps of one :class:`Stamper` strictly
-increase; where both cannot hold, increasing wins (counted in ``late_stamps``).
+increase; where both cannot hold, increasing wins (counted in ``late_stamps``). A late arrival
+keeps its own, earlier, stamp (a :class:`Late`; counted in ``late_arrivals``).
 
 docs/device_clock.md gives the whole model, why each rule is there, the measurements behind the
 prior and the defaults, and what no estimator that sees only receive times can remove.
 """
 
-from bisect import bisect_left, bisect_right
+from bisect import bisect_left, bisect_right, insort
 from collections import deque
 from enum import Enum
 import math
@@ -68,6 +71,7 @@ LATE_FRACTION = 0.25        # rule 4: late by more than max_jump_s * LATE_FRACTI
 CATCH_UP = 1.5              # rule 4 waits while device time runs this much faster than host
 DELAY_HISTORY = 4096        # samples kept for transport_delay_ms (the last second, at most these)
 RECENT_SAMPLES = 1024       # the epoch's last times taken (unwrapped): a fall to one is a repeat
+HOLE_SPACINGS = 1.5         # a gap this many mean spacings wide between them: a late arrival's
 
 Number = Union[int, float]
 _BIG = 1e15                 # seconds: beyond this a device time is not a time (and floats lose ns)
@@ -84,6 +88,12 @@ class Unmapped(Enum):
 
 
 DROPPED, NO_TIME = Unmapped.DROPPED, Unmapped.NO_TIME
+
+
+class Late(int):
+    """A mapped host time (ns) of a sample that came after later ones: kept, out of order."""
+
+    __slots__ = ()
 
 
 class DeviceClock:
@@ -118,6 +128,7 @@ class DeviceClock:
         self.resyncs = 0
         self.backwards = 0
         self.invalid = 0
+        self.late_arrivals = 0
         self.last_resync_reason = ''
         self._messages = 0
         self._prior_s = 0.0
@@ -300,6 +311,7 @@ class DeviceClock:
         self._x_points = 0.0                        # x of the last point taken into a bucket
         self._drop_since: Optional[int] = None
         self._recent.clear()
+        self._late_taken: List[float] = []          # x of the late arrivals taken, sorted
 
     # -- the per-sample work --------------------------------------------------------------------
     def map_batch(self, times: Sequence[Optional[Number]], receive_ns: int) -> list:
@@ -411,12 +423,15 @@ class DeviceClock:
         return x
 
     def _behind(self, t: Number, receive_ns: int, x: float, r: float, out: list,
-                pending: list) -> Union[float, Unmapped]:
-        """Handle a device time at or before the last one: a reboot, or a sample to drop."""
+                pending: list) -> Union[float, int, Unmapped]:
+        """Handle a device time at or before the last one: late, a reboot, or one to drop."""
         back = self._x_last - x
-        if back > self.max_jump_s and x not in self._recent:
-            return self._resync(t, receive_ns, out, pending,
-                                f'device time jumped back {back:.3f} s: device rebooted')
+        if x not in self._recent and x not in self._late_taken:
+            if self._in_hole(x):
+                return self._late_arrival(x, receive_ns)
+            if back > self.max_jump_s:
+                return self._resync(t, receive_ns, out, pending,
+                                    f'device time jumped back {back:.3f} s: device rebooted')
         if self._drop_since is None:
             self._drop_since = receive_ns
         elif receive_ns - self._drop_since > self._jump_ns:
@@ -431,6 +446,30 @@ class DeviceClock:
             self._late_since = None
         self.backwards += 1
         return DROPPED
+
+    def _in_hole(self, x: float) -> bool:
+        """
+        Return True if ``x`` falls in a gap of the epoch's recent times (rule 1's exception).
+
+        A gap is one wider than :data:`HOLE_SPACINGS` times their mean spacing: a stretch the
+        board sampled but whose samples came later than the ones after it.
+        """
+        recent = self._recent
+        n = len(recent)
+        if n < 2 or not recent[0] < x < recent[-1]:
+            return False
+        i = bisect_left(recent, x)
+        return recent[i] - recent[i - 1] > HOLE_SPACINGS * (recent[-1] - recent[0]) / (n - 1)
+
+    def _late_arrival(self, x: float, receive_ns: int) -> int:
+        """Map a sample that came after later ones on the line; it is no point of the line."""
+        self.late_arrivals += 1
+        taken = self._late_taken
+        if len(taken) >= RECENT_SAMPLES:
+            del taken[0]
+        insort(taken, x)
+        return Late(min(receive_ns, self._origin_ns
+                        + int((self._a + (1.0 + self._s) * x) * 1e9)))
 
     def _rebase(self, x: float, y: float, q: float) -> None:
         """Drop the points above a far lower new one: they were not at the floor."""
@@ -645,7 +684,8 @@ class Stamper:
 
     Counters, read by diagnostics from another thread: ``no_time`` (dropped in ``'device'`` mode
     for lack of a device time), ``backwards`` (dropped as out of order), ``resyncs``, ``samples``
-    (stamped) and ``late_stamps`` (stamped a few ns after their receive time to stay increasing).
+    (stamped), ``late_stamps`` (stamped a few ns after their receive time to stay increasing)
+    and ``late_arrivals`` (stamped before the last stamp: they came after later samples).
     """
 
     def __init__(self, source: str = 'auto', clock: Optional[DeviceClock] = None) -> None:
@@ -669,6 +709,11 @@ class Stamper:
     def backwards(self) -> int:
         """Return how many samples were dropped because their device time went back."""
         return self.clock.backwards if self.clock else 0
+
+    @property
+    def late_arrivals(self) -> int:
+        """Return how many samples came after later ones and kept their time (out of order)."""
+        return self.clock.late_arrivals if self.clock else 0
 
     @property
     def resyncs(self) -> int:
@@ -737,6 +782,10 @@ class Stamper:
         for i, m in enumerate(mapped):
             device_time = m.__class__ is int
             if not device_time:
+                if m.__class__ is Late:         # its own time, though before the last stamp
+                    append(m)
+                    record((receive_ns, receive_ns - m))
+                    continue
                 if m is DROPPED or self.source == 'device':
                     if m is NO_TIME:
                         self.no_time += 1

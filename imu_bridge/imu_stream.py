@@ -92,6 +92,8 @@ class ImuStream:
         self.mag_refused = 0                 # fields that were no vector of three numbers
         self._log = logger
         self._resyncs_seen = 0
+        self._late_seen = 0                  # late arrivals counted at the last message
+        self._late_logged = 0                # ... and when last logged
         self._depth = depth
         self._burst_limit = depth or float('inf')
         # The clock's state, taken on the reader thread every second for a state file.
@@ -143,8 +145,9 @@ class ImuStream:
                 if q is None:
                     self._refused_orientation(reading.orientation)
             imu_publish(pack(gyro, accel, bias, stamp, q))
-            if mark is not None and reading.device_time is not None:
+            if mark is not None and reading.device_time is not None and stamp.__class__ is int:
                 mark(reading.device_time)      # after the publish: a kill between repeats it
+                #                                (not a late arrival's: it is not the newest)
             if mag is not None and reading.mag is not None:
                 if reading.mag is BAD_FIELD:
                     self._refused_field()
@@ -157,10 +160,22 @@ class ImuStream:
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
                 self._temp_pub.publish(temp.fill(reading.temperature, stamp))
+        if stamper.late_arrivals != self._late_logged:
+            self._late(stamper.late_arrivals)
         if stamper.resyncs != self._resyncs_seen:
             self._resyncs_seen = stamper.resyncs
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
+
+    def _late(self, count: int) -> None:
+        """Say once a burst of late arrivals is over (a message without one) how many came."""
+        if count != self._late_seen:         # the burst goes on
+            self._late_seen = count
+            return
+        self._log.info(f'{count - self._late_logged} samples came after later ones (the board '
+                       'sent its backlog behind fresher samples): published with their own, '
+                       f'earlier, stamps ({count} so far; diagnostics: late arrivals kept)')
+        self._late_logged = count
 
     def keep_clock_state(self, mark: Optional[Callable[[int], None]] = None) -> None:
         """
@@ -284,6 +299,7 @@ class ImuStream:
             'clock resyncs': str(stamper.resyncs),
             'samples without time': str(stamper.no_time),
             'time went backwards': str(stamper.backwards),
+            'late arrivals kept': str(stamper.late_arrivals),
             **values,
         }
 

@@ -24,7 +24,8 @@ and started again (as a service manager restarts it: it saves what it persists; 
 ``broker-kill``, SIGKILLed: what it had not saved is gone), PostgreSQL stopped at once
 (``pg_ctl -m immediate``, a crash for its clients) and started again. At the end
 the database is compared with the board's record: every sample stored once, and the stamps of
-the samples the broker held while the bridge was down against when they were sampled.
+the samples held while the bridge was down (by the broker) or the broker was (by the board)
+against when they were sampled.
 
 Used by test_chaos.py (short, SQLite) and by the benchmark's chaos row (with PostgreSQL, and
 the same run with receive-time stamps and volatile publishers, to show what each part buys).
@@ -74,11 +75,11 @@ class Result:
     rows: int = 0
     duplicated: int = 0                 # rows beyond one per sample
     lost: int = 0
-    replayed: int = 0                   # samples sampled while the bridge was down
+    replayed: int = 0                   # samples sampled while the bridge or broker was down
     replayed_error_ms: List[float] = field(default_factory=list)
     events: List[Tuple[float, str]] = field(default_factory=list)
     lost_spans: List[Tuple[float, float]] = field(default_factory=list)   # s from the start
-    outage_error_ms: List[float] = field(default_factory=list)   # max |error| per bridge outage
+    outage_error_ms: List[float] = field(default_factory=list)   # max |error| per outage
     down_s: float = 0.0                 # how long no bridge read, summed over its kills
     seconds: float = 0.0
 
@@ -289,6 +290,7 @@ def run(env: dict, workdir: Path, database_url: str, rows: Callable[[str], list]
     started = time.monotonic()
     started_ns = time.time_ns()
     down: List[Tuple[int, int]] = []        # host ns while the bridge was away
+    held: List[Tuple[int, int]] = []        # ... or the broker: the board held its samples
     try:
         chain.broker.start()
         writer = chain.start_writer()
@@ -321,9 +323,11 @@ def run(env: dict, workdir: Path, database_url: str, rows: Callable[[str], list]
                 time.sleep(plan.down_s)
                 assert _active(chain.start_writer()), chain.logs()
             elif event in (BROKER_EVENT, BROKER_KILL_EVENT):
+                stopped = time.time_ns()
                 chain.broker.stop(graceful=event == BROKER_EVENT)
                 time.sleep(plan.down_s)
                 chain.broker.start()
+                held.append((stopped, time.time_ns()))
             elif event == POSTGRES_EVENT:
                 postgres.restart(plan.down_s)
             else:
@@ -364,10 +368,11 @@ def run(env: dict, workdir: Path, database_url: str, rows: Callable[[str], list]
             spans.append([seq, seq])
     result.lost_spans = [((truth[a] - started_ns) * 1e-9, (truth[b] - started_ns) * 1e-9)
                          for a, b in spans]
-    worst = [0.0] * len(down)
+    outages = sorted(down + held)
+    worst = [0.0] * len(outages)
     for seq, stamp in sorted({int(ax): stamp for stamp, ax in stored}.items()):
         true = truth.get(seq)
-        for k, (a, b) in enumerate(down):
+        for k, (a, b) in enumerate(outages):
             if a <= true <= b:
                 error = (stamp - true) * 1e-6
                 result.replayed += 1

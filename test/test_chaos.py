@@ -19,7 +19,9 @@ Real processes throughout: mosquitto with persistence, the bridge on the durable
 device time and its state file, the writer on its durable profile, SQLite (here) or
 PostgreSQL (the long run, ``IMU_BRIDGE_CHAOS_MINUTES``, and ``make bench``'s chaos row). The
 board's own record is the truth: each sample it published stored exactly once, and the ones
-the broker held while the bridge was down stamped within 2 ms of when they were sampled.
+held while the bridge was down (by the broker) or the broker was (by the board) stamped within
+2 ms of when they were sampled. paho 1.6 sends a fresh sample or two ahead of its backlog after
+a reconnect: that backlog arrives after later samples and keeps its time (late arrivals).
 """
 
 import os

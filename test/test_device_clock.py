@@ -344,6 +344,74 @@ def test_a_reboot_is_told_at_its_first_sample_even_among_repeats():
     assert None not in out
 
 
+def _sent_behind(hz, outage_s, ahead, delay_s=0.001):
+    """
+    Return a board's samples around an outage after which it sends fresh ones first.
+
+    At ``hz``, the link down ``outage_s``; back, the board sends ``ahead`` fresh samples before
+    its backlog (paho 1.6 may: its reconnect zeroes the in-flight count, so a publish() before
+    the CONNACK goes out first), then the backlog 1 ms apart, then on in time.
+
+    :return: (device time s, receive time s, true receive time s) per sample, in arrival order.
+    """
+    period = 1.0 / hz
+    before = [i * period for i in range(int(10.0 * hz))]          # 10 s in time
+    backlog = [before[-1] + (i + 1) * period for i in range(int(outage_s * hz))]
+    up = (backlog[-1] if backlog else before[-1]) + period
+    fresh = [up + i * period for i in range(ahead)]
+    live = [fresh[-1] + (i + 1) * period for i in range(int(3.0 * hz))]
+    back_at = fresh[-1] + delay_s + 0.002
+    events = [(t, t + delay_s) for t in before + fresh]
+    events += [(t, back_at + 0.001 * i) for i, t in enumerate(backlog)]
+    events += [(t, max(t + delay_s, back_at + 0.001 * len(backlog))) for t in live]
+    return [(5.0 + t, at, t + delay_s) for t, at in events], len(backlog)
+
+
+def test_a_backlog_sent_behind_fresher_samples_keeps_its_time():
+    """
+    The chaos run under paho 1.6: the broker restarted, the board sent a fresh sample first.
+
+    The backlog falls 2.7 s back to times it never sent: not a reboot (rule 1 took it for one,
+    and the new epoch stamped the backlog up to 2.7 s off and its young line spoilt the next
+    bridge's replay, 4.7 ms), but late arrivals in the gap the fresh sample left: each keeps its
+    own time, before the last stamp. The broker's resending them is dropped as repeats.
+    """
+    stamper = stamper_for(units='s')
+    events, n = _sent_behind(100.0, 2.69, 1)
+    out = _feed(stamper, [(t, at) for t, at, _ in events])
+    assert stamper.resyncs == 0, stamper.last_resync_reason
+    assert stamper.late_arrivals == n == 269 and None not in out
+    errors = [abs(o - s_to_ns(true)) for o, (_, _, true) in zip(out, events)]
+    assert max(errors) < 20_000, 'every sample, the backlog too, within 20 us of its time'
+    late = out[1001:1001 + n]
+    assert late == sorted(late) and late[-1] < out[1000], 'the backlog: before the fresh one'
+    again = _feed(stamper, [(t, 99.0) for t, _, _ in events[1001:1001 + n]])
+    assert again == [None] * n and stamper.resyncs == 0
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(10.0, 250.0), st.floats(0.0, 8.0), st.integers(1, 5))
+def test_any_backlog_sent_behind_fresher_samples_keeps_its_time(hz, outage_s, ahead):
+    events, n = _sent_behind(hz, outage_s, ahead)
+    assume(n >= 1)
+    stamper = stamper_for(units='s')
+    out = _feed(stamper, [(t, at) for t, at, _ in events])
+    assert stamper.resyncs == 0, stamper.last_resync_reason
+    assert stamper.late_arrivals == n and None not in out
+    errors = [abs(o - s_to_ns(true)) / 1e6 for o, (_, _, true) in zip(out, events)]
+    assert max(errors) < 0.05
+    rest = [o for o in out if o.__class__ is int]
+    assert all(a < b for a, b in zip(rest, rest[1:])), 'the others strictly increase'
+
+
+def test_a_step_back_among_dense_times_is_still_dropped():
+    # Not in a gap: a clock that stepped back 0.3 s (or a firmware bug) is dropped, as before.
+    stamper = stamper_for(units='s')
+    _feed(stamper, [(5.0 + 0.01 * i, 0.01 * i) for i in range(500)])
+    assert _feed(stamper, [(9.6 + 0.0003, 5.0)]) == [None]
+    assert stamper.late_arrivals == 0 and stamper.backwards == 1 and stamper.resyncs == 0
+
+
 def test_a_short_uptime_reboot_recovers():
     # The board ran 0.6 s, rebooted and samples again from counter 0.7 s at host 1.4 s: its
     # counter is ahead of the old one, but 0.6 s later than the line allows; rule 4 resyncs it.

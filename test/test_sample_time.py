@@ -256,6 +256,57 @@ def test_mqtt_batches_with_random_delay(ros, broker, make_bridge, form):
     assert node._stream.stamper.resyncs == 0
 
 
+@pytest.mark.mqtt
+def test_a_backlog_sent_behind_a_fresher_sample_keeps_its_time(ros, broker, make_bridge, capfd):
+    """
+    A board's client that sends a fresh sample ahead of its backlog (paho 1.6 may, reconnected).
+
+    100 Hz; a second of samples held, then one fresh sample, the held ones, on live. Before,
+    the backlog's fall of a second to times never sent was rule 1's reboot: stamped anew, up to
+    the hold off. Now each keeps its own time, published after a later one.
+    """
+    node, sub = start(ros, make_bridge, transport='mqtt', mqtt__host='127.0.0.1',
+                      mqtt__port=broker.port, time_source='device')
+    esp32 = MqttDevice('127.0.0.1', broker.port, 'esp32/imu', 1)
+    boot_ns = time.monotonic_ns() - 5_000_000_000
+    truth = {}
+
+    def sample(seq: int) -> bytes:
+        truth[seq] = time.time_ns()
+        return b'{"accel":{"x":%d},"t":%d}' % (seq, (time.monotonic_ns() - boot_ns) // 1000)
+    try:
+        assert esp32.wait_connected()
+        assert probe_until_received(lambda: esp32.try_write(sample(-1)), sub)
+        assert wait_until(lambda: quiet(sub, 0.3), 5)
+        sub.clear()
+        held = []
+        due = time.monotonic()
+        for seq in range(400):
+            payload = sample(seq)
+            if 200 <= seq < 300:
+                held.append(payload)
+            else:
+                assert esp32.try_write(payload)
+            if seq == 300:
+                for payload in held:
+                    assert esp32.try_write(payload)
+            due += 0.01
+            time.sleep(max(0.0, due - time.monotonic()))
+        assert wait_until(lambda: len(sub) >= 400, 10)
+    finally:
+        esp32.close()
+    seqs = [int(m.linear_acceleration.x) for m in sub.messages]
+    assert seqs == list(range(200)) + [300] + list(range(200, 300)) + list(range(301, 400))
+    stamper = node._stream.stamper
+    assert stamper.resyncs == 0, stamper.last_resync_reason
+    assert stamper.late_arrivals == 100
+    errors = {int(m.linear_acceleration.x): (stamp_ns(m) - truth[int(m.linear_acceleration.x)])
+              * 1e-6 for m in sub.messages}
+    assert max(abs(errors[s]) for s in range(200, 300)) < 2.0, errors
+    assert max(abs(errors[s]) for s in range(350, 400)) < 2.0, errors
+    assert '100 samples came after later ones' in capfd.readouterr().err
+
+
 def test_the_state_file_carries_the_clock_across_cleanup_and_configure(
         ros, device, make_bridge, tmp_path, capfd):
     """
