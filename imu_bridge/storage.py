@@ -24,6 +24,7 @@ it does not know, raises :class:`SchemaError` at open. docs/database.md document
 """
 
 from dataclasses import dataclass
+from itertools import chain
 import os
 from pathlib import Path
 import sqlite3
@@ -32,6 +33,7 @@ from urllib.parse import unquote, urlsplit
 
 SCHEMA_VERSION = 1
 SYNCHRONOUS = ('off', 'normal', 'full')
+ROWS_PER_STATEMENT = 500        # SQLite: 7,000 parameters, below its limit of 32,766
 
 IMU_COLUMNS = ('stream', 'stamp_ns', 'frame_id', 'ax', 'ay', 'az', 'gx', 'gy', 'gz',
                'qx', 'qy', 'qz', 'qw', 'received_ns')
@@ -161,6 +163,30 @@ def _refuse_foreign(url: DatabaseUrl, tables: Sequence[str], version: Optional[i
                           'database')
 
 
+class _Inserts:
+    """``INSERT OR IGNORE`` of up to :data:`ROWS_PER_STATEMENT` rows into one SQLite table."""
+
+    def __init__(self, table: str, columns: int, variable_limit: int) -> None:
+        self._columns = columns
+        self._table = table
+        self._rows = max(1, min(ROWS_PER_STATEMENT, variable_limit // columns))
+        self._full = self._sql(self._rows)
+
+    def _sql(self, rows: int) -> str:
+        one = '(' + ', '.join('?' * self._columns) + ')'
+        return f'INSERT OR IGNORE INTO {self._table} VALUES ' + ', '.join([one] * rows)
+
+    def write(self, db: sqlite3.Connection, rows: Sequence[Tuple]) -> int:
+        """Insert ``rows``; return how many were new."""
+        new = 0
+        step = self._rows
+        for i in range(0, len(rows), step):
+            part = rows[i:i + step]
+            sql = self._full if len(part) == step else self._sql(len(part))
+            new += db.execute(sql, list(chain.from_iterable(part))).rowcount
+        return new
+
+
 class SqliteStore:
     """Samples in an SQLite file, in WAL mode so that other processes read while it writes."""
 
@@ -188,10 +214,12 @@ class SqliteStore:
         except SchemaError:
             self._db.close()
             raise
-        cols = ', '.join('?' * len(IMU_COLUMNS))
-        self._insert_imu = f'INSERT OR IGNORE INTO imu VALUES ({cols})'
-        cols = ', '.join('?' * len(TEMPERATURE_COLUMNS))
-        self._insert_temperature = f'INSERT OR IGNORE INTO temperature VALUES ({cols})'
+        # Many rows a statement: sqlite3 lets go of the GIL around each statement's step, and
+        # with executemany that is each row, which the receiving thread then holds for up to a
+        # switch interval (5 ms): 5,000 rows/s, measured, against 40,000-90,000 this way.
+        limit = self._db.getlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER)
+        self._imu = _Inserts('imu', len(IMU_COLUMNS), limit)
+        self._temperature = _Inserts('temperature', len(TEMPERATURE_COLUMNS), limit)
 
     def _check_schema(self) -> None:
         tables = [row[0] for row in self._db.execute(
@@ -214,9 +242,7 @@ class SqliteStore:
         try:
             db.execute('BEGIN IMMEDIATE')
             try:
-                new = db.executemany(self._insert_imu, imu).rowcount if imu else 0
-                if temperature:
-                    new += db.executemany(self._insert_temperature, temperature).rowcount
+                new = self._imu.write(db, imu) + self._temperature.write(db, temperature)
                 db.execute('COMMIT')
             except BaseException:
                 if db.in_transaction:

@@ -107,6 +107,31 @@ def test_sqlite_gives_back_every_value_bit_for_bit(tmp_path, values):
     assert sqlite_rows(path) == sorted(rows.values())
 
 
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(batches=st.lists(st.tuples(st.integers(0, 3000), st.integers(0, 1600)), min_size=1,
+                        max_size=5),
+       limit=st.sampled_from([None, 14, 999]))
+def test_sqlite_batches_of_any_size_count_what_was_new(tmp_path, batches, limit):
+    """
+    Many rows a statement (500, or what SQLite's variable limit allows): any size, any overlap.
+
+    A batch may hold a row twice (a redelivery inside one commit interval): stored once.
+    """
+    path = tmp_path / f'b{abs(hash(str((batches, limit))))}.db'
+    store = open_store(parse_url(f'sqlite://{path}'))
+    if limit is not None:
+        store._db.setlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER, limit)
+        store._imu = type(store._imu)('imu', len(IMU_COLUMNS), limit)
+    stored = set()
+    for start, n in batches:
+        rows = [imu(i) for i in range(start, start + n)] + [imu(start)] * (n > 0)
+        assert store.write(rows) == len({r[1] for r in rows} - stored)
+        stored |= {r[1] for r in rows}
+    store.close()
+    assert sqlite_rows(path) == [imu(i) for i in sorted(stored)]
+
+
 def test_sqlite_written_while_another_process_reads(tmp_path):
     path = tmp_path / 'imu.db'
     store = open_store(parse_url(f'sqlite://{path}'))
