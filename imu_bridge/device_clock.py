@@ -312,6 +312,11 @@ class DeviceClock:
         self._drop_since: Optional[int] = None
         self._recent.clear()
         self._late_taken: List[float] = []          # x of the late arrivals taken, sorted
+        self._fill_since: Optional[int] = None      # receive time when late arrivals began,
+        self._fill_x = 0.0                          # their x then, and the last x taken
+        self._fill_x_last = 0.0                     # then (another taken ends the run)
+        self._gap_lo = math.inf                     # the gap late arrivals last fell into
+        self._gap_hi = -math.inf
 
     # -- the per-sample work --------------------------------------------------------------------
     def map_batch(self, times: Sequence[Optional[Number]], receive_ns: int) -> list:
@@ -426,9 +431,14 @@ class DeviceClock:
                 pending: list) -> Union[float, int, Unmapped]:
         """Handle a device time at or before the last one: late, a reboot, or one to drop."""
         back = self._x_last - x
-        if x not in self._recent and x not in self._late_taken:
-            if self._in_hole(x):
-                return self._late_arrival(x, receive_ns)
+        recent = self._recent
+        i = bisect_left(recent, x)
+        if not (i < len(recent) and recent[i] == x) and not self._taken_late(x):
+            if self._in_gap(i):                 # kept apart: its edges may leave the recent
+                self._gap_lo, self._gap_hi = recent[i - 1], recent[i]
+                return self._late_arrival(t, receive_ns, x, out, pending)
+            if self._gap_lo < x < self._gap_hi:
+                return self._late_arrival(t, receive_ns, x, out, pending)
             if back > self.max_jump_s:
                 return self._resync(t, receive_ns, out, pending,
                                     f'device time jumped back {back:.3f} s: device rebooted')
@@ -447,26 +457,52 @@ class DeviceClock:
         self.backwards += 1
         return DROPPED
 
-    def _in_hole(self, x: float) -> bool:
+    def _in_gap(self, i: int) -> bool:
         """
-        Return True if ``x`` falls in a gap of the epoch's recent times (rule 1's exception).
+        Return True if a time before recent[i] and after recent[i - 1] falls in a gap.
 
-        A gap is one wider than :data:`HOLE_SPACINGS` times their mean spacing: a stretch the
-        board sampled but whose samples came later than the ones after it.
+        A gap is one wider than :data:`HOLE_SPACINGS` times the recent times' mean spacing: a
+        stretch the board sampled but whose samples came later than the ones after it.
         """
         recent = self._recent
         n = len(recent)
-        if n < 2 or not recent[0] < x < recent[-1]:
-            return False
-        i = bisect_left(recent, x)
-        return recent[i] - recent[i - 1] > HOLE_SPACINGS * (recent[-1] - recent[0]) / (n - 1)
+        return 0 < i < n and \
+            recent[i] - recent[i - 1] > HOLE_SPACINGS * (recent[-1] - recent[0]) / (n - 1)
 
-    def _late_arrival(self, x: float, receive_ns: int) -> int:
-        """Map a sample that came after later ones on the line; it is no point of the line."""
+    def _taken_late(self, x: float) -> bool:
+        taken = self._late_taken
+        j = bisect_left(taken, x)
+        return j < len(taken) and taken[j] == x
+
+    def _late_arrival(self, t: Number, receive_ns: int, x: float, out: list,
+                      pending: list) -> Union[int, float]:
+        """
+        Map a sample that came after later ones on the line; it is no point of the line.
+
+        A backlog comes faster than it was sampled. Late arrivals for more than ``max_jump_s``
+        without a sample taken meanwhile, whose device time runs at the host's pace, are a
+        rebooted board or a clock stepped back that fell into the gap: a resync, as rule 4.
+        """
+        since = self._fill_since
+        if since is None or self._x_last != self._fill_x_last:
+            self._fill_since = receive_ns
+            self._fill_x = x
+            self._fill_x_last = self._x_last
+        elif receive_ns - since > self._jump_ns:
+            if x - self._fill_x <= CATCH_UP * (receive_ns - since) * 1e-9:
+                return self._resync(
+                    t, receive_ns, out, pending,
+                    f'device time stayed {self._x_last - x:.3f} s behind its last value for '
+                    f'over {self.max_jump_s:g} s at the pace of host time (late arrivals into '
+                    f'a gap): device rebooted or its clock stepped back')
+            self._fill_since = receive_ns
+            self._fill_x = x
+        self._drop_since = None             # the stream goes on (rule 3 is for a stuck one)
         self.late_arrivals += 1
         taken = self._late_taken
-        if len(taken) >= RECENT_SAMPLES:
-            del taken[0]
+        floor = min(self._recent[0], self._gap_lo)
+        if taken and taken[0] < floor:      # below the recent times and the gap: no repeat
+            del taken[:bisect_left(taken, floor)]       # of one would fall into a gap
         insort(taken, x)
         return Late(min(receive_ns, self._origin_ns
                         + int((self._a + (1.0 + self._s) * x) * 1e9)))

@@ -49,6 +49,7 @@ from .messages import ImuMessageBuilder, MagneticFieldBuilder, TemperatureMessag
 from .orientation import EARTH_FIELD_T, field_is_plausible
 
 STATE_EVERY_NS = 1_000_000_000     # how often a kept clock's state is taken ...
+LATE_QUIET_NS = 1_000_000_000      # late arrivals after this long without one are said again
 STATE_AFTER_S = 0.5                # ... once its epoch is this old (a line of one point is not)
 
 
@@ -93,7 +94,7 @@ class ImuStream:
         self._log = logger
         self._resyncs_seen = 0
         self._late_seen = 0                  # late arrivals counted at the last message
-        self._late_logged = 0                # ... and when last logged
+        self._late_last_ns = float('-inf')   # ... and the receive time of the last of them
         self._depth = depth
         self._burst_limit = depth or float('inf')
         # The clock's state, taken on the reader thread every second for a state file.
@@ -160,22 +161,21 @@ class ImuStream:
                     and stamp >= self._temp_due_ns:
                 self._temp_due_ns = stamp + self._temp_period_ns
                 self._temp_pub.publish(temp.fill(reading.temperature, stamp))
-        if stamper.late_arrivals != self._late_logged:
-            self._late(stamper.late_arrivals)
+        if stamper.late_arrivals != self._late_seen:
+            self._late(stamper.late_arrivals, receive_ns)
         if stamper.resyncs != self._resyncs_seen:
             self._resyncs_seen = stamper.resyncs
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
 
-    def _late(self, count: int) -> None:
-        """Say once a burst of late arrivals is over (a message without one) how many came."""
-        if count != self._late_seen:         # the burst goes on
-            self._late_seen = count
-            return
-        self._log.info(f'{count - self._late_logged} samples came after later ones (the board '
-                       'sent its backlog behind fresher samples): published with their own, '
-                       f'earlier, stamps ({count} so far; diagnostics: late arrivals kept)')
-        self._late_logged = count
+    def _late(self, count: int, receive_ns: int) -> None:
+        """Say when late arrivals begin again (after a second without one), with the count."""
+        if receive_ns - self._late_last_ns > LATE_QUIET_NS:
+            self._log.info('samples come after later ones (the board sends its backlog behind '
+                           'fresher samples): published with their own, earlier, stamps '
+                           f'({self._late_seen} before these; diagnostics: late arrivals kept)')
+        self._late_seen = count
+        self._late_last_ns = receive_ns
 
     def keep_clock_state(self, mark: Optional[Callable[[int], None]] = None) -> None:
         """

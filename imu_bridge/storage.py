@@ -33,7 +33,7 @@ from urllib.parse import unquote, urlsplit
 
 SCHEMA_VERSION = 1
 SYNCHRONOUS = ('off', 'normal', 'full')
-ROWS_PER_STATEMENT = 500        # SQLite: 7,000 parameters, below its limit of 32,766
+ROWS_PER_STATEMENT = 500        # SQLite: 7,000 parameters (fewer where its limit is lower)
 
 IMU_COLUMNS = ('stream', 'stamp_ns', 'frame_id', 'ax', 'ay', 'az', 'gx', 'gy', 'gz',
                'qx', 'qy', 'qz', 'qw', 'received_ns')
@@ -170,20 +170,37 @@ class _Inserts:
         self._columns = columns
         self._table = table
         self._rows = max(1, min(ROWS_PER_STATEMENT, variable_limit // columns))
-        self._full = self._sql(self._rows)
+        self._sql: dict = {}
 
-    def _sql(self, rows: int) -> str:
-        one = '(' + ', '.join('?' * self._columns) + ')'
-        return f'INSERT OR IGNORE INTO {self._table} VALUES ' + ', '.join([one] * rows)
+    def _statement(self, rows: int) -> str:
+        sql = self._sql.get(rows)
+        if sql is None:
+            one = '(' + ', '.join('?' * self._columns) + ')'
+            sql = self._sql[rows] = \
+                f'INSERT OR IGNORE INTO {self._table} VALUES ' + ', '.join([one] * rows)
+        return sql
 
     def write(self, db: sqlite3.Connection, rows: Sequence[Tuple]) -> int:
-        """Insert ``rows``; return how many were new."""
+        """
+        Insert ``rows``; return how many were new.
+
+        A last part of fewer rows is padded to a power of two with copies of its last row
+        (ignored as stored already): a few statement sizes, so that SQLite's statement cache
+        keeps them, rather than one of up to 500 rows for every length a commit may have.
+        """
         new = 0
         step = self._rows
+        columns = self._columns
         for i in range(0, len(rows), step):
             part = rows[i:i + step]
-            sql = self._full if len(part) == step else self._sql(len(part))
-            new += db.execute(sql, list(chain.from_iterable(part))).rowcount
+            if any(len(row) != columns for row in part):
+                raise sqlite3.ProgrammingError(f'a row for {self._table} without its '
+                                               f'{columns} values')
+            n = len(part)
+            if n < step:
+                n = min(step, 1 << (n - 1).bit_length())
+                part = list(part) + [part[-1]] * (n - len(part))
+            new += db.execute(self._statement(n), list(chain.from_iterable(part))).rowcount
         return new
 
 
@@ -216,7 +233,7 @@ class SqliteStore:
             raise
         # Many rows a statement: sqlite3 lets go of the GIL around each statement's step, and
         # with executemany that is each row, which the receiving thread then holds for up to a
-        # switch interval (5 ms): 5,000 rows/s, measured, against 40,000-90,000 this way.
+        # switch interval (5 ms): 230-2,464 rows/s, measured, against 36,000-43,000 this way.
         limit = self._db.getlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER)
         self._imu = _Inserts('imu', len(IMU_COLUMNS), limit)
         self._temperature = _Inserts('temperature', len(TEMPERATURE_COLUMNS), limit)

@@ -404,6 +404,49 @@ def test_any_backlog_sent_behind_fresher_samples_keeps_its_time(hz, outage_s, ah
     assert all(a < b for a, b in zip(rest, rest[1:])), 'the others strictly increase'
 
 
+def test_a_backlog_resent_among_fresh_samples_keeps_its_time():
+    """
+    A client that resends its backlog (3 s of 1 kHz, at 2,000/s) between fresh samples.
+
+    More than 1,024 fresh samples are taken meanwhile, so the gap's lower edge leaves the recent
+    times: the gap is kept apart. Repeats of the first late arrivals, and the message in flight
+    resent before the backlog and after it, are dropped; rule 3 does not fire across them.
+    """
+    stamper = stamper_for(units='s')
+    _feed(stamper, [(5.0 + 0.001 * i, 0.001 * i + 0.002) for i in range(10000)])
+    up = 13.0
+    fresh = [(up + 0.001 * i, up + 0.001 * i + 0.002) for i in range(6000)]
+    backlog = [(10.0 + 0.001 * i, up + 0.0025 + i / 2000) for i in range(3000)]
+    events = sorted(fresh + backlog, key=lambda e: e[1])
+    events.insert(1, (9.999, up + 0.0021))                   # the message in flight, again
+    truth = {t: t + 0.002 for t, _ in fresh + backlog}
+    out = _feed(stamper, [(5.0 + t, at) for t, at in events])
+    again = _feed(stamper, [(15.0 + 0.001 * i, up + 6.0 + 0.0001 * i) for i in range(50)])
+    assert stamper.resyncs == 0, stamper.last_resync_reason
+    assert stamper.late_arrivals == 3000 and again == [None] * 50
+    errors = [abs(o - s_to_ns(truth[t])) for o, (t, _) in zip(out, events) if t in truth]
+    assert len(errors) == 9000 and max(errors) < 20_000
+
+
+@pytest.mark.parametrize('fall_s, gap_s', [(60.0, 120.0), (208.98, 300.0)])
+def test_a_reboot_into_a_gap_resyncs_within_max_jump_s(fall_s, gap_s):
+    """
+    A counter that starts again (or steps back) into a gap of the recent times, at its pace.
+
+    Late arrivals come faster than they were sampled; these do not: after max_jump_s of them
+    without a sample taken meanwhile, a resync, as rule 4 would (not for the gap's width).
+    """
+    stamper = stamper_for(units='s')
+    _feed(stamper, [(5.0 + 0.01 * i, 0.01 * i + 0.002) for i in range(500)])
+    _feed(stamper, [(5.0 + gap_s + 0.01 * i, gap_s + 0.01 * i + 0.002) for i in range(500)])
+    start = 5.0 + gap_s + 5.0 - fall_s
+    host = gap_s + 6.0
+    out = _feed(stamper, [(start + 0.01 * i, host + 0.01 * i + 0.002) for i in range(300)])
+    assert stamper.resyncs == 1 and 'at the pace of host time' in stamper.last_resync_reason
+    wrong = [i for i, o in enumerate(out) if abs(o - s_to_ns(host + 0.01 * i + 0.002)) > 1e8]
+    assert len(wrong) <= 1.1 * DEFAULT_MAX_JUMP_S * 100, 'no more than max_jump_s of them'
+
+
 def test_a_step_back_among_dense_times_is_still_dropped():
     # Not in a gap: a clock that stepped back 0.3 s (or a firmware bug) is dropped, as before.
     stamper = stamper_for(units='s')

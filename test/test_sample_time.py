@@ -304,7 +304,8 @@ def test_a_backlog_sent_behind_a_fresher_sample_keeps_its_time(ros, broker, make
               * 1e-6 for m in sub.messages}
     assert max(abs(errors[s]) for s in range(200, 300)) < 2.0, errors
     assert max(abs(errors[s]) for s in range(350, 400)) < 2.0, errors
-    assert '100 samples came after later ones' in capfd.readouterr().err
+    err = capfd.readouterr().err
+    assert err.count('samples come after later ones') == 1 and '(0 before these' in err
 
 
 def test_the_state_file_carries_the_clock_across_cleanup_and_configure(

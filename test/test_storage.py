@@ -132,6 +132,17 @@ def test_sqlite_batches_of_any_size_count_what_was_new(tmp_path, batches, limit)
     assert sqlite_rows(path) == [imu(i) for i in sorted(stored)]
 
 
+def test_sqlite_refuses_a_row_of_the_wrong_length_whole(tmp_path):
+    # One statement binds many rows' values in a row: a short row beside a long one would
+    # shift the columns between them rather than fail. It fails, and nothing is stored.
+    path = tmp_path / 'short.db'
+    store = open_store(parse_url(f'sqlite://{path}'))
+    with pytest.raises(StoreError, match='without its 14 values'):
+        store.write([imu(1), imu(2)[:13], imu(3) + (0,)])
+    store.close()
+    assert sqlite_rows(path) == []
+
+
 def test_sqlite_written_while_another_process_reads(tmp_path):
     path = tmp_path / 'imu.db'
     store = open_store(parse_url(f'sqlite://{path}'))
