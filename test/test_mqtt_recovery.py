@@ -266,7 +266,10 @@ def test_a_bridge_that_waits_for_its_subscriber_takes_nothing_before_it_is_heard
             depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
         assert wait_until(lambda: len(sub) >= 30, 30), (sub.values(), bridges[1].output)
         assert sub.values() == [float(i) for i in range(30)]
-        assert 'a subscriber on /imu_data: reading' in bridges[1].output
+        # Said once start() returned, which hands the held messages on first: they may be here
+        # before the line is (as in one CI run).
+        assert wait_until(lambda: 'a subscriber on /imu_data: reading' in bridges[1].output,
+                          10), bridges[1].output
     finally:
         board.close()
         for bridge in bridges:
