@@ -44,8 +44,15 @@ def quiet(collector, seconds: float) -> bool:
 
 
 def error_lines(text: str) -> List[str]:
-    """Return the ``[ERROR]`` lines of a captured log."""
-    return [line for line in text.splitlines() if line.startswith('[ERROR]')]
+    """
+    Return the ``[ERROR]`` lines of a captured log.
+
+    NUL bytes are dropped: a line a thread writes while capfd's readouterr() truncates its file
+    is lost, and the next one is written at the old offset, after a run of NULs (seen once
+    in 55 runs of an MQTT lifecycle test, its "[ERROR]" line behind 120 NULs).
+    """
+    return [line for line in text.replace('\x00', '').splitlines()
+            if line.startswith('[ERROR]')]
 
 
 def mqtt_params(port: int, **extra) -> dict:
