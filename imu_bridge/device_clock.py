@@ -38,7 +38,7 @@ than ``max_jump_s``.
 
 Stamps are never later than their receive time and the stamps of one :class:`Stamper` strictly
 increase; where both cannot hold, increasing wins (counted in ``late_stamps``). A late arrival
-keeps its own, earlier, stamp (a :class:`Late`; counted in ``late_arrivals``).
+keeps its own, earlier, stamp (a :class:`Late`; counted in the stamper's ``late_arrivals``).
 
 docs/device_clock.md gives the whole model, why each rule is there, the measurements behind the
 prior and the defaults, and what no estimator that sees only receive times can remove.
@@ -128,7 +128,6 @@ class DeviceClock:
         self.resyncs = 0
         self.backwards = 0
         self.invalid = 0
-        self.late_arrivals = 0
         self.last_resync_reason = ''
         self._messages = 0
         self._prior_s = 0.0
@@ -436,7 +435,6 @@ class DeviceClock:
         if not (i < len(recent) and recent[i] == x) and not self._taken_late(x):
             if self._in_gap(i):                 # kept apart: its edges may leave the recent
                 self._gap_lo, self._gap_hi = recent[i - 1], recent[i]
-                return self._late_arrival(t, receive_ns, x, out, pending)
             if self._gap_lo < x < self._gap_hi:
                 return self._late_arrival(t, receive_ns, x, out, pending)
             if back > self.max_jump_s:
@@ -498,7 +496,6 @@ class DeviceClock:
             self._fill_since = receive_ns
             self._fill_x = x
         self._drop_since = None             # the stream goes on (rule 3 is for a stuck one)
-        self.late_arrivals += 1
         taken = self._late_taken
         floor = min(self._recent[0], self._gap_lo)
         if taken and taken[0] < floor:      # below the recent times and the gap: no repeat
@@ -732,6 +729,7 @@ class Stamper:
         self.source = source
         self.clock = clock if source != 'receive' else None
         self.no_time = 0
+        self.late_arrivals = 0
         self.samples = 0
         self.late_stamps = 0
         self._own_resyncs = 0
@@ -745,11 +743,6 @@ class Stamper:
     def backwards(self) -> int:
         """Return how many samples were dropped because their device time went back."""
         return self.clock.backwards if self.clock else 0
-
-    @property
-    def late_arrivals(self) -> int:
-        """Return how many samples came after later ones and kept their time (out of order)."""
-        return self.clock.late_arrivals if self.clock else 0
 
     @property
     def resyncs(self) -> int:
@@ -819,6 +812,7 @@ class Stamper:
             device_time = m.__class__ is int
             if not device_time:
                 if m.__class__ is Late:         # its own time, though before the last stamp
+                    self.late_arrivals += 1
                     append(m)
                     record((receive_ns, receive_ns - m))
                     continue
