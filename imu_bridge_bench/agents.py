@@ -197,13 +197,29 @@ class MqttWriter(Writer):
 
 
 class RosTalker(Writer):
-    """Bare rclpy: publish ``Imu`` messages carrying the sequence number (latency floor)."""
+    """
+    Bare rclpy: publish ``Imu`` messages carrying the sequence number (latency floor).
 
-    def __init__(self) -> None:
+    With ``raw``, it publishes prebuilt CDR bytes (the stamp and the sequence number written
+    into them), as the bridge does: 4 us a message here where ``publish()`` of an ``Imu``
+    object takes 10 us, CPU that a subscriber on the same two cores then has.
+    """
+
+    def __init__(self, raw: bool = False) -> None:
         super().__init__()
         self.ros, self.pub, self.msg = _imu_publisher('imu_bench_talker')
+        self.raw = raw
+        if raw:
+            self.cdr, self.x_at, self.stamp_at = _imu_bytes(self.msg)
 
     def emit(self, first: int, last: int) -> None:
+        if self.raw:
+            buf, publish, x_at, stamp_at = self.cdr, self.pub.publish, self.x_at, self.stamp_at
+            for seq in range(first, last):
+                _STAMP.pack_into(buf, stamp_at, *divmod(time.time_ns(), 1_000_000_000))
+                _X.pack_into(buf, x_at, seq)
+                publish(bytes(buf))
+            return
         msg, publish = self.msg, self.pub.publish
         stamp, accel = msg.header.stamp, msg.linear_acceleration
         for seq in range(first, last):
@@ -510,10 +526,7 @@ class Forwarder(Relay):
     """
 
     def prepare(self) -> None:
-        from rclpy.serialization import serialize_message
-        offsets = wire.cdr_offsets()
-        self.cdr = bytearray(serialize_message(self.msg))
-        self.x_at, self.stamp_at = offsets['accel_x'], offsets['sec']
+        self.cdr, self.x_at, self.stamp_at = _imu_bytes(self.msg)
 
     def relay(self, lines: List[bytes], stamp_ns: int) -> None:
         buf, publish, seq_of = self.cdr, self.pub.publish, wire.seq_of
@@ -529,6 +542,13 @@ class Forwarder(Relay):
 
 _STAMP = struct.Struct('<iI')
 _X = struct.Struct('<d')
+
+
+def _imu_bytes(msg) -> tuple:
+    """Return ``msg`` serialized (a bytearray), where accel.x and the stamp's sec are in it."""
+    from rclpy.serialization import serialize_message
+    offsets = wire.cdr_offsets()
+    return bytearray(serialize_message(msg)), offsets['accel_x'], offsets['sec']
 
 
 class _Ros:

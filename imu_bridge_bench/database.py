@@ -18,8 +18,9 @@ The database section: ``db_writer`` beside its floors, in the same run.
 Floors: the bare rclpy subscription (the measuring subscriber's wait-set take loop, the fastest
 Python path) fed by the same talker, bare ``sqlite3`` batched inserts and bare psycopg binary
 COPY. The writer is fed by the bench's rclpy talker (a publisher like the bridge's: reliable,
-depth 10), and what it stored is read back from the database: a row counts when its sequence
-number (``ax``) is in the trial's range. The lossless rate is the same search as the links'.
+depth 10, prebuilt CDR bytes), and what it stored is read back from the database: a row counts
+when its sequence number (``ax``) is in the trial's range. The lossless rate is the same search
+as the links'.
 """
 
 import re
@@ -92,7 +93,7 @@ def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
     """Search the lossless rate; then, with a writer of its own, CPU and row wait at 10,000/s."""
     plan, out = bench.plan, {}
     for part in ('ladder', 'steady'):
-        talker = Agent(bench.procs, 'ros-talker', name=f'talker-{name}-{part}')
+        talker = Agent(bench.procs, 'ros-raw-talker', name=f'talker-{name}-{part}')
         writer = _writer(bench, f'writer-{name}-{part}', url)
         rig = Rig(talker, DatabaseObserver(f'writer-{name}', rows), bench.say,
                   cpu_pid=writer.pid)
@@ -202,7 +203,7 @@ def section(bench: Bench) -> Dict:
     say = bench.say
     out: Dict = {}
     say('database floor: bare rclpy subscription (wait-set take loop), same talker')
-    talker = Agent(bench.procs, 'ros-talker', name='talker-floor')
+    talker = Agent(bench.procs, 'ros-raw-talker', name='talker-floor')
     rig = Rig(talker, bench.subscriber, say)
     out['subscription'] = ladder(rig, bench.plan.ladder_seconds, start=5000.0,
                                  cap=bench.plan.ladder_cap, refine=bench.plan.refine,

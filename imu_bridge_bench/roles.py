@@ -48,6 +48,7 @@ ROLES = {
     'pty-writer': lambda a: PtyWriter(),
     'mqtt-writer': lambda a: MqttWriter(a.port, a.topic, a.qos),
     'ros-talker': lambda a: RosTalker(),
+    'ros-raw-talker': lambda a: RosTalker(raw=True),
     'ros-fleet-talker': lambda a: RosFleetTalker(a.devices),
     'ros-subscriber': lambda a: RosSubscriber(a.reliability),
     'pty-reader': lambda a: BareReader(_serial(a)),

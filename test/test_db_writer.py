@@ -22,6 +22,7 @@ every sample there must be stored, with the same stamp and values, once.
 import os
 import signal
 import sqlite3
+import struct
 import threading
 import time
 from typing import Optional
@@ -29,7 +30,7 @@ from typing import Optional
 from diagnostic_msgs.msg import DiagnosticArray
 from harness import BridgeProcess, error_lines, MqttPublisher, reading_line, stamp_ns, wait_until
 from hypothesis import given, settings, strategies as st
-from imu_bridge.imu_rows import imu_row, temperature_row
+from imu_bridge.imu_rows import BadMessage, imu_row, temperature_row
 from imu_bridge_testing.chaos import sqlite_rows
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -479,13 +480,37 @@ def test_rows_read_from_the_bytes_match_rclpy(frame, sec, nanosec, values, orien
      msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z) = values[:6]
     q = msg.orientation
     q.x, q.y, q.z, q.w = values[6:]
+    # Covariances are not columns: every element but the orientation's first is skipped.
+    for k, cov in enumerate((msg.orientation_covariance, msg.angular_velocity_covariance,
+                             msg.linear_acceleration_covariance)):
+        for i in range(9):
+            cov[i] = 100.0 * k + i + 7.0
     msg.orientation_covariance[0] = 0.01 if orientation_known else -1.0
-    msg.angular_velocity_covariance[4] = 7.0          # covariances are not columns: ignored
     row = imu_row('/s', serialize_message(msg), 5)
     want_q = tuple(values[6:]) if orientation_known else (None,) * 4
     assert row == ('/s', sec * 1_000_000_000 + nanosec, frame, *values[:6], *want_q, 5)
+    assert imu_row('/s', _big_endian(serialize_message(msg)), 5) == row
     temp = Temperature(temperature=values[0], variance=abs(values[1]))
     temp.header.frame_id = frame
     temp.header.stamp.sec, temp.header.stamp.nanosec = sec, nanosec
     assert temperature_row('/t', serialize_message(temp), 6) == \
         ('/t', sec * 1_000_000_000 + nanosec, frame, values[0], abs(values[1]), 6)
+
+
+def _big_endian(data: bytes) -> bytes:
+    """Return the same Imu in big-endian CDR (stamp, frame_id length and doubles swapped)."""
+    sec, nanosec, length = struct.unpack_from('<iII', data, 4)
+    at = 16 + length
+    at += -(at - 4) % 8
+    doubles = struct.unpack_from('<37d', data, at)
+    return (b'\x00\x00' + data[2:4] + struct.pack('>iII', sec, nanosec, length) +
+            data[16:at] + struct.pack('>37d', *doubles))
+
+
+def test_bytes_that_are_not_a_whole_imu_are_refused():
+    msg = Imu()
+    msg.header.frame_id = 'imu_link'
+    data = serialize_message(msg)
+    for bad in (b'', data[:15], b'\x00\x07' + data[2:], data[:-8]):
+        with pytest.raises(BadMessage):
+            imu_row('/s', bad, 5)
