@@ -16,12 +16,14 @@
 The bridge's health as one ``diagnostic_msgs/DiagnosticStatus``, from plain numbers.
 
 Levels: ERROR while the device or broker is lost; WARN while active when no message came for
-longer than the stale timeout or the rate is below the expected rate's tolerance, and in any
-state for ``Health.warning`` (an uncalibrated gyro that should be); OK otherwise.
+longer than the stale timeout or the rate is below the expected rate's tolerance, or when
+activate has waited for a subscriber (``qos.wait_for_subscriber``) longer than the stale
+timeout, and in any state for ``Health.warning`` (an uncalibrated gyro that should be); OK
+otherwise.
 """
 
 from dataclasses import dataclass, field
-from typing import Dict, List
+from typing import Dict, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
@@ -74,6 +76,7 @@ class Health:
     parse_errors: Dict[str, int] = field(default_factory=dict)
     extra: Dict[str, str] = field(default_factory=dict)     # further keys (the sample time)
     warning: str = ''                # a WARN of its own (the gyro bias), when nothing is worse
+    waiting_s: Optional[float] = None   # how long activate has waited for a subscriber
 
 
 def evaluate(health: Health, stale_timeout: float, expected_rate: float,
@@ -81,6 +84,9 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
     """Return ``(level, message)`` for ``health``."""
     if not health.connected:
         return ERROR, f'{health.transport} link down: {health.link_detail}'
+    waiting = health.waiting_s
+    if waiting is not None and waiting > stale_timeout:
+        return WARN, f'{health.state}: no subscriber for {waiting:.1f} s, nothing read'
     if health.state != 'active':
         if health.warning:
             return WARN, f'{health.state}: {health.warning}'
@@ -97,7 +103,8 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
 
 
 def bridge_health(link: LinkHealth, state: str, published: int, rate_hz: float, now_ns: int,
-                  extra: Dict[str, str], warning: str = '') -> Health:
+                  extra: Dict[str, str], warning: str = '',
+                  waiting_s: Optional[float] = None) -> Health:
     """Return the bridge's :class:`Health` from its interface's snapshot and the node's state."""
     return Health(
         transport=link.transport, address=link.address, state=state, connected=link.connected,
@@ -105,7 +112,7 @@ def bridge_health(link: LinkHealth, state: str, published: int, rate_hz: float, 
         dropped=link.dropped, bytes_discarded=link.bytes_discarded, reconnects=link.reconnects,
         rate_hz=rate_hz,
         age_s=(now_ns - link.last_stamp_ns) / 1e9 if link.last_stamp_ns else float('inf'),
-        parse_errors=link.parse_errors, extra=extra, warning=warning)
+        parse_errors=link.parse_errors, extra=extra, warning=warning, waiting_s=waiting_s)
 
 
 def status(health: Health, name: str, hardware_id: str,

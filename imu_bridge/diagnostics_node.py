@@ -15,13 +15,14 @@
 """The bridge's ``/diagnostics``, once a second, for the node that owns it (configured)."""
 
 import time
-from typing import Callable
+from typing import Callable, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Header
 
 from .config import DiagnosticsSettings
 from .diagnostics import bridge_health, bridge_statuses, Health, RateMeter
+from .subscriber_wait import SubscriberWait
 
 
 class DiagnosticsManager:
@@ -29,7 +30,8 @@ class DiagnosticsManager:
 
     def __init__(self, node, settings: DiagnosticsSettings, hw, stream=None, fleet=None,
                  gyro_bias=None, published: Callable[[], int] = lambda: 0,
-                 state: Callable[[], str] = lambda: 'inactive') -> None:
+                 state: Callable[[], str] = lambda: 'inactive',
+                 waiting: Callable[[], Optional[SubscriberWait]] = lambda: None) -> None:
         """
         Create the publisher and the timer on ``node``.
 
@@ -38,11 +40,12 @@ class DiagnosticsManager:
         :param fleet: the Fleet, or None for a single device.
         :param gyro_bias: the GyroBiasManager, if any.
         :param published: the node's count of published Imu messages.
-        :param state: the node's lifecycle state label.
+        :param state: the node's lifecycle state.
+        :param waiting: activate's SubscriberWait (qos.wait_for_subscriber), or None.
         """
         self._node, self._settings = node, settings
         self._hw, self._stream, self._fleet, self._bias = hw, stream, fleet, gyro_bias
-        self._published, self._state = published, state
+        self._published, self._state, self._waiting = published, state, waiting
         self.rate = RateMeter()
         self._pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._timer = node.create_timer(1.0, self.publish)
@@ -63,8 +66,12 @@ class DiagnosticsManager:
             extra.update(bias.diagnostic_values(now / 1e9))
         warning = (bias.warning() if bias is not None else '') or \
             (stream.warning if stream is not None else '')
-        return bridge_health(link, self._state(), self._published(), self.rate.rate_hz, now,
-                             extra, warning)
+        waiting = self._waiting()
+        waiting_s = waiting.waiting_s() if waiting is not None else None
+        state = self._state() if waiting_s is None else \
+            f'{self._state()} (waiting for a subscriber: qos.wait_for_subscriber)'
+        return bridge_health(link, state, self._published(), self.rate.rate_hz, now, extra,
+                             warning, waiting_s)
 
     def publish(self) -> None:
         """Publish one ``DiagnosticArray`` (the timer's callback)."""

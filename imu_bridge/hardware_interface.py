@@ -217,6 +217,16 @@ class HardwareInterface:
             raise TransportError(f'{self.config.address} is not open')
         self._link.send(text.rstrip('\r\n').encode(), topic or self.config.command_topic)
 
+    def command(self, text: str) -> bool:
+        """Send what came on ``command_topic``; log a failure (throttled) and return False."""
+        try:
+            self.send(text)
+            return True
+        except TransportError as exc:
+            if self._throttle.ready('command'):
+                self._log.warning(f'command not sent: {exc}')
+            return False
+
     @property
     def state(self) -> str:
         """Return the transport's state: closed, open or started."""

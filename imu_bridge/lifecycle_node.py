@@ -31,12 +31,11 @@ from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from std_msgs.msg import String
 
-from .clock_state import ClockFile
-from .config import clock_address, clock_state_file, ConfigError, diagnostics_settings, \
-    interface_config, stream_config, waits_for_subscriber
+from .clock_state_node import clock_state_manager, ClockStateManager
+from .config import ConfigError, diagnostics_settings, interface_config, stream_config, \
+    waits_for_subscriber
 from .diagnostics import Health
 from .diagnostics_node import DiagnosticsManager
-from .errors import TransportError
 from .fleet import Fleet
 from .gyro_bias_node import GyroBiasManager
 from .hardware_interface import HardwareInterface
@@ -44,10 +43,9 @@ from .imu_stream import ImuStream, make_stream
 from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
 from .parameters import declare_all, qos_profile, refused_change
 from .process import run_node
+from .subscriber_wait import SubscriberWait
 
 NODE_NAME = 'hardware_interface'
-CLOCK_SAVE_PERIOD_S = 1.0        # how often a kept device clock is written to its state file
-SUBSCRIBER_POLL_S = 0.05         # qos.wait_for_subscriber: how often imu_data's matches are asked
 
 
 class ImuBridgeNode(ManagedNode):
@@ -62,10 +60,9 @@ class ImuBridgeNode(ManagedNode):
         self._owned: List[tuple] = []        # (destroy, entity) created at configure
         self._gyro_bias: Optional[GyroBiasManager] = None
         self._diagnostics: Optional[DiagnosticsManager] = None
-        self._clocks: Optional[ClockFile] = None       # device_time.state_file, if kept
-        self._saved_clocks: dict = {}
+        self._clocks: Optional[ClockStateManager] = None    # device_time.state_file, if kept
         self._wait_for_subscriber = False    # qos.wait_for_subscriber, read at configure
-        self._waiting = None                 # the timer that starts reading once heard
+        self._waiting: Optional[SubscriberWait] = None      # while activate waits for one
         self._state = 'unconfigured'
         self._published_before = 0           # by the streams of earlier configures
         super().__init__(node_name, **kwargs)
@@ -95,21 +92,12 @@ class ImuBridgeNode(ManagedNode):
             config = interface_config(p)
             qos = qos_profile(p)
             self._wait_for_subscriber = waits_for_subscriber(p, config)
-            path = clock_state_file(p)
-            if path is not None:
-                self._clocks = ClockFile(
-                    path, clock_address(config), p('device_time.window_s'), time.time_ns(),
-                    p('fleet.max_devices') if config.fleet else 1)
-                self.get_logger().info(self._clocks.summary)
-                self._owned.append((self.destroy_timer, self.create_timer(
-                    CLOCK_SAVE_PERIOD_S, self._save_clocks)))
+            self._clocks = clock_state_manager(self, p, config, self._streams)
 
             def new_stream(device: str = '') -> ImuStream:
                 stream = make_stream(self, stream_config(p, device), qos)
                 if self._clocks is not None:
-                    self.get_logger().info(
-                        self._clocks.restore(device, stream.stamper, time.time_ns()))
-                    stream.keep_clock_state(self._clocks.marker(device))
+                    self._clocks.restore(device, stream)
                 return stream
             if config.fleet:
                 self._fleet = Fleet(
@@ -125,13 +113,15 @@ class ImuBridgeNode(ManagedNode):
                 sink, on_link = self._stream.publish, self._stream.link_changed
             self._hw = HardwareInterface(config, sink, self.get_logger(), on_link=on_link)
             self._hw.connect()
+            hw = self._hw
             self._owned.append((self.destroy_subscription, self.create_subscription(
-                String, p('command_topic'), self._on_command, 10)))
+                String, p('command_topic'), lambda msg: hw.command(msg.data), 10)))
             if self._stream is not None:      # fleet mode: no per-device calibration (yet)
                 self._gyro_bias = GyroBiasManager(self, self._stream)
             self._diagnostics = DiagnosticsManager(
                 self, diagnostics_settings(p), self._hw, self._stream, self._fleet,
-                self._gyro_bias, lambda: self.published, self._state_label)
+                self._gyro_bias, lambda: self.published, lambda: self._state,
+                lambda: self._waiting)
         except Exception as exc:    # noqa: B902 -- report every failure, leave nothing open
             self.get_logger().error(f'configure failed: {exc}')
             self._released('cleaning up after the failed configure')
@@ -146,10 +136,8 @@ class ImuBridgeNode(ManagedNode):
         try:
             if self._fleet is not None:
                 self._fleet.activated(time.time_ns())
-            if self._wait_for_subscriber and not self._imu_pub.get_subscription_count():
-                self._waiting = self.create_timer(SUBSCRIBER_POLL_S, self._start_when_heard)
-            else:
-                self._hw.start()
+            self._waiting = SubscriberWait(self, self._imu_pub, self._hw.start,
+                                           self._hw.config.address, self._wait_for_subscriber)
         except Exception as exc:    # noqa: B902
             self.get_logger().error(f'activate failed: {exc}')
             self._stop_waiting()
@@ -162,34 +150,12 @@ class ImuBridgeNode(ManagedNode):
         self._diagnostics.activated()
         topic = self._imu_pub.topic_name if self._imu_pub is not None else \
             f'<device>/imu_data for {self._hw.config.mqtt.topic}'
-        waiting = ', reading once a subscriber is matched (qos.wait_for_subscriber)' \
-            if self._waiting is not None else ''
-        self.get_logger().info(f'active: publishing {topic}{waiting}')
+        self.get_logger().info(f'active: publishing {topic}')
         return result
 
-    def _start_when_heard(self) -> None:
-        """Start reading once imu_data has a subscriber (the executor's timer, while active)."""
-        if self._waiting is None or not self._imu_pub.get_subscription_count():
-            return
-        try:
-            self._hw.start()
-        except Exception as exc:    # noqa: B902 -- the executor's timer: try again next tick
-            self.get_logger().error(f'could not start reading: {exc}', throttle_duration_sec=5.0)
-            return
-        self._stop_waiting()
-        self.get_logger().info(f'a subscriber on {self._imu_pub.topic_name}: reading '
-                               f'{self._hw.config.address}')
-
-    def _state_label(self) -> str:
-        """Return the lifecycle state for diagnostics, and whether activate still waits."""
-        if self._waiting is not None:
-            return f'{self._state} (waiting for a subscriber: qos.wait_for_subscriber)'
-        return self._state
-
     def _stop_waiting(self) -> None:
-        timer, self._waiting = self._waiting, None
-        if timer is not None:
-            self.destroy_timer(timer)
+        if self._waiting is not None:
+            self._waiting.cancel()
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop reading; no message is published once this returns."""
@@ -198,7 +164,8 @@ class ImuBridgeNode(ManagedNode):
                 self._gyro_bias.on_deactivate()
             self._stop_waiting()
             self._hw.stop()
-            self._save_clocks(final=True)
+            if self._clocks is not None:
+                self._clocks.save(final=True)
         except Exception as exc:    # noqa: B902
             # FAILURE would leave it 'active' with dispatching already off: an error instead,
             # and on_error releases everything (DESIGN.md, lifecycle contract).
@@ -230,11 +197,7 @@ class ImuBridgeNode(ManagedNode):
                 hw.close()
             except Exception as exc:    # noqa: B902 -- releasing must go on
                 self.get_logger().error(f'closing the device failed: {exc}')
-        self._save_clocks(final=True)
-        if self._clocks is not None:
-            self._clocks.close()
-        self._clocks, self._saved_clocks = None, {}
-        for name in ('_diagnostics', '_gyro_bias'):
+        for name in ('_clocks', '_diagnostics', '_gyro_bias'):
             part = getattr(self, name)
             setattr(self, name, None)
             if part is not None:
@@ -247,30 +210,11 @@ class ImuBridgeNode(ManagedNode):
             destroy, entity = self._owned.pop()
             destroy(entity)
 
-    def _save_clocks(self, final: bool = False) -> None:
-        """
-        Write the device clocks to their state file (the executor thread, or a transition).
-
-        Periodically, the states the reader thread last took; ``final`` (the reader stopped):
-        the clocks' states now. Nothing is written while nothing changed.
-        """
-        clocks = self._clocks
-        if clocks is None:
-            return
+    def _streams(self) -> dict:
+        """Return device name ('' for a single device) -> its ImuStream, now."""
         if self._fleet is not None:
-            streams = {d.name: d.stream for d in self._fleet.devices.values()}
-        else:
-            streams = {'': self._stream} if self._stream is not None else {}
-        states = {k: s.stamper.state() if final else s.clock_state for k, s in streams.items()}
-        if states.keys() == self._saved_clocks.keys() and all(
-                v is self._saved_clocks[k] for k, v in states.items()):
-            return
-        try:
-            clocks.save(states, time.time_ns())
-        except Exception as exc:    # noqa: B902 -- the executor's timer, or release(): go on
-            self.get_logger().warning(f'could not write device_time.state_file: {exc}',
-                                      throttle_duration_sec=60.0)
-        self._saved_clocks = states
+            return {d.name: d.stream for d in self._fleet.devices.values()}
+        return {'': self._stream} if self._stream is not None else {}
 
     @property
     def published(self) -> int:
@@ -286,15 +230,6 @@ class ImuBridgeNode(ManagedNode):
     def hardware(self) -> Optional[HardwareInterface]:
         """Return the hardware interface while configured (for tests and diagnostics)."""
         return self._hw
-
-    # -- commands and diagnostics (executor thread) -------------------------------------------
-    def _on_command(self, msg: String) -> None:
-        try:
-            if self._hw is None:
-                raise TransportError('not configured')
-            self._hw.send(msg.data)
-        except TransportError as exc:
-            self.get_logger().warning(f'command not sent: {exc}', throttle_duration_sec=5.0)
 
     def health(self) -> Optional[Health]:
         """Return the bridge's health now, or None while unconfigured."""

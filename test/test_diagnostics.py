@@ -19,7 +19,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from harness import probe_until_received, reading_line, stamp_ns, wait_until
-from imu_bridge.diagnostics import RateMeter
+from imu_bridge.diagnostics import evaluate, Health, RateMeter
 from imu_bridge.simulator import PtyDevice
 import pytest
 from sensor_msgs.msg import Imu
@@ -83,6 +83,15 @@ def wait_level(diag, level, timeout=6.0):
     return wait_status(diag, lambda status: status.level == level, timeout, f'at level {level}')
 
 
+def status_while_sending(diag, device, rate, predicate, what, timeout=8.0):
+    """Return the first status for which ``predicate`` holds while ``device`` sends at ``rate``."""
+    writer = Writer(device, rate)
+    try:
+        return wait_status(diag, predicate, timeout, what)
+    finally:
+        writer.stop()
+
+
 def test_ok_then_stale_then_slow_then_error(ros, device, make_bridge, diag):
     make_bridge(serial__port=device.link, diagnostics__stale_timeout_s=0.5,
                 diagnostics__expected_rate_hz=100.0, diagnostics__hardware_id='esp32-test')
@@ -109,13 +118,10 @@ def test_ok_then_stale_then_slow_then_error(ros, device, make_bridge, diag):
     stale = wait_level(diag, DiagnosticStatus.WARN)      # the writer stopped
     assert 'no message for' in stale.message
 
-    writer = Writer(device, 10)                           # 10 Hz, far below 100 +- 20 %
-    try:
-        # Judged while the writer runs, by a status that says why: slow, not stale.
-        slow = wait_status(diag, lambda status: 'below the expected' in status.message,
-                           what='saying the rate is low')
-    finally:
-        writer.stop()
+    # 10 Hz, far below 100 +- 20 %, judged while the device sends: slow, not stale.
+    slow = status_while_sending(diag, device, 10,
+                                lambda status: 'below the expected' in status.message,
+                                'saying the rate is low')
     assert slow.level == DiagnosticStatus.WARN
     assert float(values_of(slow)['last message age (s)']) < 0.5, values_of(slow)
 
@@ -195,6 +201,37 @@ def test_inactive_is_ok_and_says_so(ros, device, make_bridge, diag):
     status = wait_level(diag, DiagnosticStatus.OK)
     assert status.message.startswith('inactive')
     assert status.hardware_id == f'serial:{device.link}'
+
+
+def test_a_bridge_that_waits_for_its_subscriber_warns_once_it_waited_past_the_stale_timeout(
+        ros, device, make_bridge, diag):
+    make_bridge(serial__port=device.link, qos__wait_for_subscriber=True,
+                diagnostics__stale_timeout_s=0.5)
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    waiting = wait_level(diag, DiagnosticStatus.WARN)
+    assert waiting.message.startswith('active (waiting for a subscriber') and \
+        'no subscriber for' in waiting.message, waiting.message
+    sub = ros.subscribe(Imu, 'imu_data')                # heard: reading starts, WARN clears
+    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
+    back = status_while_sending(diag, device, 100,
+                                lambda status: 'publishing at' in status.message,
+                                'publishing once heard')
+    assert back.level == DiagnosticStatus.OK
+    assert values_of(back)['lifecycle state'] == 'active'
+
+
+def test_waiting_for_a_subscriber_is_ok_until_the_stale_timeout_then_a_warning():
+    def health(state='active', waiting_s=None, connected=True):
+        return Health('serial', '/dev/ttyUSB0', state, connected, 'open', 0, 0, 0, 0, 0, 0.0,
+                      float('inf'), waiting_s=waiting_s)
+    label = 'active (waiting for a subscriber: qos.wait_for_subscriber)'
+    assert evaluate(health(label, 0.4), 0.5, 0.0, 0.2) == \
+        (DiagnosticStatus.OK, f'{label}: connected, not publishing')
+    assert evaluate(health(label, 2.25), 0.5, 0.0, 0.2) == \
+        (DiagnosticStatus.WARN, f'{label}: no subscriber for 2.2 s, nothing read')
+    level, message = evaluate(health(label, 2.25, connected=False), 0.5, 0.0, 0.2)
+    assert level == DiagnosticStatus.ERROR and 'link down' in message     # worse comes first
+    assert evaluate(health(), 0.5, 0.0, 0.2)[0] == DiagnosticStatus.WARN  # active: stale
 
 
 def test_broker_lost_is_an_error(ros, broker, make_bridge, diag):

@@ -328,3 +328,13 @@ def test_a_kept_session_loses_nothing_across_a_stop_or_a_planned_restart(broker)
         after.close()
     assert [payload for payload, *_ in received] == [reading_line(i) for i in range(70)]
     assert 'UNSUBSCRIBE' not in broker.log()
+
+
+def test_a_command_that_cannot_be_sent_is_logged_once_per_period_and_refused(caplog):
+    hw = HardwareInterface(InterfaceConfig(), lambda readings, stamp: None,
+                           logging.getLogger('test_transport_command'))
+    with caplog.at_level(logging.WARNING, logger='test_transport_command'):
+        assert hw.command('RATE 200') is False       # not open: no device to send to
+        assert hw.command('RATE 200') is False
+    lines = [r.getMessage() for r in caplog.records if r.name == 'test_transport_command']
+    assert lines == ['command not sent: /dev/ttyUSB0 is not open'], lines
