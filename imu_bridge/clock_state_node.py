@@ -51,13 +51,17 @@ class ClockStateManager:
         :param address: the device or broker the clocks are of (``config.clock_address``).
         :param devices: at most this many device clocks are kept (1, or ``fleet.max_devices``).
         :param streams: device name ('' for a single device) -> its ImuStream, now.
-        :raises ConfigError: the file cannot be used (see :class:`ClockFile`).
+        :raises OSError: the file cannot be used (see :class:`ClockFile`).
         """
         clocks = ClockFile(path, address, window_s, time.time_ns(), devices)
         self._node, self._clocks, self._streams = node, clocks, streams
-        self._saved: dict = {}
-        node.get_logger().info(clocks.summary)
-        self._timer = node.create_timer(SAVE_PERIOD_S, self.save)
+        self._saved: dict = {}      # what was last written: device -> the state taken
+        try:
+            node.get_logger().info(clocks.summary)
+            self._timer = node.create_timer(SAVE_PERIOD_S, self.save)
+        except BaseException:
+            clocks.close()          # its marks file is locked: the next configure needs it
+            raise
 
     def restore(self, device: str, stream) -> None:
         """Continue ``stream``'s clock from the file (before its first sample); log the result."""
@@ -70,19 +74,22 @@ class ClockStateManager:
         Write the device clocks to the file (the executor's timer, or a transition).
 
         Periodically, the states the reader thread last took; ``final`` (the reader stopped):
-        the clocks' states now. Nothing is written while nothing changed.
+        the clocks' states now. Nothing is written while no stream took a new state since the
+        last write (after a final one: until reading starts again), so that a tick after
+        deactivate does not write the reader's older state over the final one.
         """
         streams = self._streams()
-        states = {k: s.stamper.state() if final else s.clock_state for k, s in streams.items()}
-        if states.keys() == self._saved.keys() and all(
-                v is self._saved[k] for k, v in states.items()):
+        taken = {k: s.clock_state for k, s in streams.items()}
+        if not final and taken.keys() == self._saved.keys() and all(
+                v is self._saved[k] for k, v in taken.items()):
             return
+        states = {k: s.stamper.state() for k, s in streams.items()} if final else taken
         try:
             self._clocks.save(states, time.time_ns())
         except Exception as exc:    # noqa: B902 -- the executor's timer, or release(): go on
             self._node.get_logger().warning(f'could not write device_time.state_file: {exc}',
                                             throttle_duration_sec=60.0)
-        self._saved = states
+        self._saved = taken
 
     def destroy(self) -> None:
         """Save the clocks' states now (the reader stopped), stop the timer, close the file."""

@@ -86,7 +86,7 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
         return ERROR, f'{health.transport} link down: {health.link_detail}'
     waiting = health.waiting_s
     if waiting is not None and waiting > stale_timeout:
-        return WARN, f'{health.state}: no subscriber for {waiting:.1f} s, nothing read'
+        return WARN, f'{health.state}: nothing read for {waiting:.1f} s'
     if health.state != 'active':
         if health.warning:
             return WARN, f'{health.state}: {health.warning}'

@@ -41,7 +41,9 @@ class DiagnosticsManager:
         :param gyro_bias: the GyroBiasManager, if any.
         :param published: the node's count of published Imu messages.
         :param state: the node's lifecycle state.
-        :param waiting: activate's SubscriberWait (qos.wait_for_subscriber), or None.
+        :param waiting: activate's SubscriberWait (qos.wait_for_subscriber), or None. While
+            it waits, the state is said with why and the rate meter counts (0 Hz), so that the
+            first rate once reading starts is not averaged over the wait.
         """
         self._node, self._settings = node, settings
         self._hw, self._stream, self._fleet, self._bias = hw, stream, fleet, gyro_bias

@@ -62,7 +62,7 @@ class ImuBridgeNode(ManagedNode):
         self._diagnostics: Optional[DiagnosticsManager] = None
         self._clocks: Optional[ClockStateManager] = None    # device_time.state_file, if kept
         self._wait_for_subscriber = False    # qos.wait_for_subscriber, read at configure
-        self._waiting: Optional[SubscriberWait] = None      # while activate waits for one
+        self._waiting: Optional[SubscriberWait] = None      # activate's, while active
         self._state = 'unconfigured'
         self._published_before = 0           # by the streams of earlier configures
         super().__init__(node_name, **kwargs)
@@ -154,8 +154,9 @@ class ImuBridgeNode(ManagedNode):
         return result
 
     def _stop_waiting(self) -> None:
-        if self._waiting is not None:
-            self._waiting.cancel()
+        waiting, self._waiting = self._waiting, None
+        if waiting is not None:
+            waiting.cancel()
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop reading; no message is published once this returns."""

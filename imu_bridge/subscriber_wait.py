@@ -45,12 +45,12 @@ class SubscriberWait:
         if not wait or publisher.get_subscription_count():
             start()
         else:
-            self._timer = node.create_timer(POLL_S, self._poll)
             node.get_logger().info(f'{publisher.topic_name}: reading once a subscriber is '
                                    'matched (qos.wait_for_subscriber)')
+            self._timer = node.create_timer(POLL_S, self._poll)
 
     def waiting_s(self) -> Optional[float]:
-        """Return how long it has waited (s), or None once reading started or it was cancelled."""
+        """Return how long reading has not started (s); None once it did or it was cancelled."""
         return time.monotonic() - self._since if self._timer is not None else None
 
     def _poll(self) -> None:

@@ -15,8 +15,9 @@
 """
 The bench's helper processes, one role each (:mod:`imu_bridge_bench.roles` serves them).
 
-* writers (the device): ``pty-writer``, ``mqtt-writer``, ``ros-talker`` (bare rclpy); commands
-  ``stream``, ``wait``, ``progress``, ``halt``, ``probe``;
+* writers (the device): ``pty-writer``, ``mqtt-writer``, ``ros-talker`` (bare rclpy),
+  ``ros-raw-talker`` (the same, prebuilt bytes); commands ``stream``, ``wait``, ``progress``,
+  ``halt``, ``probe``;
 * observers (what arrived, when): ``ros-subscriber`` on ``imu_data``, and the bare transport
   floors ``pty-reader`` and ``paho-reader``; commands ``arm``, ``status``, ``report``;
 * the minimal relays the bridge is measured against, ``serial-relay`` and ``mqtt-relay``: read
@@ -547,7 +548,7 @@ _X = struct.Struct('<d')
 def _imu_bytes(msg) -> tuple:
     """Return ``msg`` serialized (a bytearray), where accel.x and the stamp's sec are in it."""
     from rclpy.serialization import serialize_message
-    offsets = wire.cdr_offsets()
+    offsets = wire.cdr_offsets(msg.header.frame_id)
     return bytearray(serialize_message(msg)), offsets['accel_x'], offsets['sec']
 
 

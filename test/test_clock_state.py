@@ -30,6 +30,7 @@ import random
 
 from hypothesis import given, settings, strategies as st
 from imu_bridge.clock_state import ClockFile, FORMAT, load, save, VERSION
+from imu_bridge.clock_state_node import ClockStateManager
 from imu_bridge.device_clock import DeviceClock, MIN_SPAN_S, Stamper
 import pytest
 
@@ -441,3 +442,63 @@ def test_the_stream_takes_the_state_every_second_and_when_the_host_clock_goes_ba
     # The host steps back 10 s: a state within the next 1.5 s, not 10 s later.
     feed(8.0, 1.5, HOST0_NS + 3 * 10**9 - 10 * STATE_EVERY_NS)
     assert len(taken) == 3, 'no state taken after the host clock went back'
+
+
+class _Node:
+    """What ClockStateManager asks of a node: a logger and timers (kept, never run)."""
+
+    def __init__(self, timers_fail=False):
+        self.timers, self._fail = [], timers_fail
+
+    def get_logger(self):
+        return logging.getLogger('test_clock_state_node')
+
+    def create_timer(self, period, callback):
+        if self._fail:
+            raise RuntimeError('the context is shutting down')
+        self.timers.append(callback)
+        return callback
+
+    def destroy_timer(self, timer):
+        self.timers.remove(timer)
+
+
+class _Stream:
+    def __init__(self, stamper):
+        self.stamper, self.clock_state = stamper, None
+
+
+def _saved_sample_ns(path):
+    with open(path, encoding='utf-8') as f:
+        return [e['last_sample_ns'] for e in json.load(f)['devices'].values()]
+
+
+def test_a_tick_after_deactivate_does_not_write_an_older_state_over_the_final_one(tmp_path):
+    path = str(tmp_path / 'clocks.json')
+    samples = board(3000)
+    stream = _Stream(stamper())
+    node = _Node()
+    manager = ClockStateManager(node, path, ADDRESS, 60.0, 1, lambda: {'': stream})
+    run(stream.stamper, samples[:2000])
+    stream.clock_state = stream.stamper.state()         # the reader's periodic take
+    manager.save()
+    assert _saved_sample_ns(path) == [samples[1999][1]]
+    run(stream.stamper, samples[2000:])
+    manager.save(final=True)                            # deactivate: the reader stopped
+    assert _saved_sample_ns(path) == [samples[2999][1]]
+    manager.save()                                      # the next ticks, while inactive
+    manager.save()
+    assert _saved_sample_ns(path) == [samples[2999][1]], 'the final state was overwritten'
+    stream.clock_state = stream.stamper.state()         # reading again: a new take is saved
+    manager.save()
+    assert _saved_sample_ns(path) == [samples[2999][1]] and len(node.timers) == 1
+    manager.destroy()
+    assert node.timers == []
+    ClockFile(path, ADDRESS, 60.0, samples[2999][1]).close()    # the marks are free again
+
+
+def test_a_manager_that_could_not_start_leaves_the_file_free(tmp_path):
+    path = str(tmp_path / 'clocks.json')
+    with pytest.raises(RuntimeError, match='shutting down'):
+        ClockStateManager(_Node(timers_fail=True), path, ADDRESS, 60.0, 1, dict)
+    ClockFile(path, ADDRESS, 60.0, HOST0_NS).close()     # not "in use by another bridge"

@@ -210,7 +210,7 @@ def test_a_bridge_that_waits_for_its_subscriber_warns_once_it_waited_past_the_st
     assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
     waiting = wait_level(diag, DiagnosticStatus.WARN)
     assert waiting.message.startswith('active (waiting for a subscriber') and \
-        'no subscriber for' in waiting.message, waiting.message
+        'nothing read for' in waiting.message, waiting.message
     sub = ros.subscribe(Imu, 'imu_data')                # heard: reading starts, WARN clears
     assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
     back = status_while_sending(diag, device, 100,
@@ -228,7 +228,7 @@ def test_waiting_for_a_subscriber_is_ok_until_the_stale_timeout_then_a_warning()
     assert evaluate(health(label, 0.4), 0.5, 0.0, 0.2) == \
         (DiagnosticStatus.OK, f'{label}: connected, not publishing')
     assert evaluate(health(label, 2.25), 0.5, 0.0, 0.2) == \
-        (DiagnosticStatus.WARN, f'{label}: no subscriber for 2.2 s, nothing read')
+        (DiagnosticStatus.WARN, f'{label}: nothing read for 2.2 s')
     level, message = evaluate(health(label, 2.25, connected=False), 0.5, 0.0, 0.2)
     assert level == DiagnosticStatus.ERROR and 'link down' in message     # worse comes first
     assert evaluate(health(), 0.5, 0.0, 0.2)[0] == DiagnosticStatus.WARN  # active: stale
