@@ -331,22 +331,28 @@ class HardwareInterface:
 
         :return: the message's good samples, or None when the whole message was dropped.
         """
-        return self._parse(text)[0]
+        message, error = self._parse(text)
+        self._tally(message, error)
+        return message
 
-    def _parse(self, text: Union[bytes, str]) -> Tuple[Optional[Message], Sequence[str]]:
-        # The message (None: dropped whole) and the kinds of what was refused, all counted.
-        config = self.config
+    def _parse(self, text: Union[bytes, str]) -> Tuple[Optional[Message], Optional[ParseError]]:
+        # The message, or the error that dropped it whole; nothing is counted yet.
         try:
-            message = parse_message(text, max_samples=config.max_batch_samples,
-                                    reader=self._read_sample)
+            return parse_message(text, max_samples=self.config.max_batch_samples,
+                                 reader=self._read_sample), None
         except ParseError as exc:
-            self._count(exc.kind, exc.detail)
-            return None, (exc.kind,)
+            return None, exc
+
+    def _tally(self, message: Optional[Message], error: Optional[ParseError]) -> Sequence[str]:
+        # Count a message taken in; return the kinds of what it refused.
+        if error is not None:
+            self._count(error.kind, error.detail)
+            return (error.kind,)
         if message.batch:
             self.counters.batch_samples += len(message.readings)
             for kind in message.refused:
                 self._count(kind, 'a sample inside a batch')
-        return message, message.refused
+        return message.refused
 
     def _count(self, kind: str, detail: str) -> None:
         errors = self.counters.parse_errors
@@ -368,19 +374,32 @@ class HardwareInterface:
             return True
 
     def _on_line(self, data: bytes, stamp_ns: int, topic: Optional[str] = None) -> bool:
-        """Count, parse and publish one message; False if reading stopped before it went in."""
-        counters = self.counters
-        counters.received += 1
-        counters.last_stamp_ns = stamp_ns
-        message, refused = self._parse(data)
-        readings = message.readings if message is not None else ()
-        if topic is not None:           # fleet: every message of a device, for its counts
-            return self.publish_imu_data(readings, stamp_ns, topic, refused)
-        return self.publish_imu_data(readings, stamp_ns) if readings else True
+        """
+        Parse, count and publish one message; False, and nothing counted, if reading stopped.
+
+        The parse runs outside the gate, so that a stop waits for a publish, not for a parse.
+        A message refused at the gate is held by the MQTT link and handed on again at the next
+        start, when it is counted: once, as it came.
+        """
+        message, error = self._parse(data)
+        with self._gate:
+            if not self._dispatching:
+                return False
+            counters = self.counters
+            counters.received += 1
+            counters.last_stamp_ns = stamp_ns
+            refused = self._tally(message, error)
+            readings = message.readings if message is not None else ()
+            if topic is not None:       # fleet: every message of a device, for its counts
+                self._sink(readings, stamp_ns, topic, refused)
+            elif readings:
+                self._sink(readings, stamp_ns)
+            return True
 
     def _on_payload(self, data: bytes, stamp_ns: int, topic: str) -> bool:
         topic = topic if self.config.fleet else None
         if len(data) > self.config.max_line_bytes:
+            # Dropped whether reading or not (never held): counted once, here.
             self.counters.received += 1
             self.counters.oversize += 1
             if topic is not None:

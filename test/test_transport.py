@@ -205,8 +205,10 @@ def test_a_message_that_meets_a_stop_is_held_not_acknowledged(broker):
     """
     A message under way when the interface stops (deactivate) is not published: it is held.
 
-    Its parse is made to wait until stop() has returned; the sink then refuses it (not
+    Its parse is made to wait until stop() has returned; the gate then refuses it (not
     reading), so the link holds it unacknowledged and hands it on at the next start, first.
+    It is counted once, when it goes in: ``messages received`` is what came, not what came
+    plus what was handed on again.
     """
     settings = kept_session(broker, 'gated')
     published = []
@@ -230,9 +232,11 @@ def test_a_message_that_meets_a_stop_is_held_not_acknowledged(broker):
         release.set()
         assert wait_until(lambda: len(hw._link._backlog or ()) == 2, 5), 'message 1, 2 held'
         assert published == [0.0]
+        assert hw.health().received == 1
         hw.start()
         assert wait_until(lambda: len(published) == 3, 5)
         assert published == [0.0, 1.0, 2.0]
+        assert hw.health().received == 3
     finally:
         release.set()
         hw.close()
