@@ -13,188 +13,90 @@
 # limitations under the License.
 
 """
-The bench's helper processes, one role each (:mod:`imu_bridge_bench.roles` serves them).
+The bench's helper processes: ``python -m imu_bridge_bench.agents ROLE [options]``.
 
-* writers (the device): ``pty-writer``, ``mqtt-writer``, ``ros-talker`` (bare rclpy),
-  ``ros-raw-talker`` (the same, prebuilt bytes); commands ``stream``, ``wait``, ``progress``,
-  ``halt``, ``probe``;
+Each serves one role, one JSON command per line on stdin, one reply per line on a private copy
+of stdout. Besides the devices of :mod:`imu_bridge_bench.devices`:
+
+* ``ros-talker`` (bare rclpy), ``ros-raw-talker`` (the same, prebuilt bytes) and
+  ``ros-fleet-talker`` (one topic per device): writers on ``imu_data``;
 * observers (what arrived, when): ``ros-subscriber`` on ``imu_data``, and the bare transport
   floors ``pty-reader`` and ``paho-reader``; commands ``arm``, ``status``, ``report``;
-* the minimal relays the bridge is measured against, ``serial-relay`` and ``mqtt-relay``: read
-  the link as its bare floor does, ``json.loads``, fill one prebuilt ``Imu``, publish.
-
-Times are ``time.time_ns()``: one clock for every process here, the one the bridge stamps with.
+* the minimal relays the bridge is measured against, ``serial-relay`` and ``mqtt-relay`` (read
+  the link as its bare floor does, ``json.loads``, fill one prebuilt ``Imu``, publish), and the
+  process floors ``serial-floor`` and ``mqtt-floor`` (one publish of prebuilt bytes per line).
 """
 
+import argparse
 import json
 import os
+import select
+import signal
 import struct
+import sys
 import threading
 import time
-from typing import Callable, List, Optional
+from typing import Callable, List, Sequence
 
-from . import wire
+from . import devices
+from .devices import PROBE, Role, seq_of, Writer
 
 IMU_QOS_DEPTH = 10          # the bridge's publisher: depth 10, reliable
 SUBSCRIBER_DEPTH = 10000    # the measuring subscriber keeps up, and queues deep when it cannot
+_STAMP = struct.Struct('<iI')
+_X = struct.Struct('<d')
 
 
-class Role:
-    """What every role answers: ``hello`` (what the controller needs to know of it)."""
+class _Ros:
+    """One rclpy context and node; nothing spins it (publishers and take loops need no spin)."""
 
-    def hello(self) -> dict:
-        return {}
+    def __init__(self, name: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.signals import SignalHandlerOptions
+        self.context = Context()
+        rclpy.init(args=[], context=self.context,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(f'{name}_{os.getpid()}', context=self.context)
 
-
-# -- writers -----------------------------------------------------------------------------------
-class Writer(Role):
-    """Send sequence-numbered messages at a rate (0: as fast as the wire takes them)."""
-
-    timeout = 2.0
-
-    def __init__(self) -> None:
-        self._thread: Optional[threading.Thread] = None
-        self._stop = threading.Event()
-        self._result: dict = {}
-        self._sent = 0
-
-    def emit(self, first: int, last: int) -> None:
-        """Send messages ``first`` .. ``last - 1`` in one write."""
-        raise NotImplementedError
-
-    def emit_recorded(self, seq: int) -> int:
-        """
-        Send one message in one write; return its send time.
-
-        The time is taken just before the write that carries the whole message: once the write
-        returns, the reader it woke may already have run (and stamped it) on the other core.
-        """
-        now = time.time_ns()
-        self.emit(seq, seq + 1)
-        return now
-
-    def emit_dropping(self, seq: int) -> bool:
-        """Send one message without waiting; return False when the wire was full."""
-        self.emit(seq, seq + 1)
-        return True
-
-    def finish(self, sent: int) -> dict:
-        return {}
-
-    def cmd_probe(self) -> dict:
-        self.emit(wire.PROBE, wire.PROBE + 1)
-        return {}
-
-    def cmd_stream(self, base: int, count: int, rate: float, record: bool = False,
-                   drop: bool = False) -> dict:
-        if self._thread is not None:
-            raise RuntimeError('a stream is already running')
-        self._stop.clear()
-        self._result, self._sent = {}, 0
-        self._thread = threading.Thread(target=self._run, name='stream', daemon=True,
-                                        args=(base, count, rate, record, drop))
-        self._thread.start()
-        return {}
-
-    def cmd_wait(self, timeout: float = 600.0) -> dict:
-        thread = self._thread
-        if thread is not None:
-            thread.join(timeout)
-            if thread.is_alive():
-                raise RuntimeError('the stream did not finish in time')
-            self._thread = None
-        return self._result
-
-    def cmd_progress(self) -> dict:
-        return {'running': self._thread is not None and self._thread.is_alive(),
-                'sent': self._sent}
-
-    def cmd_halt(self) -> dict:
-        self._stop.set()
-        return self.cmd_wait()
-
-    def _run(self, base: int, count: int, rate: float, record: bool, drop: bool) -> None:
-        send_ns: List[int] = []
-        sent = overruns = 0
-        error = ''
-        start = time.monotonic()
-        t0 = time.time_ns()
-        try:
-            while sent < count and not self._stop.is_set():
-                if rate > 0:
-                    due = min(count, int((time.monotonic() - start) * rate) + 1,
-                              sent + wire.MAX_BATCH)
-                    if due <= sent:
-                        delay = start + sent / rate - time.monotonic()
-                        if delay > 0:
-                            time.sleep(delay)
-                        continue
-                else:
-                    due = min(count, sent + 256)
-                if drop:
-                    for seq in range(sent, due):
-                        overruns += not self.emit_dropping(base + seq)
-                elif record:
-                    for seq in range(sent, due):
-                        send_ns.append(self.emit_recorded(base + seq))
-                else:
-                    self.emit(base + sent, base + due)
-                sent = self._sent = due
-        except Exception as exc:    # noqa: B902 -- reported to the controller, not raised here
-            error = f'{type(exc).__name__}: {exc}'
-        t1 = time.time_ns()
-        result = {'sent': sent, 'overruns': overruns, 't0_ns': t0, 't1_ns': t1,
-                  'achieved': sent / max(1e-9, (t1 - t0) / 1e9), 'fault': error}
-        if record:
-            result['send_ns'] = send_ns
-        result.update(self.finish(sent))
-        self._result = result
-
-
-class PtyWriter(Writer):
-    """The device on a pseudo-terminal, with no baud limit."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.wire = wire.PtyWire()
-
-    def hello(self) -> dict:
-        return {'path': self.wire.path}
-
-    def emit(self, first: int, last: int) -> None:
-        self.wire.write(b''.join([wire.line(seq) + b'\n' for seq in range(first, last)]),
-                        self.timeout)
-
-    def emit_dropping(self, seq: int) -> bool:
-        return self.wire.try_write(wire.line(seq) + b'\n')
+    def publisher(self, topic: str = 'imu_data'):
+        """Return a publisher as the bridge's on ``imu_data``: reliable, depth 10."""
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Imu
+        return self.node.create_publisher(Imu, topic, QoSProfile(
+            depth=IMU_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE))
 
     def close(self) -> None:
-        self.wire.close()
+        import rclpy
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
 
 
-class MqttWriter(Writer):
-    """The device publishing to the broker over a raw socket."""
+def cdr_offsets(frame_id: str = 'imu_link') -> dict:
+    """Return where ``stamp`` and ``linear_acceleration.x`` sit in a serialized ``Imu``."""
+    from rclpy.serialization import serialize_message
+    msg = _imu(frame_id)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 0x13579BDF, 0x2468ACE0
+    msg.linear_acceleration.x = 12345.678
+    raw = serialize_message(msg)
+    return {'sec': raw.find(struct.pack('<I', 0x13579BDF)),
+            'nanosec': raw.find(struct.pack('<I', 0x2468ACE0)),
+            'accel_x': raw.find(struct.pack('<d', 12345.678)), 'size': len(raw)}
 
-    def __init__(self, port: int, topic: str, qos: int) -> None:
-        super().__init__()
-        self.wire = wire.MqttWire('127.0.0.1', port, topic, qos, f'bench-device-{os.getpid()}')
-        self._base_acked = 0
 
-    def emit(self, first: int, last: int) -> None:
-        packet = self.wire.packet
-        self.wire.write(b''.join([packet(wire.line(seq)) for seq in range(first, last)]),
-                        self.timeout)
+def _imu(frame_id: str = 'imu_link'):
+    from sensor_msgs.msg import Imu
+    msg = Imu()
+    msg.header.frame_id = frame_id
+    msg.orientation_covariance[0] = -1.0
+    return msg
 
-    def cmd_stream(self, **kwargs) -> dict:
-        self._base_acked = self.wire.acked
-        return super().cmd_stream(**kwargs)
 
-    def finish(self, sent: int) -> dict:
-        return {'acked': self.wire.wait_acked(self._base_acked + sent, 10.0)} \
-            if self.wire.qos else {}
-
-    def close(self) -> None:
-        self.wire.close()
+def _imu_bytes() -> tuple:
+    """Return an ``Imu`` serialized (a bytearray), where its stamp and accel.x are in it."""
+    from rclpy.serialization import serialize_message
+    offsets = cdr_offsets()
+    return bytearray(serialize_message(_imu())), offsets['accel_x'], offsets['sec']
 
 
 class RosTalker(Writer):
@@ -203,55 +105,35 @@ class RosTalker(Writer):
 
     With ``raw``, it publishes prebuilt CDR bytes (the stamp and the sequence number written
     into them), as the bridge does: 4 us a message here where ``publish()`` of an ``Imu``
-    object takes 10 us, CPU that a subscriber on the same two cores then has.
+    object takes 10 us, CPU that a subscriber on the same two cores then has. With several
+    ``topics`` (a fleet), each sequence number is published on each.
     """
 
-    def __init__(self, raw: bool = False) -> None:
+    def __init__(self, raw: bool = False, topics: Sequence[str] = ('imu_data',)) -> None:
         super().__init__()
-        self.ros, self.pub, self.msg = _imu_publisher('imu_bench_talker')
+        self.ros = _Ros('imu_bench_talker')
+        self.publishes = [self.ros.publisher(topic).publish for topic in topics]
+        self.msg = _imu()
         self.raw = raw
         if raw:
-            self.cdr, self.x_at, self.stamp_at = _imu_bytes(self.msg)
+            self.cdr, self.x_at, self.stamp_at = _imu_bytes()
 
     def emit(self, first: int, last: int) -> None:
         if self.raw:
-            buf, publish, x_at, stamp_at = self.cdr, self.pub.publish, self.x_at, self.stamp_at
+            buf, x_at, stamp_at = self.cdr, self.x_at, self.stamp_at
             for seq in range(first, last):
-                _STAMP.pack_into(buf, stamp_at, *divmod(time.time_ns(), 1_000_000_000))
-                _X.pack_into(buf, x_at, seq)
-                publish(bytes(buf))
+                for publish in self.publishes:
+                    _STAMP.pack_into(buf, stamp_at, *divmod(time.time_ns(), 1_000_000_000))
+                    _X.pack_into(buf, x_at, seq)
+                    publish(bytes(buf))
             return
-        msg, publish = self.msg, self.pub.publish
-        stamp, accel = msg.header.stamp, msg.linear_acceleration
-        for seq in range(first, last):
-            stamp.sec, stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
-            accel.x = float(seq)
-            publish(msg)
-
-    def close(self) -> None:
-        self.ros.close()
-
-
-class RosFleetTalker(Writer):
-    """Bare rclpy for a fleet: each sequence number published on ``/imuNN/imu_data`` of each."""
-
-    def __init__(self, devices: int) -> None:
-        super().__init__()
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        self.ros, pub, self.msg = _imu_publisher('imu_bench_fleet_talker')
-        self.ros.node.destroy_publisher(pub)
-        qos = QoSProfile(depth=IMU_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        self.pubs = [self.ros.node.create_publisher(type(self.msg), f'/imu{i:02d}/imu_data', qos)
-                     for i in range(devices)]
-
-    def emit(self, first: int, last: int) -> None:
         msg = self.msg
         stamp, accel = msg.header.stamp, msg.linear_acceleration
         for seq in range(first, last):
             accel.x = float(seq)
-            for pub in self.pubs:
+            for publish in self.publishes:
                 stamp.sec, stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
-                pub.publish(msg)
+                publish(msg)
 
     def close(self) -> None:
         self.ros.close()
@@ -292,7 +174,7 @@ class Observer(Role):
 
     def add(self, seq: int, now: int, stamp: int = 0) -> None:
         tally = self.tally
-        if seq == wire.PROBE:
+        if seq == PROBE:
             self.probes += 1
         elif not tally.base <= seq < tally.end:
             self.others += 1
@@ -320,19 +202,15 @@ class RosSubscriber(Observer):
     def __init__(self, reliability: str = 'reliable') -> None:
         super().__init__()
         from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Imu
-        policy = {'reliable': ReliabilityPolicy.RELIABLE,
-                  'best_effort': ReliabilityPolicy.BEST_EFFORT}[reliability]
+        from sensor_msgs.msg import Imu, MagneticField
+        qos = QoSProfile(depth=SUBSCRIBER_DEPTH, reliability={
+            'reliable': ReliabilityPolicy.RELIABLE,
+            'best_effort': ReliabilityPolicy.BEST_EFFORT}[reliability])
         self.ros = _Ros('imu_bench_subscriber')
-        self.imu = Imu
-        self.offsets = wire.cdr_offsets()
-        from sensor_msgs.msg import MagneticField
-        qos = QoSProfile(depth=SUBSCRIBER_DEPTH, reliability=policy)
-        self.sub = self.ros.node.create_subscription(Imu, 'imu_data', lambda _: None, qos,
-                                                     raw=True)
-        self.mag = MagneticField
-        self.mag_sub = self.ros.node.create_subscription(MagneticField, 'mag', lambda _: None,
-                                                         qos, raw=True)
+        self.offsets = cdr_offsets()
+        self.types = (Imu, MagneticField)
+        self.subs = [self.ros.node.create_subscription(kind, topic, lambda _: None, qos, raw=True)
+                     for kind, topic in zip(self.types, ('imu_data', 'mag'))]
         self.mag_count = 0
         self._running = True
         self._thread = threading.Thread(target=self._take_loop, name='take', daemon=True)
@@ -350,8 +228,8 @@ class RosSubscriber(Observer):
         read_x = struct.Struct('<d').unpack_from
         read_u32 = struct.Struct('<I').unpack_from
         off_x, off_sec, off_ns = (self.offsets[k] for k in ('accel_x', 'sec', 'nanosec'))
-        imu, add, now_ns = self.imu, self.add, time.time_ns
-        handle, mag_handle = self.sub.handle, self.mag_sub.handle
+        (imu, mag), add, now_ns = self.types, self.add, time.time_ns
+        handle, mag_handle = (sub.handle for sub in self.subs)
         context = self.ros.node.context.handle
         with handle, mag_handle, context:
             wait_set = _rclpy.WaitSet(2, 0, 0, 0, 0, 0, context)
@@ -360,7 +238,7 @@ class RosSubscriber(Observer):
                 wait_set.add_subscription(handle)
                 wait_set.add_subscription(mag_handle)
                 wait_set.wait(100_000_000)
-                while mag_handle.take_message(self.mag, True) is not None:
+                while mag_handle.take_message(mag, True) is not None:
                     self.mag_count += 1
                 while True:
                     taken = handle.take_message(imu, True)
@@ -419,7 +297,6 @@ class WakeSource(SerialSource):
     """
 
     def _read_loop(self) -> None:
-        import select
         fd, abort, buf = self.port.fd, self.port.pipe_abort_read_r, b''
         while self._running:
             ready, _, _ = select.select([fd, abort], [], [])
@@ -469,7 +346,7 @@ class BareReader(Observer):
         tally = self.tally
         if tally.record:
             for text in lines:
-                self.add(wire.seq_of(text), now)
+                self.add(seq_of(text), now)
         else:
             if not tally.count:
                 tally.first_ns = now
@@ -484,7 +361,8 @@ class Relay(Role):
     """A minimal relay: ``json.loads`` of a line, fill one prebuilt ``Imu``, publish; no checks."""
 
     def __init__(self, name: str, source: Callable[..., object]) -> None:
-        self.ros, self.pub, self.msg = _imu_publisher(name)
+        self.ros = _Ros(name)
+        self.pub, self.msg = self.ros.publisher(), _imu()
         self.received = 0
         self.prepare()
         self.source = source(self.relay)
@@ -527,10 +405,10 @@ class Forwarder(Relay):
     """
 
     def prepare(self) -> None:
-        self.cdr, self.x_at, self.stamp_at = _imu_bytes(self.msg)
+        self.cdr, self.x_at, self.stamp_at = _imu_bytes()
 
     def relay(self, lines: List[bytes], stamp_ns: int) -> None:
-        buf, publish, seq_of = self.cdr, self.pub.publish, wire.seq_of
+        buf, publish = self.cdr, self.pub.publish
         _STAMP.pack_into(buf, self.stamp_at, *divmod(stamp_ns, 1_000_000_000))
         self.received += len(lines)
         for text in lines:
@@ -541,43 +419,84 @@ class Forwarder(Relay):
             publish(bytes(buf))
 
 
-_STAMP = struct.Struct('<iI')
-_X = struct.Struct('<d')
+def _sources(a) -> dict:
+    return {'serial': lambda sink: SerialSource(a.path, sink),
+            'wake': lambda sink: WakeSource(a.path, sink),
+            'paho': lambda sink: PahoSource(a.port, a.topic, a.qos, sink)}
 
 
-def _imu_bytes(msg) -> tuple:
-    """Return ``msg`` serialized (a bytearray), where accel.x and the stamp's sec are in it."""
-    from rclpy.serialization import serialize_message
-    offsets = wire.cdr_offsets(msg.header.frame_id)
-    return bytearray(serialize_message(msg)), offsets['accel_x'], offsets['sec']
+ROLES = {
+    **devices.ROLES,
+    'ros-talker': lambda a: RosTalker(),
+    'ros-raw-talker': lambda a: RosTalker(raw=True),
+    'ros-fleet-talker': lambda a: RosTalker(topics=[f'/imu{i:02d}/imu_data'
+                                                    for i in range(a.devices)]),
+    'ros-subscriber': lambda a: RosSubscriber(a.reliability),
+    'pty-reader': lambda a: BareReader(_sources(a)['serial']),
+    'paho-reader': lambda a: BareReader(_sources(a)['paho']),
+    'serial-relay': lambda a: Relay('imu_bench_serial_relay', _sources(a)['serial']),
+    'mqtt-relay': lambda a: Relay('imu_bench_mqtt_relay', _sources(a)['paho']),
+    'serial-floor': lambda a: Forwarder('imu_bench_serial_floor', _sources(a)['wake']),
+    'mqtt-floor': lambda a: Forwarder('imu_bench_mqtt_floor', _sources(a)['paho']),
+}
 
 
-class _Ros:
-    """One rclpy context and node; nothing spins it (publishers and take loops need no spin)."""
+def serve(make: Callable[[], object], channel) -> None:
+    """Create the role, say hello, then answer one command per line until ``exit``."""
+    def send(reply: dict) -> None:
+        channel.write(json.dumps(reply, separators=(',', ':')) + '\n')
+        channel.flush()
 
-    def __init__(self, name: str) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.signals import SignalHandlerOptions
-        self.context = Context()
-        rclpy.init(args=[], context=self.context,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(f'{name}_{os.getpid()}', context=self.context)
+    try:
+        role = make()
+    except Exception as exc:    # noqa: B902 -- the controller shows why the role did not start
+        send({'error': f'{type(exc).__name__}: {exc}'})
+        return
+    try:
+        send({'hello': role.hello(), 'pid': os.getpid()})
+        for text in sys.stdin:
+            request = json.loads(text)
+            name = request.pop('cmd')
+            if name == 'exit':
+                send({})
+                break
+            try:
+                send(getattr(role, 'cmd_' + name)(**request))
+            except Exception as exc:    # noqa: B902 -- reported, the role keeps serving
+                send({'error': f'{name}: {type(exc).__name__}: {exc}'})
+    finally:
+        close = getattr(role, 'close', None)
+        if close is not None:
+            close()
 
-    def close(self) -> None:
-        import rclpy
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
+
+def main(argv=None) -> int:
+    """Run one role; the controller ends it with ``exit``, SIGINT or SIGTERM."""
+    parser = argparse.ArgumentParser(prog='imu_bridge_bench.agents')
+    parser.add_argument('role', choices=sorted(ROLES))
+    parser.add_argument('--path', default='')
+    parser.add_argument('--port', type=int, default=1883)
+    parser.add_argument('--topic', default='esp32/imu')
+    parser.add_argument('--qos', type=int, default=1)
+    parser.add_argument('--devices', type=int, default=50, help='of the ros-fleet-talker')
+    parser.add_argument('--reliability', choices=('reliable', 'best_effort'), default='reliable',
+                        help='of the ros-subscriber (a best-effort bridge matches no other)')
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    # The reply channel is a private copy of stdout; fd 1 goes to stderr, so that nothing a
+    # library prints can corrupt a reply.
+    channel = os.fdopen(os.dup(1), 'w', encoding='utf-8')
+    os.dup2(2, 1)
+    try:
+        serve(lambda: ROLES[args.role](args), channel)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sys.stderr.flush()
+        # DDS threads can make interpreter teardown slow or stuck; everything is closed by now.
+        os._exit(0)
+    return 0
 
 
-def _imu_publisher(name: str):
-    """Return a node of its own, a publisher as the bridge's on ``imu_data``, and an ``Imu``."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from sensor_msgs.msg import Imu
-    ros = _Ros(name)
-    pub = ros.node.create_publisher(Imu, 'imu_data', QoSProfile(
-        depth=IMU_QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE))
-    msg = Imu()
-    msg.header.frame_id = 'imu_link'
-    msg.orientation_covariance[0] = -1.0
-    return ros, pub, msg
+if __name__ == '__main__':
+    sys.exit(main())

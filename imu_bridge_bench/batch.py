@@ -25,10 +25,10 @@ import json
 import time
 from typing import Callable, Dict, List, Tuple
 
-from . import stats, wire
+from .devices import line
 from .inproc import active_bridge
-from .procs import Agent, Bench
-from .report import row
+from .procs import Bench
+from .report import dig, median, row
 from .streams import ladder, Rig
 
 SIZES = (10, 50)
@@ -48,7 +48,7 @@ class Timeline:
         self._host_ns += PERIOD_NS
         self._device_us += PERIOD_NS // 1000
         self._seq = (self._seq + 1) % 1000
-        return b'%s,"t":%d}' % (wire.line(self._seq)[:-1], self._device_us)
+        return b'%s,"t":%d}' % (line(self._seq)[:-1], self._device_us)
 
     def messages(self, size: int, count: int) -> List[Tuple[bytes, int]]:
         """Return ``count`` messages of ``size`` samples (1: a plain object), receive times."""
@@ -103,7 +103,7 @@ def batch_cost(bench: Bench) -> Dict:
         unpublished = (len(cases) - 1) * samples * rounds - (published() - before)
     out: Dict = {'samples_per_round': samples, 'rounds': rounds, 'unpublished': unpublished}
     for name, values in times.items():
-        out[name] = {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
+        out[name] = {'us': median(values), 'best_us': min(values), 'rounds_us': values}
     bench.say('per-sample cost (us): ' + ', '.join(f'{n} {out[n]["us"]:.1f}' for n in times))
     return out
 
@@ -111,11 +111,9 @@ def batch_cost(bench: Bench) -> Dict:
 def mqtt_throughput(bench: Bench) -> Dict:
     """Search the lossless rate of single samples, then of each batch size, on one bridge."""
     broker = bench.procs.broker()
-    writer = Agent(bench.procs, 'mqtt-batch-writer', '--port', str(broker.port), '--topic',
-                   'bench/batch', '--qos', '1')
-    bridge = bench.bridge('bridge-batch', **{
-        'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': broker.port,
-        'mqtt.topic': 'bench/batch', 'mqtt.qos': 1})
+    writer, params = bench.device('mqtt', 'mqtt-batch-writer', broker, 'bench/batch',
+                                  role='mqtt-batch-writer')
+    bridge = bench.bridge('bridge-batch', **params)
     rig = Rig(writer, bench.subscriber, bench.say, cpu_pid=bridge.pid)
     plan = bench.plan
     out: Dict = {}
@@ -136,24 +134,18 @@ def section(bench: Bench) -> Dict:
     bench.say('batches in process: per-sample cost inside a batch vs the single-message floor')
     cost = bench.part('batch: cost', lambda: batch_cost(bench)) or {}
     mqtt = bench.part('batch: mqtt', lambda: mqtt_throughput(bench)) or {}
-
-    def get(part: Dict, key: str, *keys):
-        value = part.get(key) or {}
-        for inner in keys:
-            value = (value or {}).get(inner)
-        return value
-    single = get(mqtt, 'single', 'ladder', 'lossless_rate')
-    floor = get(cost, 'floor', 'us')
+    single = dig(mqtt, 'single', 'ladder', 'lossless_rate')
+    floor = dig(cost, 'floor', 'us')
     rows = [row(f'MQTT QoS 1 lossless throughput, batches of {size}', 'sample/s',
-                get(mqtt, f'batch{size}', 'ladder', 'lossless_rate'), single,
+                dig(mqtt, f'batch{size}', 'ladder', 'lossless_rate'), single,
                 'single-sample messages, same bridge and search',
                 **({'least': 30000, 'ratio_least': 3.0} if size == 10 else {}))
             for size in SIZES]
     rows += [row(f'per-sample cost inside a batch of {size} (in process)', 'us',
-                 get(cost, f'batch{size}', 'us'), floor,
+                 dig(cost, f'batch{size}', 'us'), floor,
                  'json.loads + publish(prebuilt), same turns',
                  **({'ratio_most': 1.2} if size == 10 else {}))
              for size in SIZES]
-    rows.append(row('one sample per message, with t (context)', 'us', get(cost, 'single', 'us'),
+    rows.append(row('one sample per message, with t (context)', 'us', dig(cost, 'single', 'us'),
                     floor, 'json.loads + publish(prebuilt), same turns'))
     return {'cost': cost, 'mqtt': mqtt, 'rows': rows}

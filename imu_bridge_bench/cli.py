@@ -15,10 +15,15 @@
 """
 ``python -m imu_bridge_bench [--quick] [--only S,..] [--repeat N] [--json FILE]``.
 
-One repetition runs every section of :data:`imu_bridge_bench.sections.SECTIONS`; ``--repeat N``
-runs N of them and reports medians. Progress goes to stderr, the table to stdout. Everything a
-repetition starts (agents, bridges, mosquitto) is ended in a ``finally``, also on Ctrl-C and
-SIGTERM.
+One repetition runs every section of :data:`SECTIONS`; ``--repeat N`` runs N of them and reports
+medians. Progress goes to stderr, the table to stdout. Everything a repetition starts (agents,
+bridges, mosquitto) is ended in a ``finally``, also on Ctrl-C and SIGTERM.
+
+A section is ``function(bench) -> dict``: whatever it measured, plus ``rows`` (records made with
+:func:`imu_bridge_bench.report.row`), and optionally ``notes``. The table is built from the
+rows alone. A section that raises is listed as failed and the others still run;
+a part of a section can fail alone (:meth:`imu_bridge_bench.procs.Bench.part`). To add one,
+write its function and name it in :data:`SECTIONS`.
 """
 
 import argparse
@@ -37,11 +42,24 @@ from typing import Dict, List
 
 from imu_bridge_testing.processes import REPO
 
-from . import report
+from . import batch, database, faults, fleet, inproc, links, report, stamp
 from .procs import Agent, Bench, FAILURES, FULL, Plan, Processes, QUICK
-from .sections import SECTIONS
 
-NAMES = [section.name for section in SECTIONS]
+SECTIONS = {            # in the order they run
+    'cost': inproc.cost,
+    'stop': inproc.stop,
+    'rclpy': links.rclpy,           # before the links: their latency floor sums use it
+    'serial': links.serial,
+    'mqtt': links.mqtt,
+    'threads': links.threads,
+    'recovery': faults.recovery,
+    'batch': batch.section,
+    'stamp': stamp.section,
+    'fleet': fleet.section,
+    'database': database.section,
+    'chaos': faults.chaos_runs,
+}
+NAMES = list(SECTIONS)
 
 
 def _say(text: str) -> None:
@@ -65,13 +83,13 @@ def run_once(plan: Plan, only: List[str], log_dir: Path) -> Dict:
         subscriber = Agent(procs, 'ros-subscriber', '--reliability',
                            plan.bridge_params.get('qos.reliability', 'reliable'))
         bench = Bench(plan, procs, ros, subscriber, _say, results['errors'], results)
-        for section in SECTIONS:
-            if section.name in only:
+        for name, measure in SECTIONS.items():
+            if name in only:
                 # One broken section (a bridge that does not come up, no broker) leaves the
                 # rest of the table; what it started is ended before the next one.
-                measured = bench.part(section.name, lambda: section.measure(bench))
+                measured = bench.part(name, lambda: measure(bench))
                 if measured is not None:
-                    results[section.name] = measured
+                    results[name] = measured
     finally:
         procs.close()
     return results
@@ -176,7 +194,7 @@ def main(argv=None) -> int:
     for rep, run in enumerate(runs, 1):
         for name, error in run['errors'].items():
             print(f'FAILED in repetition {rep}: {name}: {error}')
-    for text in report.notes([{k: v for k, v in run.items() if k != 'errors'} for run in runs]):
+    for text in report.notes(runs):
         print(text)
     if args.json:
         document = {'plan': dataclasses.asdict(plan), 'repeat': args.repeat, 'sections': only,

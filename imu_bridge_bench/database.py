@@ -31,15 +31,14 @@ import time
 from typing import Dict, Optional
 
 from imu_bridge.storage import IMU_COLUMNS, pg_types
+from imu_bridge_testing.chaos import sqlite_rows
 from imu_bridge_testing.postgres import find_program, PostgresServer
-from imu_bridge_testing.processes import BridgeProcess, param_args
+from imu_bridge_testing.processes import BridgeProcess
 
-from . import stats
 from .procs import Agent, Bench, BenchError
-from .report import row
+from .report import cpu_seconds, row
 from .streams import ladder, Rig
 
-WRITER = 'database_writer'
 INTERVAL_S = 0.25
 FLEET_DEVICES, FLEET_HZ = 50, 100.0
 ROW = ('/imu_data', 0, 'imu_link', 0.0, 0.5, 9.8, 0.1, 0.2, 0.3, None, None, None, None, 0)
@@ -63,22 +62,22 @@ class DatabaseObserver:
             self._since = time.time_ns()
             return {}
         recent = f"stream = '/imu_data' AND stamp_ns >= {self._since}"
-        count, first, last = self._rows(
-            f'SELECT count(*), min(received_ns), max(received_ns) FROM imu '
-            f'WHERE {recent} AND ax >= {self._base} AND ax < {self._end}')[0]
-        probes = self._rows(f'SELECT count(*) FROM imu WHERE {recent} AND ax = -1')[0][0]
+        count, first, last = _first(
+            self._rows, f'SELECT count(*), min(received_ns), max(received_ns) FROM imu '
+            f'WHERE {recent} AND ax >= {self._base} AND ax < {self._end}')
+        probes = _first(self._rows, f'SELECT count(*) FROM imu WHERE {recent} AND ax = -1')[0]
         return {'count': count, 'probes': probes, 'first_ns': first or 0, 'last_ns': last or 0}
 
 
+def _first(rows, sql: str) -> tuple:
+    """Return the first row of a count query; zeros before the writer made the table."""
+    return (rows(sql) or [(0, None, None)])[0]
+
+
 def _writer(bench: Bench, name: str, url: str, **params) -> BridgeProcess:
-    values = {'database.url': url, 'temperature_topics': '[""]',
-              'commit.interval_s': INTERVAL_S, **params}
-    writer = bench.procs.add(BridgeProcess(
-        None, *param_args(values), log_path=bench.procs.log_dir / f'{name}.log', session=True,
-        node=WRITER, module='imu_bridge.db_writer'))
-    bench.transition(writer, 'configure')
-    bench.transition(writer, 'activate')
-    return writer
+    return bench.bridge(name, module='imu_bridge.db_writer', **{
+        'database.url': url, 'temperature_topics': '[""]', 'commit.interval_s': INTERVAL_S,
+        **params})
 
 
 def _row_wait_p99(bench: Bench, writer: BridgeProcess) -> Optional[float]:
@@ -107,7 +106,6 @@ def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
             out['lost_at_10k'] = trial['lost']
             out['row_wait_p99_s'] = _row_wait_p99(bench, writer)
         writer.close()
-        bench.procs.discard(writer)
         talker.close()
     bench.say(f'  writer -> {name}: lossless {out["ladder"].get("lossless_rate") or 0:,.0f} '
               f'rows/s; at 10,000/s {100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 '
@@ -162,40 +160,29 @@ def _fleet(bench: Bench, url: str, rows) -> Dict:
     writer = _writer(bench, 'writer-fleet', url, topics='[""]',
                      discover='["/*/imu_data"]')
     deadline = time.monotonic() + 60.0
-    while rows('SELECT count(DISTINCT stream) FROM imu WHERE ax = -1')[0][0] < FLEET_DEVICES:
+    while _first(rows, 'SELECT count(DISTINCT stream) FROM imu WHERE ax = -1')[0] < FLEET_DEVICES:
         if time.monotonic() > deadline:
             raise BenchError('the writer did not discover every device within 60 s')
         talker.call('probe')
         time.sleep(0.5)
     rounds = int(FLEET_HZ * bench.plan.fleet_seconds)
     base = 1
-    cpu0, wall0 = stats.cpu_seconds(writer.pid), time.monotonic()
+    cpu0, wall0 = cpu_seconds(writer.pid), time.monotonic()
     talker.call('stream', base=base, count=rounds, rate=FLEET_HZ)
     talker.call('wait', timeout=rounds / FLEET_HZ * 4 + 60)
-    cpu1, wall1 = stats.cpu_seconds(writer.pid), time.monotonic()
+    cpu1, wall1 = cpu_seconds(writer.pid), time.monotonic()
     want = rounds * FLEET_DEVICES
     query = f'SELECT count(*) FROM imu WHERE ax >= {base} AND ax < {base + rounds}'
     deadline = time.monotonic() + 10.0
-    while rows(query)[0][0] < want and time.monotonic() < deadline:
+    while _first(rows, query)[0] < want and time.monotonic() < deadline:
         time.sleep(0.1)
-    stored = rows(query)[0][0]
+    stored = _first(rows, query)[0]
     rate = want / (wall1 - wall0)
     out = {'rows': want, 'lost': want - stored,
            'cpu_per_1000': (cpu1 - cpu0) / (wall1 - wall0) / (rate / 1000.0)}
     bench.say(f'  fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz: {stored:,} of {want:,} rows stored, '
               f'{100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 rows/s')
     return out
-
-
-def _sqlite_reader(path: str):
-    """Return ``sql -> rows`` on the file, read-only; before the writer made it, no rows."""
-    def rows(sql: str):
-        with sqlite3.connect(f'file:{path}?mode=ro', uri=True) as db:
-            try:
-                return db.execute(sql).fetchall()
-            except sqlite3.OperationalError:
-                return [(0, None, None)]
-    return rows
 
 
 def section(bench: Bench) -> Dict:
@@ -214,10 +201,10 @@ def section(bench: Bench) -> Dict:
     tmp = tempfile.mkdtemp(prefix='imu-bench-db-')
     say('database: the writer into SQLite')
     out['sqlite'] = bench.part('database sqlite', lambda: _measure_writer(
-        bench, 'sqlite', f'sqlite://{tmp}/imu.sqlite3', _sqlite_reader(f'{tmp}/imu.sqlite3')))
+        bench, 'sqlite', f'sqlite://{tmp}/imu.sqlite3', sqlite_rows(f'{tmp}/imu.sqlite3')))
     say(f'database: a fleet of {FLEET_DEVICES} x {FLEET_HZ:g} Hz into SQLite')
     out['fleet'] = bench.part('database fleet', lambda: _fleet(
-        bench, f'sqlite://{tmp}/fleet.sqlite3', _sqlite_reader(f'{tmp}/fleet.sqlite3')))
+        bench, f'sqlite://{tmp}/fleet.sqlite3', sqlite_rows(f'{tmp}/fleet.sqlite3')))
     if find_program('initdb') and find_program('pg_ctl'):
         server = PostgresServer().init()
         try:

@@ -35,10 +35,8 @@ from typing import Dict
 
 from imu_bridge_testing.processes import end_group, param_args, REPO, wait_until
 
-from . import stats
-from .diagnostics import DiagnosticsWatch
-from .procs import Bench, BenchError
-from .report import row
+from .procs import Bench, BenchError, DiagnosticsWatch
+from .report import cpu_seconds, row, rss_bytes
 
 RATE_HZ = 100.0
 # One fleet bridge is one subscriber that gets every board's messages: mosquitto's default queue
@@ -93,15 +91,15 @@ def _run(bench: Bench, diag: DiagnosticsWatch, port: int, devices: int, fleet: b
         if not wait_until(lambda: all(diag.latest(n).get('lifecycle state') == 'active'
                                       for n in ready), 120, 0.05):
             raise BenchError(f'{len(bridges)} bridge(s) not active within 120 s')
-        cpu_before = sum(stats.cpu_seconds(b.pid) for b in bridges)
+        cpu_before = sum(cpu_seconds(b.pid) for b in bridges)
         start = time.monotonic()
         truth = bench.procs.log_dir / f'truth-{tag}.jsonl'
         bench.say(f'fleet: {devices} boards at {RATE_HZ:g} Hz for {bench.plan.fleet_seconds:g}'
                   f' s into {"one fleet bridge" if fleet else f"{devices} single bridges"}')
         _play(bench, port, devices, truth)
         wall = time.monotonic() - start
-        cpu = sum(stats.cpu_seconds(b.pid) for b in bridges) - cpu_before
-        rss = sum(stats.rss_bytes(b.pid) for b in bridges)
+        cpu = sum(cpu_seconds(b.pid) for b in bridges) - cpu_before
+        rss = sum(rss_bytes(b.pid) for b in bridges)
         sent = _sent(truth)
 
         def published() -> Dict[str, int]:

@@ -29,13 +29,13 @@ import time
 from typing import Callable, Dict, List
 
 from imu_bridge.gyro_bias import BiasTracker
-from imu_bridge.simulator import Board, encode
+from imu_bridge.simulator import Board, encode, PtyDevice
 
-from . import stats, wire
+from .devices import line
 from .procs import Agent, Bench, BenchError
-from .report import row
+from .report import median, row, summary
 
-LINES = [wire.line(seq) for seq in range(64)]
+LINES = [line(seq) for seq in range(64)]
 # The same lines from a board with a magnetometer that fuses its own orientation.
 MAG_LINES = [text[:-1] + b',"mag":[21.4,-3.1,-42.7],"orientation":[0.999,0.006,-0.003,0.044]}'
              for text in LINES]
@@ -61,7 +61,7 @@ def turns(cases: Dict[str, Callable[[int], None]], rounds: int, batch: int) -> D
             start = time.perf_counter_ns()
             function(batch)
             samples[name].append((time.perf_counter_ns() - start) / batch / 1000.0)
-    return {name: {'us': stats.median(values), 'best_us': min(values), 'rounds_us': values}
+    return {name: {'us': median(values), 'best_us': min(values), 'rounds_us': values}
             for name, values in samples.items()}
 
 
@@ -80,7 +80,7 @@ def active_bridge(bench: Bench, name: str):
     from sensor_msgs.msg import Imu
     import yaml
 
-    device = wire.PtyWire()
+    device = PtyDevice()
     # use_orientation: the cost case of mag and orientation lines needs it; today's lines carry
     # no orientation, so for them it is one dictionary look-up more.
     overrides = [Parameter('serial.port', value=device.path),
@@ -269,7 +269,7 @@ def stop(bench: Bench) -> Dict:
     finally:
         hw.close()
         writer.close()
-    result = stats.summary(times)
+    result = summary(times)
     bench.say(f'stop_read(): p50 {result["p50"]:.3f} ms, p99 {result["p99"]:.3f} ms over '
               f'{len(times)}')
     return {'ms': result, 'rows': [row('stop_read() in process, p50', 'ms', result['p50']),

@@ -13,24 +13,34 @@
 # limitations under the License.
 
 """
-The sections of one link each (serial, MQTT) and the bare rclpy floor, out of process.
+The sections of one link each (serial, MQTT), the bare rclpy floor, and where the CPU goes.
 
 Every path ends at a process of its own: the measuring subscriber for everything that publishes
 on ``imu_data``, or the bare reader itself for the transport floors. Each link is measured
 three ways, in the same run: the bare transport, a minimal relay (read, ``json.loads``, fill,
 publish) and the real node (``python -m imu_bridge.lifecycle_node``, made active through its
 lifecycle services).
+
+The threads section reads each thread's CPU time (``schedstat``, ns) and wake-ups (voluntary
+context switches) from /proc around a window at 100 Hz and 1 kHz, for the bridge, the minimal
+relay and the process floor (``serial-floor``, ``mqtt-floor``: one wake-up per read of whatever
+arrived and one publish of prebuilt ``Imu`` bytes per message, no parsing). The bridge names
+its threads (``imu-serial``, ``imu-mqtt``, ``imu-executor``), DDS its own (``dds.*``); the
+relay's reader shows as ``other``. Garbage-collector pauses cannot be seen from outside.
 """
 
+import os
 import time
-from typing import Dict, List, Optional
+from typing import Dict, List
 
-from . import stats
 from .procs import Agent, Bench, BenchError
-from .report import row
+from .report import dig, percentile, row, rss_bytes, sum_of, summary
 from .streams import burst, ladder, latency_window, Rig
 
 RATES = {'100': '100 Hz', '1000': '1 kHz'}
+GROUPS = ('reader', 'executor', 'DDS', 'main', 'other')
+CPU_TARGETS = {'100': 0.8, '1000': 0.6}     # process CPU vs the minimal relay (issue 22)
+FLOOR_TARGET = 1.1                          # and vs the process floor
 
 
 def _latencies(rig: Rig, seconds: float, cpu: bool) -> Dict:
@@ -43,16 +53,9 @@ def _ladder(bench: Bench, rig: Rig) -> Dict:
                   retry=plan.retry)
 
 
-def _get(value, *keys):
-    for key in keys:
-        if not isinstance(value, dict) or key not in value:
-            return None
-        value = value[key]
-    return value
-
-
-def _relay_floor(bench: Bench, writer: Agent, relay: Agent) -> Dict:
+def _relay(bench: Bench, writer: Agent, role: str, source: List[str]) -> Dict:
     """Measure a minimal relay as the bridge is measured (lossless rate only with context)."""
+    relay = Agent(bench.procs, role, *source)
     rig = Rig(writer, bench.subscriber, bench.say, cpu_pid=relay.pid, relay=relay)
     out = {'latency': _latencies(rig, bench.plan.window_seconds, cpu=True)}
     if bench.plan.context:
@@ -82,7 +85,7 @@ def cycles(bench: Bench, bridge, rig: Rig) -> Dict:
             times['activate'].append(bench.transition(bridge, 'activate') * 1000.0)
     finally:
         rig.writer.call('halt')
-    result = {f'{k}_ms': stats.summary(v) for k, v in times.items()}
+    result = {f'{k}_ms': summary(v) for k, v in times.items()}
     bench.say(f'deactivate over the service: p50 {result["deactivate_ms"]["p50"]:.2f} ms, p99 '
               f'{result["deactivate_ms"]["p99"]:.2f} ms (get_state p50 '
               f'{result["get_state_ms"]["p50"]:.2f} ms)')
@@ -95,12 +98,11 @@ def memory(bench: Bench, bridge, rig: Rig) -> Dict:
     warm = max(20_000, messages // 20)
     base = rig.next_base(messages)
     rig.observer.call('arm', base=base, count=messages)
-    start_rss = stats.rss_bytes(bridge.pid)
-    baseline = None
+    start_rss, baseline = rss_bytes(bridge.pid), None
     rig.writer.call('stream', base=base, count=messages, rate=0)
     while True:
         progress = rig.writer.call('progress')
-        rss = stats.rss_bytes(bridge.pid)
+        rss = rss_bytes(bridge.pid)
         if baseline is None and progress['sent'] >= warm:
             baseline = rss
         if not progress['running']:
@@ -108,7 +110,7 @@ def memory(bench: Bench, bridge, rig: Rig) -> Dict:
         time.sleep(0.25)
     sent = rig.writer.call('wait')
     status = rig.drain(messages, 1.0)
-    end_rss = stats.rss_bytes(bridge.pid)
+    end_rss = rss_bytes(bridge.pid)
     baseline = start_rss if baseline is None else baseline
     bench.say(f'memory: {sent["sent"]:,} messages at {sent["achieved"]:,.0f}/s, RSS '
               f'{baseline / 2**20:.1f} -> {end_rss / 2**20:.1f} MiB')
@@ -118,40 +120,36 @@ def memory(bench: Bench, bridge, rig: Rig) -> Dict:
             'received': status['count'], 'error': sent['fault']}
 
 
-def _floor_sum(bench: Bench, wire: Dict, rate: str) -> Dict[str, Optional[float]]:
-    """Return p50 and p99 of "bare wire + bare rclpy" (a sampled sum of two floors)."""
-    both = stats.sum_of(_get(wire, 'latency', rate, 'samples_ms') or [],
-                        _get(bench.results, 'rclpy', 'latency', rate, 'samples_ms') or [])
-    return {pct: stats.percentile(both, float(pct[1:])) for pct in ('p50', 'p99')}
-
-
 def _link_rows(bench: Bench, bridge: Dict, relay: Dict, bare: Dict, wire: str) -> List[Dict]:
     """Return the latency, CPU and deactivate rows that serial and MQTT share."""
     out = []
     for rate, hz in RATES.items():
-        sums = _floor_sum(bench, bare, rate)
+        # The floor of the whole path: the bare wire and bare rclpy, measured apart, summed.
+        both = sum_of(dig(bare, 'latency', rate, 'samples_ms') or [],
+                      dig(bench.results, 'rclpy', 'latency', rate, 'samples_ms') or [])
         for pct in ('p50', 'p99'):
-            figure = _get(bridge, 'latency', rate, 'latency_ms', pct)
+            figure = dig(bridge, 'latency', rate, 'latency_ms', pct)
             limit = ({'delta_most': 0.2} if pct == 'p50' else {'most': 2.0}) \
                 if rate == '1000' else {}
             out += [row(f'latency {hz} {pct}', 'ms', figure,
-                        _get(relay, 'latency', rate, 'latency_ms', pct), 'minimal relay',
+                        dig(relay, 'latency', rate, 'latency_ms', pct), 'minimal relay',
                         **limit),
-                    row(f'latency {hz} {pct}, vs the bare floors', 'ms', figure, sums[pct],
+                    row(f'latency {hz} {pct}, vs the bare floors', 'ms', figure,
+                        percentile(both, float(pct[1:])),
                         f'{wire} (+) bare rclpy, 2 processes', **limit)]
     for key, label in (('to_read_ms', 'device -> read stamp'),
                        ('read_to_subscriber_ms', 'read stamp -> subscriber')):
         out.append(row(f'latency 1 kHz p50: {label}', 'ms',
-                       _get(bridge, 'latency', '1000', key, 'p50'),
-                       _get(relay, 'latency', '1000', key, 'p50'), 'minimal relay'))
+                       dig(bridge, 'latency', '1000', key, 'p50'),
+                       dig(relay, 'latency', '1000', key, 'p50'), 'minimal relay'))
     for rate, hz in RATES.items():
-        out.append(row(f'CPU at {hz}', '% core', _get(bridge, 'latency', rate, 'cpu_share'),
-                       _get(relay, 'latency', rate, 'cpu_share'), 'minimal relay, same rate',
+        out.append(row(f'CPU at {hz}', '% core', dig(bridge, 'latency', rate, 'cpu_share'),
+                       dig(relay, 'latency', rate, 'cpu_share'), 'minimal relay, same rate',
                        scale=100.0, ratio_most=1.2))
     for pct in ('p50', 'p99'):
         out.append(row(f'deactivate service call, {pct}', 'ms',
-                       _get(bridge, 'cycles', 'deactivate_ms', pct),
-                       _get(bridge, 'cycles', 'get_state_ms', pct),
+                       dig(bridge, 'cycles', 'deactivate_ms', pct),
+                       dig(bridge, 'cycles', 'get_state_ms', pct),
                        'get_state call, same bridge', **({'most': 50.0} if pct == 'p99' else {})))
     return out
 
@@ -165,7 +163,7 @@ def rclpy(bench: Bench) -> Dict:
     if bench.plan.context:
         out['ladder'] = _ladder(bench, rig)
     out['rows'] = [row('context: bare rclpy talker -> subscriber, lossless', 'msg/s',
-                       _get(out, 'ladder', 'lossless_rate'),
+                       dig(out, 'ladder', 'lossless_rate'),
                        floor_used='(Python publish() of an Imu object, same search)')]
     talker.close()
     return out
@@ -185,12 +183,11 @@ def serial(bench: Bench) -> Dict:
 
     say('serial floor: minimal relay (pyserial, split, json.loads, fill, publish)')
     writer = Agent(procs, 'pty-writer', name='pty-writer-relay')
-    relay = _relay_floor(bench, writer,
-                         Agent(procs, 'serial-relay', '--path', writer.hello['path']))
+    relay = _relay(bench, writer, 'serial-relay', ['--path', writer.hello['path']])
 
     say('serial: the bridge (python -m imu_bridge.lifecycle_node)')
-    writer = Agent(procs, 'pty-writer', name='pty-writer-bridge')
-    bridge = bench.bridge('bridge-serial', **{'serial.port': writer.hello['path']})
+    writer, params = bench.device('serial', 'pty-writer-bridge')
+    bridge = bench.bridge('bridge-serial', **params)
     rig = Rig(writer, bench.subscriber, say, cpu_pid=bridge.pid)
     out: Dict = {'latency': _latencies(rig, plan.window_seconds, cpu=True)}
     say('serial: lossless throughput of the bridge')
@@ -201,18 +198,18 @@ def serial(bench: Bench) -> Dict:
     out['memory'] = memory(bench, bridge, rig)
     bridge.close()
     writer.close()
-    lossless = _get(out, 'ladder', 'lossless_rate')
-    rows = [row('lossless throughput', 'msg/s', lossless, _get(bare, 'burst', 'delivered_rate'),
+    lossless = dig(out, 'ladder', 'lossless_rate')
+    rows = [row('lossless throughput', 'msg/s', lossless, dig(bare, 'burst', 'delivered_rate'),
                 'bare pty reading (pyserial + split), burst', least=20000, ratio_least=0.5),
             row('lossless throughput, vs the minimal relay', 'msg/s', lossless,
-                _get(relay, 'ladder', 'lossless_rate'), 'minimal relay, same search'),
-            row('unpaced burst, delivered', 'msg/s', _get(out, 'burst', 'delivered_rate'),
-                _get(bare, 'burst', 'delivered_rate'), 'bare pty reading, burst'),
-            row('unpaced burst, lost', 'msg', _get(out, 'burst', 'lost'))]
+                dig(relay, 'ladder', 'lossless_rate'), 'minimal relay, same search'),
+            row('unpaced burst, delivered', 'msg/s', dig(out, 'burst', 'delivered_rate'),
+                dig(bare, 'burst', 'delivered_rate'), 'bare pty reading, burst'),
+            row('unpaced burst, lost', 'msg', dig(out, 'burst', 'lost'))]
     rows += _link_rows(bench, out, relay, bare, 'bare pty')
-    rows += [row('RSS growth of the bridge', 'MB', _get(out, 'memory', 'growth_bytes'),
+    rows += [row('RSS growth of the bridge', 'MB', dig(out, 'memory', 'growth_bytes'),
                  scale=1e-6, target='<= 5 MB over 1 M messages', most=5.0),
-             row('messages sent in that run', 'msg', _get(out, 'memory', 'messages'))]
+             row('messages sent in that run', 'msg', dig(out, 'memory', 'messages'))]
     notes = [] if plan.memory_messages >= 1_000_000 else [
         f'note: --quick measures memory over {plan.memory_messages:,} messages, not the '
         '1,000,000 of the target.']
@@ -224,16 +221,12 @@ def mqtt(bench: Bench) -> Dict:
     plan, procs, say = bench.plan, bench.procs, bench.say
     broker = procs.broker()
     out: Dict = {'broker': {'config': broker.config}}
-
-    def writer(topic: str, qos: int, name: str) -> Agent:
-        return Agent(procs, 'mqtt-writer', '--port', str(broker.port), '--topic', topic,
-                     '--qos', str(qos), name=name)
-
     for qos in (1, 0):
         say(f'MQTT floor: bare paho receiving, QoS {qos}')
-        device = writer(f'bench/bare{qos}', qos, f'mqtt-writer-bare{qos}')
-        reader = Agent(procs, 'paho-reader', '--port', str(broker.port), '--topic',
-                       f'bench/bare{qos}', '--qos', str(qos), name=f'paho-reader{qos}')
+        topic = f'bench/bare{qos}'
+        device, _ = bench.device('mqtt', f'mqtt-writer-bare{qos}', broker, topic, qos=qos)
+        reader = Agent(procs, 'paho-reader', '--port', str(broker.port), '--topic', topic,
+                       '--qos', str(qos), name=f'paho-reader{qos}')
         rig = Rig(device, reader, say, probe=False)
         bare: Dict = {}
         if qos == 1:
@@ -244,16 +237,14 @@ def mqtt(bench: Bench) -> Dict:
         device.close()
 
     say('MQTT floor: minimal relay (paho on_message, json.loads, fill, publish), QoS 1')
-    out['relay'] = _relay_floor(bench, writer('bench/relay', 1, 'mqtt-writer-relay'),
-                                Agent(procs, 'mqtt-relay', '--port', str(broker.port),
-                                      '--topic', 'bench/relay', '--qos', '1'))
+    device, _ = bench.device('mqtt', 'mqtt-writer-relay', broker, 'bench/relay')
+    out['relay'] = _relay(bench, device, 'mqtt-relay',
+                          ['--port', str(broker.port), '--topic', 'bench/relay', '--qos', '1'])
     for qos in (1, 0):
-        topic = f'bench/bridge{qos}'
         say(f'MQTT: the bridge, QoS {qos}')
-        device = writer(topic, qos, f'mqtt-writer-bridge{qos}')
-        bridge = bench.bridge(f'bridge-mqtt{qos}', **{
-            'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': broker.port,
-            'mqtt.topic': topic, 'mqtt.qos': qos})
+        device, params = bench.device('mqtt', f'mqtt-writer-bridge{qos}', broker,
+                                      f'bench/bridge{qos}', qos=qos)
+        bridge = bench.bridge(f'bridge-mqtt{qos}', **params)
         rig = Rig(device, bench.subscriber, say, cpu_pid=bridge.pid)
         result: Dict = {}
         if qos == 1:
@@ -265,16 +256,124 @@ def mqtt(bench: Bench) -> Dict:
         bridge.close()
         device.close()
     broker.close()
-    lossless = _get(out, 'bridge_qos1', 'ladder', 'lossless_rate')
+    lossless = dig(out, 'bridge_qos1', 'ladder', 'lossless_rate')
     out['rows'] = [
         row('QoS 1 lossless throughput', 'msg/s', lossless,
-            _get(out, 'bare_qos1', 'ladder', 'lossless_rate'),
+            dig(out, 'bare_qos1', 'ladder', 'lossless_rate'),
             'bare paho receiving, QoS 1, same search', least=10000, ratio_least=0.5),
         row('QoS 1 lossless throughput, vs the minimal relay', 'msg/s', lossless,
-            _get(out, 'relay', 'ladder', 'lossless_rate'), 'minimal paho relay, same search'),
+            dig(out, 'relay', 'ladder', 'lossless_rate'), 'minimal paho relay, same search'),
         row('QoS 0 lossless throughput', 'msg/s',
-            _get(out, 'bridge_qos0', 'ladder', 'lossless_rate'),
-            _get(out, 'bare_qos0', 'ladder', 'lossless_rate'),
+            dig(out, 'bridge_qos0', 'ladder', 'lossless_rate'),
+            dig(out, 'bare_qos0', 'ladder', 'lossless_rate'),
             'bare paho receiving, QoS 0, same search'),
     ] + _link_rows(bench, out['bridge_qos1'], out['relay'], out['bare_qos1'], 'bare paho')
+    return out
+
+
+# -- where the CPU goes ------------------------------------------------------------------------
+def _group(pid: int, tid: int, comm: str) -> str:
+    if tid == pid:
+        return 'main'
+    if comm in ('imu-serial', 'imu-mqtt'):
+        return 'reader'
+    if comm == 'imu-executor':
+        return 'executor'
+    return 'DDS' if comm.startswith('dds.') else 'other'
+
+
+def snapshot(pid: int) -> Dict[int, tuple]:
+    """Return thread id -> (group, CPU ns, voluntary context switches)."""
+    out = {}
+    for name in os.listdir(f'/proc/{pid}/task'):
+        base = f'/proc/{pid}/task/{name}'
+        try:
+            with open(f'{base}/comm') as f:
+                comm = f.read().strip()
+            with open(f'{base}/schedstat') as f:
+                cpu_ns = int(f.read().split()[0])
+            with open(f'{base}/status') as f:
+                fields = dict(line.split(':', 1) for line in f if ':' in line)
+        except (OSError, ValueError, IndexError):
+            continue                    # a thread that ended meanwhile
+        out[int(name)] = (_group(pid, int(name), comm), cpu_ns,
+                          int(fields['voluntary_ctxt_switches']))
+    return out
+
+
+def _breakdown(before: Dict, after: Dict, seconds: float, messages: int) -> Dict:
+    """Return each group's share of a core and wake-ups per message over the window."""
+    share = dict.fromkeys(GROUPS, 0.0)
+    wakeups = dict.fromkeys(GROUPS, 0.0)
+    for tid, (group, cpu, vol) in after.items():
+        old = before.get(tid, (group, 0, 0))
+        share[group] += (cpu - old[1]) / 1e9 / seconds
+        wakeups[group] += (vol - old[2]) / max(1, messages)
+    return {'share': share, 'total': sum(share.values()), 'wakeups_per_msg': wakeups}
+
+
+def _threads(rig: Rig, pid: int, seconds: float) -> Dict:
+    out = {}
+    for rate in RATES:
+        rig.trial(float(rate), int(rate) * 3 // 10, settle=0.3)           # warm up
+        count = int(float(rate) * seconds)
+        before = snapshot(pid)
+        trial = rig.trial(float(rate), count, settle=0.3)
+        result = _breakdown(before, snapshot(pid), count / float(rate) + 0.3, count)
+        result['lost'] = trial['lost']
+        out[rate] = result
+        rig.say(f'  {rig.writer.name} at {rate}/s: ' + ', '.join(
+            f'{group} {100 * result["share"][group]:.1f} %' for group in GROUPS) +
+            f' = {100 * result["total"]:.1f} % of a core; wake-ups/message ' + ', '.join(
+            f'{group} {result["wakeups_per_msg"][group]:.2f}' for group in GROUPS
+            if result['wakeups_per_msg'][group] >= 0.01))
+    return out
+
+
+def threads(bench: Bench) -> Dict:
+    """Measure the minimal relay, the process floor and the bridge over serial, then MQTT."""
+    procs = bench.procs
+    seconds = max(3.0, 2 * bench.plan.window_seconds)
+    out: Dict = {}
+    broker = procs.broker()
+    for link in ('serial', 'mqtt'):
+        for who in ('relay', 'floor', 'bridge'):
+            bench.say(f'threads: {link} {who}')
+            mark = procs.mark()
+            topic = f'bench/threads-{who}'
+            writer, params = bench.device(link, f'threads-{link}-{who}', broker, topic)
+            if who == 'bridge':
+                pid, relay = bench.bridge(f'threads-{link}', **params).pid, None
+            else:
+                source = ['--path', params['serial.port']] if link == 'serial' else \
+                    ['--port', str(broker.port), '--topic', topic, '--qos', '1']
+                relay = Agent(procs, f'{link}-{who}', *source, name=f'threads-{link}-{who}')
+                pid = relay.pid
+            rig = Rig(writer, bench.subscriber, bench.say, relay=relay)
+            out.setdefault(link, {})[who] = bench.part(
+                f'threads {link} {who}', lambda: _threads(rig, pid, seconds))
+            procs.close(mark)
+    broker.close()
+    rows = []
+    for link in ('serial', 'mqtt'):
+        for rate, hz in RATES.items():
+            bridge, relay, floor = (dig(out, link, who, rate) or {}
+                                    for who in ('bridge', 'relay', 'floor'))
+            rows += [row(f'{link} {hz}: process CPU', '% of a core', bridge.get('total'),
+                         relay.get('total'), 'minimal relay, same stream', scale=100.0,
+                         ratio_most=CPU_TARGETS[rate]),
+                     row(f'{link} {hz}: process CPU against the floor', '% of a core',
+                         bridge.get('total'), floor.get('total'),
+                         'one wake-up per read + publish(prebuilt bytes)', scale=100.0,
+                         ratio_most=FLOOR_TARGET)]
+            rows += [row(f'{link} {hz}: thread {group}', '% of a core',
+                         dig(bridge, 'share', group), dig(relay, 'share', group),
+                         'minimal relay', scale=100.0) for group in GROUPS]
+            wakeups = [sum((part.get('wakeups_per_msg') or {}).values()) or None
+                       for part in (bridge, relay, floor)]
+            rows += [row(f'{link} {hz}: wake-ups per message, all threads', 'wake-ups',
+                         wakeups[0], wakeups[1], 'minimal relay'),
+                     row(f'{link} {hz}: wake-ups per message, the floor', 'wake-ups',
+                         wakeups[2])]
+    out['rows'] = rows
     return out

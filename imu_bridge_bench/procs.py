@@ -16,8 +16,8 @@
 What every section stands on: the plan, the processes a run starts, the bench's context.
 
 Each child gets a session (process group) of its own and is registered in :class:`Processes`,
-which ends them in reverse order in a ``finally``. Brokers, bridge processes and the rclpy
-context come from the support package the tests use too (``imu_bridge_testing``).
+which ends them newest first in a ``finally``. Brokers, bridge processes and the rclpy context
+come from the support package the tests use too (``imu_bridge_testing``).
 """
 
 from dataclasses import dataclass, field
@@ -28,13 +28,15 @@ import select
 import signal
 import subprocess
 import sys
+import threading
 import time
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 from imu_bridge_testing.mosquitto import Mosquitto
 from imu_bridge_testing.processes import BridgeProcess, end_group, param_args, REPO
 
 Say = Callable[[str], None]
+STATUS = 'hardware_interface: IMU link'       # a single bridge's /diagnostics status
 
 
 class BenchError(RuntimeError):
@@ -81,6 +83,12 @@ QUICK = Plan('quick', cost_rounds=31, cost_batch=250, stops=40, floor_seconds=1.
              stamp_seconds={'receive': 8.0, 'device': 15.0, 'reboot': 15.0})
 
 
+def mqtt_params(port: int, topic: str, qos: int = 1) -> Dict:
+    """Return the parameters of a bridge reading ``topic`` on the run's broker."""
+    return {'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': port,
+            'mqtt.topic': topic, 'mqtt.qos': qos}
+
+
 class Processes:
     """Everything started by a run; :meth:`close` ends them all, newest first."""
 
@@ -117,20 +125,20 @@ class Processes:
         return self.add(Mosquitto(self.log_dir, extra=extra, log_types=('error', 'warning'),
                                   nodelay=False).start())
 
-    def bridge(self, name: str, *ros_args: str) -> BridgeProcess:
-        """Start ``python -m imu_bridge.lifecycle_node`` in a session of its own, logged."""
+    def bridge(self, name: str, *ros_args: str, **kwargs) -> BridgeProcess:
+        """Start ``python -m imu_bridge.lifecycle_node`` (or ``module=``), logged."""
         return self.add(BridgeProcess(None, *ros_args, log_path=self.log_dir / f'{name}.log',
-                                      session=True))
+                                      session=True, **kwargs))
 
 
 class Agent:
-    """A helper process of :mod:`imu_bridge_bench.roles`, driven one JSON line at a time."""
+    """A helper process of :mod:`imu_bridge_bench.agents`, driven one JSON line at a time."""
 
     def __init__(self, procs: Processes, role: str, *args: str, name: str = '') -> None:
         self.name = name or role
         with procs.log(self.name) as log:
             self.proc = subprocess.Popen(
-                [sys.executable, '-m', 'imu_bridge_bench.roles', role, *args],
+                [sys.executable, '-m', 'imu_bridge_bench.agents', role, *args],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, cwd=REPO,
                 start_new_session=True)
         procs.add(self)
@@ -184,6 +192,52 @@ class Agent:
         self._procs.discard(self)
 
 
+class DiagnosticsWatch:
+    """Every ``/diagnostics`` status heard by the bench's own node, by name, with its time."""
+
+    def __init__(self, ros) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        self._ros = ros
+        self._lock = threading.Lock()
+        self._heard: Dict[str, List[Tuple[int, Dict[str, str]]]] = {}
+        self._sub = ros.node.create_subscription(DiagnosticArray, '/diagnostics', self._on, 1000)
+
+    def _on(self, array) -> None:
+        now = time.time_ns()
+        with self._lock:
+            for status in array.status:
+                values = {kv.key: kv.value for kv in status.values}
+                level = status.level
+                values['(level)'] = str(int.from_bytes(level, 'little')
+                                        if isinstance(level, bytes) else level)
+                values['(message)'] = status.message
+                self._heard.setdefault(status.name, []).append((now, values))
+
+    def clear(self) -> None:
+        with self._lock:
+            self._heard = {}
+
+    def heard(self, name: str = STATUS) -> List[Tuple[int, Dict[str, str]]]:
+        """Return (receive time, key-values) of every status of ``name`` since the last clear."""
+        with self._lock:
+            return list(self._heard.get(name, ()))
+
+    def latest(self, name: str = STATUS) -> Dict[str, str]:
+        heard = self.heard(name)
+        return heard[-1][1] if heard else {}
+
+    def close(self) -> None:
+        self._ros.node.destroy_subscription(self._sub)
+
+
+def number(values: Dict[str, str], key: str) -> Optional[float]:
+    """Return a status value as a number, or None."""
+    try:
+        return float(values[key])
+    except (KeyError, ValueError):
+        return None
+
+
 @dataclass
 class Bench:
     """What a section gets: the plan, the run's processes and rclpy context, the subscriber."""
@@ -196,16 +250,33 @@ class Bench:
     errors: Dict[str, str]          # a part of a section that failed, and why
     results: Dict                   # the sections of this repetition measured so far
 
-    def bridge(self, name: str, own: Optional[Dict] = None, **params) -> BridgeProcess:
+    def device(self, link: str, name: str, broker: Optional[Mosquitto] = None, topic: str = '',
+               role: str = '', qos: int = 1) -> Tuple[Agent, Dict]:
         """
-        Start the real node and bring it to active through its lifecycle services.
+        Start the device of a link (a pty writer, or an MQTT writer on ``topic``).
+
+        :return: the agent, and the parameters of a bridge that reads it.
+        """
+        if link == 'serial':
+            writer = Agent(self.procs, role or 'pty-writer', name=name)
+            return writer, {'serial.port': writer.hello['path']}
+        writer = Agent(self.procs, role or 'mqtt-writer', '--port', str(broker.port), '--topic',
+                       topic, '--qos', str(qos), name=name)
+        return writer, mqtt_params(broker.port, topic, qos)
+
+    def bridge(self, name: str, own: Optional[Dict] = None, module: str = '',
+               **params) -> BridgeProcess:
+        """
+        Start the real node (or ``module``) and bring it to active through its services.
 
         :param own: parameters of the run that win over ``--bridge-param``; ``params`` do not.
         """
         values = dict(params)
-        values.update(self.plan.bridge_params)
+        if not module:
+            values.update(self.plan.bridge_params)
         values.update(own or {})
-        bridge = self.procs.bridge(name, *param_args(values))
+        extra = {'node': 'database_writer', 'module': module} if module else {}
+        bridge = self.procs.bridge(name, *param_args(values), **extra)
         try:
             if self.ros.get_state(bridge.node, timeout=30.0) != 'unconfigured':
                 raise BenchError(f'{name} did not come up unconfigured')

@@ -13,17 +13,18 @@
 # limitations under the License.
 
 """
-The table, from the rows the sections return: each figure beside its floor, ratio and target.
+The table, built from the rows the sections return, and the statistics behind it.
 
-A section returns its rows as plain records (:func:`row`); nothing here knows a section. With
+A section returns plain records (:func:`row`): a figure beside its floor and its target. With
 ``--repeat N`` a row shows the median of the figure, of the floor and of the per-repetition
-ratios (each ratio pairs a figure with the floor measured in the same repetition).
+ratios (each pairs a figure with the floor of the same repetition). No ROS here.
 """
 
 import operator
-from typing import Dict, Iterator, List, Optional
-
-from . import stats
+import random
+import statistics
+import time
+from typing import Dict, Iterator, List, Optional, Sequence
 
 # A target is a few limits on the row's quantities: name -> (quantity, comparison, its text).
 LIMITS = {
@@ -37,6 +38,15 @@ LIMITS = {
 }
 
 
+def dig(value, *keys):
+    """Return ``value[k1][k2]...``, or None where a level is missing (a part that failed)."""
+    for key in keys:
+        if not isinstance(value, dict) or value.get(key) is None:
+            return None
+        value = value[key]
+    return value
+
+
 def row(figure: str, unit: str, value: Optional[float], floor: Optional[float] = None,
         floor_used: str = '-', target: str = '', scale: float = 1.0, **limits: float) -> Dict:
     """
@@ -44,8 +54,7 @@ def row(figure: str, unit: str, value: Optional[float], floor: Optional[float] =
 
     :param scale: multiplies value and floor (bytes to MB, shares to per cent).
     :param target: the target's text, when more should be said than ``limits`` say.
-    :param limits: the target, met when every one holds (``most``, ``ratio_most``, ...: see
-        :data:`LIMITS`).
+    :param limits: the target, met when every one holds (see :data:`LIMITS`).
     """
     unknown = set(limits) - set(LIMITS)
     if unknown:
@@ -87,15 +96,13 @@ def aggregate(runs: List[Dict]) -> List[Dict]:
         ratios = [b / f if b is not None and f else None for b, f in zip(figures, floors)]
         deltas = [b - f if b is not None and f is not None else None
                   for b, f in zip(figures, floors)]
-        values = {'value': stats.median(figures), 'floor': stats.median(floors),
-                  'ratio': stats.median(ratios), 'delta': stats.median(deltas)}
+        values = {'value': median(figures), 'floor': median(floors), 'ratio': median(ratios),
+                  'delta': median(deltas)}
         values['abs_delta'] = None if values['delta'] is None else abs(values['delta'])
-        table.append({'section': first['section'], 'figure': first['figure'],
-                      'unit': first['unit'], 'value': values['value'], 'floor': values['floor'],
-                      'ratio': values['ratio'], 'delta': values['delta'],
-                      'floor_used': first['floor_used'], 'target': first['target'],
-                      'met': met(first['limits'], values), 'per_run': figures,
-                      'per_run_floor': floors})
+        table.append(dict(values, section=first['section'], figure=first['figure'],
+                          unit=first['unit'], floor_used=first['floor_used'],
+                          target=first['target'], met=met(first['limits'], values),
+                          per_run=figures, per_run_floor=floors))
     return table
 
 
@@ -138,19 +145,57 @@ def format_table(table: List[Dict]) -> str:
 
 
 def notes(runs: List[Dict]) -> List[str]:
-    """Return, once each, the notes of every section and what it could not measure, and why."""
-    lines: List[str] = []
+    """Return, once each, the notes of every section (what a short plan measured less of)."""
+    return list(dict.fromkeys(text for run in runs for result in run.values()
+                              if isinstance(result, dict) for text in result.get('notes', ())))
 
-    def walk(value, path: str) -> None:
-        if not isinstance(value, dict):
-            return
-        for key, reason in (value.get('not_measured') or {}).items():
-            lines.append(f'not measured: {path} {key}: {reason}')
-        lines.extend(value.get('notes', ()))
-        for key, inner in value.items():
-            if key not in ('not_measured', 'rows'):
-                walk(inner, f'{path} {key}'.strip())
 
-    for run in runs:
-        walk(run, '')
-    return list(dict.fromkeys(lines))
+# -- statistics, and what /proc says about a process -------------------------------------------
+def percentile(values: Sequence[float], q: float) -> Optional[float]:
+    """Return the ``q``-th percentile, ``q`` in 0..100, interpolated; None if empty."""
+    if not values:
+        return None
+    ordered = sorted(values)
+    pos = (len(ordered) - 1) * q / 100.0
+    low = int(pos)
+    high = min(low + 1, len(ordered) - 1)
+    return ordered[low] + (ordered[high] - ordered[low]) * (pos - low)
+
+
+def summary(values: Sequence[float]) -> Dict[str, Optional[float]]:
+    """Return count, p50, p90, p99 and max."""
+    return {'n': len(values), 'p50': percentile(values, 50), 'p90': percentile(values, 90),
+            'p99': percentile(values, 99), 'max': max(values) if values else None}
+
+
+def sum_of(first: Sequence[float], second: Sequence[float], samples: int = 50000) -> List[float]:
+    """Sample ``a + b`` (``a`` from ``first``, ``b`` from ``second``, independent): two floors."""
+    if not first or not second:
+        return []
+    rng = random.Random(5)
+    return [rng.choice(first) + rng.choice(second) for _ in range(samples)]
+
+
+def median(values: Sequence[Optional[float]]) -> Optional[float]:
+    """Return the median of the values that are not None, or None."""
+    present = [v for v in values if v is not None]
+    return statistics.median(present) if present else None
+
+
+def cpu_seconds(pid: int) -> float:
+    """
+    Return the CPU time of a process (all its threads, dead ones too), in seconds.
+
+    Read from the process's CPU clock (nanoseconds) rather than /proc/<pid>/stat's 10 ms ticks:
+    at 100 Hz a bridge uses a few ticks per second, too coarse for a ratio.
+    """
+    return time.clock_gettime_ns(((~pid) << 3) | 2) / 1e9          # MAKE_PROCESS_CPUCLOCK
+
+
+def rss_bytes(pid: int) -> int:
+    """Return the resident set size of a process."""
+    with open(f'/proc/{pid}/status', encoding='ascii') as stream:
+        for text in stream:
+            if text.startswith('VmRSS:'):
+                return int(text.split()[1]) * 1024
+    raise ValueError(f'no VmRSS for {pid}')

@@ -15,10 +15,10 @@
 """
 Stamp accuracy (issue 9): how far each ``imu_data`` stamp is from the instant of its sample.
 
-The device is the simulator's board (:mod:`imu_bridge_bench.agents_time`), which knows the true
-time of every sample it sends; the error of a sample is its stamp minus its true time. Each link
-runs through a real bridge twice, with ``time_source: receive`` (the floor: stamping at arrival
-on that link) and ``time_source: device``:
+The device is the simulator's board (:class:`imu_bridge_bench.devices.SimWriter`), which
+knows the true time of every sample it sends; the error of a sample is its stamp minus its
+true time. Each link runs through a real bridge twice, with ``time_source: receive`` (the
+floor: stamping at arrival on that link) and ``time_source: device``:
 
 * serial at 200 Hz through a 16 ms latency timer (an FTDI's default), the crystal 80 ppm fast;
 * MQTT at 500 Hz in batches of 10, each payload delayed 0-30 ms (order kept), 50 ppm slow;
@@ -33,10 +33,8 @@ bridge's own view from ``/diagnostics`` (clock skew, resyncs) at the end of the 
 from dataclasses import asdict, dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from . import stats
-from .diagnostics import DiagnosticsWatch, number
-from .procs import Agent, Bench, BenchError
-from .report import row
+from .procs import Bench, BenchError, DiagnosticsWatch, number
+from .report import percentile, row, summary
 from .streams import Rig
 
 SETTLE_S = 3.0           # "after the first 3 s"
@@ -130,27 +128,22 @@ def stamp_errors(seqs: Sequence[int], true_ns: Sequence[int], got_seqs: Sequence
         previous = (true, stamp, calm)
     return {'sent': len(seqs), 'received': len(stamps), 'lost': lost, 'duplicates': duplicates,
             'unexpected': len(set(stamps) - set(seqs)), 'stamps_not_increasing': not_increasing,
-            'error_ms': stats.summary(errors), 'settled_error_ms': stats.summary(settled_errors),
+            'error_ms': summary(errors), 'settled_error_ms': summary(settled_errors),
             'signed_error_ms': {'min': min(signed, default=None),
-                                'p50': stats.percentile(signed, 50),
+                                'p50': percentile(signed, 50),
                                 'max': max(signed, default=None)},
-            'dt_error_ms': stats.summary(dt_errors),
-            'settled_dt_error_ms': stats.summary(settled_dt)}
+            'dt_error_ms': summary(dt_errors),
+            'settled_dt_error_ms': summary(settled_dt)}
 
 
 def _run(bench: Bench, diag: DiagnosticsWatch, broker, scenario: Scenario, mode: str,
          seconds: float) -> Dict:
     """Play one scenario through a fresh bridge in one time source; return its figures."""
     tag = f'{scenario.name}-{mode}'
-    if scenario.transport == 'serial':
-        writer = Agent(bench.procs, 'sim-pty-writer', name=f'sim-writer-{tag}')
-        link = {'transport': 'serial', 'serial.port': writer.hello['path']}
-    else:
-        topic = f'bench/time/{tag}'
-        writer = Agent(bench.procs, 'sim-mqtt-writer', '--port', str(broker.port), '--topic',
-                       topic, '--qos', '1', name=f'sim-writer-{tag}')
-        link = {'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': broker.port,
-                'mqtt.topic': topic, 'mqtt.qos': 1}
+    role = 'sim-pty-writer' if scenario.transport == 'serial' else 'sim-mqtt-writer'
+    writer, link = bench.device(scenario.transport, f'sim-writer-{tag}', broker,
+                                f'bench/time/{tag}', role=role)
+    link.setdefault('transport', 'serial')
     timing = {'time_source': mode, 'device_time.units': 'us',
               'device_time.wrap_bits': scenario.wrap_bits}
     # The run's own time parameters win over --bridge-param; the rest (QoS, ...) still apply.

@@ -25,8 +25,8 @@ import math
 import time
 from typing import Dict, List, Optional
 
-from . import stats
 from .procs import Agent, BenchError, Say
+from .report import cpu_seconds, summary
 
 
 class Rig:
@@ -73,13 +73,13 @@ class Rig:
         base = self.next_base(count)
         self.observer.call('arm', base=base, count=count, record=record)
         relayed = self.relay.call('status')['received'] if self.relay else 0
-        cpu0 = stats.cpu_seconds(self.cpu_pid) if cpu else 0.0
+        cpu0 = cpu_seconds(self.cpu_pid) if cpu else 0.0
         wall0 = time.monotonic()
         self.writer.call('stream', base=base, count=count, rate=rate, record=record)
         expected = count / rate if rate > 0 else 0.0
         sent = self.writer.call('wait', timeout=max(120.0, 4 * expected))
         wall1 = time.monotonic()
-        cpu1 = stats.cpu_seconds(self.cpu_pid) if cpu else 0.0
+        cpu1 = cpu_seconds(self.cpu_pid) if cpu else 0.0
         status = self.drain(count, settle)
         out = {'offered': rate, 'count': count, 'sent': sent['sent'],
                'achieved': sent['achieved'], 'received': status['count'],
@@ -123,11 +123,11 @@ def latencies(send_ns: List[int], base: int, report: Dict) -> Dict:
             if stamp:
                 to_read.append((stamp - sent) / 1e6)
                 after_read.append((recv - stamp) / 1e6)
-    out = {'latency_ms': stats.summary(total), 'samples_ms': total}
+    out = {'latency_ms': summary(total), 'samples_ms': total}
     if to_read:
         # The stamp is the consumer's receive time: device -> consumer read, read -> subscriber.
-        out['to_read_ms'] = stats.summary(to_read)
-        out['read_to_subscriber_ms'] = stats.summary(after_read)
+        out['to_read_ms'] = summary(to_read)
+        out['read_to_subscriber_ms'] = summary(after_read)
     return out
 
 
