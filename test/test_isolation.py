@@ -49,7 +49,8 @@ def test_tests_that_follow_each_other_never_share_a_domain(ros_domain, turn):
     _domains_seen.append(ros_domain)
 
 
-PURE = ['test_calibration_file.py', 'test_config.py', 'test_device_clock.py', 'test_docs.py',
+PURE = ['test_bench_report.py', 'test_calibration_file.py', 'test_config.py',
+        'test_device_clock.py', 'test_docs.py',
         'test_framer.py', 'test_gyro_bias.py', 'test_parser.py', 'test_protocol.py',
         'test_orientation.py', 'test_simulator.py', 'test_storage.py', 'test_transport.py',
         'test_threads.py', 'test_writer_config.py']

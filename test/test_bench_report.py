@@ -1,0 +1,106 @@
+# Copyright 2026 imu_bridge developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""The bench's pure parts, in plain numbers: its verdicts, table, stamp errors and wire."""
+
+import json
+
+from hypothesis import given, strategies as st
+from imu_bridge_bench import report
+from imu_bridge_bench.devices import _varint, line, PROBE, seq_of
+from imu_bridge_bench.stamp import stamp_errors
+import pytest
+
+
+def _values(value=None, ratio=None, delta=None):
+    return {'value': value, 'floor': None, 'ratio': ratio, 'delta': delta,
+            'abs_delta': None if delta is None else abs(delta)}
+
+
+def test_a_target_is_met_only_when_every_limit_holds():
+    assert report.met({'most': 5.0}, _values(value=5.0)) is True
+    assert report.met({'most': 5.0, 'ratio_most': 1.2}, _values(value=4.0, ratio=1.3)) is False
+    assert report.met({'least': 30000, 'ratio_least': 0.8}, _values(30000, 0.8)) is True
+    assert report.met({'within': 5.0}, _values(delta=-5.5)) is False
+    # A quantity not measured is no verdict, not a pass.
+    assert report.met({'most': 5.0, 'ratio_most': 1.2}, _values(value=4.0)) is None
+    assert report.met({}, _values(value=4.0)) is None
+
+
+def test_a_row_scales_its_figure_and_floor_and_says_its_target():
+    entry = report.row('CPU', '% of a core', 0.25, 0.5, 'relay', scale=100.0, ratio_most=0.8)
+    assert (entry['value'], entry['floor'], entry['target']) == (25.0, 50.0, '<= 0.8 x floor')
+    assert report.row('x', 'ms', None)['value'] is None
+    with pytest.raises(ValueError):
+        report.row('x', 'ms', 1.0, fastest=2.0)
+
+
+def test_the_ratio_pairs_each_figure_with_the_floor_of_its_own_repetition():
+    runs = [{'cost': {'rows': [report.row('cost', 'us', bridge, floor, ratio_most=1.5)]}}
+            for bridge, floor in ((10.0, 5.0), (30.0, 10.0), (12.0, 12.0))]
+    [entry] = report.aggregate(runs + [{'errors': {}}])
+    # The median of the ratios 2, 3 and 1, not the ratio of the medians (12 / 10).
+    assert entry['ratio'] == 2.0
+    assert (entry['value'], entry['floor'], entry['met']) == (12.0, 10.0, False)
+    assert entry['per_run'] == [10.0, 30.0, 12.0, None]
+    assert 'cost' in report.format_table([entry])
+
+
+def test_notes_are_said_once():
+    runs = [{'errors': {'serial': 'no pty'}, 'serial': {'notes': ['a', 'b']},
+             'stamp': {'notes': ['a']}}] * 2
+    assert report.notes(runs) == ['a', 'b']
+
+
+def test_stamp_errors_count_what_was_lost_twice_and_how_far_each_stamp_is():
+    seqs = list(range(10))
+    true_ns = [1_000_000_000 + i * 5_000_000 for i in seqs]
+    got = [(s, t + (2_000_000 if s == 7 else 500_000)) for s, t in zip(seqs, true_ns) if s != 3]
+    got.append(got[4])                      # seq 5 twice
+    out = stamp_errors(seqs, true_ns, [s for s, _ in got], [t for _, t in got],
+                       start_ns=true_ns[0], settle_s=0.0)
+    assert (out['sent'], out['received'], out['lost'], out['duplicates']) == (10, 9, 1, 1)
+    assert out['error_ms']['max'] == pytest.approx(2.0)
+    assert out['error_ms']['p50'] == pytest.approx(0.5)
+    # dt pairs only neighbours both received: 6 -> 7 and 7 -> 8 are each 1.5 ms off.
+    assert out['dt_error_ms']['max'] == pytest.approx(1.5)
+    assert out['dt_error_ms']['n'] == 7
+    assert out['stamps_not_increasing'] == 0
+
+
+def test_samples_inside_the_settling_time_or_after_a_reboot_are_not_settled():
+    seqs = list(range(10))
+    true_ns = [i * 1_000_000_000 for i in seqs]             # one a second
+    stamps = [t + (9_000_000 if s in (0, 6) else 100_000) for s, t in zip(seqs, true_ns)]
+    out = stamp_errors(seqs, true_ns, seqs, stamps, start_ns=0, reboots_ns=[5_500_000_000],
+                       settle_s=1.0, guard_s=2.0)
+    assert out['error_ms']['max'] == pytest.approx(9.0)
+    assert out['settled_error_ms']['max'] == pytest.approx(0.1)   # 0 settling, 6 rebooted
+    assert out['settled_error_ms']['n'] == 7          # 1-5, 8, 9: 6 and 7 within 2 s of it
+
+
+@given(st.integers(min_value=PROBE, max_value=10 ** 15))
+def test_a_device_line_carries_its_sequence_number(seq):
+    text = line(seq)
+    assert seq_of(text) == seq
+    assert json.loads(text)['accel']['x'] == seq
+
+
+@given(st.integers(min_value=0, max_value=268_435_455))
+def test_the_mqtt_remaining_length_is_its_variable_byte_integer(length):
+    data = _varint(length)
+    value = sum((byte & 0x7F) << (7 * i) for i, byte in enumerate(data))
+    assert value == length
+    assert len(data) == 1 + (length > 127) + (length > 16383) + (length > 2_097_151)
+    assert all(byte & 0x80 for byte in data[:-1]) and not data[-1] & 0x80
