@@ -378,8 +378,9 @@ class HardwareInterface:
         Parse, count and publish one message; False, and nothing counted, if reading stopped.
 
         The parse runs outside the gate, so that a stop waits for a publish, not for a parse.
-        A message refused at the gate is held by the MQTT link and handed on again at the next
-        start, when it is counted: once, as it came.
+        A message refused at the gate is not taken: a kept MQTT session holds it and hands it
+        on at the next start, when it is counted, once; a clean session or a serial line drops
+        it, as what arrives while not reading is dropped.
         """
         message, error = self._parse(data)
         with self._gate:

@@ -408,12 +408,12 @@ class Forwarder(Relay):
         self.cdr, self.x_at, self.stamp_at = _imu_bytes()
 
     def relay(self, lines: List[bytes], stamp_ns: int) -> None:
-        buf, publish = self.cdr, self.pub.publish
+        buf, publish, number, x_at = self.cdr, self.pub.publish, seq_of, self.x_at
         _STAMP.pack_into(buf, self.stamp_at, *divmod(stamp_ns, 1_000_000_000))
         self.received += len(lines)
         for text in lines:
             try:
-                _X.pack_into(buf, self.x_at, seq_of(text))
+                _X.pack_into(buf, x_at, number(text))
             except ValueError:
                 continue
             publish(bytes(buf))

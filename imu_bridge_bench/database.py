@@ -36,7 +36,7 @@ from imu_bridge_testing.postgres import find_program, PostgresServer
 from imu_bridge_testing.processes import BridgeProcess
 
 from .procs import Agent, Bench, BenchError
-from .report import cpu_seconds, row
+from .report import cpu_seconds, dig, row
 from .streams import ladder, Rig
 
 INTERVAL_S = 0.25
@@ -75,7 +75,7 @@ def _first(rows, sql: str) -> tuple:
 
 
 def _writer(bench: Bench, name: str, url: str, **params) -> BridgeProcess:
-    return bench.bridge(name, module='imu_bridge.db_writer', **{
+    return bench.bridge(name, node='database_writer', module='imu_bridge.db_writer', **{
         'database.url': url, 'temperature_topics': '[""]', 'commit.interval_s': INTERVAL_S,
         **params})
 
@@ -221,16 +221,16 @@ def section(bench: Bench) -> Dict:
 
 
 def _rows(out: Dict):
-    floor = (out.get('subscription') or {}).get('lossless_rate')
+    floor = dig(out, 'subscription', 'lossless_rate')
 
     def get(part: str, key: str):
-        return (out.get(part) or {}).get(key)
+        return dig(out, part, key)
     rows = [row('context: bare rclpy subscription, lossless', 'rows/s', floor,
                 floor_used='(wait-set take loop, the same talker)'),
             row('context: bare sqlite3 batched inserts', 'rows/s', out.get('sqlite_floor')),
             row('context: bare psycopg binary COPY', 'rows/s', out.get('copy_floor'))]
     for part, name in (('sqlite', 'SQLite'), ('postgresql', 'PostgreSQL')):
-        lossless = (get(part, 'ladder') or {}).get('lossless_rate')
+        lossless = dig(out, part, 'ladder', 'lossless_rate')
         rows += [row(f'writer -> {name}, lossless', 'rows/s', lossless, floor,
                      'bare rclpy subscription', least=30000, ratio_least=0.8),
                  row(f'writer -> {name}, row wait p99', 's', get(part, 'row_wait_p99_s'),

@@ -43,6 +43,7 @@ from .report import summary
 PROBE = -1
 _HEAD = b'{"accel":{"x":'
 _REST = b'.0,"y":-1.164,"z":9.775},"gyro":{"x":-0.024,"y":-0.014,"z":-0.001},"Temp":41.01}'
+_HEAD_LEN = len(_HEAD)
 MAX_BATCH = 1024          # lines per write when a paced writer catches up
 PROBE_TIMEOUT = 2.0
 SPIN_S = 0.001            # Player.spin_s: a wake-up here is 0.1-0.5 ms late, a poll 0.05 ms
@@ -55,7 +56,7 @@ def line(seq: int) -> bytes:
 
 def seq_of(text: bytes) -> int:
     """Return the sequence number of a line made by :func:`line`."""
-    return int(text[len(_HEAD):text.index(b'.', len(_HEAD))])
+    return int(text[_HEAD_LEN:text.index(b'.', _HEAD_LEN)])
 
 
 def _varint(length: int) -> bytes:

@@ -48,8 +48,8 @@ from imu_bridge_testing.postgres import find_program, PostgresServer
 from imu_bridge_testing.processes import wait_until
 
 from .devices import line, MqttWire, PROBE
-from .procs import Agent, Bench, BenchError, mqtt_params
-from .report import percentile, row, summary
+from .procs import Agent, Bench, BenchError, bridge_mqtt
+from .report import dig, percentile, row, summary
 
 UNPLUGGED_S = (0.05, 0.3, 1.0, 2.5)         # from before the first backoff step to beyond the cap
 RESTART_DOWN_S = 0.2
@@ -148,7 +148,7 @@ def mqtt_restart(bench: Bench) -> Dict:
     """Kill the bridge's broker and start it again; time the return -> first message received."""
     topic = 'bench/recovery'
     broker = bench.procs.broker()
-    bridge = bench.bridge('bridge-broker-restart', **mqtt_params(broker.port, topic))
+    bridge = bench.bridge('bridge-broker-restart', **bridge_mqtt(broker.port, topic))
     device: List[MqttWire] = []
 
     def send(seq: int) -> None:
@@ -190,7 +190,7 @@ def recovery(bench: Bench) -> Dict:
            'mqtt': bench.part('recovery: mqtt', lambda: mqtt_restart(bench))}
     outage = f'broker back after {min(OUTAGE_DOWN_S):g}-{max(OUTAGE_DOWN_S):g} s'
     out['rows'] = [
-        row(f'{label} -> data again, {pct}', 'ms', ((out[part] or {}).get(key) or {}).get(pct),
+        row(f'{label} -> data again, {pct}', 'ms', dig(out, part, key, pct),
             target=target if pct == 'p50' else '')
         for part, key, label, target in (
             ('serial', 'replug_to_data_ms', 'serial replug', 'docs: about 100 ms'),

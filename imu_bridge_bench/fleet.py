@@ -35,7 +35,7 @@ from typing import Dict
 
 from imu_bridge_testing.processes import end_group, param_args, REPO, wait_until
 
-from .procs import Bench, BenchError, DiagnosticsWatch
+from .procs import Bench, BenchError, bridge_mqtt, DiagnosticsWatch
 from .report import cpu_seconds, row, rss_bytes
 
 RATE_HZ = 100.0
@@ -82,8 +82,7 @@ def _run(bench: Bench, diag: DiagnosticsWatch, port: int, devices: int, fleet: b
         bridges = []
         for i, name in enumerate(nodes):
             topic = 'esp32/+/imu' if fleet else f'esp32/{ids[i]}/imu'
-            params = {'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': port,
-                      'mqtt.topic': topic, 'autostart': 'true', **bench.plan.bridge_params}
+            params = {**bridge_mqtt(port, topic), 'autostart': 'true', **bench.plan.bridge_params}
             bridges.append(bench.procs.bridge(name, '-r', f'__node:={name}',
                                               *param_args(params)))
         status = {d: f'{nodes[0]}: {d}' if fleet else f'single_{tag}_{d}: IMU link' for d in ids}

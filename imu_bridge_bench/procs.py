@@ -83,7 +83,7 @@ QUICK = Plan('quick', cost_rounds=31, cost_batch=250, stops=40, floor_seconds=1.
              stamp_seconds={'receive': 8.0, 'device': 15.0, 'reboot': 15.0})
 
 
-def mqtt_params(port: int, topic: str, qos: int = 1) -> Dict:
+def bridge_mqtt(port: int, topic: str, qos: int = 1) -> Dict:
     """Return the parameters of a bridge reading ``topic`` on the run's broker."""
     return {'transport': 'mqtt', 'mqtt.host': '127.0.0.1', 'mqtt.port': port,
             'mqtt.topic': topic, 'mqtt.qos': qos}
@@ -262,20 +262,21 @@ class Bench:
             return writer, {'serial.port': writer.hello['path']}
         writer = Agent(self.procs, role or 'mqtt-writer', '--port', str(broker.port), '--topic',
                        topic, '--qos', str(qos), name=name)
-        return writer, mqtt_params(broker.port, topic, qos)
+        return writer, bridge_mqtt(broker.port, topic, qos)
 
-    def bridge(self, name: str, own: Optional[Dict] = None, module: str = '',
+    def bridge(self, name: str, own: Optional[Dict] = None, node: str = '', module: str = '',
                **params) -> BridgeProcess:
         """
-        Start the real node (or ``module``) and bring it to active through its services.
+        Start the real node (or the ``node`` of ``module``) and make it active over its services.
 
         :param own: parameters of the run that win over ``--bridge-param``; ``params`` do not.
+            ``--bridge-param`` is for the bridge: another ``module`` does not get it.
         """
         values = dict(params)
         if not module:
             values.update(self.plan.bridge_params)
         values.update(own or {})
-        extra = {'node': 'database_writer', 'module': module} if module else {}
+        extra = {'node': node, 'module': module} if module else {}
         bridge = self.procs.bridge(name, *param_args(values), **extra)
         try:
             if self.ros.get_state(bridge.node, timeout=30.0) != 'unconfigured':

@@ -21,6 +21,7 @@ ratios (each pairs a figure with the floor of the same repetition). No ROS here.
 """
 
 import operator
+import os
 import random
 import statistics
 import time
@@ -187,9 +188,15 @@ def cpu_seconds(pid: int) -> float:
     Return the CPU time of a process (all its threads, dead ones too), in seconds.
 
     Read from the process's CPU clock (nanoseconds) rather than /proc/<pid>/stat's 10 ms ticks:
-    at 100 Hz a bridge uses a few ticks per second, too coarse for a ratio.
+    at 100 Hz a bridge uses a few ticks per second, too coarse for a ratio (the ticks are read
+    only where that clock cannot be).
     """
-    return time.clock_gettime_ns(((~pid) << 3) | 2) / 1e9          # MAKE_PROCESS_CPUCLOCK
+    try:
+        return time.clock_gettime_ns(((~pid) << 3) | 2) / 1e9      # MAKE_PROCESS_CPUCLOCK
+    except OSError:
+        with open(f'/proc/{pid}/stat', encoding='ascii') as stream:
+            fields = stream.read().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')   # utime + stime
 
 
 def rss_bytes(pid: int) -> int:

@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from .procs import Bench, BenchError, DiagnosticsWatch, number
-from .report import percentile, row, summary
+from .report import dig, percentile, row, summary
 from .streams import Rig
 
 SETTLE_S = 3.0           # "after the first 3 s"
@@ -219,10 +219,7 @@ REBOOT_ROWS = (('|stamp - true| p99', 'error_ms', 'p99', {'most': 1.0, 'ratio_mo
 
 def _rows(out: Dict) -> List[Dict]:
     def get(name: str, mode: str, *keys):
-        value = out.get(name, {}).get(mode)
-        for key in keys:
-            value = (value or {}).get(key)
-        return value
+        return dig(out, name, mode, *keys)
     rows = []
     for s in SCENARIOS:
         # A reboot run has no receive twin: its floor is the plain serial run's.

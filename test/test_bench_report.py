@@ -54,7 +54,19 @@ def test_the_ratio_pairs_each_figure_with_the_floor_of_its_own_repetition():
     assert entry['ratio'] == 2.0
     assert (entry['value'], entry['floor'], entry['met']) == (12.0, 10.0, False)
     assert entry['per_run'] == [10.0, 30.0, 12.0, None]
-    assert 'cost' in report.format_table([entry])
+    header, section, text = report.format_table([entry]).splitlines()
+    # delta: the median of the per-repetition deltas 5, 20 and 0.
+    assert text.split()[:6] == ['cost', 'us', '12.0', '10.0', '2.00', '+5.000']
+    assert text.split()[-2:] == ['NO', '-']                 # met, floor used
+
+
+def test_dig_finds_what_was_measured_and_none_for_what_was_not():
+    result = {'serial': {'ladder': {'lossless_rate': 16000.0, 'capped': False}}, 'mqtt': None}
+    assert report.dig(result, 'serial', 'ladder', 'lossless_rate') == 16000.0
+    assert report.dig(result, 'serial', 'ladder', 'capped') is False
+    assert report.dig(result, 'mqtt', 'ladder') is None            # the part failed
+    assert report.dig(result, 'serial', 'burst', 'lost') is None    # not measured
+    assert report.dig(result, 'serial', 'ladder', 'lossless_rate', 'p50') is None
 
 
 def test_notes_are_said_once():
@@ -67,7 +79,7 @@ def test_stamp_errors_count_what_was_lost_twice_and_how_far_each_stamp_is():
     seqs = list(range(10))
     true_ns = [1_000_000_000 + i * 5_000_000 for i in seqs]
     got = [(s, t + (2_000_000 if s == 7 else 500_000)) for s, t in zip(seqs, true_ns) if s != 3]
-    got.append(got[4])                      # seq 5 twice
+    got.append((5, true_ns[5] + 9_000_000))     # seq 5 again, later: the first one counts
     out = stamp_errors(seqs, true_ns, [s for s, _ in got], [t for _, t in got],
                        start_ns=true_ns[0], settle_s=0.0)
     assert (out['sent'], out['received'], out['lost'], out['duplicates']) == (10, 9, 1, 1)
