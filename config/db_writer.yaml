@@ -10,8 +10,9 @@
       synchronous: normal
     topics: [imu_data]
     temperature_topics: [temperature]
+    mag_topics: [mag]             # sensor_msgs/MagneticField, from boards that send "mag"
     # A fleet bridge (mqtt.topic esp32/+/imu): follow every device's topics as they appear.
-    # discover: ["/*/imu_data", "/*/temperature"]
+    # discover: ["/*/imu_data", "/*/temperature", "/*/mag"]
     commit:
       interval_s: 0.25
       max_rows: 5000

@@ -8,6 +8,7 @@
       synchronous: normal
     topics: [imu_data]
     temperature_topics: [temperature]
+    mag_topics: [mag]             # sensor_msgs/MagneticField, from boards that send "mag"
     qos:
       durability: transient_local # takes the bridge's history, which a volatile one would not
       depth: 6000                 # at least the bridge's: the history arrives in one burst

@@ -15,23 +15,24 @@
 """
 The database writer's queue and commit thread, with no ROS here.
 
-Subscription callbacks only :meth:`BatchWriter.put` rows: a deque append. A thread of its own
-commits them in batches, when ``interval_s`` has passed since the oldest row waiting came, or
-when ``max_rows`` are waiting. A batch stays held until its commit succeeds: a failed commit (the
-store raised :class:`~imu_bridge.storage.StoreError`) is retried with a doubling backoff, and
-rows keep queueing meanwhile. Only a row that would make the queue hold more than
-``queue_max_rows`` (the batch held included) is refused, and counted.
+Subscription callbacks only :meth:`BatchWriter.put` rows, each with its table: a deque append.
+A thread of its own commits them in batches, when ``interval_s`` has passed since the oldest row
+waiting came, or when ``max_rows`` are waiting. A batch stays held until its commit succeeds: a
+failed commit (the store raised :class:`~imu_bridge.storage.StoreError`) is retried with a
+doubling backoff, and rows keep queueing meanwhile. Only a row that would make the queue hold
+more than ``queue_max_rows`` (the batch held included) is refused, and counted.
 """
 
 from collections import deque
 from dataclasses import dataclass
 import threading
 import time
-from typing import Callable, Deque, List, Optional
+from typing import Callable, Deque, Dict, List, Optional, Tuple
 
-from .storage import StoreError
+from .storage import StoreError, TABLES
 from .threads import name_this_thread
 
+_TABLES = frozenset(TABLES)
 BACKOFF_MIN_S = 0.05
 BACKOFF_MAX_S = 2.0
 _COMMIT_TIMES = 1000        # the commits the p99 is taken over
@@ -62,13 +63,14 @@ class BatchWriter:
         """
         Start the commit thread.
 
-        :param store: has ``write(imu_rows, temperature_rows) -> new_rows`` and ``close()``.
+        :param store: has ``write(**{table: rows} for each of storage.TABLES) -> new rows``
+            and ``close()``.
         """
         self._store = store
         self._interval, self._max_rows, self._bound = interval_s, max_rows, queue_max_rows
         self._clock = clock
-        self._imu: Deque[tuple] = deque()
-        self._temperature: Deque[tuple] = deque()
+        # (table, row) as they came: one deque, whose len() is the depth without a lock.
+        self._queue: Deque[Tuple[str, tuple]] = deque()
         self._held = 0                      # rows of the batch being committed
         self._oldest: Optional[float] = None    # when the oldest row waiting was put
         self._wake = threading.Event()      # a batch may be due
@@ -85,18 +87,25 @@ class BatchWriter:
         self._thread.start()
 
     # -- the callbacks' side -------------------------------------------------------------------
-    def put(self, row: tuple, temperature: bool = False) -> bool:
-        """Queue one row; return False (and count it) when the queue is full."""
-        imu, temp = self._imu, self._temperature
-        if len(imu) + len(temp) + self._held >= self._bound:
+    def put(self, row: tuple, table: str = 'imu') -> bool:
+        """
+        Queue one row of ``table``; return False (and count it) when the queue is full.
+
+        :raises ValueError: for a table the store does not have (a row the commit thread could
+            not place).
+        """
+        if table not in _TABLES:
+            raise ValueError(f'no table {table!r}: one of {", ".join(TABLES)}')
+        queue = self._queue
+        if len(queue) + self._held >= self._bound:
             self.dropped += 1
             return False
-        (temp if temperature else imu).append(row)
+        queue.append((table, row))
         self.received += 1
         if self._oldest is None:        # after the append: the woken thread must find the row
             self._oldest = self._clock()
             self._wake.set()
-        if len(imu) + len(temp) == self._max_rows:
+        if len(queue) == self._max_rows:
             self._wake.set()
         return True
 
@@ -104,16 +113,15 @@ class BatchWriter:
     def _run(self) -> None:
         name_this_thread('db-commit')
         backoff = BACKOFF_MIN_S
-        imu: List[tuple] = []
-        temp: List[tuple] = []
+        batch: Optional[Dict[str, List[tuple]]] = None
         while True:
-            if not imu and not temp:
+            if batch is None:
                 if not self._wait_for_batch():
                     return
-                imu, temp, oldest = self._take()
+                batch, count, oldest = self._take()
             started = self._clock()
             try:
-                new = self._store.write(imu, temp)
+                new = self._store.write(**batch)
             except StoreError as exc:
                 self.errors += 1
                 self.last_error = str(exc)
@@ -125,13 +133,12 @@ class BatchWriter:
                 continue
             done = self._clock()
             backoff = BACKOFF_MIN_S
-            count = len(imu) + len(temp)
             self.stored += new
             self.duplicates += count - new
             self._commit_times.append(done - started)
             self._ages.append(done - oldest)
             self._last_commit = done
-            imu, temp = [], []
+            batch = None
             self._held = 0
             with self._idle:
                 self._idle.notify_all()
@@ -140,7 +147,7 @@ class BatchWriter:
         """Wait until a batch is due; return False when the thread is to end."""
         while True:
             oldest = self._oldest
-            waiting = len(self._imu) + len(self._temperature)
+            waiting = len(self._queue)
             if waiting and oldest is None:      # put() raced _take(): the row's wait starts now
                 self._oldest = oldest = self._clock()
             if waiting and (self._flush_now or self._stopping or waiting >= self._max_rows or
@@ -156,20 +163,26 @@ class BatchWriter:
             self._wake.clear()
 
     def _take(self):
-        """Move up to ``max_rows`` waiting rows into the batch; return it and its oldest time."""
+        """Move up to ``max_rows`` waiting rows into a batch; return it, its rows, its oldest."""
         oldest = self._oldest
-        imu = _pop(self._imu, self._max_rows)
-        temp = _pop(self._temperature, self._max_rows - len(imu))
-        self._held = len(imu) + len(temp)
+        queue = self._queue
+        popleft = queue.popleft
+        # Held before they are taken, so that depth never misses them (only this thread takes:
+        # the deque holds at least these rows until then).
+        count = self._held = min(self._max_rows, len(queue))
+        batch: Dict[str, List[tuple]] = {table: [] for table in TABLES}
+        for _ in range(count):
+            table, row = popleft()
+            batch[table].append(row)
         # The rows left behind came after this batch's: their wait starts now at the latest.
-        self._oldest = self._clock() if self._imu or self._temperature else None
-        return imu, temp, oldest
+        self._oldest = self._clock() if queue else None
+        return batch, count, oldest
 
     # -- the node's side -----------------------------------------------------------------------
     @property
     def depth(self) -> int:
         """Return the rows waiting, the batch being committed included."""
-        return len(self._imu) + len(self._temperature) + self._held
+        return len(self._queue) + self._held
 
     def flush(self, timeout: float) -> int:
         """Commit everything queued now; return the rows still waiting after ``timeout``."""
@@ -206,11 +219,6 @@ class BatchWriter:
             last_error=self.last_error,
             last_commit_age_s=None if last is None else self._clock() - last,
             commit_p99_s=_p99(self._commit_times), age_p99_s=_p99(self._ages))
-
-
-def _pop(queue: Deque[tuple], most: int) -> List[tuple]:
-    popleft = queue.popleft
-    return [popleft() for _ in range(min(most, len(queue)))]
 
 
 def _p99(values) -> float:

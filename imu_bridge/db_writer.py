@@ -13,10 +13,11 @@
 # limitations under the License.
 
 """
-The ``database_writer`` lifecycle node: Imu and Temperature topics into SQLite or PostgreSQL.
+The ``database_writer`` lifecycle node: Imu, Temperature, MagneticField into SQLite or PostgreSQL.
 
-configure opens the database and creates or checks the schema; activate subscribes; deactivate
-unsubscribes and commits everything received; cleanup and shutdown also close the database.
+configure opens the database and creates, upgrades or checks the schema; activate subscribes;
+deactivate unsubscribes and commits everything received; cleanup and shutdown also close the
+database.
 What the parameters mean is :mod:`imu_bridge.writer_config`; the queue and its commit thread are
 :mod:`imu_bridge.batch_writer`; the database is :mod:`imu_bridge.storage` (docs/database.md).
 
@@ -34,27 +35,29 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import Imu, Temperature
+from sensor_msgs.msg import Imu, MagneticField, Temperature
 from std_msgs.msg import Header
 
 from .batch_writer import BatchWriter
 from .config import ConfigError
 from .diagnostics import RateMeter
-from .imu_rows import BadMessage, imu_row, temperature_row
+from .imu_rows import BadMessage, imu_row, magnetic_field_row, temperature_row
 from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
 from .parameters import declare_all, refused_change
 from .process import run_node
 from .raw_receiver import RawReceiver
 from .storage import open_store
-from .writer_config import (discovered, IMU_TYPE, offers_enough, TEMPERATURE_TYPE,
-                            writer_config, WRITER_NODE_NAME, WRITER_PARAMETERS, WRITER_SPECS,
-                            writer_status, WriterConfig)
+from .writer_config import (discovered, IMU_TYPE, MAGNETIC_FIELD_TYPE, offers_enough,
+                            TABLE_OF, TEMPERATURE_TYPE, writer_config, WRITER_NODE_NAME,
+                            WRITER_PARAMETERS, WRITER_SPECS, writer_status, WriterConfig)
 
 DISCOVERY_PERIOD_S = 0.5
+_MESSAGES = {IMU_TYPE: (Imu, imu_row), TEMPERATURE_TYPE: (Temperature, temperature_row),
+             MAGNETIC_FIELD_TYPE: (MagneticField, magnetic_field_row)}
 
 
 class DatabaseWriterNode(ManagedNode):
-    """Store every sample of the Imu (and Temperature) topics it follows, once, in a database."""
+    """Store every sample of the topics it follows (Imu, Temperature, MagneticField), once."""
 
     RELEASING = 'closing the database'
 
@@ -113,6 +116,8 @@ class DatabaseWriterNode(ManagedNode):
                 self._follow(topic, IMU_TYPE)
             for topic in config.temperature_topics:
                 self._follow(topic, TEMPERATURE_TYPE)
+            for topic in config.mag_topics:
+                self._follow(topic, MAGNETIC_FIELD_TYPE)
             if config.discover:
                 self._discovery_timer = self.create_timer(DISCOVERY_PERIOD_S, self._discover)
                 self._discover()
@@ -184,8 +189,8 @@ class DatabaseWriterNode(ManagedNode):
 
     # -- subscriptions (made on the executor thread, taken on the receiver's) ---------------
     def _follow(self, topic: str, kind: str) -> None:
-        temperature = kind != IMU_TYPE
-        msg_type, to_row = (Temperature, temperature_row) if temperature else (Imu, imu_row)
+        msg_type, to_row = _MESSAGES[kind]
+        table = TABLE_OF[kind]
         reliability = ReliabilityPolicy.BEST_EFFORT \
             if self._config.reliability == 'best_effort' else ReliabilityPolicy.RELIABLE
         durability = DurabilityPolicy.TRANSIENT_LOCAL \
@@ -206,7 +211,7 @@ class DatabaseWriterNode(ManagedNode):
                 if taken is None:
                     return
                 try:
-                    put(to_row(name, taken[0], now_ns()), temperature)
+                    put(to_row(name, taken[0], now_ns()), table)
                 except BadMessage:
                     self._bad += 1
 

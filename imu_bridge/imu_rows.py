@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-Rows from serialized ``sensor_msgs/Imu`` and ``sensor_msgs/Temperature``, with no ROS here.
+Rows from serialized ``sensor_msgs/Imu``, ``Temperature`` and ``MagneticField``, with no ROS here.
 
 The writer subscribes raw: a message arrives as its CDR bytes, and the few fields a row needs are
 read straight from them, which costs a few microseconds where building the Python message costs
@@ -28,6 +28,7 @@ from typing import Optional, Tuple
 
 _STAMP = {b'\x00\x01': struct.Struct('<iII'), b'\x00\x00': struct.Struct('>iII')}
 _TEMPERATURE = {b'\x00\x01': struct.Struct('<2d'), b'\x00\x00': struct.Struct('>2d')}
+_FIELD = {b'\x00\x01': struct.Struct('<3d'), b'\x00\x00': struct.Struct('>3d')}
 
 
 class BadMessage(ValueError):
@@ -111,3 +112,12 @@ def temperature_row(stream: str, data: bytes, received_ns: int) -> tuple:
         raise BadMessage('Temperature message too short')
     celsius, variance = values.unpack_from(data, at)
     return (stream, stamp_ns, frame_id, celsius, variance, received_ns)
+
+
+def magnetic_field_row(stream: str, data: bytes, received_ns: int) -> tuple:
+    """Return the row of one serialized MagneticField (storage.MAGNETIC_FIELD_COLUMNS)."""
+    order, stamp_ns, frame_id, at = _header(data)
+    values = _FIELD[order]
+    if at + values.size > len(data):
+        raise BadMessage('MagneticField message too short')
+    return (stream, stamp_ns, frame_id, *values.unpack_from(data, at), received_ns)

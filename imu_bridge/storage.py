@@ -15,33 +15,43 @@
 """
 Where the database writer stores samples: SQLite or PostgreSQL, one schema, no ROS here.
 
-A store takes rows (tuples in the order of :data:`IMU_COLUMNS` and :data:`TEMPERATURE_COLUMNS`)
-and writes each call in one transaction; a row whose ``(stream, stamp_ns)`` is already stored is
-skipped, so writing a batch twice stores it once. A failure that may pass (a locked file, a full
+A store takes rows (tuples in the order of each table's columns, :data:`COLUMNS`) and writes
+each call in one transaction; a row whose ``(stream, stamp_ns)`` is already stored is skipped,
+so writing a batch twice stores it once. A failure that may pass (a locked file, a full
 disk, a lost connection) raises :class:`StoreError` and leaves nothing half written: the caller
 keeps the batch and tries again. A database this writer did not create, or whose schema version
-it does not know, raises :class:`SchemaError` at open. docs/database.md documents the schema.
+it does not know, raises :class:`SchemaError` at open; one of schema version 1 gets the table
+that version 2 added (``magnetic_field``) at open, its rows untouched. docs/database.md documents
+the schema.
 """
 
 from dataclasses import dataclass
 from itertools import chain
 import os
 from pathlib import Path
+import re
 import sqlite3
-from typing import Optional, Sequence, Tuple
+import time
+from typing import List, Optional, Sequence, Tuple
 from urllib.parse import unquote, urlsplit
 
-SCHEMA_VERSION = 1
 SYNCHRONOUS = ('off', 'normal', 'full')
 ROWS_PER_STATEMENT = 500        # SQLite: 7,000 parameters (fewer where its limit is lower)
 
 IMU_COLUMNS = ('stream', 'stamp_ns', 'frame_id', 'ax', 'ay', 'az', 'gx', 'gy', 'gz',
                'qx', 'qy', 'qz', 'qw', 'received_ns')
 TEMPERATURE_COLUMNS = ('stream', 'stamp_ns', 'frame_id', 'celsius', 'variance', 'received_ns')
+MAGNETIC_FIELD_COLUMNS = ('stream', 'stamp_ns', 'frame_id', 'x', 'y', 'z', 'received_ns')
+# Each table and its columns, in the order of a store's write() arguments.
+COLUMNS = {'imu': IMU_COLUMNS, 'temperature': TEMPERATURE_COLUMNS,
+           'magnetic_field': MAGNETIC_FIELD_COLUMNS}
+TABLES = tuple(COLUMNS)
 
 # One definition for both back ends: {real} and {key} are each dialect's words. A primary key
 # (stream, stamp_ns) is the uniqueness and the index of "one stream over a time range" at once.
-_TABLES = """
+# Each step makes its version from the one before (the first from nothing); a new database takes
+# them all, a database of an older version the rest, in one transaction.
+_STEPS = ("""
 CREATE TABLE imu (
     stream text NOT NULL, stamp_ns bigint NOT NULL, frame_id text NOT NULL,
     ax {real} NOT NULL, ay {real} NOT NULL, az {real} NOT NULL,
@@ -54,11 +64,23 @@ CREATE TABLE temperature (
     celsius {real} NOT NULL, variance {real} NOT NULL, received_ns bigint NOT NULL,
     PRIMARY KEY (stream, stamp_ns)){key};
 CREATE TABLE imu_bridge_schema (version integer NOT NULL);
-INSERT INTO imu_bridge_schema (version) VALUES ({version});
-"""
+INSERT INTO imu_bridge_schema (version) VALUES (1);
+""", """
+CREATE TABLE magnetic_field (
+    stream text NOT NULL, stamp_ns bigint NOT NULL, frame_id text NOT NULL,
+    x {real} NOT NULL, y {real} NOT NULL, z {real} NOT NULL, received_ns bigint NOT NULL,
+    PRIMARY KEY (stream, stamp_ns)){key};
+UPDATE imu_bridge_schema SET version = 2;
+""")
+SCHEMA_VERSION = len(_STEPS)
+# The writer's tables each step makes (version v has those of the first v steps).
+_MADE = tuple(frozenset(re.findall(r'CREATE TABLE (\w+)', step)) - {'imu_bridge_schema'}
+              for step in _STEPS)
+_SCHEMA_LOCK = 0x696d755f62726467   # PostgreSQL: the advisory lock of a schema change ("imu_brdg")
 
 ImuRow = Tuple  # (stream, stamp_ns, frame_id, ax, ay, az, gx, gy, gz, qx, qy, qz, qw, received_ns)
 TemperatureRow = Tuple  # (stream, stamp_ns, frame_id, celsius, variance, received_ns)
+MagneticFieldRow = Tuple  # (stream, stamp_ns, frame_id, x, y, z, received_ns)
 
 
 class StoreError(RuntimeError):
@@ -151,16 +173,38 @@ def open_store(url: DatabaseUrl, password: str = '', synchronous: str = 'normal'
     return PostgresStore(url, password, synchronous, connect_timeout_s)
 
 
-def _refuse_foreign(url: DatabaseUrl, tables: Sequence[str], version: Optional[int]) -> None:
-    if version is not None and version != SCHEMA_VERSION:
+def _current(tables: Sequence[str], version: Optional[int]) -> bool:
+    """Return whether a schema read without the lock is current (then no lock is needed)."""
+    return version == SCHEMA_VERSION and set(TABLES) <= set(tables)
+
+
+def _steps(url: DatabaseUrl, tables: Sequence[str], version: Optional[int], real: str,
+           key: str) -> List[str]:
+    """
+    Return the statements that bring the database to the current schema (none when it is).
+
+    ``tables`` and ``version`` must have been read under the schema lock: read without it, they
+    may come from either side of another writer's change.
+
+    :raises SchemaError: for a database this writer did not make or of a version it does not know.
+    """
+    if version is not None and not 1 <= version <= SCHEMA_VERSION:
         raise SchemaError(f'{url} has imu_bridge schema version {version}; this writer knows '
-                          f'version {SCHEMA_VERSION} only: use a writer of that version, or '
-                          'another database')
-    ours = {'imu', 'temperature'} & set(tables)
+                          f'versions 1 to {SCHEMA_VERSION} (and brings an older one to '
+                          f'{SCHEMA_VERSION}): use a writer of that version, or another database')
+    ours = set(TABLES) & set(tables)
     if version is None and ours:
         raise SchemaError(f'{url} already has table(s) {", ".join(sorted(ours))} that this '
                           'writer did not create (no imu_bridge_schema table): use another '
                           'database')
+    made = set().union(*_MADE[:version or 0])
+    if ours != made:
+        what = f'lacks table(s) {", ".join(sorted(made - ours))}' if made - ours else \
+            f'has table(s) {", ".join(sorted(ours - made))} that it does not make'
+        raise SchemaError(f'{url} has imu_bridge schema version {version} but {what}: use '
+                          'another database')
+    script = ''.join(_STEPS[version or 0:]).format(real=real, key=key)
+    return [statement.strip() for statement in script.split(';') if statement.strip()]
 
 
 class _Inserts:
@@ -204,6 +248,24 @@ class _Inserts:
         return new
 
 
+def _to_wal(db: sqlite3.Connection, wait_s: float = 2.0) -> str:
+    """
+    Switch the file to WAL; return the journal mode it has then.
+
+    The switch of a file that is not in WAL mode yet (a new one) needs it alone: where other
+    writers open it at the same moment, it fails at once as "locked" rather than waiting as
+    other statements do, so it is tried again for up to ``wait_s``.
+    """
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return db.execute('PRAGMA journal_mode=WAL').fetchone()[0]
+        except sqlite3.OperationalError as exc:
+            if 'locked' not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
+
+
 class SqliteStore:
     """Samples in an SQLite file, in WAL mode so that other processes read while it writes."""
 
@@ -220,7 +282,7 @@ class SqliteStore:
         except (OSError, sqlite3.Error) as exc:
             raise StoreError(f'cannot open {url}: {exc}') from exc
         try:
-            mode = self._db.execute('PRAGMA journal_mode=WAL').fetchone()[0]
+            mode = _to_wal(self._db)
             if mode != 'wal':
                 raise StoreError(f'{url}: WAL mode refused (journal mode stays {mode})')
             self._db.execute(f'PRAGMA synchronous={synchronous.upper()}')
@@ -235,31 +297,48 @@ class SqliteStore:
         # with executemany that is each row, which the receiving thread then holds for up to a
         # switch interval (5 ms): 230-2,464 rows/s, measured, against 36,000-43,000 this way.
         limit = self._db.getlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER)
-        self._imu = _Inserts('imu', len(IMU_COLUMNS), limit)
-        self._temperature = _Inserts('temperature', len(TEMPERATURE_COLUMNS), limit)
+        self._inserts = {table: _Inserts(table, len(columns), limit)
+                         for table, columns in COLUMNS.items()}
 
-    def _check_schema(self) -> None:
+    def _schema(self) -> Tuple[List[str], Optional[int]]:
         tables = [row[0] for row in self._db.execute(
             "SELECT name FROM sqlite_master WHERE type = 'table'")]
         version = None
         if 'imu_bridge_schema' in tables:
             version = self._db.execute('SELECT max(version) FROM imu_bridge_schema').fetchone()[0]
-        _refuse_foreign(self.url, tables, version)
-        if 'imu_bridge_schema' not in tables:
-            script = _TABLES.format(real='REAL', key=' WITHOUT ROWID', version=SCHEMA_VERSION)
-            self._db.executescript(f'BEGIN IMMEDIATE; {script} COMMIT;')
+        return tables, version
 
-    def write(self, imu: Sequence[ImuRow], temperature: Sequence[TemperatureRow] = ()) -> int:
+    def _check_schema(self) -> None:
+        if _current(*self._schema()):
+            return
+        db = self._db
+        db.execute('BEGIN IMMEDIATE')       # the schema lock: one writer makes or changes it
+        try:
+            for statement in _steps(self.url, *self._schema(), 'REAL', ' WITHOUT ROWID'):
+                db.execute(statement)
+            db.execute('COMMIT')
+        except BaseException:
+            if db.in_transaction:
+                db.execute('ROLLBACK')
+            raise
+
+    def write(self, imu: Sequence[ImuRow], temperature: Sequence[TemperatureRow] = (),
+              magnetic_field: Sequence[MagneticFieldRow] = ()) -> int:
         """
         Store the rows in one transaction; return how many were new (the rest were stored before).
 
         :raises StoreError: nothing of this call was stored.
         """
         db = self._db
+        inserts = self._inserts
         try:
             db.execute('BEGIN IMMEDIATE')
             try:
-                new = self._imu.write(db, imu) + self._temperature.write(db, temperature)
+                new = inserts['imu'].write(db, imu)
+                if temperature:
+                    new += inserts['temperature'].write(db, temperature)
+                if magnetic_field:
+                    new += inserts['magnetic_field'].write(db, magnetic_field)
                 db.execute('COMMIT')
             except BaseException:
                 if db.in_transaction:
@@ -293,6 +372,7 @@ class PostgresStore:
         # last few hundred ms, never consistency); normal and full wait for the flush.
         self._synchronous = 'off' if synchronous == 'off' else 'on'
         self._conn = None
+        self._incoming: set = set()     # the tables whose incoming_<table> this session has
         self._connect()
         self._check_schema()
 
@@ -300,14 +380,22 @@ class PostgresStore:
         try:
             self._conn = self._psycopg.connect(autocommit=True, **self._connect_args)
             self._conn.execute(f'SET synchronous_commit = {self._synchronous}')
-            for table in ('imu', 'temperature'):
-                self._conn.execute(f'CREATE TEMP TABLE IF NOT EXISTS incoming_{table} '
-                                   f'(LIKE {table}) ON COMMIT DELETE ROWS')
-        except self._psycopg.errors.UndefinedTable:
-            pass    # a new database: the temporary tables follow the schema
+            self._incoming = set()
+            self._temporary_tables()
         except self._psycopg.Error as exc:
             self._drop()
             raise StoreError(f'cannot connect to {self.url}: {_first_line(exc)}') from exc
+
+    def _temporary_tables(self) -> None:
+        """Make this session's ``incoming_<table>`` of each table that the schema has now."""
+        for table in TABLES:
+            if table not in self._incoming:
+                try:
+                    self._conn.execute(f'CREATE TEMP TABLE IF NOT EXISTS incoming_{table} '
+                                       f'(LIKE {table}) ON COMMIT DELETE ROWS')
+                    self._incoming.add(table)
+                except self._psycopg.errors.UndefinedTable:
+                    pass    # not yet: a new or older schema, made or changed after this
 
     def _drop(self) -> None:
         conn, self._conn = self._conn, None
@@ -317,28 +405,32 @@ class PostgresStore:
             except self._psycopg.Error:
                 pass
 
+    def _schema(self) -> Tuple[List[str], Optional[int]]:
+        tables = [row[0] for row in self._conn.execute(
+            'SELECT tablename FROM pg_tables WHERE schemaname = current_schema()')]
+        version = None
+        if 'imu_bridge_schema' in tables:
+            version = self._conn.execute(
+                'SELECT max(version) FROM imu_bridge_schema').fetchone()[0]
+        return tables, version
+
     def _check_schema(self) -> None:
         psycopg = self._psycopg
         try:
-            tables = [row[0] for row in self._conn.execute(
-                'SELECT tablename FROM pg_tables WHERE schemaname = current_schema()')]
-            version = None
-            if 'imu_bridge_schema' in tables:
-                version = self._conn.execute(
-                    'SELECT max(version) FROM imu_bridge_schema').fetchone()[0]
-                _refuse_foreign(self.url, tables, version)
-            else:
-                _refuse_foreign(self.url, tables, None)
+            if not _current(*self._schema()):
                 with self._conn.transaction():
-                    self._conn.execute(_TABLES.format(
-                        real='double precision', key='', version=SCHEMA_VERSION))
-                self._drop()
-                self._connect()     # and its temporary tables, now that the schema exists
+                    # The schema lock: one writer makes or changes it; the next one reads,
+                    # under the lock, what that one left.
+                    self._conn.execute('SELECT pg_advisory_xact_lock(%s)', (_SCHEMA_LOCK,))
+                    for statement in _steps(self.url, *self._schema(), 'double precision', ''):
+                        self._conn.execute(statement)
+            self._temporary_tables()
         except psycopg.Error as exc:
             self._drop()
             raise StoreError(f'{self.url}: {_first_line(exc)}') from exc
 
-    def write(self, imu: Sequence[ImuRow], temperature: Sequence[TemperatureRow] = ()) -> int:
+    def write(self, imu: Sequence[ImuRow], temperature: Sequence[TemperatureRow] = (),
+              magnetic_field: Sequence[MagneticFieldRow] = ()) -> int:
         """
         Store the rows in one transaction; return how many were new (the rest were stored before).
 
@@ -353,11 +445,12 @@ class PostgresStore:
         conn = self._conn
         new = 0
         try:
+            if len(self._incoming) < len(TABLES):
+                self._temporary_tables()
             with conn.transaction():
                 with conn.cursor() as cur:
-                    for table, columns, rows in (('imu', IMU_COLUMNS, imu),
-                                                 ('temperature', TEMPERATURE_COLUMNS,
-                                                  temperature)):
+                    for (table, columns), rows in zip(COLUMNS.items(),
+                                                      (imu, temperature, magnetic_field)):
                         if not rows:
                             continue
                         names = ', '.join(columns)

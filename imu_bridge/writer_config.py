@@ -33,6 +33,9 @@ from .storage import DatabaseUrl, default_sqlite_path, parse_url, SYNCHRONOUS
 WRITER_NODE_NAME = 'database_writer'
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 TEMPERATURE_TYPE = 'sensor_msgs/msg/Temperature'
+MAGNETIC_FIELD_TYPE = 'sensor_msgs/msg/MagneticField'
+TABLE_OF = {IMU_TYPE: 'imu', TEMPERATURE_TYPE: 'temperature',    # the table each type goes to
+            MAGNETIC_FIELD_TYPE: 'magnetic_field'}
 
 OK, WARN, ERROR = 0, 1, 2
 
@@ -46,6 +49,7 @@ class WriterConfig:
     synchronous: str = 'normal'
     topics: Tuple[str, ...] = ('imu_data',)
     temperature_topics: Tuple[str, ...] = ('temperature',)
+    mag_topics: Tuple[str, ...] = ('mag',)
     discover: Tuple[str, ...] = ()
     commit_interval_s: float = 0.25
     commit_max_rows: int = 5000
@@ -77,9 +81,11 @@ WRITER_PARAMETERS: List[Spec] = [
          "node's namespace)."),
     Spec('temperature_topics', list(_W.temperature_topics), 'sensor_msgs/Temperature topics to '
          'store; an empty list stores none.'),
-    Spec('discover', [''], 'Topic-name patterns (fnmatch, * matches across /): every Imu or '
-         'Temperature topic that appears and matches is stored too, e.g. [/*/imu_data, '
-         '/*/temperature] for a fleet bridge; [""] discovers nothing.'),
+    Spec('mag_topics', list(_W.mag_topics), 'sensor_msgs/MagneticField topics to store (the '
+         "bridge's mag_topic); an empty list stores none."),
+    Spec('discover', [''], 'Topic-name patterns (fnmatch, * matches across /): every Imu, '
+         'Temperature or MagneticField topic that appears and matches is stored too, e.g. '
+         '[/*/imu_data, /*/temperature, /*/mag] for a fleet bridge; [""] discovers nothing.'),
     Spec('commit.interval_s', _W.commit_interval_s, 'A batch is committed this long after its '
          'first row arrived, in seconds: a SIGKILL loses at most this much.',
          float_range=(0.001, 60.0)),
@@ -89,7 +95,7 @@ WRITER_PARAMETERS: List[Spec] = [
          'shutdown wait for the queue to be committed, in seconds (an unreachable database).',
          float_range=(0.0, 3600.0)),
     Spec('queue.max_rows', _W.queue_max_rows, 'Most rows held while the database is slow or '
-         'away (about 200 bytes each); rows beyond it are dropped and counted.',
+         'away (about 430 bytes each); rows beyond it are dropped and counted.',
          int_range=(1, 100_000_000)),
     Spec('qos.reliability', _W.reliability, 'Reliability of the subscriptions; best_effort also '
          'takes best-effort publishers (a reliable subscription cannot, and says so).',
@@ -125,11 +131,12 @@ def writer_config(p: Callable[[str], Any], environ=os.environ) -> WriterConfig:
     discover = tuple(pattern for pattern in p('discover') if pattern)
     topics = tuple(t for t in p('topics') if t)
     temperature = tuple(t for t in p('temperature_topics') if t)
+    mag = tuple(t for t in p('mag_topics') if t)
     if not topics and not discover:
         raise ConfigError('nothing to store: topics is empty and discover has no pattern')
     return WriterConfig(
         url=url, password=password, synchronous=p('database.synchronous'), topics=topics,
-        temperature_topics=temperature, discover=discover,
+        temperature_topics=temperature, mag_topics=mag, discover=discover,
         commit_interval_s=p('commit.interval_s'), commit_max_rows=p('commit.max_rows'),
         queue_max_rows=p('queue.max_rows'), flush_timeout_s=p('commit.flush_timeout_s'),
         connect_timeout_s=p('database.connect_timeout_s'), reliability=p('qos.reliability'),
@@ -140,7 +147,7 @@ def writer_config(p: Callable[[str], Any], environ=os.environ) -> WriterConfig:
 def discovered(names_and_types, patterns: Tuple[str, ...],
                followed) -> List[Tuple[str, str]]:
     """
-    Return ``(topic, type)`` of each Imu or Temperature topic to follow now.
+    Return ``(topic, type)`` of each topic of a type the writer stores to follow now.
 
     :param names_and_types: what the graph has: (name, [type, ...]) pairs.
     :param followed: the topics followed already.
@@ -149,7 +156,7 @@ def discovered(names_and_types, patterns: Tuple[str, ...],
     for name, types in names_and_types:
         if name in followed or not any(fnmatchcase(name, pattern) for pattern in patterns):
             continue
-        for kind in (IMU_TYPE, TEMPERATURE_TYPE):
+        for kind in TABLE_OF:
             if kind in types:
                 found.append((name, kind))
                 break

@@ -76,8 +76,8 @@ def _first(rows, sql: str) -> tuple:
 
 def _writer(bench: Bench, name: str, url: str, **params) -> BridgeProcess:
     return bench.bridge(name, node='database_writer', module='imu_bridge.db_writer', **{
-        'database.url': url, 'temperature_topics': '[""]', 'commit.interval_s': INTERVAL_S,
-        **params})
+        'database.url': url, 'temperature_topics': '[""]', 'mag_topics': '[""]',
+        'commit.interval_s': INTERVAL_S, **params})
 
 
 def _row_wait_p99(bench: Bench, writer: BridgeProcess) -> Optional[float]:

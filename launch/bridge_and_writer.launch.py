@@ -18,8 +18,8 @@ The bridge and the database writer together: what the board sends, stored.
     ros2 launch imu_bridge bridge_and_writer.launch.py params_file:=/path/to/imu.yaml \
         database_url:=sqlite:///var/lib/imu/imu.sqlite3
 
-The bridge is imu_bridge.launch.py's, with the same arguments; the writer stores its imu_data
-and temperature topics (config/db_writer.yaml, then database_url). Both configure and activate
+The bridge is imu_bridge.launch.py's, with the same arguments; the writer stores its imu_data,
+temperature and mag topics (config/db_writer.yaml, then database_url). Both configure and activate
 themselves; a failed configure of either is reported by name, as in imu_bridge.launch.py, and
 the other goes on. Ctrl-C ends both: the writer commits everything it received before it exits.
 """

@@ -30,12 +30,12 @@ from typing import Optional
 from diagnostic_msgs.msg import DiagnosticArray
 from harness import BridgeProcess, error_lines, MqttPublisher, reading_line, stamp_ns, wait_until
 from hypothesis import given, settings, strategies as st
-from imu_bridge.imu_rows import BadMessage, imu_row, temperature_row
+from imu_bridge.imu_rows import BadMessage, imu_row, magnetic_field_row, temperature_row
 from imu_bridge_testing.chaos import sqlite_rows
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
-from sensor_msgs.msg import Imu, Temperature
+from sensor_msgs.msg import Imu, MagneticField, Temperature
 
 WRITER = 'database_writer'
 BRIDGE = 'hardware_interface'
@@ -201,17 +201,66 @@ def test_every_sample_is_stored_with_its_exact_stamp_and_values(ros, make_bridge
     assert not error_lines(writers[0].output), writers[0].output
 
 
+def with_field(line: bytes, x: float) -> bytes:
+    """Return the device line with a magnetic field (uT) whose x is ``x``."""
+    return line[:-1] + b',"mag":{"x":%r,"y":-5.0,"z":-40.0}}' % x
+
+
+def test_the_field_of_every_sample_that_has_one_is_stored_with_its_stamp(
+        ros, make_bridge, device, database, writers):
+    published = []
+    ros.client.create_subscription(MagneticField, 'mag', published.append,
+                                   QoSProfile(depth=1000))
+    writers.append(Writer(ros, database.url))
+    writers[0].to_active()
+    bridge_to_active(ros, make_bridge, device)
+    # Probes with a field until one is stored with its Imu and one has reached the test: each
+    # pair of endpoints (imu_data and mag, to the writer and to the test) matches on its own.
+    probe = 'SELECT count(*) FROM magnetic_field m JOIN imu i ON i.stamp_ns = m.stamp_ns'
+
+    def matched() -> bool:
+        return database.rows(probe)[0][0] > 0 and bool(published)
+
+    deadline = time.monotonic() + 20.0
+    while not matched():
+        assert time.monotonic() < deadline, 'no probe with a field was both stored and heard'
+        device.write(with_field(reading_line(-1), -1.0) + b'\n')
+        wait_until(matched, 0.3)
+    for i in range(200):                    # a board that sends a field with every other sample
+        line = reading_line(i)
+        device.write((with_field(line, float(i)) if i % 2 else line) + b'\n')
+        time.sleep(0.002)
+    fields = 'SELECT stamp_ns, frame_id, x, y, z FROM magnetic_field WHERE x >= 0'
+    assert wait_until(lambda: len(database.rows(fields)) == 100, 15), database.rows(fields)
+    assert wait_until(lambda: len([m for m in published if m.magnetic_field.x >= 0]) == 100, 5)
+    assert sorted(database.rows(fields)) == sorted(
+        (stamp_ns(m), m.header.frame_id, m.magnetic_field.x, m.magnetic_field.y,
+         m.magnetic_field.z) for m in published if m.magnetic_field.x >= 0)
+    # Each field has the stamp of its own sample's Imu row.
+    joined = database.rows('SELECT i.ax, m.x FROM magnetic_field m JOIN imu i ON '
+                           "i.stamp_ns = m.stamp_ns AND i.stream = '/imu_data' "
+                           "WHERE m.stream = '/mag' AND m.x >= 0")
+    assert sorted(ax for ax, _ in joined) == [float(i) for i in range(1, 200, 2)]
+    assert all(x == pytest.approx(ax * 1e-6, rel=1e-12) for ax, x in joined)
+    assert writers[0].end() == 0
+    assert not error_lines(writers[0].output), writers[0].output
+
+
 def test_a_fleet_is_discovered_while_it_runs(ros, make_bridge, broker, sqlite_db, writers):
     writers.append(Writer(ros, sqlite_db.url, topics='[""]', temperature_topics='[""]',
-                          discover='["/*/imu_data", "/*/temperature"]'))
+                          mag_topics='[""]',
+                          discover='["/*/imu_data", "/*/temperature", "/*/mag"]'))
     writers[0].to_active()
     make_bridge(transport='mqtt', mqtt__host='127.0.0.1', mqtt__port=broker.port,
                 mqtt__client_id='fleet-bridge', mqtt__topic='esp32/+/imu')
     assert ros.change_state(BRIDGE, 'configure') and ros.change_state(BRIDGE, 'activate')
     for device in ('imu01', 'imu02', 'imu03'):         # one after the other, mid-run
         board = MqttPublisher(broker.port, f'esp32/{device}/imu')
-        for i in range(300):                            # 3 s at 100 Hz
-            board.send(reading_line(i), wait=False)
+        for i in range(300):                            # 3 s at 100 Hz, imu02 with a field
+            line = reading_line(i)
+            if device == 'imu02':
+                line = line[:-1] + b',"mag":{"x":20.0,"y":-5.0,"z":-40.0}}'
+            board.send(line, wait=False)
             time.sleep(0.01)
         board.close()
     assert wait_until(lambda: sqlite_db.count('ax = 299') == 3, 5)
@@ -224,6 +273,17 @@ def test_a_fleet_is_discovered_while_it_runs(ros, make_bridge, broker, sqlite_db
         assert high == 299 and low <= 200 and count == 300 - low, (device, streams)
     temps = [r[0] for r in sqlite_db.rows('SELECT DISTINCT stream FROM temperature')]
     assert sorted(temps) == ['/imu01/temperature', '/imu02/temperature', '/imu03/temperature']
+    # imu02's fields, each with the stamp of its sample's Imu, in Tesla; from within 2 s on
+    # (the two topics are discovered together, but each subscription matches on its own).
+    fields = sqlite_db.rows('SELECT m.stream, m.x, m.y, m.z, i.ax FROM magnetic_field m '
+                            'JOIN imu i ON i.stamp_ns = m.stamp_ns AND '
+                            "i.stream = '/imu02/imu_data'")
+    assert {f[0] for f in fields} == {'/imu02/mag'} and len(fields) >= 100
+    first = "(SELECT min(stamp_ns) FROM imu WHERE stream = '/imu02/imu_data')"
+    assert sqlite_db.rows(f'SELECT count(*) FROM magnetic_field WHERE stamp_ns >= {first}') == \
+        [(len(fields),)]
+    assert max(f[4] for f in fields) == 299
+    assert all(f[1:4] == pytest.approx((20e-6, -5e-6, -40e-6), rel=1e-9) for f in fields)
     assert 'following /imu03/imu_data' in writers[0].output
 
 
@@ -417,8 +477,9 @@ def test_a_database_it_cannot_write_fails_configure_with_the_reason(ros, tmp_pat
     newer = tmp_path / 'newer.sqlite3'
     with sqlite3.connect(str(newer)) as db:
         db.executescript('CREATE TABLE imu_bridge_schema (version integer);'
-                         'INSERT INTO imu_bridge_schema VALUES (2);')
-    for url, words in ((f'sqlite://{newer}', 'schema version 2; this writer knows version 1'),
+                         'INSERT INTO imu_bridge_schema VALUES (3);')
+    for url, words in ((f'sqlite://{newer}', 'schema version 3; this writer knows versions 1 '
+                        'to 2'),
                        ('mysql://localhost/imu', 'must start with sqlite:// or postgresql://')):
         writer = Writer(ros, url)
         writers.append(writer)
@@ -495,16 +556,25 @@ def test_rows_read_from_the_bytes_match_rclpy(frame, sec, nanosec, values, orien
     temp.header.stamp.sec, temp.header.stamp.nanosec = sec, nanosec
     assert temperature_row('/t', serialize_message(temp), 6) == \
         ('/t', sec * 1_000_000_000 + nanosec, frame, values[0], abs(values[1]), 6)
+    field = MagneticField()
+    field.header = msg.header
+    field.magnetic_field.x, field.magnetic_field.y, field.magnetic_field.z = values[7:]
+    field.magnetic_field_covariance = [float(i) for i in range(9)]      # not a column
+    assert magnetic_field_row('/m', serialize_message(field), 7) == \
+        ('/m', sec * 1_000_000_000 + nanosec, frame, *values[7:], 7)
+    assert magnetic_field_row('/m', _big_endian(serialize_message(field), 12), 7) == \
+        ('/m', sec * 1_000_000_000 + nanosec, frame, *values[7:], 7)
 
 
-def _big_endian(data: bytes) -> bytes:
-    """Return the same Imu in big-endian CDR (stamp, frame_id length and doubles swapped)."""
+def _big_endian(data: bytes, doubles: int = 37) -> bytes:
+    """Return the same message (an Imu's 37 doubles) in big-endian CDR, every field swapped."""
     sec, nanosec, length = struct.unpack_from('<iII', data, 4)
     at = 16 + length
     at += -(at - 4) % 8
-    doubles = struct.unpack_from('<37d', data, at)
+    values = struct.unpack_from(f'<{doubles}d', data, at)
+    assert at + 8 * doubles == len(data)
     return (b'\x00\x00' + data[2:4] + struct.pack('>iII', sec, nanosec, length) +
-            data[16:at] + struct.pack('>37d', *doubles))
+            data[16:at] + struct.pack(f'>{doubles}d', *values))
 
 
 def test_bytes_that_are_not_a_whole_imu_are_refused():
@@ -514,3 +584,10 @@ def test_bytes_that_are_not_a_whole_imu_are_refused():
     for bad in (b'', data[:15], b'\x00\x07' + data[2:], data[:-8]):
         with pytest.raises(BadMessage):
             imu_row('/s', bad, 5)
+    field = MagneticField()
+    field.header.frame_id = 'imu_link'
+    data = serialize_message(field)
+    magnetic_field_row('/m', data[:-72], 5)                 # the covariance is not read
+    for bad in (b'', data[:15], b'\x00\x07' + data[2:], data[:-73]):
+        with pytest.raises(BadMessage):
+            magnetic_field_row('/m', bad, 5)

@@ -14,7 +14,9 @@
 
 """The storage back ends and the batch writer, on a real SQLite file and a real PostgreSQL."""
 
+import hashlib
 import math
+import multiprocessing
 import os
 import sqlite3
 import subprocess
@@ -24,12 +26,16 @@ import time
 
 from harness import REPO, wait_until
 from hypothesis import given, HealthCheck, settings, strategies as st
+from imu_bridge import storage
 from imu_bridge.batch_writer import BatchWriter
 from imu_bridge.storage import (DatabaseUrl, IMU_COLUMNS, open_store, parse_url, redact,
                                 SCHEMA_VERSION, SchemaError, StoreError)
 import pytest
 
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
+
+
+FIELD = ('/mag', 3, 'imu_link', 2.2e-05, -5e-06, -4.1e-05, 9)
 
 
 def imu(i: int, stream: str = '/imu_data', value: float = 0.5) -> tuple:
@@ -76,9 +82,10 @@ def test_sqlite_stores_exact_values_once_in_wal_mode(tmp_path):
     url = parse_url(f'sqlite://{tmp_path}/a/b/imu.db')      # directories are made
     store = open_store(url)
     rows = [imu(i) for i in range(500)]
-    assert store.write(rows, [('/temperature', 1, 'imu_link', 41.01, 0.0, 5)]) == 501
-    assert store.write(rows[100:200] + [imu(500)]) == 1      # a batch again: stored once
+    assert store.write(rows, [('/temperature', 1, 'imu_link', 41.01, 0.0, 5)], [FIELD]) == 502
+    assert store.write(rows[100:200] + [imu(500)], magnetic_field=[FIELD]) == 1  # stored once
     store.close()
+    assert sqlite_rows(url.path, 'magnetic_field') == [FIELD]
     assert sqlite_rows(url.path) == sorted(rows + [imu(500)])
     assert sqlite_rows(url.path, 'temperature') == [('/temperature', 1, 'imu_link', 41.01, 0.0,
                                                      5)]
@@ -122,7 +129,7 @@ def test_sqlite_batches_of_any_size_count_what_was_new(tmp_path, batches, limit)
     store = open_store(parse_url(f'sqlite://{path}'))
     if limit is not None:
         store._db.setlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER, limit)
-        store._imu = type(store._imu)('imu', len(IMU_COLUMNS), limit)
+        store._inserts['imu'] = type(store._inserts['imu'])('imu', len(IMU_COLUMNS), limit)
     stored = set()
     for start, n in batches:
         rows = [imu(i) for i in range(start, start + n)] + [imu(start)] * (n > 0)
@@ -197,13 +204,83 @@ def test_a_read_only_sqlite_file_is_refused_at_open(tmp_path):
         out.stdout + out.stderr
 
 
+def _version_1(real: str, key: str) -> str:
+    """Return the DDL of schema version 1: what writers before the magnetic field made."""
+    # Databases of version 1 exist in the field: its step is never edited (a new version is a
+    # new step). The digest pins the text of version 1's writers (whose DDL had the version as a
+    # placeholder, filled with 1).
+    step = storage._STEPS[0]
+    assert hashlib.sha256(step.encode()).hexdigest() == \
+        '7283a5ccca054c28f4c7574aed01a213a68b7a2bce86ed06c856b696ac9b29d6'
+    return step.format(real=real, key=key)
+
+
+def test_sqlite_of_version_1_gets_the_field_table_and_keeps_its_rows(tmp_path):
+    path = tmp_path / 'v1.db'
+    with sqlite3.connect(str(path)) as db:
+        db.executescript(_version_1('REAL', ' WITHOUT ROWID'))
+        db.execute('INSERT INTO imu VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)', imu(5))
+    store = open_store(parse_url(f'sqlite://{path}'))
+    assert store.write([imu(5), imu(6)], magnetic_field=[FIELD]) == 2     # imu(5) was there
+    store.close()
+    assert sqlite_rows(path) == [imu(5), imu(6)]
+    assert sqlite_rows(path, 'magnetic_field') == [FIELD]
+    with sqlite3.connect(str(path)) as db:
+        assert db.execute('SELECT version FROM imu_bridge_schema').fetchall() == [(2,)]
+    assert SCHEMA_VERSION == len(storage._STEPS) == 2
+    open_store(parse_url(f'sqlite://{path}')).close()   # version 2 now: opened as it is
+
+
+def _open_each_with_the_others(paths, barrier, results) -> None:
+    for path in paths:
+        barrier.wait()                  # every writer opens the same file at the same moment
+        try:
+            open_store(parse_url(f'sqlite://{path}')).close()
+            results.put((path, ''))
+        except Exception as exc:        # noqa: B902 -- what the test reports
+            results.put((path, repr(exc)))
+
+
+def test_writers_that_open_one_file_at_once_make_or_upgrade_it_once(tmp_path):
+    """Six writers start together on each of 16 files, new or of version 1: none fails."""
+    paths = [str(tmp_path / f'{i}.db') for i in range(16)]
+    for path in paths[1::2]:
+        with sqlite3.connect(path) as db:
+            db.execute('PRAGMA journal_mode=WAL')          # as version 1 writers left them
+            db.executescript(_version_1('REAL', ' WITHOUT ROWID'))
+    spawn = multiprocessing.get_context('spawn')        # not fork: this process has threads
+    barrier, results = spawn.Barrier(6, timeout=60), spawn.Queue()
+    writers = [spawn.Process(target=_open_each_with_the_others, args=(paths, barrier, results))
+               for _ in range(6)]
+    for writer in writers:
+        writer.start()
+    outcomes = [results.get(timeout=120) for _ in range(6 * len(paths))]
+    for writer in writers:
+        writer.join(timeout=30)
+    assert [o for o in outcomes if o[1]] == []
+    for path in paths:
+        with sqlite3.connect(path) as db:
+            assert db.execute('SELECT version FROM imu_bridge_schema').fetchall() == [(2,)]
+
+
 def test_sqlite_of_another_schema_is_refused(tmp_path):
     newer = tmp_path / 'newer.db'
     open_store(parse_url(f'sqlite://{newer}')).close()
     with sqlite3.connect(str(newer)) as db:
         db.execute('UPDATE imu_bridge_schema SET version = 99')
-    with pytest.raises(SchemaError, match='schema version 99; this writer knows version 1'):
+    with pytest.raises(SchemaError, match='schema version 99; this writer knows versions 1 to 2'):
         open_store(parse_url(f'sqlite://{newer}'))
+    with sqlite3.connect(str(newer)) as db:
+        db.execute('UPDATE imu_bridge_schema SET version = 2')
+        db.execute('DROP TABLE magnetic_field')
+    with pytest.raises(SchemaError, match='version 2 but lacks table.s. magnetic_field'):
+        open_store(parse_url(f'sqlite://{newer}'))
+    older = tmp_path / 'older.db'                       # version 1, and a table of another's
+    with sqlite3.connect(str(older)) as db:
+        db.executescript(_version_1('REAL', '') + 'CREATE TABLE magnetic_field (t REAL);')
+    with pytest.raises(SchemaError, match='version 1 but has table.s. magnetic_field that it '
+                                          'does not make'):
+        open_store(parse_url(f'sqlite://{older}'))
     foreign = tmp_path / 'foreign.db'
     with sqlite3.connect(str(foreign)) as db:
         db.execute('CREATE TABLE imu (t REAL)')
@@ -218,9 +295,10 @@ def test_postgres_stores_exact_values_once(postgres):
     store = open_store(parse_url(postgres.url))
     rows = [imu(i, '/pg_exact', value=math.pi) for i in range(2000)]
     rows[5] = rows[5][:9] + (0.0, 0.0, 0.7071067811865476, 0.7071067811865476) + rows[5][13:]
-    assert store.write(rows, [('/temperature', 3, 'imu_link', -40.5, 0.25, 9)]) == 2001
-    assert store.write(rows[:10]) == 0
+    assert store.write(rows, [('/temperature', 3, 'imu_link', -40.5, 0.25, 9)], [FIELD]) == 2002
+    assert store.write(rows[:10], magnetic_field=[FIELD]) == 0
     store.close()
+    assert postgres.rows('SELECT * FROM magnetic_field') == [FIELD]
     assert postgres.rows("SELECT * FROM imu WHERE stream = '/pg_exact' ORDER BY stamp_ns") == \
         rows
     assert postgres.rows('SELECT * FROM temperature') == \
@@ -246,9 +324,24 @@ def test_postgres_of_another_schema_is_refused(postgres):
     postgres.psql('CREATE DATABASE newer OWNER imu')
     url = parse_url(postgres.url.rsplit('/', 1)[0] + '/newer')
     open_store(url).close()
-    postgres.psql('UPDATE imu_bridge_schema SET version = 2', 'newer')
-    with pytest.raises(SchemaError, match='schema version 2'):
+    postgres.psql('UPDATE imu_bridge_schema SET version = 3', 'newer')
+    with pytest.raises(SchemaError, match='schema version 3'):
         open_store(url)
+
+
+def test_postgres_of_version_1_gets_the_field_table_and_keeps_its_rows(postgres):
+    postgres.psql('CREATE DATABASE older OWNER imu')
+    postgres.psql(_version_1('double precision', '') +
+                  'INSERT INTO imu VALUES (' + "'/old', 5, 'f', " +
+                  '1, 2, 3, 4, 5, 6, NULL, NULL, NULL, NULL, 7);', 'older', user='imu')
+    url = parse_url(postgres.url.rsplit('/', 1)[0] + '/older')
+    store = open_store(url)
+    assert store.write([imu(6, '/old')], magnetic_field=[FIELD, FIELD]) == 2
+    store.close()
+    assert postgres.rows('SELECT version FROM imu_bridge_schema', 'older') == [(2,)]
+    assert postgres.rows('SELECT stamp_ns FROM imu ORDER BY stamp_ns', 'older') == [(5,), (6,)]
+    assert postgres.rows('SELECT * FROM magnetic_field', 'older') == [FIELD]
+    open_store(url).close()                             # version 2 now: opened as it is
 
 
 # -- the batch writer --------------------------------------------------------------------------
@@ -266,6 +359,27 @@ def test_rows_are_committed_within_the_interval_and_at_max_rows(tmp_path):
     assert wait_until(lambda: writer.stats().stored == 101, 3)   # ... at once at max_rows
     assert writer.close() == 0
     assert len(sqlite_rows(path)) == 101
+
+
+def test_rows_of_each_table_share_one_queue_and_reach_their_tables(tmp_path):
+    path = tmp_path / 'imu.db'
+    writer = BatchWriter(open_store(parse_url(f'sqlite://{path}')), interval_s=60.0,
+                         max_rows=30)
+    for i in range(10):
+        writer.put(imu(i))
+        writer.put(('/temperature', i, 'imu_link', 30.0 + i, 0.0, i), 'temperature')
+        writer.put(('/mag', i, 'imu_link', 1e-6 * i, 0.0, -4e-5, i), 'magnetic_field')
+    # 30 rows of three tables are max_rows together: committed at once, not after 60 s.
+    assert wait_until(lambda: writer.stats().stored == 30, 3), writer.stats()
+    assert writer.stats().depth == 0
+    with pytest.raises(ValueError, match="no table 'imus'"):  # refused here, not on the thread
+        writer.put(imu(99), 'imus')
+    assert writer.put(imu(10)) and writer.flush(3) == 0 and writer.stats().stored == 31
+    assert writer.close() == 0
+    assert sqlite_rows(path) == [imu(i) for i in range(11)]
+    assert [r[3] for r in sqlite_rows(path, 'temperature')] == [30.0 + i for i in range(10)]
+    assert sqlite_rows(path, 'magnetic_field') == \
+        [('/mag', i, 'imu_link', 1e-6 * i, 0.0, -4e-5, i) for i in range(10)]
 
 
 def test_a_locked_file_keeps_the_batch_queued_until_it_commits(tmp_path):

@@ -20,9 +20,10 @@ from harness import defaults_getter
 from hypothesis import given, strategies as st
 from imu_bridge.batch_writer import WriterStats
 from imu_bridge.config import ConfigError
-from imu_bridge.writer_config import (discovered, ERROR, IMU_TYPE, offers_enough, OK,
-                                      TEMPERATURE_TYPE, WARN, writer_config, WRITER_SPECS,
-                                      writer_status)
+from imu_bridge.storage import TABLES
+from imu_bridge.writer_config import (discovered, ERROR, IMU_TYPE, MAGNETIC_FIELD_TYPE,
+                                      offers_enough, OK, TABLE_OF, TEMPERATURE_TYPE, WARN,
+                                      writer_config, WRITER_SPECS, writer_status)
 import pytest
 
 
@@ -34,8 +35,9 @@ def getter(**overrides):
 def test_the_defaults_store_imu_data_into_a_file_under_ros_home(tmp_path):
     config = writer_config(getter(), environ={'ROS_HOME': str(tmp_path)})
     assert str(config.url) == f'sqlite://{tmp_path}/imu_bridge/imu.sqlite3'
-    assert (config.topics, config.temperature_topics, config.discover) == \
-        (('imu_data',), ('temperature',), ())
+    assert (config.topics, config.temperature_topics, config.mag_topics, config.discover) == \
+        (('imu_data',), ('temperature',), ('mag',), ())
+    assert writer_config(getter(mag_topics=[''])).mag_topics == ()
     assert (config.commit_interval_s, config.synchronous, config.reliability) == \
         (0.25, 'normal', 'reliable')
     home = writer_config(getter(), environ={'HOME': str(tmp_path)})
@@ -75,17 +77,20 @@ def test_durability_is_volatile_unless_asked():
         'transient_local'
 
 
-def test_discovery_follows_matching_imu_and_temperature_topics_once():
+def test_discovery_follows_matching_topics_of_the_stored_types_once():
     graph = [('/imu01/imu_data', [IMU_TYPE]), ('/imu01/temperature', [TEMPERATURE_TYPE]),
              ('/imu02/imu_data', [IMU_TYPE]), ('/imu02/status', ['std_msgs/msg/String']),
+             ('/imu02/mag', [MAGNETIC_FIELD_TYPE]), ('/imu03/mag', ['std_msgs/msg/String']),
              ('/camera/imu_data', ['std_msgs/msg/String']), ('/imu_data', [IMU_TYPE])]
-    patterns = ('/*/imu_data', '/*/temperature')
+    patterns = ('/*/imu_data', '/*/temperature', '/*/mag')
     assert discovered(graph, patterns, set()) == [
         ('/imu01/imu_data', IMU_TYPE), ('/imu01/temperature', TEMPERATURE_TYPE),
-        ('/imu02/imu_data', IMU_TYPE)]
-    assert discovered(graph, patterns, {'/imu01/imu_data', '/imu01/temperature'}) == \
-        [('/imu02/imu_data', IMU_TYPE)]
-    assert discovered(graph, ('/imu0[2]/*',), set()) == [('/imu02/imu_data', IMU_TYPE)]
+        ('/imu02/imu_data', IMU_TYPE), ('/imu02/mag', MAGNETIC_FIELD_TYPE)]
+    assert sorted(TABLE_OF.values()) == sorted(TABLES)     # every stored type has its table
+    assert discovered(graph, patterns, {'/imu01/imu_data', '/imu01/temperature',
+                                        '/imu02/mag'}) == [('/imu02/imu_data', IMU_TYPE)]
+    assert discovered(graph, ('/imu0[2]/*',), set()) == \
+        [('/imu02/imu_data', IMU_TYPE), ('/imu02/mag', MAGNETIC_FIELD_TYPE)]
 
 
 STATS = WriterStats(received=10, stored=10, duplicates=0, dropped=0, depth=0, errors=0,
