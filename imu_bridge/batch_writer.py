@@ -168,7 +168,8 @@ class BatchWriter:
         queue = self._queue
         popleft = queue.popleft
         # Held before they are taken, so that depth never misses them (only this thread takes:
-        # the deque holds at least these rows until then).
+        # the deque holds at least these rows until then); meanwhile depth counts them twice,
+        # for the few microseconds of the loop: on the side of refusing early.
         count = self._held = min(self._max_rows, len(queue))
         batch: Dict[str, List[tuple]] = {table: [] for table in TABLES}
         for _ in range(count):

@@ -21,6 +21,10 @@ several times that. The layout (a 4-byte encapsulation header, then the header's
 frame_id, then doubles aligned to 8 from the end of the encapsulation header) is the plain CDR of
 these types; a test checks every field against rclpy's own serialization, for frame ids of every
 length modulo 8 and both byte orders.
+
+A NaN where a column holds a number (an acceleration, a rate, a temperature, a field) makes the
+message a bad one, refused and counted: SQLite cannot store it (it would become NULL, which those
+columns refuse) and the two back ends are to hold the same rows.
 """
 
 import struct
@@ -82,7 +86,7 @@ def imu_row(stream: str, data: bytes, received_ns: int) -> tuple:
     One ``unpack`` of the fields a row needs (3 us a row became 0.8 us), its shape kept per
     frame_id length, and the frame_id's text kept per its bytes.
 
-    :raises BadMessage: for bytes too short or of another encoding.
+    :raises BadMessage: for bytes too short or of another encoding, or a NaN acceleration or rate.
     """
     order = bytes(data[:2])
     stamp = _STAMP.get(order)
@@ -94,6 +98,8 @@ def imu_row(stream: str, data: bytes, received_ns: int) -> tuple:
         raise BadMessage('Imu message too short')
     sec, nanosec, _, frame, qx, qy, qz, qw, q_cov, gx, gy, gz, ax, ay, az = \
         shape.unpack_from(data)
+    if ax != ax or ay != ay or az != az or gx != gx or gy != gy or gz != gz:     # a NaN
+        raise BadMessage('Imu with a NaN acceleration or angular velocity')
     frame_id = _FRAMES.get(frame)
     if frame_id is None:
         frame_id = frame[:-1].decode('utf-8', 'replace')
@@ -111,6 +117,8 @@ def temperature_row(stream: str, data: bytes, received_ns: int) -> tuple:
     if at + values.size > len(data):
         raise BadMessage('Temperature message too short')
     celsius, variance = values.unpack_from(data, at)
+    if celsius != celsius or variance != variance:
+        raise BadMessage('Temperature with a NaN')
     return (stream, stamp_ns, frame_id, celsius, variance, received_ns)
 
 
@@ -120,4 +128,7 @@ def magnetic_field_row(stream: str, data: bytes, received_ns: int) -> tuple:
     values = _FIELD[order]
     if at + values.size > len(data):
         raise BadMessage('MagneticField message too short')
-    return (stream, stamp_ns, frame_id, *values.unpack_from(data, at), received_ns)
+    x, y, z = values.unpack_from(data, at)
+    if x != x or y != y or z != z:
+        raise BadMessage('MagneticField with a NaN')
+    return (stream, stamp_ns, frame_id, x, y, z, received_ns)

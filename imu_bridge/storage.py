@@ -37,6 +37,8 @@ from urllib.parse import unquote, urlsplit
 
 SYNCHRONOUS = ('off', 'normal', 'full')
 ROWS_PER_STATEMENT = 500        # SQLite: 7,000 parameters (fewer where its limit is lower)
+BUSY_TIMEOUT_S = 0.2            # SQLite: how long a commit waits for a lock before it is retried
+SCHEMA_WAIT_S = 10.0            # how long configure waits for the schema lock (both back ends)
 
 IMU_COLUMNS = ('stream', 'stamp_ns', 'frame_id', 'ax', 'ay', 'az', 'gx', 'gy', 'gz',
                'qx', 'qy', 'qz', 'qw', 'received_ns')
@@ -193,6 +195,9 @@ def _steps(url: DatabaseUrl, tables: Sequence[str], version: Optional[int], real
                           f'versions 1 to {SCHEMA_VERSION} (and brings an older one to '
                           f'{SCHEMA_VERSION}): use a writer of that version, or another database')
     ours = set(TABLES) & set(tables)
+    if version is None and 'imu_bridge_schema' in tables:
+        raise SchemaError(f'{url} has an imu_bridge_schema table without a version: use another '
+                          'database')
     if version is None and ours:
         raise SchemaError(f'{url} already has table(s) {", ".join(sorted(ours))} that this '
                           'writer did not create (no imu_bridge_schema table): use another '
@@ -277,7 +282,7 @@ class SqliteStore:
             # Autocommit mode: transactions are the explicit BEGIN IMMEDIATE ... COMMIT below.
             # A short busy timeout: a file locked by another process is retried by the caller,
             # with backoff, rather than blocking the commit thread for long.
-            self._db = sqlite3.connect(str(path), isolation_level=None, timeout=0.2,
+            self._db = sqlite3.connect(str(path), isolation_level=None, timeout=BUSY_TIMEOUT_S,
                                        check_same_thread=False)
         except (OSError, sqlite3.Error) as exc:
             raise StoreError(f'cannot open {url}: {exc}') from exc
@@ -312,8 +317,11 @@ class SqliteStore:
         if _current(*self._schema()):
             return
         db = self._db
-        db.execute('BEGIN IMMEDIATE')       # the schema lock: one writer makes or changes it
+        # The schema lock: one writer makes or changes the schema. It waits longer for it than
+        # a commit does (that one is retried; a configure is not).
+        db.execute(f'PRAGMA busy_timeout = {round(SCHEMA_WAIT_S * 1000)}')
         try:
+            db.execute('BEGIN IMMEDIATE')
             for statement in _steps(self.url, *self._schema(), 'REAL', ' WITHOUT ROWID'):
                 db.execute(statement)
             db.execute('COMMIT')
@@ -321,6 +329,8 @@ class SqliteStore:
             if db.in_transaction:
                 db.execute('ROLLBACK')
             raise
+        finally:
+            db.execute(f'PRAGMA busy_timeout = {round(BUSY_TIMEOUT_S * 1000)}')
 
     def write(self, imu: Sequence[ImuRow], temperature: Sequence[TemperatureRow] = (),
               magnetic_field: Sequence[MagneticFieldRow] = ()) -> int:
@@ -394,8 +404,10 @@ class PostgresStore:
                     self._conn.execute(f'CREATE TEMP TABLE IF NOT EXISTS incoming_{table} '
                                        f'(LIKE {table}) ON COMMIT DELETE ROWS')
                     self._incoming.add(table)
-                except self._psycopg.errors.UndefinedTable:
-                    pass    # not yet: a new or older schema, made or changed after this
+                except (self._psycopg.errors.UndefinedTable,
+                        self._psycopg.errors.InsufficientPrivilege):
+                    pass    # not yet: a new or older schema, made or changed after this (or
+                    # a role that may not read the table: the schema check says so)
 
     def _drop(self) -> None:
         conn, self._conn = self._conn, None
@@ -416,18 +428,37 @@ class PostgresStore:
 
     def _check_schema(self) -> None:
         psycopg = self._psycopg
+        conn = self._conn
         try:
             if not _current(*self._schema()):
-                with self._conn.transaction():
+                with conn.transaction():
                     # The schema lock: one writer makes or changes it; the next one reads,
-                    # under the lock, what that one left.
-                    self._conn.execute('SELECT pg_advisory_xact_lock(%s)', (_SCHEMA_LOCK,))
+                    # under the lock, what that one left (read committed: each statement sees
+                    # what was committed before it, whatever the server's default).
+                    conn.execute('SET TRANSACTION ISOLATION LEVEL READ COMMITTED')
+                    conn.execute(f"SET LOCAL lock_timeout = '{round(SCHEMA_WAIT_S * 1000)}ms'")
+                    conn.execute('SELECT pg_advisory_xact_lock(%s)', (_SCHEMA_LOCK,))
                     for statement in _steps(self.url, *self._schema(), 'double precision', ''):
-                        self._conn.execute(statement)
+                        conn.execute(statement)
             self._temporary_tables()
+            missing = sorted(set(TABLES) - self._incoming)
+            if missing:         # the tables are there: what lacks is the right to read them
+                raise self._refused(f'cannot read {", ".join(missing)}')
+        except psycopg.errors.InsufficientPrivilege as exc:
+            self._drop()
+            raise self._refused(_first_line(exc)) from exc
+        except SchemaError:
+            self._drop()
+            raise
         except psycopg.Error as exc:
             self._drop()
             raise StoreError(f'{self.url}: {_first_line(exc)}') from exc
+
+    def _refused(self, why: str) -> SchemaError:
+        role = self.url.user or 'the default role'
+        return SchemaError(f"{self.url}: {why}: {role} may not read or change the writer's "
+                           'tables; open the database once as the role that owns them, or grant '
+                           'this one (docs/database.md)')
 
     def write(self, imu: Sequence[ImuRow], temperature: Sequence[TemperatureRow] = (),
               magnetic_field: Sequence[MagneticFieldRow] = ()) -> int:

@@ -591,3 +591,25 @@ def test_bytes_that_are_not_a_whole_imu_are_refused():
     for bad in (b'', data[:15], b'\x00\x07' + data[2:], data[:-73]):
         with pytest.raises(BadMessage):
             magnetic_field_row('/m', bad, 5)
+
+
+def test_a_nan_where_a_column_holds_a_number_is_a_bad_message():
+    """A NaN: SQLite would store it as NULL, which those columns refuse; refused on both."""
+    nan = float('nan')
+    for i in range(6):
+        msg = Imu()
+        vectors = (msg.linear_acceleration, msg.angular_velocity)
+        setattr(vectors[i // 3], 'xyz'[i % 3], nan)
+        with pytest.raises(BadMessage, match='NaN'):
+            imu_row('/s', serialize_message(msg), 5)
+    msg = Imu()
+    msg.orientation.x = nan                 # a nullable column: stored (as NULL in SQLite)
+    assert imu_row('/s', serialize_message(msg), 5)[9] != 0.0
+    for temp in (Temperature(temperature=nan), Temperature(variance=nan)):
+        with pytest.raises(BadMessage, match='NaN'):
+            temperature_row('/t', serialize_message(temp), 5)
+    for i in range(3):
+        field = MagneticField()
+        setattr(field.magnetic_field, 'xyz'[i], nan)
+        with pytest.raises(BadMessage, match='NaN'):
+            magnetic_field_row('/m', serialize_message(field), 5)

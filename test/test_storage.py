@@ -263,6 +263,28 @@ def test_writers_that_open_one_file_at_once_make_or_upgrade_it_once(tmp_path):
             assert db.execute('SELECT version FROM imu_bridge_schema').fetchall() == [(2,)]
 
 
+def test_an_upgrade_waits_for_a_file_another_process_is_writing(tmp_path):
+    """A version 1 file whose write lock is held for 0.6 s: configure waits, not fails."""
+    path = tmp_path / 'busy.db'
+    with sqlite3.connect(str(path)) as db:
+        db.execute('PRAGMA journal_mode=WAL')
+        db.executescript(_version_1('REAL', ' WITHOUT ROWID'))
+    holder = subprocess.Popen(
+        [sys.executable, '-c', 'import sqlite3, sys, time\n'
+         'db = sqlite3.connect(sys.argv[1], isolation_level=None)\n'
+         'db.execute("BEGIN IMMEDIATE"); print("held", flush=True); time.sleep(0.6)\n'
+         'db.execute("COMMIT")', str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == 'held'
+        started = time.monotonic()
+        open_store(parse_url(f'sqlite://{path}')).close()
+        assert time.monotonic() - started > 0.3      # it did wait for the lock
+    finally:
+        holder.wait(timeout=10)
+    with sqlite3.connect(str(path)) as db:
+        assert db.execute('SELECT version FROM imu_bridge_schema').fetchall() == [(2,)]
+
+
 def test_sqlite_of_another_schema_is_refused(tmp_path):
     newer = tmp_path / 'newer.db'
     open_store(parse_url(f'sqlite://{newer}')).close()
@@ -281,6 +303,11 @@ def test_sqlite_of_another_schema_is_refused(tmp_path):
     with pytest.raises(SchemaError, match='version 1 but has table.s. magnetic_field that it '
                                           'does not make'):
         open_store(parse_url(f'sqlite://{older}'))
+    empty = tmp_path / 'empty.db'
+    with sqlite3.connect(str(empty)) as db:
+        db.execute('CREATE TABLE imu_bridge_schema (version integer NOT NULL)')
+    with pytest.raises(SchemaError, match='imu_bridge_schema table without a version'):
+        open_store(parse_url(f'sqlite://{empty}'))
     foreign = tmp_path / 'foreign.db'
     with sqlite3.connect(str(foreign)) as db:
         db.execute('CREATE TABLE imu (t REAL)')
@@ -342,6 +369,15 @@ def test_postgres_of_version_1_gets_the_field_table_and_keeps_its_rows(postgres)
     assert postgres.rows('SELECT stamp_ns FROM imu ORDER BY stamp_ns', 'older') == [(5,), (6,)]
     assert postgres.rows('SELECT * FROM magnetic_field', 'older') == [FIELD]
     open_store(url).close()                             # version 2 now: opened as it is
+
+
+def test_postgres_names_the_role_that_may_not_use_the_tables(postgres):
+    postgres.psql('CREATE DATABASE owned OWNER imu')
+    postgres.psql(_version_1('double precision', ''), 'owned', user='imu')
+    url = parse_url(f'postgresql://secret@127.0.0.1:{postgres.port}/owned')
+    with pytest.raises(SchemaError, match='secret may not read or change the writer.s tables'):
+        open_store(url, password='s3cret-pw')
+    assert postgres.rows('SELECT version FROM imu_bridge_schema', 'owned') == [(1,)]
 
 
 # -- the batch writer --------------------------------------------------------------------------
