@@ -18,9 +18,9 @@ The database writer's queue and commit thread, with no ROS here.
 Subscription callbacks only :meth:`BatchWriter.put` rows, each with its table: a deque append.
 A thread of its own commits them in batches, when ``interval_s`` has passed since the oldest row
 waiting came, or when ``max_rows`` are waiting. A batch stays held until its commit succeeds: a
-failed commit (the store raised :class:`~imu_bridge.storage.StoreError`) is retried with a
-doubling backoff, and rows keep queueing meanwhile. Only a row that would make the queue hold
-more than ``queue_max_rows`` (the batch held included) is refused, and counted.
+failed commit (the store raised :class:`~imu_bridge.storage.StoreError`, or anything else) is
+retried with a doubling backoff, and rows keep queueing meanwhile. Only a row that would make
+the queue hold more than ``queue_max_rows`` (the batch held included) is refused, and counted.
 """
 
 from collections import deque
@@ -122,9 +122,13 @@ class BatchWriter:
             started = self._clock()
             try:
                 new = self._store.write(**batch)
-            except StoreError as exc:
+            except Exception as exc:    # noqa: B902 -- the thread must outlive any one commit
+                # A StoreError may pass; anything else is a defect (ours or a driver's), but the
+                # batch is kept and retried all the same, so that the thread lives on and the
+                # diagnostics say what happens, rather than the writer silently storing nothing.
                 self.errors += 1
-                self.last_error = str(exc)
+                self.last_error = str(exc) if isinstance(exc, StoreError) else \
+                    f'{type(exc).__name__}: {exc}'
                 if self._stopping and not self._flush_now:
                     return          # close() gave up waiting: the rows are reported, not kept
                 self._kick.wait(backoff)

@@ -82,7 +82,8 @@ def imu_row(stream: str, data: bytes, received_ns: int) -> tuple:
     """
     Return the row of one serialized Imu (storage.IMU_COLUMNS).
 
-    The orientation is NULL when ``orientation_covariance[0]`` is -1 ("no estimate", REP-145).
+    The orientation is NULL when ``orientation_covariance[0]`` is -1 ("no estimate", REP-145)
+    or it holds a NaN.
     One ``unpack`` of the fields a row needs (3 us a row became 0.8 us), its shape kept per
     frame_id length, and the frame_id's text kept per its bytes.
 
@@ -105,7 +106,9 @@ def imu_row(stream: str, data: bytes, received_ns: int) -> tuple:
         frame_id = frame[:-1].decode('utf-8', 'replace')
         if len(_FRAMES) < 256:
             _FRAMES[frame] = frame_id
-    q: Tuple[Optional[float], ...] = (None,) * 4 if q_cov == -1.0 else (qx, qy, qz, qw)
+    # Unknown, or NaN (which SQLite would store as NULL and PostgreSQL as NaN): NULL on both.
+    q: Tuple[Optional[float], ...] = (None,) * 4 \
+        if q_cov == -1.0 or qx != qx or qy != qy or qz != qz or qw != qw else (qx, qy, qz, qw)
     return (stream, sec * 1_000_000_000 + nanosec, frame_id, ax, ay, az, gx, gy, gz, *q,
             received_ns)
 

@@ -383,6 +383,7 @@ class PostgresStore:
         self._synchronous = 'off' if synchronous == 'off' else 'on'
         self._conn = None
         self._incoming: set = set()     # the tables whose incoming_<table> this session has
+        self._denied = ''               # why one could not be made, where a right was missing
         self._connect()
         self._check_schema()
 
@@ -404,10 +405,10 @@ class PostgresStore:
                     self._conn.execute(f'CREATE TEMP TABLE IF NOT EXISTS incoming_{table} '
                                        f'(LIKE {table}) ON COMMIT DELETE ROWS')
                     self._incoming.add(table)
-                except (self._psycopg.errors.UndefinedTable,
-                        self._psycopg.errors.InsufficientPrivilege):
-                    pass    # not yet: a new or older schema, made or changed after this (or
-                    # a role that may not read the table: the schema check says so)
+                except self._psycopg.errors.UndefinedTable:
+                    pass    # not yet: a new or older schema, made or changed after this
+                except self._psycopg.errors.InsufficientPrivilege as exc:
+                    self._denied = _first_line(exc)     # the schema check says so
 
     def _drop(self) -> None:
         conn, self._conn = self._conn, None
@@ -441,12 +442,12 @@ class PostgresStore:
                     for statement in _steps(self.url, *self._schema(), 'double precision', ''):
                         conn.execute(statement)
             self._temporary_tables()
-            missing = sorted(set(TABLES) - self._incoming)
-            if missing:         # the tables are there: what lacks is the right to read them
-                raise self._refused(f'cannot read {", ".join(missing)}')
+            if len(self._incoming) < len(TABLES):   # the tables are there: a right is missing
+                raise self._refused(self._denied)
         except psycopg.errors.InsufficientPrivilege as exc:
+            refused = self._refused(_first_line(exc))
             self._drop()
-            raise self._refused(_first_line(exc)) from exc
+            raise refused from exc
         except SchemaError:
             self._drop()
             raise
@@ -455,10 +456,10 @@ class PostgresStore:
             raise StoreError(f'{self.url}: {_first_line(exc)}') from exc
 
     def _refused(self, why: str) -> SchemaError:
-        role = self.url.user or 'the default role'
-        return SchemaError(f"{self.url}: {why}: {role} may not read or change the writer's "
-                           'tables; open the database once as the role that owns them, or grant '
-                           'this one (docs/database.md)')
+        role = self._conn.info.user if self._conn is not None else self.url.user
+        return SchemaError(f"{self.url}: {why}: role {role} may not read or change the writer's "
+                           'tables (or make temporary ones); open the database once as the role '
+                           'that owns them, or grant this one (docs/database.md)')
 
     def write(self, imu: Sequence[ImuRow], temperature: Sequence[TemperatureRow] = (),
               magnetic_field: Sequence[MagneticFieldRow] = ()) -> int:

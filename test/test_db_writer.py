@@ -603,8 +603,8 @@ def test_a_nan_where_a_column_holds_a_number_is_a_bad_message():
         with pytest.raises(BadMessage, match='NaN'):
             imu_row('/s', serialize_message(msg), 5)
     msg = Imu()
-    msg.orientation.x = nan                 # a nullable column: stored (as NULL in SQLite)
-    assert imu_row('/s', serialize_message(msg), 5)[9] != 0.0
+    msg.orientation.x = nan                 # nullable columns: an orientation not known
+    assert imu_row('/s', serialize_message(msg), 5)[9:13] == (None,) * 4
     for temp in (Temperature(temperature=nan), Temperature(variance=nan)):
         with pytest.raises(BadMessage, match='NaN'):
             temperature_row('/t', serialize_message(temp), 5)

@@ -264,7 +264,7 @@ def test_writers_that_open_one_file_at_once_make_or_upgrade_it_once(tmp_path):
 
 
 def test_an_upgrade_waits_for_a_file_another_process_is_writing(tmp_path):
-    """A version 1 file whose write lock is held for 0.6 s: configure waits, not fails."""
+    """A version 1 file whose write lock is held for 1.5 s: configure waits, not fails."""
     path = tmp_path / 'busy.db'
     with sqlite3.connect(str(path)) as db:
         db.execute('PRAGMA journal_mode=WAL')
@@ -272,13 +272,13 @@ def test_an_upgrade_waits_for_a_file_another_process_is_writing(tmp_path):
     holder = subprocess.Popen(
         [sys.executable, '-c', 'import sqlite3, sys, time\n'
          'db = sqlite3.connect(sys.argv[1], isolation_level=None)\n'
-         'db.execute("BEGIN IMMEDIATE"); print("held", flush=True); time.sleep(0.6)\n'
+         'db.execute("BEGIN IMMEDIATE"); print("held", flush=True); time.sleep(1.5)\n'
          'db.execute("COMMIT")', str(path)], stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == 'held'
         started = time.monotonic()
         open_store(parse_url(f'sqlite://{path}')).close()
-        assert time.monotonic() - started > 0.3      # it did wait for the lock
+        assert time.monotonic() - started > 0.5      # it did wait, beyond a commit's 0.2 s
     finally:
         holder.wait(timeout=10)
     with sqlite3.connect(str(path)) as db:
@@ -371,6 +371,31 @@ def test_postgres_of_version_1_gets_the_field_table_and_keeps_its_rows(postgres)
     open_store(url).close()                             # version 2 now: opened as it is
 
 
+def test_postgres_writers_that_open_one_database_at_once_make_it_once(postgres):
+    """Six writers, one new database and one of version 1: the schema lock lets one change it."""
+    postgres.psql('CREATE DATABASE together OWNER imu')
+    postgres.psql('CREATE DATABASE together_v1 OWNER imu')
+    postgres.psql(_version_1('double precision', ''), 'together_v1', user='imu')
+    for name in ('together', 'together_v1'):
+        url = parse_url(postgres.url.rsplit('/', 1)[0] + '/' + name)
+        barrier, errors = threading.Barrier(6), []
+
+        def one() -> None:
+            barrier.wait()
+            try:
+                open_store(url).close()
+            except Exception as exc:    # noqa: B902 -- what the test reports
+                errors.append(repr(exc))
+
+        threads = [threading.Thread(target=one) for _ in range(6)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=60)
+        assert errors == [], (name, errors)
+        assert postgres.rows('SELECT version FROM imu_bridge_schema', name) == [(2,)]
+
+
 def test_postgres_names_the_role_that_may_not_use_the_tables(postgres):
     postgres.psql('CREATE DATABASE owned OWNER imu')
     postgres.psql(_version_1('double precision', ''), 'owned', user='imu')
@@ -416,6 +441,27 @@ def test_rows_of_each_table_share_one_queue_and_reach_their_tables(tmp_path):
     assert [r[3] for r in sqlite_rows(path, 'temperature')] == [30.0 + i for i in range(10)]
     assert sqlite_rows(path, 'magnetic_field') == \
         [('/mag', i, 'imu_link', 1e-6 * i, 0.0, -4e-5, i) for i in range(10)]
+
+
+def test_a_commit_that_fails_unexpectedly_is_retried_and_said(tmp_path):
+    """Not a StoreError (a defect of a store or its driver): the thread lives, the batch waits."""
+    store = open_store(parse_url(f'sqlite://{tmp_path}/imu.db'))
+    failures = [RuntimeError('driver defect'), TypeError('bad row')]
+    real_write = store.write
+
+    def write(**tables):
+        if failures:
+            raise failures.pop(0)
+        return real_write(**tables)
+
+    store.write = write
+    writer = BatchWriter(store, interval_s=0.01, max_rows=100)
+    for i in range(5):
+        writer.put(imu(i))
+    assert wait_until(lambda: writer.stats().stored == 5, 5), writer.stats()
+    assert (writer.stats().errors, writer.stats().last_error) == (2, 'TypeError: bad row')
+    assert writer.close() == 0
+    assert sqlite_rows(tmp_path / 'imu.db') == [imu(i) for i in range(5)]
 
 
 def test_a_locked_file_keeps_the_batch_queued_until_it_commits(tmp_path):
