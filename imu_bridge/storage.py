@@ -391,7 +391,7 @@ class PostgresStore:
         try:
             self._conn = self._psycopg.connect(autocommit=True, **self._connect_args)
             self._conn.execute(f'SET synchronous_commit = {self._synchronous}')
-            self._incoming = set()
+            self._incoming, self._denied = set(), ''
             self._temporary_tables()
         except self._psycopg.Error as exc:
             self._drop()
@@ -456,7 +456,8 @@ class PostgresStore:
             raise StoreError(f'{self.url}: {_first_line(exc)}') from exc
 
     def _refused(self, why: str) -> SchemaError:
-        role = self._conn.info.user if self._conn is not None else self.url.user
+        role = self._conn.info.user if self._conn is not None else \
+            self.url.user or 'the default role'
         return SchemaError(f"{self.url}: {why}: role {role} may not read or change the writer's "
                            'tables (or make temporary ones); open the database once as the role '
                            'that owns them, or grant this one (docs/database.md)')

@@ -378,7 +378,7 @@ def test_postgres_writers_that_open_one_database_at_once_make_it_once(postgres):
     postgres.psql(_version_1('double precision', ''), 'together_v1', user='imu')
     for name in ('together', 'together_v1'):
         url = parse_url(postgres.url.rsplit('/', 1)[0] + '/' + name)
-        barrier, errors = threading.Barrier(6), []
+        barrier, errors = threading.Barrier(6, timeout=60), []
 
         def one() -> None:
             barrier.wait()
@@ -392,7 +392,7 @@ def test_postgres_writers_that_open_one_database_at_once_make_it_once(postgres):
             thread.start()
         for thread in threads:
             thread.join(timeout=60)
-        assert errors == [], (name, errors)
+        assert not any(thread.is_alive() for thread in threads) and errors == [], (name, errors)
         assert postgres.rows('SELECT version FROM imu_bridge_schema', name) == [(2,)]
 
 
