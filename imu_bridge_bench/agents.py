@@ -24,7 +24,8 @@ of stdout. Besides the devices of :mod:`imu_bridge_bench.devices`:
   floors ``pty-reader`` and ``paho-reader``; commands ``arm``, ``status``, ``report``;
 * the minimal relays the bridge is measured against, ``serial-relay`` and ``mqtt-relay`` (read
   the link as its bare floor does, ``json.loads``, fill one prebuilt ``Imu``, publish), and the
-  process floors ``serial-floor`` and ``mqtt-floor`` (one publish of prebuilt bytes per line).
+  process floors ``serial-floor`` and ``mqtt-floor`` (one publish of prebuilt bytes per line);
+* ``db-floor``, the database writer's process floor (take, unpack, a batched insert).
 """
 
 import argparse
@@ -255,6 +256,113 @@ class RosSubscriber(Observer):
         self.ros.close()
 
 
+class MinimalWriter(Role):
+    """
+    The database writer's process floor: take raw ``Imu`` CDR, unpack it, insert in batches.
+
+    What no writer can skip, on one thread: a wait-set take of every message (after a wake-up
+    that took some, the next gather for 2 ms, as the writer's receiver lets them), one unpack of
+    the stamp and the six values, and every 0.25 s one batched insert of the rows (SQLite: one
+    ``executemany`` in a transaction, WAL, ``synchronous=NORMAL``; PostgreSQL: one binary COPY).
+    It knows its stream and frame, and stores no orientation. ``path`` is an SQLite file or a
+    ``postgresql://`` URL; the table is the writer's ``imu`` (made when missing).
+    """
+
+    def __init__(self, path: str, interval_s: float = 0.25, gather_s: float = 0.002) -> None:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Imu
+        from imu_bridge.storage import IMU_COLUMNS, pg_types
+        self.interval_s, self.gather_s = interval_s, gather_s
+        columns = ', '.join(IMU_COLUMNS)
+        if path.startswith('postgresql://'):
+            import psycopg
+            self.db = psycopg.connect(path, autocommit=True)
+            types = pg_types(IMU_COLUMNS)
+            self.db.execute(f'CREATE TABLE IF NOT EXISTS imu ('
+                            f'{", ".join(f"{c} {t}" for c, t in zip(IMU_COLUMNS, types))}, '
+                            'PRIMARY KEY (stream, stamp_ns))')
+            self._insert = lambda rows: self._copy(f'COPY imu ({columns}) FROM STDIN '
+                                                   '(FORMAT BINARY)', types, rows)
+        else:
+            import sqlite3
+            self.db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            self.db.execute('PRAGMA journal_mode=WAL')
+            self.db.execute('PRAGMA synchronous=NORMAL')
+            self.db.execute(f'CREATE TABLE IF NOT EXISTS imu ({columns}, '
+                            'PRIMARY KEY (stream, stamp_ns)) WITHOUT ROWID')
+            insert = f'INSERT INTO imu VALUES ({", ".join("?" * len(IMU_COLUMNS))})'
+            self._insert = lambda rows: self._transaction(insert, rows)
+        self.ros = _Ros('imu_bench_db_floor')
+        self.imu = Imu
+        self.sub = self.ros.node.create_subscription(
+            Imu, 'imu_data', lambda _: None,
+            QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+        self.offsets = cdr_offsets()
+        self.committed = 0
+        self._running = True
+        self._thread = threading.Thread(target=self._take_loop, name='db-floor', daemon=True)
+        self._thread.start()
+
+    def cmd_status(self) -> dict:
+        return {'committed': self.committed}
+
+    def _transaction(self, insert: str, rows) -> None:
+        self.db.execute('BEGIN')
+        self.db.executemany(insert, rows)
+        self.db.execute('COMMIT')
+
+    def _copy(self, sql: str, types, rows) -> None:
+        with self.db.transaction(), self.db.cursor() as cur, cur.copy(sql) as copy:
+            copy.set_types(types)
+            for one in rows:
+                copy.write_row(one)
+
+    def _take_loop(self) -> None:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        stamp = struct.Struct('<iI').unpack_from
+        # angular_velocity, its covariance (9 doubles), then linear_acceleration
+        six = struct.Struct('<3d72x3d').unpack_from
+        off_stamp, off_accel = self.offsets['sec'], self.offsets['accel_x']
+        off_gyro = off_accel - 96
+        handle, context, imu = self.sub.handle, self.ros.node.context.handle, self.imu
+        rows: list = []
+        due = time.monotonic() + self.interval_s
+        with handle, context:
+            wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context)
+            while self._running:
+                wait_set.clear_entities()
+                wait_set.add_subscription(handle)
+                wait_set.wait(int(max(0.0, due - time.monotonic()) * 1e9))
+                took = False
+                while True:
+                    taken = handle.take_message(imu, True)
+                    if taken is None:
+                        break
+                    raw, took = taken[0], True
+                    sec, nanosec = stamp(raw, off_stamp)
+                    gx, gy, gz, ax, ay, az = six(raw, off_gyro)
+                    rows.append(('/imu_data', sec * 1_000_000_000 + nanosec, 'imu_link',
+                                 ax, ay, az, gx, gy, gz, None, None, None, None,
+                                 time.time_ns()))
+                if time.monotonic() >= due:
+                    if rows:
+                        self._insert(rows)
+                        self.committed += len(rows)
+                        rows = []
+                    due = time.monotonic() + self.interval_s
+                elif took:
+                    time.sleep(self.gather_s)
+            if rows:
+                self._insert(rows)
+                self.committed += len(rows)
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(5.0)
+        self.ros.close()
+        self.db.close()
+
+
 class SerialSource:
     """Read a pty with pyserial as the bridge does, split lines, hand them on with their time."""
 
@@ -438,6 +546,7 @@ ROLES = {
     'mqtt-relay': lambda a: Relay('imu_bench_mqtt_relay', _sources(a)['paho']),
     'serial-floor': lambda a: Forwarder('imu_bench_serial_floor', _sources(a)['wake']),
     'mqtt-floor': lambda a: Forwarder('imu_bench_mqtt_floor', _sources(a)['paho']),
+    'db-floor': lambda a: MinimalWriter(a.path),
 }
 
 

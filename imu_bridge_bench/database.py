@@ -17,10 +17,12 @@ The database section: ``db_writer`` beside its floors, in the same run.
 
 Floors: the bare rclpy subscription (the measuring subscriber's wait-set take loop, the fastest
 Python path) fed by the same talker, bare ``sqlite3`` batched inserts and bare psycopg binary
-COPY. The writer is fed by the bench's rclpy talker (a publisher like the bridge's: reliable,
-depth 10, prebuilt CDR bytes), and what it stored is read back from the database: a row counts
-when its sequence number (``ax``) is in the trial's range. The lossless rate is the same search
-as the links'.
+COPY; for the CPU at 10,000 rows/s, the bare subscription's process and the minimal writer's
+(``db-floor``: take, unpack, one batched insert every 0.25 s, on one thread) at the same rate.
+The writer is fed by the bench's rclpy talker (a publisher like the bridge's: reliable, depth
+10, prebuilt CDR bytes), and what it stored is read back from the database: a row counts when
+its sequence number (``ax``) is in the trial's range. The lossless rate is the same search as
+the links'.
 """
 
 import re
@@ -88,28 +90,59 @@ def _row_wait_p99(bench: Bench, writer: BridgeProcess) -> Optional[float]:
     return float(found[-1]) if found else None
 
 
-def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
-    """Search the lossless rate; then, with a writer of its own, CPU and row wait at 10,000/s."""
-    plan, out = bench.plan, {}
-    for part in ('ladder', 'steady'):
-        talker = Agent(bench.procs, 'ros-raw-talker', name=f'talker-{name}-{part}')
-        writer = _writer(bench, f'writer-{name}-{part}', url)
-        rig = Rig(talker, DatabaseObserver(f'writer-{name}', rows), bench.say,
-                  cpu_pid=writer.pid)
-        if part == 'ladder':
-            out['ladder'] = ladder(rig, plan.ladder_seconds, start=5000.0, cap=plan.ladder_cap,
-                                   refine=plan.refine, retry=plan.retry)
-        else:
-            rate = 10_000.0
-            trial = rig.trial(rate, int(rate * plan.window_seconds * 2), cpu=True, settle=0.5)
-            out['cpu_per_1000'] = trial.get('cpu_share', 0.0) / (rate / 1000.0)
-            out['lost_at_10k'] = trial['lost']
-            out['row_wait_p99_s'] = _row_wait_p99(bench, writer)
-        writer.close()
-        talker.close()
+def _at_10k(rig: Rig, plan) -> Dict:
+    """Stream 10,000 rows/s for two windows; return its loss and CPU per 1,000 rows/s."""
+    rate = 10_000.0
+    trial = rig.trial(rate, int(rate * plan.window_seconds * 2), cpu=True, settle=0.5)
+    return {'lost': trial['lost'], 'cpu_per_1000': trial.get('cpu_share', 0.0) / (rate / 1000.0)}
+
+
+def _search(bench: Bench, rig: Rig) -> Dict:
+    plan = bench.plan
+    return ladder(rig, plan.ladder_seconds, start=5000.0, cap=plan.ladder_cap,
+                  refine=plan.refine, retry=plan.retry)
+
+
+def _fed(bench: Bench, name: str, target, rows) -> tuple:
+    """Return a raw talker, and a Rig of it into ``target`` (its CPU), seen through ``rows``."""
+    talker = Agent(bench.procs, 'ros-raw-talker', name=f'talker-{name}')
+    return talker, Rig(talker, DatabaseObserver(name, rows), bench.say, cpu_pid=target.pid)
+
+
+def _measure_writer(bench: Bench, name: str, url: str, rows, floor_url: str, floor_rows) -> Dict:
+    """
+    Search the lossless rate; then, with a writer of its own, CPU and row wait at 10,000/s.
+
+    Then the same 10,000/s and the same search into the minimal writer (``db-floor``): its CPU
+    is the writer's floor; its lossless rate shows what the writer's commit thread buys (the
+    minimal writer's inserts stall its takes, and DDS drops what its history cannot hold).
+    """
+    out: Dict = {}
+    writer = _writer(bench, f'writer-{name}-ladder', url)
+    talker, rig = _fed(bench, f'{name}-ladder', writer, rows)
+    out['ladder'] = _search(bench, rig)
+    writer.close()
+    talker.close()
+    # A writer of its own: the row wait its log says at deactivate is of this stream alone.
+    writer = _writer(bench, f'writer-{name}-steady', url)
+    talker, rig = _fed(bench, f'{name}-steady', writer, rows)
+    steady = _at_10k(rig, bench.plan)
+    out.update(cpu_per_1000=steady['cpu_per_1000'], lost_at_10k=steady['lost'],
+               row_wait_p99_s=_row_wait_p99(bench, writer))
+    writer.close()
+    talker.close()
+    floor = Agent(bench.procs, 'db-floor', '--path', floor_url, name=f'floor-{name}')
+    talker, rig = _fed(bench, f'{name}-floor', floor, floor_rows)
+    out['floor'] = _at_10k(rig, bench.plan)
+    out['floor']['ladder'] = _search(bench, rig)
+    floor.close()
+    talker.close()
     bench.say(f'  writer -> {name}: lossless {out["ladder"].get("lossless_rate") or 0:,.0f} '
-              f'rows/s; at 10,000/s {100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 '
-              f'rows/s, row wait p99 {out["row_wait_p99_s"]} s, lost {out["lost_at_10k"]}')
+              f'rows/s (the minimal writer '
+              f'{out["floor"]["ladder"].get("lossless_rate") or 0:,.0f}); at 10,000/s '
+              f'{100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 rows/s (the minimal '
+              f'writer {100 * out["floor"]["cpu_per_1000"]:.1f} %), row wait p99 '
+              f'{out["row_wait_p99_s"]} s, lost {out["lost_at_10k"]}')
     return out
 
 
@@ -191,17 +224,17 @@ def section(bench: Bench) -> Dict:
     out: Dict = {}
     say('database floor: bare rclpy subscription (wait-set take loop), same talker')
     talker = Agent(bench.procs, 'ros-raw-talker', name='talker-floor')
-    rig = Rig(talker, bench.subscriber, say)
-    out['subscription'] = ladder(rig, bench.plan.ladder_seconds, start=5000.0,
-                                 cap=bench.plan.ladder_cap, refine=bench.plan.refine,
-                                 retry=bench.plan.retry)
+    rig = Rig(talker, bench.subscriber, say, cpu_pid=bench.subscriber.pid)
+    out['subscription'] = _search(bench, rig)
+    out['subscription_cpu'] = _at_10k(rig, bench.plan)
     talker.close()
     out['sqlite_floor'] = _bare_sqlite()
     say(f'database floor: bare sqlite3 batched inserts {out["sqlite_floor"]:,.0f} rows/s')
     tmp = tempfile.mkdtemp(prefix='imu-bench-db-')
     say('database: the writer into SQLite')
     out['sqlite'] = bench.part('database sqlite', lambda: _measure_writer(
-        bench, 'sqlite', f'sqlite://{tmp}/imu.sqlite3', sqlite_rows(f'{tmp}/imu.sqlite3')))
+        bench, 'sqlite', f'sqlite://{tmp}/imu.sqlite3', sqlite_rows(f'{tmp}/imu.sqlite3'),
+        f'{tmp}/floor.sqlite3', sqlite_rows(f'{tmp}/floor.sqlite3')))
     say(f'database: a fleet of {FLEET_DEVICES} x {FLEET_HZ:g} Hz into SQLite')
     out['fleet'] = bench.part('database fleet', lambda: _fleet(
         bench, f'sqlite://{tmp}/fleet.sqlite3', sqlite_rows(f'{tmp}/fleet.sqlite3')))
@@ -212,7 +245,7 @@ def section(bench: Bench) -> Dict:
             say(f'database floor: bare psycopg binary COPY {out["copy_floor"]:,.0f} rows/s')
             say('database: the writer into PostgreSQL')
             out['postgresql'] = bench.part('database postgresql', lambda: _measure_writer(
-                bench, 'postgresql', server.url, lambda sql: server.rows(sql)))
+                bench, 'postgresql', server.url, server.rows, server.url, server.rows))
         finally:
             server.remove()
     shutil.rmtree(tmp, ignore_errors=True)
@@ -227,16 +260,24 @@ def _rows(out: Dict):
         return dig(out, part, key)
     rows = [row('context: bare rclpy subscription, lossless', 'rows/s', floor,
                 floor_used='(wait-set take loop, the same talker)'),
+            row('context: bare rclpy subscription (a wake-up per message), CPU per 1,000 rows/s '
+                '(at 10,000/s)', '% of a core', dig(out, 'subscription_cpu', 'cpu_per_1000'),
+                scale=100.0),
             row('context: bare sqlite3 batched inserts', 'rows/s', out.get('sqlite_floor')),
             row('context: bare psycopg binary COPY', 'rows/s', out.get('copy_floor'))]
     for part, name in (('sqlite', 'SQLite'), ('postgresql', 'PostgreSQL')):
         lossless = dig(out, part, 'ladder', 'lossless_rate')
         rows += [row(f'writer -> {name}, lossless', 'rows/s', lossless, floor,
                      'bare rclpy subscription', least=30000, ratio_least=0.8),
+                 row(f'writer -> {name}, lossless, vs a one-thread writer', 'rows/s', lossless,
+                     dig(out, part, 'floor', 'ladder', 'lossless_rate'),
+                     'the minimal writer: its inserts stall its takes'),
                  row(f'writer -> {name}, row wait p99', 's', get(part, 'row_wait_p99_s'),
                      most=2 * INTERVAL_S),
                  row(f'writer -> {name}, CPU per 1,000 rows/s (at 10,000/s)', '% of a core',
-                     get(part, 'cpu_per_1000'), scale=100.0)]
+                     get(part, 'cpu_per_1000'), dig(out, part, 'floor', 'cpu_per_1000'),
+                     'minimal writer: take, unpack, one batched insert per 0.25 s; one thread',
+                     scale=100.0)]
     rows += [row(f'writer, fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz, rows lost', 'rows',
                  get('fleet', 'lost'), exactly=0),
              row(f'writer, fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz, CPU per 1,000 rows/s',
