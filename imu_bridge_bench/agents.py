@@ -256,66 +256,93 @@ class RosSubscriber(Observer):
         self.ros.close()
 
 
-class MinimalWriter(Role):
+class BatchInserts:
     """
-    The database writer's process floor: take raw ``Imu`` CDR, unpack it, insert in batches.
+    One batched insert of ``imu`` rows a call, as bare as the database allows.
 
-    What no writer can skip, on one thread: a wait-set take of every message (after a wake-up
-    that took some, the next gather for 2 ms, as the writer's receiver lets them), one unpack of
-    the stamp and the six values, and every 0.25 s one batched insert of the rows (SQLite: one
-    ``executemany`` in a transaction, WAL, ``synchronous=NORMAL``; PostgreSQL: one binary COPY).
-    It knows its stream and frame, and stores no orientation. ``path`` is an SQLite file or a
-    ``postgresql://`` URL; the table is the writer's ``imu`` (made when missing).
+    SQLite (a file path): one ``executemany`` in a transaction, WAL, ``synchronous=NORMAL``;
+    PostgreSQL (a ``postgresql://`` URL): one binary COPY. The table has the writer's columns
+    and key, and is made when missing.
     """
 
-    def __init__(self, path: str, interval_s: float = 0.25, gather_s: float = 0.002) -> None:
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Imu
+    def __init__(self, path: str, table: str = 'imu') -> None:
         from imu_bridge.storage import IMU_COLUMNS, pg_types
-        self.interval_s, self.gather_s = interval_s, gather_s
-        columns = ', '.join(IMU_COLUMNS)
-        if path.startswith('postgresql://'):
+        self.table, columns = table, ', '.join(IMU_COLUMNS)
+        self.postgres = path.startswith('postgresql://')
+        key = 'PRIMARY KEY (stream, stamp_ns)'
+        if self.postgres:
             import psycopg
             self.db = psycopg.connect(path, autocommit=True)
-            types = pg_types(IMU_COLUMNS)
-            self.db.execute(f'CREATE TABLE IF NOT EXISTS imu ('
-                            f'{", ".join(f"{c} {t}" for c, t in zip(IMU_COLUMNS, types))}, '
-                            'PRIMARY KEY (stream, stamp_ns))')
-            self._insert = lambda rows: self._copy(f'COPY imu ({columns}) FROM STDIN '
-                                                   '(FORMAT BINARY)', types, rows)
+            self.types = pg_types(IMU_COLUMNS)
+            typed = ', '.join(f'{c} {t}' for c, t in zip(IMU_COLUMNS, self.types))
+            self.db.execute(f'CREATE TABLE IF NOT EXISTS {table} ({typed}, {key})')
+            self.sql = f'COPY {table} ({columns}) FROM STDIN (FORMAT BINARY)'
         else:
             import sqlite3
             self.db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
             self.db.execute('PRAGMA journal_mode=WAL')
             self.db.execute('PRAGMA synchronous=NORMAL')
-            self.db.execute(f'CREATE TABLE IF NOT EXISTS imu ({columns}, '
-                            'PRIMARY KEY (stream, stamp_ns)) WITHOUT ROWID')
-            insert = f'INSERT INTO imu VALUES ({", ".join("?" * len(IMU_COLUMNS))})'
-            self._insert = lambda rows: self._transaction(insert, rows)
+            self.db.execute(f'CREATE TABLE IF NOT EXISTS {table} ({columns}, {key}) WITHOUT ROWID')
+            self.sql = f'INSERT INTO {table} VALUES ({", ".join("?" * len(IMU_COLUMNS))})'
+
+    def __call__(self, rows: list) -> None:
+        if self.postgres:
+            with self.db.transaction(), self.db.cursor() as cur, cur.copy(self.sql) as copy:
+                copy.set_types(self.types)
+                for one in rows:
+                    copy.write_row(one)
+            return
+        self.db.execute('BEGIN')
+        try:
+            self.db.executemany(self.sql, rows)
+            self.db.execute('COMMIT')
+        except BaseException:
+            self.db.execute('ROLLBACK')
+            raise
+
+    def close(self, drop: bool = False) -> None:
+        if drop:
+            self.db.execute(f'DROP TABLE {self.table}')
+        self.db.close()
+
+
+class MinimalWriter(Role):
+    """
+    The database writer's process floor: take raw ``Imu`` CDR, unpack it, insert in batches.
+
+    What no writer can skip, on one thread: a wait-set take of every message (after a wake-up
+    that took some, the next gather for 2 ms, as the writer's receiver lets them), an unpack of
+    the stamp and of the six values, and one :class:`BatchInserts` call when 0.25 s have passed
+    or 5,000 rows wait (the writer's defaults). It knows its stream and frame, stores no
+    orientation, checks no duplicate. ``path`` is an SQLite file or a ``postgresql://`` URL. An
+    insert that fails ends the loop; ``status`` then says why (``failed``).
+    """
+
+    def __init__(self, path: str, table: str = 'imu', interval_s: float = 0.25,
+                 max_rows: int = 5000, gather_s: float = 0.002) -> None:
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Imu
+        self.interval_s, self.max_rows, self.gather_s = interval_s, max_rows, gather_s
+        self.insert = BatchInserts(path, table)
         self.ros = _Ros('imu_bench_db_floor')
         self.imu = Imu
         self.sub = self.ros.node.create_subscription(
             Imu, 'imu_data', lambda _: None,
             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
         self.offsets = cdr_offsets()
-        self.committed = 0
+        self.error = ''
         self._running = True
-        self._thread = threading.Thread(target=self._take_loop, name='db-floor', daemon=True)
+        self._thread = threading.Thread(target=self._run, name='db-floor', daemon=True)
         self._thread.start()
 
     def cmd_status(self) -> dict:
-        return {'committed': self.committed}
+        return {'failed': self.error}    # not 'error': that is a reply the role itself refused
 
-    def _transaction(self, insert: str, rows) -> None:
-        self.db.execute('BEGIN')
-        self.db.executemany(insert, rows)
-        self.db.execute('COMMIT')
-
-    def _copy(self, sql: str, types, rows) -> None:
-        with self.db.transaction(), self.db.cursor() as cur, cur.copy(sql) as copy:
-            copy.set_types(types)
-            for one in rows:
-                copy.write_row(one)
+    def _run(self) -> None:
+        try:
+            self._take_loop()
+        except Exception as exc:    # noqa: B902 -- said by status: the bench names the cause
+            self.error = f'{type(exc).__name__}: {exc}'
 
     def _take_loop(self) -> None:
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -344,23 +371,25 @@ class MinimalWriter(Role):
                     rows.append(('/imu_data', sec * 1_000_000_000 + nanosec, 'imu_link',
                                  ax, ay, az, gx, gy, gz, None, None, None, None,
                                  time.time_ns()))
-                if time.monotonic() >= due:
+                now = time.monotonic()
+                if now >= due or len(rows) >= self.max_rows:
                     if rows:
-                        self._insert(rows)
-                        self.committed += len(rows)
+                        self.insert(rows)
                         rows = []
-                    due = time.monotonic() + self.interval_s
+                    # On the interval's own beat (not after the insert): a trial's last rows
+                    # are visible within 0.25 s of their arrival, as the writer's are.
+                    due = max(due + self.interval_s, now) if now >= due else due
                 elif took:
                     time.sleep(self.gather_s)
             if rows:
-                self._insert(rows)
-                self.committed += len(rows)
+                self.insert(rows)
 
     def close(self) -> None:
         self._running = False
         self._thread.join(5.0)
         self.ros.close()
-        self.db.close()
+        if not self._thread.is_alive():    # else it is inside an insert, on the connection
+            self.insert.close()
 
 
 class SerialSource:
@@ -546,7 +575,7 @@ ROLES = {
     'mqtt-relay': lambda a: Relay('imu_bench_mqtt_relay', _sources(a)['paho']),
     'serial-floor': lambda a: Forwarder('imu_bench_serial_floor', _sources(a)['wake']),
     'mqtt-floor': lambda a: Forwarder('imu_bench_mqtt_floor', _sources(a)['paho']),
-    'db-floor': lambda a: MinimalWriter(a.path),
+    'db-floor': lambda a: MinimalWriter(a.path, a.table),
 }
 
 
@@ -588,6 +617,7 @@ def main(argv=None) -> int:
     parser.add_argument('--topic', default='esp32/imu')
     parser.add_argument('--qos', type=int, default=1)
     parser.add_argument('--devices', type=int, default=50, help='of the ros-fleet-talker')
+    parser.add_argument('--table', default='imu', help='of the db-floor')
     parser.add_argument('--reliability', choices=('reliable', 'best_effort'), default='reliable',
                         help='of the ros-subscriber (a best-effort bridge matches no other)')
     args = parser.parse_args(argv)

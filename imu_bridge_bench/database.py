@@ -17,8 +17,9 @@ The database section: ``db_writer`` beside its floors, in the same run.
 
 Floors: the bare rclpy subscription (the measuring subscriber's wait-set take loop, the fastest
 Python path) fed by the same talker, bare ``sqlite3`` batched inserts and bare psycopg binary
-COPY; for the CPU at 10,000 rows/s, the bare subscription's process and the minimal writer's
-(``db-floor``: take, unpack, one batched insert every 0.25 s, on one thread) at the same rate.
+COPY; for the CPU at 10,000 rows/s, the minimal writer's (``db-floor``: take, unpack, one
+batched insert every 0.25 s, on one thread) at the same rate, and its lossless rate by the same
+search (a one-thread writer: what the writer's commit thread buys).
 The writer is fed by the bench's rclpy talker (a publisher like the bridge's: reliable, depth
 10, prebuilt CDR bytes), and what it stored is read back from the database: a row counts when
 its sequence number (``ax``) is in the trial's range. The lossless rate is the same search as
@@ -27,16 +28,15 @@ the links'.
 
 import re
 import shutil
-import sqlite3
 import tempfile
 import time
 from typing import Dict, Optional
 
-from imu_bridge.storage import IMU_COLUMNS, pg_types
 from imu_bridge_testing.chaos import sqlite_rows
 from imu_bridge_testing.postgres import find_program, PostgresServer
 from imu_bridge_testing.processes import BridgeProcess
 
+from .agents import BatchInserts
 from .procs import Agent, Bench, BenchError
 from .report import cpu_seconds, dig, row
 from .streams import ladder, Rig
@@ -49,8 +49,8 @@ ROW = ('/imu_data', 0, 'imu_link', 0.0, 0.5, 9.8, 0.1, 0.2, 0.3, None, None, Non
 class DatabaseObserver:
     """What the writer stored, read back, answering the commands a Rig asks an observer."""
 
-    def __init__(self, name: str, rows) -> None:
-        self.name = name
+    def __init__(self, name: str, rows, table: str = 'imu') -> None:
+        self.name, self.table = name, table
         self._rows = rows           # sql -> list of tuples
         self._base = self._end = 0
         self._since = time.time_ns()    # rows of an earlier writer in the same table are not its
@@ -65,9 +65,10 @@ class DatabaseObserver:
             return {}
         recent = f"stream = '/imu_data' AND stamp_ns >= {self._since}"
         count, first, last = _first(
-            self._rows, f'SELECT count(*), min(received_ns), max(received_ns) FROM imu '
+            self._rows, f'SELECT count(*), min(received_ns), max(received_ns) FROM {self.table} '
             f'WHERE {recent} AND ax >= {self._base} AND ax < {self._end}')
-        probes = _first(self._rows, f'SELECT count(*) FROM imu WHERE {recent} AND ax = -1')[0]
+        probes = _first(self._rows,
+                        f'SELECT count(*) FROM {self.table} WHERE {recent} AND ax = -1')[0]
         return {'count': count, 'probes': probes, 'first_ns': first or 0, 'last_ns': last or 0}
 
 
@@ -103,20 +104,15 @@ def _search(bench: Bench, rig: Rig) -> Dict:
                   refine=plan.refine, retry=plan.retry)
 
 
-def _fed(bench: Bench, name: str, target, rows) -> tuple:
+def _fed(bench: Bench, name: str, target, rows, table: str = 'imu') -> tuple:
     """Return a raw talker, and a Rig of it into ``target`` (its CPU), seen through ``rows``."""
     talker = Agent(bench.procs, 'ros-raw-talker', name=f'talker-{name}')
-    return talker, Rig(talker, DatabaseObserver(name, rows), bench.say, cpu_pid=target.pid)
+    return talker, Rig(talker, DatabaseObserver(name, rows, table), bench.say,
+                       cpu_pid=target.pid)
 
 
-def _measure_writer(bench: Bench, name: str, url: str, rows, floor_url: str, floor_rows) -> Dict:
-    """
-    Search the lossless rate; then, with a writer of its own, CPU and row wait at 10,000/s.
-
-    Then the same 10,000/s and the same search into the minimal writer (``db-floor``): its CPU
-    is the writer's floor; its lossless rate shows what the writer's commit thread buys (the
-    minimal writer's inserts stall its takes, and DDS drops what its history cannot hold).
-    """
+def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
+    """Search the lossless rate; then, with a writer of its own, CPU and row wait at 10,000/s."""
     out: Dict = {}
     writer = _writer(bench, f'writer-{name}-ladder', url)
     talker, rig = _fed(bench, f'{name}-ladder', writer, rows)
@@ -131,58 +127,50 @@ def _measure_writer(bench: Bench, name: str, url: str, rows, floor_url: str, flo
                row_wait_p99_s=_row_wait_p99(bench, writer))
     writer.close()
     talker.close()
-    floor = Agent(bench.procs, 'db-floor', '--path', floor_url, name=f'floor-{name}')
-    talker, rig = _fed(bench, f'{name}-floor', floor, floor_rows)
-    out['floor'] = _at_10k(rig, bench.plan)
-    out['floor']['ladder'] = _search(bench, rig)
-    floor.close()
-    talker.close()
     bench.say(f'  writer -> {name}: lossless {out["ladder"].get("lossless_rate") or 0:,.0f} '
-              f'rows/s (the minimal writer '
-              f'{out["floor"]["ladder"].get("lossless_rate") or 0:,.0f}); at 10,000/s '
-              f'{100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 rows/s (the minimal '
-              f'writer {100 * out["floor"]["cpu_per_1000"]:.1f} %), row wait p99 '
-              f'{out["row_wait_p99_s"]} s, lost {out["lost_at_10k"]}')
+              f'rows/s; at 10,000/s {100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 '
+              f'rows/s, row wait p99 {out["row_wait_p99_s"]} s, lost {out["lost_at_10k"]}')
     return out
 
 
-def _bare_sqlite(count: int = 200_000, batch: int = 5000) -> float:
-    with tempfile.TemporaryDirectory() as tmp:
-        db = sqlite3.connect(f'{tmp}/bare.db', isolation_level=None)
-        db.execute('PRAGMA journal_mode=WAL')
-        db.execute('PRAGMA synchronous=NORMAL')
-        db.execute(f'CREATE TABLE imu ({", ".join(IMU_COLUMNS)}, PRIMARY KEY (stream, stamp_ns))'
-                   ' WITHOUT ROWID')
-        insert = f'INSERT INTO imu VALUES ({", ".join("?" * len(IMU_COLUMNS))})'
+def _measure_minimal(bench: Bench, name: str, path: str, rows, table: str) -> Dict:
+    """
+    Measure the same 10,000/s, then the same search, into the minimal writer (``db-floor``).
+
+    Its CPU is the writer's floor; its lossless rate shows what the writer's commit thread buys
+    (the minimal writer's inserts stall its takes, and DDS drops what its history cannot hold).
+    A table of its own: the writer's, grown by its trials, would make its inserts dearer.
+    """
+    floor = Agent(bench.procs, 'db-floor', '--path', path, '--table', table,
+                  name=f'floor-{name}')
+    talker, rig = _fed(bench, f'{name}-floor', floor, rows, table)
+    try:
+        out = _at_10k(rig, bench.plan)
+        out['ladder'] = _search(bench, rig)
+    except BenchError as exc:
+        error = floor.call('status')['failed']   # an insert that failed shows as a loss
+        raise BenchError(f'the minimal writer failed: {error}' if error else str(exc)) from None
+    error = floor.call('status')['failed']
+    if error:
+        raise BenchError(f'the minimal writer failed: {error}')
+    bench.say(f'  minimal writer -> {name}: lossless '
+              f'{out["ladder"].get("lossless_rate") or 0:,.0f} rows/s; at 10,000/s '
+              f'{100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 rows/s')
+    return out
+
+
+def _bare(path: str, table: str = 'imu', count: int = 200_000, batch: int = 5000,
+          drop: bool = False) -> float:
+    """Return the rows/s of bare batched inserts (:class:`BatchInserts`) of ``count`` rows."""
+    insert = BatchInserts(path, table)
+    try:
         rows = [ROW[:1] + (i,) + ROW[2:] for i in range(count)]
         start = time.perf_counter()
         for i in range(0, count, batch):
-            db.execute('BEGIN')
-            db.executemany(insert, rows[i:i + batch])
-            db.execute('COMMIT')
+            insert(rows[i:i + batch])
         elapsed = time.perf_counter() - start
-        db.close()
-    return count / elapsed
-
-
-def _bare_copy(server: PostgresServer, count: int = 200_000, batch: int = 5000) -> float:
-    import psycopg
-    types = pg_types(IMU_COLUMNS)
-    with psycopg.connect(host='127.0.0.1', port=server.port, dbname='imu', user='imu',
-                         autocommit=True) as conn:
-        columns = ', '.join(f'{c} {t}' for c, t in zip(IMU_COLUMNS, types))
-        conn.execute(f'CREATE TABLE bare ({columns}, PRIMARY KEY (stream, stamp_ns))')
-        rows = [ROW[:1] + (i,) + ROW[2:] for i in range(count)]
-        start = time.perf_counter()
-        for i in range(0, count, batch):
-            with conn.transaction(), conn.cursor() as cur, \
-                    cur.copy(f'COPY bare ({", ".join(IMU_COLUMNS)}) FROM STDIN (FORMAT BINARY)') \
-                    as copy:
-                copy.set_types(types)
-                for r in rows[i:i + batch]:
-                    copy.write_row(r)
-        elapsed = time.perf_counter() - start
-        conn.execute('DROP TABLE bare')
+    finally:
+        insert.close(drop=drop)
     return count / elapsed
 
 
@@ -226,26 +214,32 @@ def section(bench: Bench) -> Dict:
     talker = Agent(bench.procs, 'ros-raw-talker', name='talker-floor')
     rig = Rig(talker, bench.subscriber, say, cpu_pid=bench.subscriber.pid)
     out['subscription'] = _search(bench, rig)
-    out['subscription_cpu'] = _at_10k(rig, bench.plan)
+    out['subscription_cpu'] = bench.part('database subscription cpu',
+                                         lambda: _at_10k(rig, bench.plan))
     talker.close()
-    out['sqlite_floor'] = _bare_sqlite()
+    with tempfile.TemporaryDirectory() as bare:
+        out['sqlite_floor'] = _bare(f'{bare}/bare.db')
     say(f'database floor: bare sqlite3 batched inserts {out["sqlite_floor"]:,.0f} rows/s')
     tmp = tempfile.mkdtemp(prefix='imu-bench-db-')
     say('database: the writer into SQLite')
     out['sqlite'] = bench.part('database sqlite', lambda: _measure_writer(
-        bench, 'sqlite', f'sqlite://{tmp}/imu.sqlite3', sqlite_rows(f'{tmp}/imu.sqlite3'),
-        f'{tmp}/floor.sqlite3', sqlite_rows(f'{tmp}/floor.sqlite3')))
+        bench, 'sqlite', f'sqlite://{tmp}/imu.sqlite3', sqlite_rows(f'{tmp}/imu.sqlite3')))
+    out['minimal'] = {'sqlite': bench.part('database minimal sqlite', lambda: _measure_minimal(
+        bench, 'sqlite', f'{tmp}/floor.sqlite3', sqlite_rows(f'{tmp}/floor.sqlite3'), 'imu'))}
     say(f'database: a fleet of {FLEET_DEVICES} x {FLEET_HZ:g} Hz into SQLite')
     out['fleet'] = bench.part('database fleet', lambda: _fleet(
         bench, f'sqlite://{tmp}/fleet.sqlite3', sqlite_rows(f'{tmp}/fleet.sqlite3')))
     if find_program('initdb') and find_program('pg_ctl'):
         server = PostgresServer().init()
         try:
-            out['copy_floor'] = _bare_copy(server)
+            out['copy_floor'] = _bare(server.url, 'bare', drop=True)
             say(f'database floor: bare psycopg binary COPY {out["copy_floor"]:,.0f} rows/s')
             say('database: the writer into PostgreSQL')
             out['postgresql'] = bench.part('database postgresql', lambda: _measure_writer(
-                bench, 'postgresql', server.url, server.rows, server.url, server.rows))
+                bench, 'postgresql', server.url, server.rows))
+            out['minimal']['postgresql'] = bench.part(
+                'database minimal postgresql', lambda: _measure_minimal(
+                    bench, 'postgresql', server.url, server.rows, 'floor_imu'))
         finally:
             server.remove()
     shutil.rmtree(tmp, ignore_errors=True)
@@ -260,7 +254,7 @@ def _rows(out: Dict):
         return dig(out, part, key)
     rows = [row('context: bare rclpy subscription, lossless', 'rows/s', floor,
                 floor_used='(wait-set take loop, the same talker)'),
-            row('context: bare rclpy subscription (a wake-up per message), CPU per 1,000 rows/s '
+            row('context: bare rclpy subscription (no gathering), CPU per 1,000 rows/s '
                 '(at 10,000/s)', '% of a core', dig(out, 'subscription_cpu', 'cpu_per_1000'),
                 scale=100.0),
             row('context: bare sqlite3 batched inserts', 'rows/s', out.get('sqlite_floor')),
@@ -269,13 +263,14 @@ def _rows(out: Dict):
         lossless = dig(out, part, 'ladder', 'lossless_rate')
         rows += [row(f'writer -> {name}, lossless', 'rows/s', lossless, floor,
                      'bare rclpy subscription', least=30000, ratio_least=0.8),
-                 row(f'writer -> {name}, lossless, vs a one-thread writer', 'rows/s', lossless,
-                     dig(out, part, 'floor', 'ladder', 'lossless_rate'),
-                     'the minimal writer: its inserts stall its takes'),
+                 row(f'writer -> {name}, lossless, against a one-thread writer', 'rows/s',
+                     lossless, dig(out, 'minimal', part, 'ladder', 'lossless_rate'),
+                     'the minimal writer, whose inserts stall its takes: above 1 is what the '
+                     'commit thread buys'),
                  row(f'writer -> {name}, row wait p99', 's', get(part, 'row_wait_p99_s'),
                      most=2 * INTERVAL_S),
                  row(f'writer -> {name}, CPU per 1,000 rows/s (at 10,000/s)', '% of a core',
-                     get(part, 'cpu_per_1000'), dig(out, part, 'floor', 'cpu_per_1000'),
+                     get(part, 'cpu_per_1000'), dig(out, 'minimal', part, 'cpu_per_1000'),
                      'minimal writer: take, unpack, one batched insert per 0.25 s; one thread',
                      scale=100.0)]
     rows += [row(f'writer, fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz, rows lost', 'rows',

@@ -12,12 +12,14 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""The bench's pure parts, in plain numbers: its verdicts, table, stamp errors and wire."""
+"""The bench's pure parts, in plain numbers: its verdicts, table, stamp errors, wire, inserts."""
 
 import json
+import sqlite3
 
 from hypothesis import given, strategies as st
 from imu_bridge_bench import report
+from imu_bridge_bench.agents import BatchInserts
 from imu_bridge_bench.devices import _varint, line, PROBE, seq_of
 from imu_bridge_bench.stamp import stamp_errors
 import pytest
@@ -116,3 +118,41 @@ def test_the_mqtt_remaining_length_is_its_variable_byte_integer(length):
     assert value == length
     assert len(data) == 1 + (length > 127) + (length > 16383) + (length > 2_097_151)
     assert all(byte & 0x80 for byte in data[:-1]) and not data[-1] & 0x80
+
+
+def _imu_rows(count: int) -> list:
+    return [('/imu_data', 1_000 + i, 'imu_link', 0.5 * i, -1.25, 9.81, 1e-3 * i, -2e-3, 3e-3,
+             None, None, None, None, 2_000 + i) for i in range(count)]
+
+
+def test_the_minimal_writer_inserts_each_row_exactly_into_sqlite(tmp_path):
+    # The database floor of the bench (db-floor and the bare rate) stores what it is given: a
+    # floor that dropped or mangled rows would flatter the ratio it sits in.
+    rows, path = _imu_rows(7), tmp_path / 'floor.db'
+    insert = BatchInserts(str(path))
+    insert(rows[:3])
+    insert(rows[3:])
+    with pytest.raises(sqlite3.IntegrityError):
+        insert(rows[-1:])        # a failed batch is rolled back: the next one still goes in
+    insert([rows[-1][:1] + (0,) + rows[-1][2:]])
+    insert.close()
+    db = sqlite3.connect(path)
+    try:
+        assert db.execute('SELECT * FROM imu WHERE stamp_ns > 0 ORDER BY stamp_ns').fetchall() \
+            == rows
+        assert db.execute('SELECT count(*) FROM imu WHERE stamp_ns = 0').fetchone() == (1,)
+        assert db.execute('PRAGMA journal_mode').fetchone() == ('wal',)
+    finally:
+        db.close()
+
+
+def test_the_minimal_writer_copies_each_row_exactly_into_postgresql(postgres):
+    rows = _imu_rows(5)
+    insert = BatchInserts(postgres.url, 'floor')
+    try:
+        insert(rows[:2])
+        insert(rows[2:])
+        assert postgres.rows('SELECT * FROM floor ORDER BY stamp_ns') == rows
+    finally:
+        insert.close(drop=True)
+    assert postgres.rows("SELECT count(*) FROM pg_tables WHERE tablename = 'floor'") == [(0,)]

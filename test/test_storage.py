@@ -381,8 +381,8 @@ def test_postgres_writers_that_open_one_database_at_once_make_it_once(postgres):
         barrier, errors = threading.Barrier(6, timeout=60), []
 
         def one() -> None:
-            barrier.wait()
             try:
+                barrier.wait()
                 open_store(url).close()
             except Exception as exc:    # noqa: B902 -- what the test reports
                 errors.append(repr(exc))
