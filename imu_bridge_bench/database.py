@@ -18,12 +18,11 @@ The database section: ``db_writer`` beside its floors, in the same run.
 Floors: the bare rclpy subscription (the measuring subscriber's wait-set take loop, the fastest
 Python path) fed by the same talker, bare ``sqlite3`` batched inserts and bare psycopg binary
 COPY; for the CPU at 10,000 rows/s, the minimal writer's (``db-floor``: take, unpack, one
-batched insert every 0.25 s, on one thread) at the same rate, and its lossless rate by the same
-search (a one-thread writer: what the writer's commit thread buys).
-The writer is fed by the bench's rclpy talker (a publisher like the bridge's: reliable, depth
-10, prebuilt CDR bytes), and what it stored is read back from the database: a row counts when
-its sequence number (``ax``) is in the trial's range. The lossless rate is the same search as
-the links'.
+batched insert each 0.25 s or 5,000 rows, on one thread) at the same rate, and its lossless rate
+by the same search (a one-thread writer: what the writer's commit thread buys). The writer is
+fed by the bench's rclpy talker (a publisher like the bridge's: reliable, depth 10, prebuilt CDR
+bytes), and what it stored is read back from the database: a row counts when its sequence
+number (``ax``) is in the trial's range. The lossless rate is the same search as the links'.
 """
 
 import re
