@@ -74,14 +74,15 @@ class _Ros:
 
 
 def cdr_offsets(frame_id: str = 'imu_link') -> dict:
-    """Return where ``stamp`` and ``linear_acceleration.x`` sit in a serialized ``Imu``."""
+    """Return where the stamp, ``angular_velocity.x`` and ``linear_acceleration.x`` sit in CDR."""
     from rclpy.serialization import serialize_message
     msg = _imu(frame_id)
     msg.header.stamp.sec, msg.header.stamp.nanosec = 0x13579BDF, 0x2468ACE0
-    msg.linear_acceleration.x = 12345.678
+    msg.angular_velocity.x, msg.linear_acceleration.x = 23456.789, 12345.678
     raw = serialize_message(msg)
     return {'sec': raw.find(struct.pack('<I', 0x13579BDF)),
             'nanosec': raw.find(struct.pack('<I', 0x2468ACE0)),
+            'gyro_x': raw.find(struct.pack('<d', 23456.789)),
             'accel_x': raw.find(struct.pack('<d', 12345.678)), 'size': len(raw)}
 
 
@@ -347,10 +348,9 @@ class MinimalWriter(Role):
     def _take_loop(self) -> None:
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         stamp = struct.Struct('<iI').unpack_from
-        # angular_velocity, its covariance (9 doubles), then linear_acceleration
-        six = struct.Struct('<3d72x3d').unpack_from
-        off_stamp, off_accel = self.offsets['sec'], self.offsets['accel_x']
-        off_gyro = off_accel - 96
+        off_stamp, off_gyro, off_accel = (self.offsets[k] for k in ('sec', 'gyro_x', 'accel_x'))
+        # angular_velocity, what lies between (its covariance), then linear_acceleration
+        six = struct.Struct(f'<3d{off_accel - off_gyro - 24}x3d').unpack_from
         handle, context, imu = self.sub.handle, self.ros.node.context.handle, self.imu
         rows: list = []
         due = time.monotonic() + self.interval_s
@@ -376,9 +376,9 @@ class MinimalWriter(Role):
                     if rows:
                         self.insert(rows)
                         rows = []
-                    # On the interval's own beat (not after the insert): a trial's last rows
-                    # are visible within 0.25 s of their arrival, as the writer's are.
-                    due = max(due + self.interval_s, now) if now >= due else due
+                    if now >= due:      # the interval's own beat, not the insert's end: a
+                        #                 trial's last rows are visible within 0.25 s
+                        due = max(due + self.interval_s, now)
                 elif took:
                     time.sleep(self.gather_s)
             if rows:

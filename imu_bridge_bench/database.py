@@ -90,10 +90,10 @@ def _row_wait_p99(bench: Bench, writer: BridgeProcess) -> Optional[float]:
     return float(found[-1]) if found else None
 
 
-def _at_10k(rig: Rig, plan) -> Dict:
+def _at_10k(bench: Bench, rig: Rig) -> Dict:
     """Stream 10,000 rows/s for two windows; return its loss and CPU per 1,000 rows/s."""
     rate = 10_000.0
-    trial = rig.trial(rate, int(rate * plan.window_seconds * 2), cpu=True, settle=0.5)
+    trial = rig.trial(rate, int(rate * bench.plan.window_seconds * 2), cpu=True, settle=0.5)
     return {'lost': trial['lost'], 'cpu_per_1000': trial.get('cpu_share', 0.0) / (rate / 1000.0)}
 
 
@@ -121,7 +121,7 @@ def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
     # A writer of its own: the row wait its log says at deactivate is of this stream alone.
     writer = _writer(bench, f'writer-{name}-steady', url)
     talker, rig = _fed(bench, f'{name}-steady', writer, rows)
-    steady = _at_10k(rig, bench.plan)
+    steady = _at_10k(bench, rig)
     out.update(cpu_per_1000=steady['cpu_per_1000'], lost_at_10k=steady['lost'],
                row_wait_p99_s=_row_wait_p99(bench, writer))
     writer.close()
@@ -144,14 +144,12 @@ def _measure_minimal(bench: Bench, name: str, path: str, rows, table: str) -> Di
                   name=f'floor-{name}')
     talker, rig = _fed(bench, f'{name}-floor', floor, rows, table)
     try:
-        out = _at_10k(rig, bench.plan)
+        out = _at_10k(bench, rig)
         out['ladder'] = _search(bench, rig)
-    except BenchError as exc:
-        error = floor.call('status')['failed']   # an insert that failed shows as a loss
-        raise BenchError(f'the minimal writer failed: {error}' if error else str(exc)) from None
-    error = floor.call('status')['failed']
-    if error:
-        raise BenchError(f'the minimal writer failed: {error}')
+    finally:
+        error = floor.call('status')['failed']   # a failed insert would pass for a loss
+        if error:
+            raise BenchError(f'the minimal writer failed: {error}')
     bench.say(f'  minimal writer -> {name}: lossless '
               f'{out["ladder"].get("lossless_rate") or 0:,.0f} rows/s; at 10,000/s '
               f'{100 * out["cpu_per_1000"]:.1f} % of a core per 1,000 rows/s')
@@ -214,7 +212,7 @@ def section(bench: Bench) -> Dict:
     rig = Rig(talker, bench.subscriber, say, cpu_pid=bench.subscriber.pid)
     out['subscription'] = _search(bench, rig)
     out['subscription_cpu'] = bench.part('database subscription cpu',
-                                         lambda: _at_10k(rig, bench.plan))
+                                         lambda: _at_10k(bench, rig))
     talker.close()
     with tempfile.TemporaryDirectory() as bare:
         out['sqlite_floor'] = _bare(f'{bare}/bare.db')
