@@ -17,5 +17,5 @@
 
 Run from the repository root (``python -m imu_bridge_bench --help``); it is not installed with
 the package. Every figure is printed beside a floor measured in the same run, with the ratio and
-its target. The sections are listed in :data:`imu_bridge_bench.cli.SECTIONS`.
+its target. The sections are listed in :data:`imu_bridge_bench.__main__.SECTIONS`.
 """

@@ -39,10 +39,13 @@ import threading
 import time
 from typing import Callable, List, Sequence
 
+from imu_bridge.threads import name_this_thread
+
 from . import devices
 from .devices import PROBE, Role, seq_of, Writer
 
 IMU_QOS_DEPTH = 10          # the bridge's publisher: depth 10, reliable
+READER = 'bench-reader'     # the system name of a relay's or floor's reading thread
 SUBSCRIBER_DEPTH = 10000    # the measuring subscriber keeps up, and queues deep when it cannot
 _STAMP = struct.Struct('<iI')
 _X = struct.Struct('<d')
@@ -404,6 +407,7 @@ class SerialSource:
         self._thread.start()
 
     def _read_loop(self) -> None:
+        name_this_thread(READER)
         port, buf = self.port, b''
         while self._running:
             try:
@@ -434,6 +438,7 @@ class WakeSource(SerialSource):
     """
 
     def _read_loop(self) -> None:
+        name_this_thread(READER)
         fd, abort, buf = self.port.fd, self.port.pipe_abort_read_r, b''
         while self._running:
             ready, _, _ = select.select([fd, abort], [], [])
@@ -459,7 +464,12 @@ class PahoSource:
         from imu_bridge.mqtt_link import new_client
         self.client = new_client(f'bench-paho-{os.getpid()}')
         subscribed = threading.Event()
-        self.client.on_connect = lambda c, *a: c.subscribe(topic, qos)
+
+        def on_connect(client, *_) -> None:
+            name_this_thread(READER)            # paho's network thread, the one that reads
+            client.subscribe(topic, qos)
+
+        self.client.on_connect = on_connect
         self.client.on_subscribe = lambda *a: subscribed.set()
         self.client.on_message = lambda c, u, m: on_lines([m.payload], time.time_ns())
         self.client.connect('127.0.0.1', port, keepalive=60)

@@ -27,7 +27,7 @@ from typing import Callable, Dict, List, Tuple
 
 from .devices import line
 from .inproc import active_bridge
-from .procs import Bench
+from .procs import Bench, BenchError
 from .report import dig, median, row
 from .streams import ladder, Rig
 
@@ -101,7 +101,10 @@ def batch_cost(bench: Bench) -> Dict:
                 times[name].append((time.perf_counter_ns() - start) / samples / 1000.0)
         # Every sample of the bridge's cases must have been published, or the cost is of less.
         unpublished = (len(cases) - 1) * samples * rounds - (published() - before)
-    out: Dict = {'samples_per_round': samples, 'rounds': rounds, 'unpublished': unpublished}
+    if unpublished:
+        raise BenchError(f'{unpublished} samples of the timed rounds were not published: '
+                         'the per-sample costs would be of less work')
+    out: Dict = {'samples_per_round': samples, 'rounds': rounds}
     for name, values in times.items():
         out[name] = {'us': median(values), 'best_us': min(values), 'rounds_us': values}
     bench.say('per-sample cost (us): ' + ', '.join(f'{n} {out[n]["us"]:.1f}' for n in times))
@@ -115,15 +118,13 @@ def mqtt_throughput(bench: Bench) -> Dict:
                                   role='mqtt-batch-writer')
     bridge = bench.bridge('bridge-batch', **params)
     rig = Rig(writer, bench.subscriber, bench.say, cpu_pid=bridge.pid)
-    plan = bench.plan
     out: Dict = {}
     for size in (1,) + SIZES:
         key = 'single' if size == 1 else f'batch{size}'
         writer.call('set_batch', batch=size)
         bench.say(f'batches over MQTT QoS 1: {size} sample(s) per payload, lossless search '
                   '(rates in samples/s)')
-        found = bench.part(f'batch: mqtt {key}', lambda: ladder(
-            rig, plan.ladder_seconds, cap=plan.ladder_cap, refine=plan.refine, retry=plan.retry))
+        found = bench.part(f'batch: mqtt {key}', lambda: ladder(rig, bench.plan))
         if found is not None:
             out[key] = {'ladder': found}
     return out

@@ -33,10 +33,10 @@ from typing import Dict, Optional
 
 from imu_bridge_testing.chaos import sqlite_rows
 from imu_bridge_testing.postgres import find_program, PostgresServer
-from imu_bridge_testing.processes import BridgeProcess
+from imu_bridge_testing.processes import BridgeProcess, wait_until
 
 from .agents import BatchInserts
-from .procs import Agent, Bench, BenchError
+from .procs import Agent, Bench, BenchError, wait_for
 from .report import cpu_seconds, dig, row
 from .streams import ladder, Rig
 
@@ -97,12 +97,6 @@ def _at_10k(bench: Bench, rig: Rig) -> Dict:
     return {'lost': trial['lost'], 'cpu_per_1000': trial.get('cpu_share', 0.0) / (rate / 1000.0)}
 
 
-def _search(bench: Bench, rig: Rig) -> Dict:
-    plan = bench.plan
-    return ladder(rig, plan.ladder_seconds, start=5000.0, cap=plan.ladder_cap,
-                  refine=plan.refine, retry=plan.retry)
-
-
 def _fed(bench: Bench, name: str, target, rows, table: str = 'imu') -> tuple:
     """Return a raw talker, and a Rig of it into ``target`` (its CPU), seen through ``rows``."""
     talker = Agent(bench.procs, 'ros-raw-talker', name=f'talker-{name}')
@@ -115,7 +109,7 @@ def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
     out: Dict = {}
     writer = _writer(bench, f'writer-{name}-ladder', url)
     talker, rig = _fed(bench, f'{name}-ladder', writer, rows)
-    out['ladder'] = _search(bench, rig)
+    out['ladder'] = ladder(rig, bench.plan, start=5000.0)
     writer.close()
     talker.close()
     # A writer of its own: the row wait its log says at deactivate is of this stream alone.
@@ -145,7 +139,7 @@ def _measure_minimal(bench: Bench, name: str, path: str, rows, table: str) -> Di
     talker, rig = _fed(bench, f'{name}-floor', floor, rows, table)
     try:
         out = _at_10k(bench, rig)
-        out['ladder'] = _search(bench, rig)
+        out['ladder'] = ladder(rig, bench.plan, start=5000.0)
     finally:
         error = floor.call('status')['failed']   # a failed insert would pass for a loss
         if error:
@@ -177,12 +171,12 @@ def _fleet(bench: Bench, url: str, rows) -> Dict:
                    name='fleet-talker')
     writer = _writer(bench, 'writer-fleet', url, topics='[""]',
                      discover='["/*/imu_data"]')
-    deadline = time.monotonic() + 60.0
-    while _first(rows, 'SELECT count(DISTINCT stream) FROM imu WHERE ax = -1')[0] < FLEET_DEVICES:
-        if time.monotonic() > deadline:
-            raise BenchError('the writer did not discover every device within 60 s')
+
+    def discovered() -> bool:
         talker.call('probe')
-        time.sleep(0.5)
+        return _first(rows, 'SELECT count(DISTINCT stream) FROM imu WHERE ax = -1')[0] \
+            >= FLEET_DEVICES
+    wait_for(discovered, 60.0, 'the writer did not discover every device', 0.5)
     rounds = int(FLEET_HZ * bench.plan.fleet_seconds)
     base = 1
     cpu0, wall0 = cpu_seconds(writer.pid), time.monotonic()
@@ -191,9 +185,7 @@ def _fleet(bench: Bench, url: str, rows) -> Dict:
     cpu1, wall1 = cpu_seconds(writer.pid), time.monotonic()
     want = rounds * FLEET_DEVICES
     query = f'SELECT count(*) FROM imu WHERE ax >= {base} AND ax < {base + rounds}'
-    deadline = time.monotonic() + 10.0
-    while _first(rows, query)[0] < want and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_until(lambda: _first(rows, query)[0] >= want, 10.0, 0.1)
     stored = _first(rows, query)[0]
     rate = want / (wall1 - wall0)
     out = {'rows': want, 'lost': want - stored,
@@ -210,7 +202,7 @@ def section(bench: Bench) -> Dict:
     say('database floor: bare rclpy subscription (wait-set take loop), same talker')
     talker = Agent(bench.procs, 'ros-raw-talker', name='talker-floor')
     rig = Rig(talker, bench.subscriber, say, cpu_pid=bench.subscriber.pid)
-    out['subscription'] = _search(bench, rig)
+    out['subscription'] = ladder(rig, bench.plan, start=5000.0)
     out['subscription_cpu'] = bench.part('database subscription cpu',
                                          lambda: _at_10k(bench, rig))
     talker.close()

@@ -15,24 +15,9 @@
 """
 Faults: how soon data flows again after a replug or a broker restart, and the chain under kills.
 
-**recovery** (docs/running.md: "within about 0.1 s of the replug, a restarted broker within
-about 2 s"; the tests only check that data comes back at all). serial: the pty under the
-bridge's link path is closed, stays out for a while (a different time each round, so that the
-backoff is at different steps) and a new pty appears at the same path; the figure runs from the
-replug to the first message the subscriber receives, the device writing a line every 2 ms
-(pyserial flushes the input at open). mqtt: the broker is killed and started again on the same
-port, at once or after longer than ``mqtt.reconnect_max_s`` (outages of different lengths meet
-different points of the retry cycle); the figure runs from the new broker listening to the
-first message received, the device publishing every 2 ms at QoS 0.
-
-**chaos** (:mod:`imu_bridge_testing.chaos`), five ways: the durable profile (device time with
-its state file, transient_local publishers) through the bridge killed 3 times and restarted
-once, the writer killed 3 times, the broker and PostgreSQL restarted once each (SQLite when no
-PostgreSQL is installed); the same chain with receive-time stamps, and with volatile
-publishers, through the bridge and writer kills only; and the broker SIGKILLed twice, with
-mosquitto's default autosave and with one every second. The floor of a chaos run is the
-board's own record: every sample it handed to the broker, each stored once, at the time it was
-sampled. Its processes run in a ROS domain of their own, unheard by the bench's subscriber.
+What each run does and what its floor is: docs/performance.md, "What each row measures"
+(recovery, chaos). The chaos runs are :mod:`imu_bridge_testing.chaos`, in a ROS domain of their
+own, unheard by the bench's subscriber.
 """
 
 import os
@@ -45,11 +30,11 @@ from typing import Callable, Dict, List
 from imu_bridge.simulator import PtyDevice
 from imu_bridge_testing import chaos
 from imu_bridge_testing.postgres import find_program, PostgresServer
-from imu_bridge_testing.processes import wait_until
 
 from .devices import line, MqttWire, PROBE
-from .procs import Agent, Bench, BenchError, bridge_mqtt
+from .procs import Agent, Bench, BenchError, bridge_mqtt, wait_for
 from .report import dig, percentile, row, summary
+from .streams import probe
 
 UNPLUGGED_S = (0.05, 0.3, 1.0, 2.5)         # from before the first backoff step to beyond the cap
 RESTART_DOWN_S = 0.2
@@ -70,12 +55,6 @@ VARIANTS = (
     ('broker SIGKILLed, autosave every second', {'broker_conf': 'autosave_interval 1\n'},
      BROKER_KILLS),
 )
-
-
-def _wait_for(predicate: Callable[[], object], timeout: float, what: str,
-              interval: float = 0.005) -> None:
-    if not wait_until(predicate, timeout, interval):
-        raise BenchError(f'{what} within {timeout:g} s')
 
 
 def _log_count(bridge, text: str) -> int:
@@ -100,16 +79,6 @@ def _first_arrival(observer: Agent, base: int, send: Callable[[int], None]) -> i
     raise BenchError(f'no data reached the subscriber within {GIVE_UP_S:g} s')
 
 
-def _probe(observer: Agent, send: Callable[[int], None]) -> None:
-    """Send probes until one arrives: data flows (and DDS has matched the subscriber)."""
-    seen = observer.call('status')['probes']
-
-    def arrived() -> bool:
-        send(PROBE)
-        return observer.call('status')['probes'] > seen
-    _wait_for(arrived, 30.0, 'no probe reached the subscriber', 0.02)
-
-
 def _summary(seconds: List[float]) -> Dict:
     return dict(summary([s * 1000.0 for s in seconds]),
                 rounds_ms=[round(s * 1000.0, 1) for s in seconds])
@@ -126,12 +95,12 @@ def serial_replug(bench: Bench) -> Dict:
     times: List[float] = []
     try:
         bridge = bench.bridge('bridge-replug', **{'serial.port': link})
-        _probe(bench.subscriber, send)
+        probe(bench.subscriber, lambda: send(PROBE))
         for round_ in range(bench.plan.recovery_rounds):
             lost = _log_count(bridge, ' lost (')
             current[0].close()                                   # unplug
-            _wait_for(lambda: _log_count(bridge, ' lost (') > lost, 10.0,
-                      'the bridge did not notice the unplug')
+            wait_for(lambda: _log_count(bridge, ' lost (') > lost, 10.0,
+                     'the bridge did not notice the unplug')
             time.sleep(UNPLUGGED_S[round_ % len(UNPLUGGED_S)])  # the cable stays out
             current[0] = PtyDevice(link)                         # replug
             plugged = time.time_ns()
@@ -159,13 +128,13 @@ def mqtt_restart(bench: Bench) -> Dict:
     figures: Dict[str, List[float]] = {'restart': [], 'outage': []}
     try:
         device.append(MqttWire(broker.port, topic, 0, 'bench-recovery-device'))
-        _probe(bench.subscriber, send)
+        probe(bench.subscriber, lambda: send(PROBE))
         for round_, (kind, down) in enumerate(downs):
             lost = _log_count(bridge, 'lost MQTT broker')
             broker.stop()
             device.pop().close()
-            _wait_for(lambda: _log_count(bridge, 'lost MQTT broker') > lost, 10.0,
-                      'the bridge did not notice the broker go')
+            wait_for(lambda: _log_count(bridge, 'lost MQTT broker') > lost, 10.0,
+                     'the bridge did not notice the broker go')
             time.sleep(down)                                    # the broker stays away
             broker.start()
             back = time.time_ns()

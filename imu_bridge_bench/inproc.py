@@ -32,7 +32,7 @@ from imu_bridge.gyro_bias import BiasTracker
 from imu_bridge.simulator import Board, encode, PtyDevice
 
 from .devices import line
-from .procs import Agent, Bench, BenchError
+from .procs import Agent, Bench, BenchError, wait_for
 from .report import median, row, summary
 
 LINES = [line(seq) for seq in range(64)]
@@ -94,11 +94,8 @@ def active_bridge(bench: Bench, name: str):
             raise BenchError('the in-process bridge did not become active')
         floor_pub = node.create_publisher(
             Imu, 'imu_data', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-        deadline = time.monotonic() + 15.0
-        while floor_pub.get_subscription_count() < 1 or node.count_subscribers('imu_data') < 1:
-            if time.monotonic() > deadline:
-                raise BenchError('the measuring subscriber did not match the in-process bridge')
-            time.sleep(0.05)
+        wait_for(lambda: floor_pub.get_subscription_count() and node.count_subscribers('imu_data'),
+                 15.0, 'the measuring subscriber did not match the in-process bridge', 0.05)
         time.sleep(0.5)            # let the lifecycle publisher match too
         yield node, floor_pub
     finally:
@@ -257,11 +254,8 @@ def stop(bench: Bench) -> Dict:
         for _ in range(bench.plan.stops):
             hw.start_read()
             before = got[0]
-            deadline = time.monotonic() + 2.0
-            while got[0] < before + 3:             # data flows through the reader
-                if time.monotonic() > deadline:
-                    raise BenchError('no data reached the in-process HardwareInterface')
-                time.sleep(0.001)
+            wait_for(lambda: got[0] >= before + 3, 2.0,         # data flows through the reader
+                     'no data reached the in-process HardwareInterface', 0.001)
             start = time.perf_counter()
             hw.stop_read()
             times.append((time.perf_counter() - start) * 1000.0)

@@ -22,18 +22,25 @@ publish) and the real node (``python -m imu_bridge.lifecycle_node``, made active
 lifecycle services).
 
 The threads section reads each thread's CPU time (``schedstat``, ns) and wake-ups (voluntary
-context switches) from /proc around a window at 100 Hz and 1 kHz, for the bridge, the minimal
+context switches) from /proc, and counts its system calls with ``perf stat`` where it can,
+around a window at 100 Hz and 1 kHz, for the bridge, the minimal
 relay and the process floor (``serial-floor``, ``mqtt-floor``: one wake-up per read of whatever
 arrived and one publish of prebuilt ``Imu`` bytes per message, no parsing). The bridge names
-its threads (``imu-serial``, ``imu-mqtt``, ``imu-executor``), DDS its own (``dds.*``); the
-relay's reader shows as ``other``. Garbage-collector pauses cannot be seen from outside.
+its threads (``imu-serial``, ``imu-mqtt``, ``imu-executor``), DDS its own (``dds.*``), and the
+relays and floors their reading thread (:data:`~imu_bridge_bench.agents.READER`), so that each
+group is set beside the same group. Garbage-collector pauses cannot be seen from outside.
 """
 
 import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
 import time
-from typing import Dict, List
+from typing import Dict, List, Optional
 
-from .procs import Agent, Bench, BenchError
+from .agents import READER
+from .procs import Agent, Bench, wait_for
 from .report import dig, percentile, row, rss_bytes, sum_of, summary
 from .streams import burst, ladder, latency_window, Rig
 
@@ -47,19 +54,13 @@ def _latencies(rig: Rig, seconds: float, cpu: bool) -> Dict:
     return {rate: latency_window(rig, float(rate), seconds, cpu) for rate in RATES}
 
 
-def _ladder(bench: Bench, rig: Rig) -> Dict:
-    plan = bench.plan
-    return ladder(rig, plan.ladder_seconds, cap=plan.ladder_cap, refine=plan.refine,
-                  retry=plan.retry)
-
-
 def _relay(bench: Bench, writer: Agent, role: str, source: List[str]) -> Dict:
     """Measure a minimal relay as the bridge is measured (lossless rate only with context)."""
     relay = Agent(bench.procs, role, *source)
     rig = Rig(writer, bench.subscriber, bench.say, cpu_pid=relay.pid, relay=relay)
     out = {'latency': _latencies(rig, bench.plan.window_seconds, cpu=True)}
     if bench.plan.context:
-        out['ladder'] = _ladder(bench, rig)
+        out['ladder'] = ladder(rig, bench.plan)
     relay.close()
     writer.close()
     return out
@@ -74,11 +75,8 @@ def cycles(bench: Bench, bridge, rig: Rig) -> Dict:
     try:
         for _ in range(bench.plan.cycles):
             before = rig.observer.call('status')['count']
-            deadline = time.monotonic() + 10.0
-            while rig.observer.call('status')['count'] < before + 3:     # data flows
-                if time.monotonic() > deadline:
-                    raise BenchError('no data flowed after activate')
-                time.sleep(0.005)
+            wait_for(lambda: rig.observer.call('status')['count'] >= before + 3, 10.0,
+                     'no data flowed after activate')
             times['deactivate'].append(bench.transition(bridge, 'deactivate') * 1000.0)
             bench.ros.get_state(bridge.node)
             times['get_state'].append(bench.ros.last_call_s * 1000.0)
@@ -161,7 +159,7 @@ def rclpy(bench: Bench) -> Dict:
     rig = Rig(talker, bench.subscriber, bench.say)
     out = {'latency': _latencies(rig, bench.plan.floor_seconds, cpu=False)}
     if bench.plan.context:
-        out['ladder'] = _ladder(bench, rig)
+        out['ladder'] = ladder(rig, bench.plan)
     out['rows'] = [row('context: bare rclpy talker -> subscriber, lossless', 'msg/s',
                        dig(out, 'ladder', 'lossless_rate'),
                        floor_used='(Python publish() of an Imu object, same search)')]
@@ -191,7 +189,7 @@ def serial(bench: Bench) -> Dict:
     rig = Rig(writer, bench.subscriber, say, cpu_pid=bridge.pid)
     out: Dict = {'latency': _latencies(rig, plan.window_seconds, cpu=True)}
     say('serial: lossless throughput of the bridge')
-    out['ladder'] = _ladder(bench, rig)
+    out['ladder'] = ladder(rig, bench.plan)
     out['burst'] = burst(rig, plan.burst_count)
     out['cycles'] = cycles(bench, bridge, rig)
     rig.probe()
@@ -231,7 +229,7 @@ def mqtt(bench: Bench) -> Dict:
         bare: Dict = {}
         if qos == 1:
             bare['latency'] = _latencies(rig, plan.floor_seconds, cpu=False)
-        bare['ladder'] = _ladder(bench, rig)
+        bare['ladder'] = ladder(rig, bench.plan)
         out[f'bare_qos{qos}'] = bare
         reader.close()
         device.close()
@@ -249,7 +247,7 @@ def mqtt(bench: Bench) -> Dict:
         result: Dict = {}
         if qos == 1:
             result['latency'] = _latencies(rig, plan.window_seconds, cpu=True)
-        result['ladder'] = _ladder(bench, rig)
+        result['ladder'] = ladder(rig, bench.plan)
         if qos == 1:
             result['cycles'] = cycles(bench, bridge, rig)
         out[f'bridge_qos{qos}'] = result
@@ -275,7 +273,7 @@ def mqtt(bench: Bench) -> Dict:
 def _group(pid: int, tid: int, comm: str) -> str:
     if tid == pid:
         return 'main'
-    if comm in ('imu-serial', 'imu-mqtt'):
+    if comm in ('imu-serial', 'imu-mqtt', READER):
         return 'reader'
     if comm == 'imu-executor':
         return 'executor'
@@ -301,32 +299,79 @@ def snapshot(pid: int) -> Dict[int, tuple]:
     return out
 
 
-def _breakdown(before: Dict, after: Dict, seconds: float, messages: int) -> Dict:
-    """Return each group's share of a core and wake-ups per message over the window."""
+def _breakdown(before: Dict, after: Dict, seconds: float, messages: int,
+               calls: Optional[Dict[int, int]]) -> Dict:
+    """Return each group's share of a core, wake-ups and system calls per message."""
     share = dict.fromkeys(GROUPS, 0.0)
     wakeups = dict.fromkeys(GROUPS, 0.0)
     for tid, (group, cpu, vol) in after.items():
         old = before.get(tid, (group, 0, 0))
         share[group] += (cpu - old[1]) / 1e9 / seconds
         wakeups[group] += (vol - old[2]) / max(1, messages)
-    return {'share': share, 'total': sum(share.values()), 'wakeups_per_msg': wakeups}
+    syscalls = None if calls is None else {
+        group: sum(n for tid, n in calls.items() if after.get(tid, ('other',))[0] == group) /
+        max(1, messages) for group in GROUPS}
+    return {'share': share, 'total': sum(share.values()), 'wakeups_per_msg': wakeups,
+            'syscalls_per_msg': syscalls}
 
 
-def _threads(rig: Rig, pid: int, seconds: float) -> Dict:
+class SyscallCount:
+    """``perf stat`` counting each thread's system calls (a kernel counter: nothing traced)."""
+
+    def __init__(self, pid: int, path: Path) -> None:
+        self.path = path
+        self.proc = None
+        if shutil.which('perf'):
+            self.proc = subprocess.Popen(
+                ['perf', 'stat', '--per-thread', '-x', ',', '-e', 'raw_syscalls:sys_enter',
+                 '-o', str(path), '-p', str(pid)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            time.sleep(0.2)                 # attached before the window starts
+
+    def stop(self) -> Optional[Dict[int, int]]:
+        """Return thread id -> system calls since the start, or None where perf cannot count."""
+        if self.proc is None:
+            return None
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        return syscall_counts(self.path.read_text(errors='replace')) or None
+
+
+def syscall_counts(text: str) -> Dict[int, int]:
+    """Return thread id -> count from ``perf stat --per-thread -x ,`` output."""
+    counts = {}
+    for line in text.splitlines():
+        name, _, rest = line.partition(',')             # "comm-tid,count,,event,..."
+        tid, count = name.rpartition('-')[2], rest.split(',', 1)[0]
+        if tid.isdigit() and count.isdigit():           # not "<not counted>", not a comment
+            counts[int(tid)] = int(count)
+    return counts
+
+
+def _threads(rig: Rig, pid: int, seconds: float, perf_out: Path) -> Dict:
     out = {}
     for rate in RATES:
         rig.trial(float(rate), int(rate) * 3 // 10, settle=0.3)           # warm up
         count = int(float(rate) * seconds)
+        calls = SyscallCount(pid, perf_out.with_suffix(f'.{rate}.txt'))
         before = snapshot(pid)
         trial = rig.trial(float(rate), count, settle=0.3)
-        result = _breakdown(before, snapshot(pid), count / float(rate) + 0.3, count)
+        after = snapshot(pid)
+        result = _breakdown(before, after, count / float(rate) + 0.3, count, calls.stop())
         result['lost'] = trial['lost']
         out[rate] = result
+        per_msg = result['syscalls_per_msg']
         rig.say(f'  {rig.writer.name} at {rate}/s: ' + ', '.join(
             f'{group} {100 * result["share"][group]:.1f} %' for group in GROUPS) +
             f' = {100 * result["total"]:.1f} % of a core; wake-ups/message ' + ', '.join(
             f'{group} {result["wakeups_per_msg"][group]:.2f}' for group in GROUPS
-            if result['wakeups_per_msg'][group] >= 0.01))
+            if result['wakeups_per_msg'][group] >= 0.01) +
+            ('' if per_msg is None else '; system calls/message ' + ', '.join(
+                f'{group} {per_msg[group]:.2f}' for group in GROUPS if per_msg[group] >= 0.01)))
     return out
 
 
@@ -351,7 +396,8 @@ def threads(bench: Bench) -> Dict:
                 pid = relay.pid
             rig = Rig(writer, bench.subscriber, bench.say, relay=relay)
             out.setdefault(link, {})[who] = bench.part(
-                f'threads {link} {who}', lambda: _threads(rig, pid, seconds))
+                f'threads {link} {who}',
+                lambda: _threads(rig, pid, seconds, procs.log_dir / f'perf-{link}-{who}'))
             procs.close(mark)
     broker.close()
     rows = []
@@ -375,5 +421,12 @@ def threads(bench: Bench) -> Dict:
                          wakeups[0], wakeups[1], 'minimal relay'),
                      row(f'{link} {hz}: wake-ups per message, the floor', 'wake-ups',
                          wakeups[2])]
+            calls = [dig(part, 'syscalls_per_msg') for part in (bridge, relay, floor)]
+            rows += [row(f'{link} {hz}: system calls per message, reader', 'calls',
+                         dig(calls[0], 'reader'), dig(calls[1], 'reader'), 'minimal relay'),
+                     row(f'{link} {hz}: system calls per message, all threads', 'calls',
+                         *(sum(c.values()) if c else None for c in calls[:2]), 'minimal relay'),
+                     row(f'{link} {hz}: system calls per message, the floor', 'calls',
+                         sum(calls[2].values()) if calls[2] else None)]
     out['rows'] = rows
     return out

@@ -33,7 +33,7 @@ import time
 from typing import Callable, Dict, List, Optional, Tuple
 
 from imu_bridge_testing.mosquitto import Mosquitto
-from imu_bridge_testing.processes import BridgeProcess, end_group, param_args, REPO
+from imu_bridge_testing.processes import BridgeProcess, end_group, param_args, REPO, wait_until
 
 Say = Callable[[str], None]
 STATUS = 'hardware_interface: IMU link'       # a single bridge's /diagnostics status
@@ -45,6 +45,13 @@ class BenchError(RuntimeError):
 
 # What a failed step raises: ours, the support package's (RuntimeError) and timeouts.
 FAILURES = (RuntimeError, TimeoutError)
+
+
+def wait_for(predicate: Callable[[], object], timeout: float, what: str,
+             interval: float = 0.005) -> None:
+    """Poll ``predicate`` until it is true; raise :class:`BenchError` ``what`` at ``timeout``."""
+    if not wait_until(predicate, timeout, interval):
+        raise BenchError(f'{what} within {timeout:g} s')
 
 
 @dataclass

@@ -15,19 +15,9 @@
 """
 Stamp accuracy (issue 9): how far each ``imu_data`` stamp is from the instant of its sample.
 
-The device is the simulator's board (:class:`imu_bridge_bench.devices.SimWriter`), which
-knows the true time of every sample it sends; the error of a sample is its stamp minus its
-true time. Each link runs through a real bridge twice, with ``time_source: receive`` (the
-floor: stamping at arrival on that link) and ``time_source: device``:
-
-* serial at 200 Hz through a 16 ms latency timer (an FTDI's default), the crystal 80 ppm fast;
-* MQTT at 500 Hz in batches of 10, each payload delayed 0-30 ms (order kept), 50 ppm slow;
-* serial as above with a 32-bit counter that wraps a third of the way in and a reboot (1 s of
-  silence, the counter from 0) two thirds of the way in, device time only.
-
-Figures: |error| p50/p99/max over all samples and "settled" (after the first 3 s and outside
-2 s after a reboot), the error of ``dt`` between consecutive samples, samples lost, and the
-bridge's own view from ``/diagnostics`` (clock skew, resyncs) at the end of the run.
+The device is the simulator's board (:class:`imu_bridge_bench.devices.SimWriter`), which knows
+the true time of every sample it sends; the error of a sample is its stamp minus its true time.
+The runs (:data:`SCENARIOS`) and figures: docs/performance.md, "What each row measures".
 """
 
 from dataclasses import asdict, dataclass
@@ -35,7 +25,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from .procs import Bench, BenchError, DiagnosticsWatch, number
 from .report import dig, percentile, row, summary
-from .streams import Rig
+from .streams import ms, Rig
 
 SETTLE_S = 3.0           # "after the first 3 s"
 REBOOT_GUARD_S = 2.0     # "outside 2 s after a reboot"
@@ -272,8 +262,6 @@ def section(bench: Bench) -> Dict:
 
 
 def _summary_line(key: str, result: Dict) -> str:
-    def ms(value: Optional[float]) -> str:
-        return '-' if value is None else f'{value:.3f}'
     err, dt = result['error_ms'], result['dt_error_ms']
     text = (f'stamp accuracy: {key}: |error| p50 {ms(err["p50"])} p99 {ms(err["p99"])} '
             f'max settled {ms(result["settled_error_ms"]["max"])} ms, dt p99 {ms(dt["p99"])} '

@@ -23,9 +23,9 @@ reports what arrived; with ``record`` every message's send and receive time is k
 
 import math
 import time
-from typing import Dict, List, Optional
+from typing import Callable, Dict, List, Optional
 
-from .procs import Agent, BenchError, Say
+from .procs import Agent, Plan, Say, wait_for
 from .report import cpu_seconds, summary
 
 
@@ -48,19 +48,9 @@ class Rig:
         self._base += count + 1000
         return base
 
-    def probe(self, timeout: float = 30.0) -> float:
-        """Send probes until one arrives (DDS discovery); return how long it took."""
-        start = time.monotonic()
-        seen = self.observer.call('status')['probes']
-        while time.monotonic() - start < timeout:
-            self.writer.call('probe')
-            deadline = time.monotonic() + 0.25
-            while time.monotonic() < deadline:
-                if self.observer.call('status')['probes'] > seen:
-                    return time.monotonic() - start
-                time.sleep(0.01)
-        raise BenchError(f'no probe from {self.writer.name} reached {self.observer.name} '
-                         f'within {timeout:g} s')
+    def probe(self) -> None:
+        """Send probes until one arrives (DDS discovery)."""
+        probe(self.observer, lambda: self.writer.call('probe'))
 
     def trial(self, rate: float, count: int, record: bool = False, settle: float = 0.5,
               cpu: bool = False) -> Dict:
@@ -112,6 +102,16 @@ class Rig:
         return status
 
 
+def probe(observer, send: Callable[[], object]) -> None:
+    """Send a probe each 50 ms until one arrives: data flows, and DDS has matched."""
+    seen = observer.call('status')['probes']
+
+    def arrived() -> bool:
+        send()
+        return observer.call('status')['probes'] > seen
+    wait_for(arrived, 30.0, f'no probe reached {observer.name}', 0.05)
+
+
 def latencies(send_ns: List[int], base: int, report: Dict) -> Dict:
     """Join send and receive times by sequence number; return latencies in milliseconds."""
     total, to_read, after_read = [], [], []
@@ -137,14 +137,15 @@ def latency_window(rig: Rig, rate: float, seconds: float, cpu: bool = False) -> 
     result = rig.trial(rate, max(50, int(rate * seconds)), record=True, cpu=cpu)
     lat = result['latency_ms']
     text = (f'{rig.writer.name} -> {rig.observer.name} at {rate:g}/s: '
-            f'p50 {_ms(lat["p50"])} p99 {_ms(lat["p99"])} ms, lost {result["lost"]}')
+            f'p50 {ms(lat["p50"])} p99 {ms(lat["p99"])} ms, lost {result["lost"]}')
     if cpu:
         text += f', cpu {100 * result["cpu_share"]:.1f} %'
     rig.say(text)
     return result
 
 
-def _ms(value: Optional[float]) -> str:
+def ms(value: Optional[float]) -> str:
+    """Return milliseconds for a progress line, or '-'."""
     return '-' if value is None else f'{value:.3f}'
 
 
@@ -153,22 +154,22 @@ def _round(rate: float) -> int:
     return int(round(rate / 10 ** digits) * 10 ** digits)
 
 
-def ladder(rig: Rig, seconds: float, start: float = 2000.0, cap: float = 512000.0,
-           refine: int = 2, retry: int = 1, min_count: int = 2000) -> Dict:
+def ladder(rig: Rig, plan: Plan, start: float = 2000.0) -> Dict:
     """
-    Find the highest offered rate that arrives complete, and on time.
+    Find the highest offered rate that arrives complete, and on time (steps of ``plan``).
 
     A rate passes when every message arrives, the writer kept the rate (a pty pushes back on a
     slow reader) and the messages arrived at 80 % of the rate or better (a broker's and a
     socket's buffers would otherwise let a short step pass that the reader cannot sustain:
     ``delivered_rate`` counts up to the last arrival). Rates double until one fails,
-    then the gap is bisected ``refine`` times (geometrically); a failure is retried ``retry``
-    times, because this machine is shared.
+    then the gap is bisected ``plan.refine`` times (geometrically); a failure is retried
+    ``plan.retry`` times, because this machine is shared.
     """
+    seconds, cap, refine, retry = plan.ladder_seconds, plan.ladder_cap, plan.refine, plan.retry
     trials: List[Dict] = []
 
     def passes(rate: float) -> bool:
-        count = max(min_count, int(rate * seconds))
+        count = max(2000, int(rate * seconds))
         for _ in range(1 + retry):
             result = rig.trial(rate, count, settle=0.3)
             trials.append(result)

@@ -18,7 +18,7 @@ import json
 import sqlite3
 
 from hypothesis import given, strategies as st
-from imu_bridge_bench import report
+from imu_bridge_bench import links, report
 from imu_bridge_bench.agents import BatchInserts
 from imu_bridge_bench.devices import _varint, line, PROBE, seq_of
 from imu_bridge_bench.stamp import stamp_errors
@@ -156,3 +156,25 @@ def test_the_minimal_writer_copies_each_row_exactly_into_postgresql(postgres):
     finally:
         insert.close(drop=True)
     assert postgres.rows("SELECT count(*) FROM pg_tables WHERE tablename = 'floor'") == [(0,)]
+
+
+def test_perf_counts_are_read_per_thread_and_grouped_per_message():
+    text = ('# started on Fri Dec 25 05:56:02 2026\n\n'
+            'imu-mqtt-2101,10240,,raw_syscalls:sys_enter,10112706,100.00,,\n'
+            'dds.ev.0-2102,2400,,raw_syscalls:sys_enter,10112706,100.00,,\n'
+            'python3-2100,<not counted>,,raw_syscalls:sys_enter,0,100.00,,\n')
+    calls = links.syscall_counts(text)
+    assert calls == {2101: 10240, 2102: 2400}
+    before = {2100: ('main', 0, 0), 2101: ('reader', 1_000_000, 10),
+              2102: ('DDS', 0, 0)}
+    after = {2100: ('main', 0, 0), 2101: ('reader', 101_000_000, 1010),
+             2102: ('DDS', 20_000_000, 2000), 2103: ('other', 5_000_000, 5)}
+    out = links._breakdown(before, after, 1.0, 1000, calls)
+    assert out['share'] == pytest.approx({'reader': 0.1, 'executor': 0.0, 'DDS': 0.02,
+                                          'main': 0.0, 'other': 0.005})
+    assert out['total'] == pytest.approx(0.125)
+    assert out['wakeups_per_msg']['reader'] == pytest.approx(1.0)
+    assert out['wakeups_per_msg']['DDS'] == pytest.approx(2.0)
+    assert out['syscalls_per_msg'] == pytest.approx({'reader': 10.24, 'executor': 0.0,
+                                                     'DDS': 2.4, 'main': 0.0, 'other': 0.0})
+    assert links._breakdown(before, after, 1.0, 1000, None)['syscalls_per_msg'] is None
