@@ -42,7 +42,6 @@ from .orientation import ORDERS, Quaternion, quaternion_of
 
 Vector = Tuple[float, float, float]
 _ZERO: Vector = (0.0, 0.0, 0.0)
-_isfinite = math.isfinite
 # A device orientation that is there but no quaternion (not numbers, a key missing): it is
 # refused for its sample, as a NaN one is, while the sample's accel and gyro still count.
 BAD_QUATERNION: Quaternion = (math.nan, math.nan, math.nan, math.nan)
@@ -129,6 +128,7 @@ class Message(NamedTuple):
 
 DEFAULT_MAX_BATCH_SAMPLES = 100
 TIME_LIMIT = 1 << 64                     # a device counter never reaches this
+LIMIT = 1e300       # a number this large or larger is refused: scaled to SI it stays finite
 
 
 # One decoder for all messages: json.loads with keyword arguments builds a new one per call.
@@ -139,13 +139,14 @@ _decode = json.JSONDecoder().decode
 def _number(value: object, where: str) -> float:
     # bool is an int in Python, but `true` is not a measurement.
     if type(value) is float:
-        if math.isfinite(value):
+        if -LIMIT < value < LIMIT:
             return value
+        if math.isfinite(value):
+            raise ParseError('not_finite', f'{where} is out of range')
         raise ParseError('not_finite', f'{where} is not a finite number')
     if type(value) is int:
-        number = float(value) if abs(value) < 1e300 else math.inf
-        if math.isfinite(number):
-            return number
+        if -LIMIT < value < LIMIT:
+            return float(value)
         raise ParseError('not_finite', f'{where} is out of range')
     raise ParseError('wrong_type', f'{where} must be a number, not {type(value).__name__}')
 
@@ -161,9 +162,9 @@ def _vector(value: object, key: str) -> Vector:
     else:
         raise ParseError('wrong_type', f'{key!r} must be an object or an array of 3, not '
                                        f'{_kind(value)}')
-    # The common case, three floats, in one test: a sum of finite floats is finite (or, for
-    # values near 1e308, overflows and takes the slow path below, which accepts them).
-    if type(x) is float and type(y) is float and type(z) is float and _isfinite(x + y + z):
+    # The common case, three floats in range (NaN is in no range): LIMIT, written as a constant.
+    if type(x) is float and type(y) is float and type(z) is float and \
+            -1e300 < x < 1e300 and -1e300 < y < 1e300 and -1e300 < z < 1e300:
         return x, y, z
     return (0.0 if x is None else _number(x, key + '.x'),
             0.0 if y is None else _number(y, key + '.y'),

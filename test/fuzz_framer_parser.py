@@ -377,8 +377,8 @@ def _reference_orientation(value: object) -> Optional[tuple]:
 
 
 def _reference_number(value: object) -> Tuple[str, Optional[float]]:
-    if type(value) is float:
-        return ('valid', value) if math.isfinite(value) else ('invalid', None)
+    if type(value) is float:    # finite and below 1e300 (docs/protocol.md); NaN is in no range
+        return ('valid', value) if -1e300 < value < 1e300 else ('invalid', None)
     if type(value) is int:      # past 2**63 the parser may refuse (it does from 1e300): unsure
         return ('valid', float(value)) if abs(value) <= 2 ** 63 else ('unsure', None)
     return ('invalid', None)    # bool, str, list, dict
@@ -495,7 +495,7 @@ def seeds() -> Dict[str, bytes]:
         'reset': encode_case(b'{"accel":{"x":0.1,\n"y":0.2}}\n' + line, small_limit=48,
                              lengths=[9, 20], reset=True),
         'numbers': encode_case(b'{"accel":{"x":-0.0,"y":1e-3,"z":12345678901234567890},'
-                               b'"Temp":1.7976931348623157e308}\n'),
+                               b'"Temp":9.99e299}\n'),
         'pretty': encode_case(b'{\r\n  "accel": {\r\n    "x": 0.1,\r\n    "y": 0.2\r\n  },\r\n'
                               b'  "gyro": {"x": 0, "y": 0, "z": 0},\r\n  "t": 12\r\n}\r\n',
                               lengths=[7, 1, 13]),

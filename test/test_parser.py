@@ -41,12 +41,6 @@ def test_seed_message():
     (b'{"accel":{"x":1},"extra":[1,2,{"deep":null}]}',
      ImuReading((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
     (b'{"accel":null,"gyro":{"x":null}}', ImuReading((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), None)),
-    # Three finite floats whose sum overflows: the one-test fast path fails, the checked path
-    # must still accept them.
-    (b'{"accel":{"x":1e308,"y":1e308,"z":0.5}}',
-     ImuReading((1e308, 1e308, 0.5), (0.0, 0.0, 0.0), None)),
-    (b'{"gyro":{"x":-1.7e308,"y":0.0,"z":-1.7e308}}',
-     ImuReading((0.0, 0.0, 0.0), (-1.7e308, 0.0, -1.7e308), None)),
 ])
 def test_valid(text, expected):
     reading = parse_reading(text)
@@ -80,6 +74,13 @@ def test_valid(text, expected):
     (b'{"accel":{"x":-1e400}}', 'not_finite'),
     (b'{"accel":{"x":1' + b'0' * 400 + b'}}', 'not_finite'),
     (b'{"accel":{},"Temp":NaN}', 'not_finite'),
+    # 1e300 or more is refused (docs/protocol.md), floats too: in g, 1e308 would publish inf
+    (b'{"accel":{"x":1e300}}', 'not_finite'),
+    (b'{"accel":{"x":1e308,"y":1e308,"z":0.5}}', 'not_finite'),
+    (b'{"gyro":{"x":-1.7e308,"y":0.0,"z":-1.7e308}}', 'not_finite'),
+    (b'{"gyro":[0.5,-1.5e300,0.1]}', 'not_finite'),
+    (b'{"accel":{"x":1.0},"gyro":{"x":2e300}}', 'not_finite'),
+    (b'{"accel":{},"Temp":1e305}', 'not_finite'),
     # neither vector: no sample, not a zero one (which reads as free fall)
     (b'{}', 'no_imu_data'),
     (b'{"x":0,"y":0,"z":0}', 'no_imu_data'),
@@ -259,3 +260,12 @@ def test_flat_keys_read_what_the_nested_form_reads(values, order):
                          orientation=('q1', 'q2', 'q3', 'q4'), order=order)
     assert parse_reading(flat, fields=flat_fields) == \
         parse_reading(nested, fields=Fields(orientation=('orientation',), order=order))
+
+
+def test_numbers_just_under_the_limit_are_kept_and_stay_finite_in_si():
+    reading = parse_reading(b'{"accel":{"x":9.99e299,"y":-9.99e299,"z":1},"gyro":[1e299,0,0],'
+                            b'"Temp":-9e299}')
+    assert reading.accel == (9.99e299, -9.99e299, 1.0)
+    assert reading.gyro == (1e299, 0.0, 0.0)
+    assert reading.temperature == -9e299
+    assert math.isfinite(reading.accel[0] * 9.80665)
