@@ -158,7 +158,11 @@ class Fleet:
         if len(self._by_id) >= self.max_devices:
             return self._refuse(device_id, REFUSED_FULL,
                                 f'{self.max_devices} devices are already bridged')
-        stream = self._make_stream(name)
+        try:
+            stream = self._make_stream(name)
+        except Exception as exc:    # noqa: B902 -- the id is refused, the others go on
+            return self._refuse(device_id, REFUSED_INVALID, f'its publishers cannot be made: '
+                                f'{exc}')
         for pub in stream.publishers:
             pub.on_activate(None)     # the sink is called only while active
         mqtt_topic = self._mqtt_command_topic.replace('{device}', device_id)

@@ -40,6 +40,7 @@ which the node writes, and store each published sample's device time as its mark
 import math
 from typing import Callable, Dict, Optional, Sequence, Tuple
 
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from sensor_msgs.msg import Imu, MagneticField, Temperature
 
 from .config import StreamConfig
@@ -116,6 +117,9 @@ class ImuStream:
                               f'{self._depth}: a reliable subscriber may miss samples of '
                               'a batch; set qos.depth to at least the batch size')
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
+        resyncs = stamper.resyncs
+        if resyncs != self._resyncs_seen:
+            self._temp_due_ns = 0       # stamps restart (reboot, host clock back): its rate too
         # Every second while the clock is kept, and at once after the host clock went back.
         if receive_ns >= self._state_due_ns or receive_ns < self._state_taken_ns:
             self._state_taken_ns = receive_ns
@@ -163,8 +167,8 @@ class ImuStream:
                 self._temp_pub.publish(temp.fill(reading.temperature, stamp))
         if stamper.late_arrivals != self._late_seen:
             self._late(stamper.late_arrivals, receive_ns)
-        if stamper.resyncs != self._resyncs_seen:
-            self._resyncs_seen = stamper.resyncs
+        if resyncs != self._resyncs_seen:
+            self._resyncs_seen = resyncs
             self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
                            f'{stamper.last_resync_reason}')
 
@@ -304,21 +308,39 @@ class ImuStream:
         }
 
 
+def check_topics(node, c: StreamConfig) -> None:
+    """Raise ValueError for a topic of ``c`` that ROS would refuse, before any is created."""
+    for topic in (c.imu_topic, c.temperature_topic, c.mag_topic):
+        if topic is not None:
+            try:
+                node.resolve_topic_name(topic)
+            except _rclpy.RCLError as exc:
+                why = str(exc).replace('failed to resolve name: ', '').split(', at ')[0]
+                raise ValueError(f'topic {topic!r} is not a valid ROS name: {why}') from None
+
+
 def make_stream(node, c: StreamConfig, qos) -> ImuStream:
     """Create one device's builders, clock and lifecycle publishers on ``node``."""
+    check_topics(node, c)
     imu = ImuMessageBuilder(c.frame_id, c.accel_units, c.gyro_units, c.axes,
                             c.accel_covariance, c.gyro_covariance, c.orientation_frame,
                             c.orientation_covariance)
     clock = DeviceClock(**c.clock) if c.clock is not None else None
-    imu_pub = node.create_lifecycle_publisher(Imu, c.imu_topic, qos)
-    temp = temp_pub = None
-    if c.temperature_topic is not None:
-        temp = TemperatureMessageBuilder(c.frame_id)
-        temp_pub = node.create_lifecycle_publisher(Temperature, c.temperature_topic, qos)
-    mag = mag_pub = None
-    if c.mag_topic is not None:
-        mag = MagneticFieldBuilder(c.frame_id, c.mag_units, c.axes, c.mag_covariance)
-        mag_pub = node.create_lifecycle_publisher(MagneticField, c.mag_topic, qos)
+    temp = TemperatureMessageBuilder(c.frame_id) if c.temperature_topic is not None else None
+    mag = None if c.mag_topic is None else \
+        MagneticFieldBuilder(c.frame_id, c.mag_units, c.axes, c.mag_covariance)
+    made: list = []
+    try:
+        for kind, topic in ((Imu, c.imu_topic), (Temperature, c.temperature_topic),
+                            (MagneticField, c.mag_topic)):
+            made.append(None if topic is None else
+                        node.create_lifecycle_publisher(kind, topic, qos))
+    except Exception:       # noqa: B902 -- none of them is left on the node, whatever failed
+        for pub in made:
+            if pub is not None:
+                node.destroy_lifecycle_publisher(pub)
+        raise
+    imu_pub, temp_pub, mag_pub = made
     return ImuStream(imu_pub, imu, Stamper(c.time_source, clock), node.get_logger(),
                      temp_pub, temp, c.temperature_period_ns, qos.depth, mag_pub=mag_pub,
                      mag=mag)

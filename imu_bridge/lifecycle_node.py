@@ -39,7 +39,7 @@ from .diagnostics_node import DiagnosticsManager
 from .fleet import Fleet
 from .gyro_bias_node import GyroBiasManager
 from .hardware_interface import HardwareInterface
-from .imu_stream import ImuStream, make_stream
+from .imu_stream import check_topics, ImuStream, make_stream
 from .managed_node import autostart, ERROR, FAILURE, ManagedNode, SUCCESS
 from .parameters import declare_all, qos_profile, refused_change
 from .process import run_node
@@ -100,6 +100,7 @@ class ImuBridgeNode(ManagedNode):
                     self._clocks.restore(device, stream)
                 return stream
             if config.fleet:
+                check_topics(self, stream_config(p, 'device'))      # before the first device
                 self._fleet = Fleet(
                     self, new_stream,
                     lambda text, topic: self._hw.send(text, topic), p('command_topic'),

@@ -444,6 +444,32 @@ def test_the_stream_takes_the_state_every_second_and_when_the_host_clock_goes_ba
     assert len(taken) == 3, 'no state taken after the host clock went back'
 
 
+def test_temperature_goes_on_at_its_rate_after_the_host_clock_went_back():
+    """Its next stamp was due a period after the last one: after a step back, for that long."""
+    from imu_bridge.device_clock import Stamper
+    from imu_bridge.imu_parser import ImuReading
+    from imu_bridge.imu_stream import ImuStream
+    from imu_bridge.messages import ImuMessageBuilder, TemperatureMessageBuilder
+
+    class Publisher(list):
+        publish = list.append
+
+    temps = Publisher()
+    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), Stamper('receive'),
+                       logging.getLogger('test_clock_state'), temps,
+                       TemperatureMessageBuilder('imu_link'), temp_period_ns=10**9)
+
+    def feed(seconds: float, host_ns: int) -> None:
+        for i in range(int(seconds / PERIOD_S)):
+            reading = ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), 41.0)
+            stream.publish([reading], host_ns + int(i * PERIOD_S * 1e9))
+    feed(3.0, HOST0_NS)
+    assert len(temps) == 3
+    feed(3.0, HOST0_NS - 10 * 10**9)                    # the host clock went back 10 s
+    assert stream.stamper.resyncs == 1
+    assert len(temps) == 6, f'{len(temps) - 3} temperatures in the 3 s after the step back'
+
+
 class _Node:
     """What ClockStateManager asks of a node: a logger and timers (kept, never run)."""
 

@@ -137,3 +137,25 @@ def test_unknown_transport_at_runtime_is_refused_with_a_reason(ros, make_bridge)
     assert 'transport must be one of serial, mqtt' in result.reason
     assert node.get_parameter('transport').value == 'serial'
     assert set_parameter(ros, 'transport', 'mqtt').successful
+
+
+@pytest.mark.parametrize('fleet', [False, True], ids=['single', 'fleet'])
+def test_a_topic_that_is_no_ros_name_fails_configure_and_leaves_no_publisher(
+        ros, make_bridge, capfd, device, fleet):
+    """
+    A typo in temperature_topic or mag_topic fails configure, naming it, before anything is made.
+
+    It used to be found by the second publisher's creation: the Imu publisher made before it
+    stayed on the node; in fleet mode configure passed, and every message of a new device then
+    left one more Imu publisher and one more error line.
+    """
+    params = {'mqtt__topic': 'esp32/+/imu', 'transport': 'mqtt', 'mqtt__port': free_port()} \
+        if fleet else {'serial__port': device.path}
+    node = make_bridge(temperature_topic='chip-temp', **params)
+    errors, before, after = fails_twice(ros, capfd)
+    assert len(errors) == 1, errors
+    assert "topic 'chip-temp' is not a valid ROS name" in errors[0] or \
+        "topic 'device/chip-temp' is not a valid ROS name" in errors[0], errors[0]
+    topics = [pub.topic_name for pub in node.publishers]
+    assert not [t for t in topics if t.endswith(('imu_data', 'temp', 'mag'))], topics
+    assert after == before, 'a thread or file descriptor was left behind'
