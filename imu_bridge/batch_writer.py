@@ -78,6 +78,8 @@ class BatchWriter:
         self._idle = threading.Condition()
         self._stopping = False
         self._flush_now = False
+        self._ending = threading.Lock()     # who closes the store: close(), or the thread's end
+        self._ended = self._store_left = False
         self.received = self.stored = self.duplicates = self.dropped = self.errors = 0
         self.last_error = ''
         self._last_commit: Optional[float] = None
@@ -112,6 +114,15 @@ class BatchWriter:
     # -- the commit thread ---------------------------------------------------------------------
     def _run(self) -> None:
         name_this_thread('db-commit')
+        try:
+            self._commit_until_stopped()
+        finally:
+            with self._ending:
+                self._ended = True
+                if self._store_left:        # close() gave up on a commit under way: it ended
+                    self._store.close()
+
+    def _commit_until_stopped(self) -> None:
         backoff = BACKOFF_MIN_S
         batch: Optional[Dict[str, List[tuple]]] = None
         while True:
@@ -158,6 +169,9 @@ class BatchWriter:
                             self._clock() - oldest >= self._interval):
                 return True
             if not waiting:
+                if oldest is not None:      # put() raced _take(): a time with no row behind it
+                    self._oldest = None     # (it would make the wait below 0, a hot loop)
+                    continue                # and read again: a row may have come meanwhile
                 with self._idle:
                     self._idle.notify_all()
                 if self._stopping:
@@ -205,14 +219,23 @@ class BatchWriter:
         """
         Commit what is queued (for up to ``timeout``), end the thread and close the store.
 
-        :return: the rows that could not be committed, now lost (0 when all were stored).
+        A commit that is still under way then (a database that hangs) is not cut: the thread
+        goes on with the rows queued, and closes the store when it ends, never this call under
+        it (a process that exits meanwhile ends the thread, and its transaction, with it).
+
+        :return: the rows not committed by then, lost (0 when all were stored), unless that
+            commit, or the thread's next ones, store them yet.
         """
         left = self.flush(timeout)
         self._stopping = True
         self._wake.set()
         self._kick.set()
         self._thread.join(timeout=max(1.0, timeout))
-        self._store.close()
+        with self._ending:
+            if self._ended:
+                self._store.close()
+            else:
+                self._store_left = True
         return left
 
     def stats(self) -> WriterStats:

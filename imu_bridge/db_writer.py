@@ -72,6 +72,7 @@ class DatabaseWriterNode(ManagedNode):
         self._incompatible = 0                      # publishers now whose QoS cannot match
         self._warned = set()
         self._bad = 0
+        self._said_failure = False                  # the receiving thread's end, logged
         self._rate = RateMeter()
         super().__init__(node_name, **kwargs)
         self._refused = declare_all(self, WRITER_PARAMETERS)
@@ -173,7 +174,8 @@ class DatabaseWriterNode(ManagedNode):
             stats = writer.stats()
             if lost:
                 self.get_logger().error(
-                    f'{lost} rows could not be committed and are lost ({stats.last_error})')
+                    f'{lost} rows were not committed within commit.flush_timeout_s and are lost, '
+                    f'unless a commit still under way stores them ({stats.last_error})')
             else:
                 self.get_logger().info(f'closed {self._config.url} ({stats.stored} rows stored)')
 
@@ -197,6 +199,10 @@ class DatabaseWriterNode(ManagedNode):
             if self._config.durability == 'transient_local' else DurabilityPolicy.VOLATILE
         qos = QoSProfile(depth=self._config.depth, reliability=reliability, durability=durability)
 
+        name = self.resolve_topic_name(topic)
+        if name in self._subs:      # named twice (imu_data and /imu_data): one subscription
+            self.get_logger().warning(f'{topic!r} is {name}, which is followed already')
+            return
         # No QoS event handlers: an rmw wakes the executor for every message of a subscription
         # that has them. Incompatible publishers are looked for once a second instead.
         sub = self.create_subscription(
@@ -271,8 +277,14 @@ class DatabaseWriterNode(ManagedNode):
             self._check_publishers()
         stats = writer.stats()
         rate = self._rate.tick(time.monotonic(), stats.stored, self._state == 'active')
+        failure = self._receiver.failure if self._receiver is not None else ''
+        if failure and not self._said_failure:
+            self.get_logger().error(f'the receiving thread ended: {failure}; nothing is stored '
+                                    'until the next activate')
+        self._said_failure = bool(failure)
         level, message, values = writer_status(stats, self._state, rate, len(self._subs),
-                                               self._config, self._incompatible, self._bad)
+                                               self._config, self._incompatible, self._bad,
+                                               failure)
         status = DiagnosticStatus(
             level=bytes([level]), name=f'{self.get_name()}: database', message=message,
             hardware_id=self._config.hardware_id or str(self._config.url),

@@ -49,9 +49,24 @@ def _header(data: bytes) -> Tuple[bytes, int, str, int]:
     end = 16 + length
     if length < 1 or end > len(data):
         raise BadMessage('frame_id runs past the message')
-    frame_id = bytes(data[16:end - 1]).decode('utf-8', 'replace')
+    if nanosec >= 1_000_000_000:
+        raise BadMessage(_UNNORMALISED)
+    frame_id = _text(bytes(data[16:end]))
     body = end - 4
     return order, sec * 1_000_000_000 + nanosec, frame_id, 4 + body + (-body % 8)
+
+
+_UNNORMALISED = 'stamp nanosec of 10^9 or more (another stamp of the same instant)'
+
+
+def _text(frame: bytes) -> str:
+    """
+    Return a CDR string's text: up to its first NUL, as ROS's C strings read it.
+
+    A NUL inside is possible from a publisher that writes CDR itself; PostgreSQL's text cannot
+    hold one, and a batch with it would be refused, and retried, for good.
+    """
+    return frame.split(b'\0', 1)[0].decode('utf-8', 'replace')
 
 
 _SHAPES = {}    # (byte order, frame_id length) -> the Struct of the fields a row needs
@@ -101,9 +116,11 @@ def imu_row(stream: str, data: bytes, received_ns: int) -> tuple:
         shape.unpack_from(data)
     if ax != ax or ay != ay or az != az or gx != gx or gy != gy or gz != gz:     # a NaN
         raise BadMessage('Imu with a NaN acceleration or angular velocity')
+    if nanosec >= 1_000_000_000:
+        raise BadMessage(_UNNORMALISED)
     frame_id = _FRAMES.get(frame)
     if frame_id is None:
-        frame_id = frame[:-1].decode('utf-8', 'replace')
+        frame_id = _text(frame)
         if len(_FRAMES) < 256:
             _FRAMES[frame] = frame_id
     # Unknown, or NaN (which SQLite would store as NULL and PostgreSQL as NaN): NULL on both.

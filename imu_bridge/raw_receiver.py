@@ -63,6 +63,7 @@ class RawReceiver:
         self._changed = True
         self._stopping = False
         self._thread = None
+        self.failure = ''                   # why the thread ended, when it was not stopped
 
     def add(self, sub: Subscription, drain: Drain) -> None:
         """Take ``sub``'s messages from now on (``sub`` created with :attr:`group`)."""
@@ -73,16 +74,29 @@ class RawReceiver:
     def start(self) -> None:
         """Start the thread."""
         self._stopping = False
+        self.failure = ''
         self._thread = threading.Thread(target=self._run, name='db-receive', daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop the thread: no message is taken once this returns; forget the subscriptions."""
+        """
+        Stop the thread, take what DDS holds for it once more, forget the subscriptions.
+
+        No message is taken once this returns. The last take runs on the caller's thread: a
+        message that had arrived but was not taken yet (the thread gathers for a moment after
+        each wake-up) is kept, not dropped with the subscription.
+        """
         thread, self._thread = self._thread, None
         self._stopping = True
         self._wake.trigger()
         if thread is not None:
             thread.join()
+        for sub, drain in self._subs:
+            try:
+                with sub.handle:
+                    drain(sub.handle)
+            except Exception:   # noqa: B902 -- a handle gone, or the drain that ended the thread
+                pass
         self._subs = []
         self._changed = True
 
@@ -93,6 +107,12 @@ class RawReceiver:
 
     def _run(self) -> None:
         name_this_thread('db-receive')
+        try:
+            self._receive()
+        except Exception as exc:    # noqa: B902 -- the node's status says it: nothing is taken
+            self.failure = f'{type(exc).__name__}: {exc}'
+
+    def _receive(self) -> None:
         # The subscriptions' handles are held while the set is unchanged (entering them is the
         # dearer part of a wake-up); a change, or the stop, wakes the wait and lets them go.
         while not self._stopping:

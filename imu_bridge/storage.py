@@ -33,7 +33,7 @@ import re
 import sqlite3
 import time
 from typing import List, Optional, Sequence, Tuple
-from urllib.parse import unquote, urlsplit
+from urllib.parse import parse_qsl, unquote, urlencode, urlsplit
 
 SYNCHRONOUS = ('off', 'normal', 'full')
 ROWS_PER_STATEMENT = 500        # SQLite: 7,000 parameters (fewer where its limit is lower)
@@ -103,13 +103,15 @@ class DatabaseUrl:
     port: int = 5432
     user: str = ''
     dbname: str = ''
+    options: Tuple[Tuple[str, str], ...] = ()      # libpq's, from the query: sslmode=require
 
     def __str__(self) -> str:
         """Return the URL as the log and diagnostics show it (it never holds a password)."""
         if self.kind == 'sqlite':
             return f'sqlite://{self.path}'
         user = f'{self.user}@' if self.user else ''
-        return f'postgresql://{user}{self.host}:{self.port}/{self.dbname}'
+        query = f'?{urlencode(self.options)}' if self.options else ''
+        return f'postgresql://{user}{self.host}:{self.port}/{self.dbname}{query}'
 
 
 def parse_url(url: str, default_sqlite: str = '') -> DatabaseUrl:
@@ -137,6 +139,7 @@ def parse_url(url: str, default_sqlite: str = '') -> DatabaseUrl:
         if parts.password is not None:
             raise ValueError('database.url holds a password, which anyone on the ROS graph can '
                              'read: put it in database.password_file')
+        options = _options(parts.query)     # first: no secret of the query is in a message
         dbname = unquote(parts.path.lstrip('/'))
         if not dbname:
             raise ValueError(f'database.url {redact(url)!r} names no database')
@@ -145,9 +148,28 @@ def parse_url(url: str, default_sqlite: str = '') -> DatabaseUrl:
         except ValueError:
             raise ValueError(f'database.url {redact(url)!r} has a bad port') from None
         return DatabaseUrl('postgresql', host=parts.hostname or 'localhost', port=port,
-                           user=unquote(parts.username or ''), dbname=dbname)
+                           user=unquote(parts.username or ''), dbname=dbname,
+                           options=options)
     raise ValueError(f'database.url must start with sqlite:// or postgresql://, not '
                      f'{redact(url)!r}')
+
+
+def _options(query: str) -> Tuple[Tuple[str, str], ...]:
+    """Return the libpq options of a URL's query (``sslmode=verify-full&sslrootcert=...``)."""
+    try:
+        options = tuple(parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query)))
+    except ValueError:      # not said: the query may hold a secret
+        raise ValueError('database.url has a query that is not key=value&...') from None
+    for key, _ in options:
+        if key in ('password', 'passfile', 'sslpassword'):
+            raise ValueError(f'database.url holds a {key} option, which anyone on the ROS '
+                             'graph can read: put the password in database.password_file')
+        if key in ('host', 'port', 'user', 'dbname'):
+            raise ValueError(f'database.url: {key} belongs in the URL itself, not its query')
+        if key in ('hostaddr', 'connect_timeout'):
+            raise ValueError(f'database.url: {key} is not taken from the URL (the host is '
+                             "the URL's; the timeout is database.connect_timeout_s)")
+    return options
 
 
 def redact(url: str) -> str:
@@ -376,6 +398,7 @@ class PostgresStore:
                               'application_name': 'imu_bridge db_writer'}
         if url.user:
             self._connect_args['user'] = url.user
+        self._connect_args.update(url.options)      # libpq refuses a key it does not know
         if password:
             self._connect_args['password'] = password
         # synchronous_commit: off answers before the WAL is flushed (a server crash loses the

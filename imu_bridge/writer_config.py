@@ -174,9 +174,13 @@ def offers_enough(offered: str, requested: str) -> bool:
 
 
 def writer_status(stats: WriterStats, state: str, rows_per_s: float, streams: int,
-                  config: WriterConfig, incompatible: int = 0,
-                  bad_messages: int = 0) -> Tuple[int, str, Dict[str, str]]:
-    """Return the level, message and key values of the writer's ``/diagnostics`` status."""
+                  config: WriterConfig, incompatible: int = 0, bad_messages: int = 0,
+                  receive_failure: str = '') -> Tuple[int, str, Dict[str, str]]:
+    """
+    Return the level, message and key values of the writer's ``/diagnostics`` status.
+
+    :param receive_failure: why the receiving thread ended while active (nothing is taken).
+    """
     values = {
         'database': str(config.url), 'state': state, 'rows/s': f'{rows_per_s:.1f}',
         'rows received': str(stats.received), 'rows stored': str(stats.stored),
@@ -194,6 +198,8 @@ def writer_status(stats: WriterStats, state: str, rows_per_s: float, streams: in
     stalled = stats.depth and (stats.last_commit_age_s is None or
                                stats.last_commit_age_s > 2 * config.commit_interval_s + 1.0)
     dropped = f', {stats.dropped} rows dropped: the queue was full' if stats.dropped else ''
+    if receive_failure:
+        return ERROR, f'receiving stopped ({receive_failure}): nothing is stored', values
     if stalled and stats.errors:
         return ERROR, f'database unavailable, {stats.depth} rows waiting{dropped}', values
     if stats.dropped:

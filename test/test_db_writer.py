@@ -311,6 +311,18 @@ def test_a_sample_that_arrives_twice_is_stored_once(ros, sqlite_db, writers):
         [(101, 101)]
 
 
+def test_a_topic_named_twice_is_followed_once_and_left_at_deactivate(ros, sqlite_db, writers):
+    """``imu_data`` and ``/imu_data`` are one topic: a second subscription outlived deactivate."""
+    writers.append(Writer(ros, sqlite_db.url, topics='["imu_data", "/imu_data"]'))
+    writers[0].to_active()
+    assert wait_until(lambda: ros.client.count_subscribers('/imu_data') == 1, 10)
+    assert wait_until(lambda: "'/imu_data' is /imu_data, which is followed already" in
+                      writers[0].output, 5), writers[0].output
+    assert ros.change_state(WRITER, 'deactivate')
+    assert wait_until(lambda: ros.client.count_subscribers('/imu_data') == 0, 10), \
+        'a subscription was left on /imu_data after deactivate'
+
+
 # -- what a stop costs -------------------------------------------------------------------------
 @pytest.mark.parametrize('how', ['SIGINT', 'SIGTERM', 'deactivate', 'shutdown'])
 def test_a_stop_loses_nothing_received(ros, make_bridge, device, sqlite_db, writers, how):
@@ -613,3 +625,22 @@ def test_a_nan_where_a_column_holds_a_number_is_a_bad_message():
         setattr(field.magnetic_field, 'xyz'[i], nan)
         with pytest.raises(BadMessage, match='NaN'):
             magnetic_field_row('/m', serialize_message(field), 5)
+
+
+def test_a_nul_in_a_frame_id_ends_it_and_an_unnormalised_stamp_is_refused():
+    """
+    Both were stored before, from a publisher that writes its own CDR (rclpy writes no NUL).
+
+    PostgreSQL's text holds no NUL, so such a batch was refused and retried for good, all later
+    rows queued behind it; a nanosec of 10^9 or more names the instant of another stamp.
+    """
+    for kind, to_row in ((Imu, imu_row), (Temperature, temperature_row),
+                         (MagneticField, magnetic_field_row)):
+        msg = kind()
+        msg.header.frame_id = 'imu_link'
+        data = bytearray(serialize_message(msg))
+        data[data.index(b'imu_link') + 3] = 0                   # 'imu\0link'
+        assert to_row('/s', bytes(data), 5)[2] == 'imu'
+        struct.pack_into('<I', data, 8, 1_000_000_000)          # header.stamp.nanosec
+        with pytest.raises(BadMessage, match='nanosec'):
+            to_row('/s', bytes(data), 5)

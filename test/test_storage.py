@@ -68,6 +68,34 @@ def test_urls_parse_and_print_without_a_password(tmp_path):
         assert 'hunter2' not in str(raised.value)
 
 
+def test_libpq_options_in_the_query_are_kept_and_a_password_there_refused():
+    """``?sslmode=verify-full`` was dropped unseen: a writer then spoke plain text."""
+    pg = parse_url('postgresql://robot@db.local/fleet?sslmode=verify-full&sslrootcert=%2Fca.crt')
+    assert pg.options == (('sslmode', 'verify-full'), ('sslrootcert', '/ca.crt'))
+    assert str(pg) == 'postgresql://robot@db.local:5432/fleet?sslmode=verify-full&' \
+        'sslrootcert=%2Fca.crt'
+    for bad, words in (('postgresql://h/d?password=hunter2', 'password_file'),
+                       ('postgresql://h?password=hunter2', 'password_file'),   # no database
+                       ('postgresql://h:x/d?password=hunter2', 'password_file'),  # bad port
+                       ('postgresql://h/d?sslpassword=hunter2', 'password_file'),
+                       ('postgresql://h/d?passfile=/p', 'password_file'),
+                       ('postgresql://h/d?host=other', 'host belongs in the URL'),
+                       ('postgresql://h/d?connect_timeout=3', 'database.connect_timeout_s'),
+                       ('postgresql://h/d?sslmode&password=hunter2', 'not key=value')):
+        with pytest.raises(ValueError, match=words) as raised:
+            parse_url(bad)
+        assert 'hunter2' not in str(raised.value)
+
+
+def test_postgres_options_reach_the_connection(postgres):
+    """The test server has no TLS: sslmode=require must fail, and say why; disable connects."""
+    open_store(parse_url(postgres.url + '?sslmode=disable')).close()
+    with pytest.raises(storage.StoreError, match='SSL'):
+        open_store(parse_url(postgres.url + '?sslmode=require'))
+    with pytest.raises(storage.StoreError, match='invalid connection option'):
+        open_store(parse_url(postgres.url + '?no_such_option=1'))
+
+
 @given(st.text(alphabet='ABCDEFGHIJKLMNOPQRSTUVWXYZ!$&()*+,;=~-_.', min_size=1, max_size=20))
 def test_a_password_never_survives_redaction(password):
     url = f'postgresql://user:{password}@host:5432/db'     # the rest has no capital letter
@@ -517,6 +545,64 @@ def test_close_commits_everything_queued_or_says_what_it_lost(tmp_path):
     other.execute('ROLLBACK')
     other.close()
     assert not [t for t in threading.enumerate() if t.name == 'db-commit']
+
+
+def test_a_put_that_races_a_take_leaves_no_hot_loop(tmp_path):
+    """
+    put() after _take() emptied the queue set the oldest time with no row behind it.
+
+    The commit thread's wait was then 0 once the interval had passed: it spun until the next
+    row, forever when the board had stopped. Its waits are counted here, not timed.
+    """
+    writer = BatchWriter(open_store(parse_url(f'sqlite://{tmp_path}/imu.db')), interval_s=0.02)
+
+    class Counted(threading.Event):
+        waits = 0
+
+        def wait(self, timeout=None):
+            Counted.waits += 1
+            return super().wait(timeout)
+    old, writer._wake = writer._wake, Counted()
+    old.set()                                       # the thread now waits on the counted one
+    writer.put(imu(0))
+    assert wait_until(lambda: writer.stats().stored == 1, 5)
+    assert wait_until(lambda: writer.depth == 0 and Counted.waits, 5)
+    writer._oldest = time.monotonic()               # what the race leaves: a time, no row
+    writer._wake.set()
+    time.sleep(0.5)                                 # 25 intervals
+    assert Counted.waits < 20, f'{Counted.waits} waits: the commit thread spins'
+    writer.put(imu(1))                              # and the next row is committed as ever
+    assert wait_until(lambda: writer.stats().stored == 2, 5), writer.stats()
+    assert writer.close() == 0
+
+
+def test_close_does_not_close_the_store_under_a_commit_under_way(postgres):
+    """
+    A database that hangs a commit (a lock, a half-open link): close() returns, the commit goes on.
+
+    close() used to close the store while its thread was still inside write(): the thread's next
+    write() then opened a new connection that nothing closed. Now the thread closes it at its end.
+    """
+    import psycopg
+    active = 'SELECT count(*) FROM pg_stat_activity WHERE application_name = ' \
+        "'imu_bridge db_writer'"
+    writer = BatchWriter(open_store(parse_url(postgres.url)), interval_s=0.01)
+    locker = psycopg.connect(host='127.0.0.1', port=postgres.port, dbname='imu', user='imu')
+    try:
+        locker.execute('LOCK TABLE imu IN ACCESS EXCLUSIVE MODE')      # until the rollback
+        for i in range(10):
+            writer.put(imu(i, '/pg_close'))
+        assert wait_until(lambda: postgres.rows(
+            active + " AND wait_event_type = 'Lock'", 'postgres') == [(1,)], 10)
+        assert writer.close(timeout=0.2) == 10              # not committed in time: said
+        assert postgres.rows(active, 'postgres') == [(1,)]  # the commit keeps its connection
+    finally:
+        locker.rollback()
+        locker.close()
+    assert wait_until(lambda: not [t for t in threading.enumerate() if t.name == 'db-commit'],
+                      10)
+    assert wait_until(lambda: postgres.rows(active, 'postgres') == [(0,)], 10)
+    assert postgres.rows("SELECT count(*) FROM imu WHERE stream = '/pg_close'") == [(10,)]
 
 
 def test_postgres_restarts_lose_nothing_while_the_queue_holds(postgres):

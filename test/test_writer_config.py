@@ -117,3 +117,6 @@ def test_the_status_says_what_is_wrong_first(dropped, errors, depth, age):
         assert (level, message) == (OK, 'storing')
     if dropped:
         assert 'dropped' in message
+    level, message, _ = writer_status(stats, 'active', 40.0, 2, config,
+                                      receive_failure='RuntimeError: taken badly')
+    assert level == ERROR and 'receiving stopped (RuntimeError: taken badly)' in message
