@@ -95,7 +95,7 @@ def serial_replug(bench: Bench) -> Dict:
     times: List[float] = []
     try:
         bridge = bench.bridge('bridge-replug', **{'serial.port': link})
-        probe(bench.subscriber, lambda: send(PROBE))
+        probe(bench.subscriber, lambda: send(PROBE), 0.02)
         for round_ in range(bench.plan.recovery_rounds):
             lost = _log_count(bridge, ' lost (')
             current[0].close()                                   # unplug
@@ -128,7 +128,7 @@ def mqtt_restart(bench: Bench) -> Dict:
     figures: Dict[str, List[float]] = {'restart': [], 'outage': []}
     try:
         device.append(MqttWire(broker.port, topic, 0, 'bench-recovery-device'))
-        probe(bench.subscriber, lambda: send(PROBE))
+        probe(bench.subscriber, lambda: send(PROBE), 0.02)
         for round_, (kind, down) in enumerate(downs):
             lost = _log_count(bridge, 'lost MQTT broker')
             broker.stop()

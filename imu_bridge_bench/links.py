@@ -39,6 +39,8 @@ import subprocess
 import time
 from typing import Dict, List, Optional
 
+from imu_bridge_testing.processes import wait_until
+
 from .agents import READER
 from .procs import Agent, Bench, wait_for
 from .report import dig, percentile, row, rss_bytes, sum_of, summary
@@ -316,17 +318,32 @@ def _breakdown(before: Dict, after: Dict, seconds: float, messages: int,
 
 
 class SyscallCount:
-    """``perf stat`` counting each thread's system calls (a kernel counter: nothing traced)."""
+    """
+    ``perf stat`` counting each thread's system calls: the kernel counts, nothing is traced.
+
+    It counts in a window of its own (counting puts every system call of the machine on the
+    kernel's slower path, which the CPU figures must not carry). It prints every 100 ms, so
+    that its first line says it counts; the window starts after that line.
+    """
 
     def __init__(self, pid: int, path: Path) -> None:
         self.path = path
         self.proc = None
         if shutil.which('perf'):
             self.proc = subprocess.Popen(
-                ['perf', 'stat', '--per-thread', '-x', ',', '-e', 'raw_syscalls:sys_enter',
-                 '-o', str(path), '-p', str(pid)],
+                ['perf', 'stat', '--per-thread', '-I', '100', '-x', ',', '-e',
+                 'raw_syscalls:sys_enter', '-o', str(path), '-p', str(pid)],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            time.sleep(0.2)                 # attached before the window starts
+            if not wait_until(lambda: self.proc.poll() is not None or self._read(), 10.0, 0.02) \
+                    or self.proc.poll() is not None:
+                self.stop()                 # not allowed, no such event, or too slow: no count
+                self.proc = None
+
+    def _read(self) -> Dict[int, int]:
+        try:
+            return syscall_counts(self.path.read_text(errors='replace'))
+        except OSError:
+            return {}
 
     def stop(self) -> Optional[Dict[int, int]]:
         """Return thread id -> system calls since the start, or None where perf cannot count."""
@@ -338,17 +355,20 @@ class SyscallCount:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-        return syscall_counts(self.path.read_text(errors='replace')) or None
+        return self._read() or None
 
 
 def syscall_counts(text: str) -> Dict[int, int]:
-    """Return thread id -> count from ``perf stat --per-thread -x ,`` output."""
-    counts = {}
+    """Return thread id -> count, summed over the intervals of ``perf stat -I -x ,`` output."""
+    counts: Dict[int, int] = {}
     for line in text.splitlines():
-        name, _, rest = line.partition(',')             # "comm-tid,count,,event,..."
-        tid, count = name.rpartition('-')[2], rest.split(',', 1)[0]
-        if tid.isdigit() and count.isdigit():           # not "<not counted>", not a comment
-            counts[int(tid)] = int(count)
+        head = line.split(',raw_syscalls:sys_enter', 1)[0]        # "time,comm-tid,count,"
+        parts = head.rsplit(',', 2)
+        if len(parts) < 3:
+            continue                                                # a comment, a blank line
+        tid, count = parts[0].rpartition('-')[2], parts[1]
+        if tid.isdigit() and count.isdigit():                       # not "<not counted>"
+            counts[int(tid)] = counts.get(int(tid), 0) + int(count)
     return counts
 
 
@@ -357,12 +377,16 @@ def _threads(rig: Rig, pid: int, seconds: float, perf_out: Path) -> Dict:
     for rate in RATES:
         rig.trial(float(rate), int(rate) * 3 // 10, settle=0.3)           # warm up
         count = int(float(rate) * seconds)
-        calls = SyscallCount(pid, perf_out.with_suffix(f'.{rate}.txt'))
         before = snapshot(pid)
         trial = rig.trial(float(rate), count, settle=0.3)
         after = snapshot(pid)
-        result = _breakdown(before, after, count / float(rate) + 0.3, count, calls.stop())
-        result['lost'] = trial['lost']
+        calls = SyscallCount(pid, perf_out.with_suffix(f'.{rate}.txt'))
+        try:
+            counted = rig.trial(float(rate), count, settle=0.3) if calls.proc else None
+        finally:
+            per_thread = calls.stop()
+        result = _breakdown(before, after, count / float(rate) + 0.3, count, per_thread)
+        result['lost'] = trial['lost'] + (counted['lost'] if counted else 0)
         out[rate] = result
         per_msg = result['syscalls_per_msg']
         rig.say(f'  {rig.writer.name} at {rate}/s: ' + ', '.join(

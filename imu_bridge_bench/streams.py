@@ -25,7 +25,7 @@ import math
 import time
 from typing import Callable, Dict, List, Optional
 
-from .procs import Agent, Plan, Say, wait_for
+from .procs import Agent, BenchError, Plan, Say
 from .report import cpu_seconds, summary
 
 
@@ -50,7 +50,7 @@ class Rig:
 
     def probe(self) -> None:
         """Send probes until one arrives (DDS discovery)."""
-        probe(self.observer, lambda: self.writer.call('probe'))
+        probe(self.observer, lambda: self.writer.call('probe'), 0.25, f'from {self.writer.name} ')
 
     def trial(self, rate: float, count: int, record: bool = False, settle: float = 0.5,
               cpu: bool = False) -> Dict:
@@ -102,14 +102,18 @@ class Rig:
         return status
 
 
-def probe(observer, send: Callable[[], object]) -> None:
-    """Send a probe each 50 ms until one arrives: data flows, and DDS has matched."""
+def probe(observer, send: Callable[[], object], every: float, source: str = '') -> None:
+    """Send a probe each ``every`` seconds until one arrives: data flows, and DDS has matched."""
     seen = observer.call('status')['probes']
-
-    def arrived() -> bool:
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
         send()
-        return observer.call('status')['probes'] > seen
-    wait_for(arrived, 30.0, f'no probe reached {observer.name}', 0.05)
+        next_one = time.monotonic() + every
+        while time.monotonic() < next_one:          # the one sent, not one still in flight
+            if observer.call('status')['probes'] > seen:
+                return
+            time.sleep(0.01)
+    raise BenchError(f'no probe {source}reached {observer.name} within 30 s')
 
 
 def latencies(send_ns: List[int], base: int, report: Dict) -> Dict:

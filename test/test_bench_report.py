@@ -160,11 +160,14 @@ def test_the_minimal_writer_copies_each_row_exactly_into_postgresql(postgres):
 
 def test_perf_counts_are_read_per_thread_and_grouped_per_message():
     text = ('# started on Fri Dec 25 05:56:02 2026\n\n'
-            'imu-mqtt-2101,10240,,raw_syscalls:sys_enter,10112706,100.00,,\n'
-            'dds.ev.0-2102,2400,,raw_syscalls:sys_enter,10112706,100.00,,\n'
-            'python3-2100,<not counted>,,raw_syscalls:sys_enter,0,100.00,,\n')
-    calls = links.syscall_counts(text)
-    assert calls == {2101: 10240, 2102: 2400}
+            '     0.100159296,imu-mqtt-2101,6000,,raw_syscalls:sys_enter,100000000,100.00,,\n'
+            '     0.100159296,dds.ev.0-2102,2400,,raw_syscalls:sys_enter,100000000,100.00,,\n'
+            '     0.100159296,a,b-2104,7,,raw_syscalls:sys_enter,100000000,100.00,,\n'
+            '     0.100159296,python3-2100,<not counted>,,raw_syscalls:sys_enter,0,100.00,,\n'
+            '     0.147443472,imu-mqtt-2101,4240,,raw_syscalls:sys_enter,47000000,100.00,,\n')
+    calls = links.syscall_counts(text)          # summed over the intervals; a ',' in a name
+    assert calls == {2101: 10240, 2102: 2400, 2104: 7}
+    del calls[2104]
     before = {2100: ('main', 0, 0), 2101: ('reader', 1_000_000, 10),
               2102: ('DDS', 0, 0)}
     after = {2100: ('main', 0, 0), 2101: ('reader', 101_000_000, 1010),
@@ -178,3 +181,14 @@ def test_perf_counts_are_read_per_thread_and_grouped_per_message():
     assert out['syscalls_per_msg'] == pytest.approx({'reader': 10.24, 'executor': 0.0,
                                                      'DDS': 2.4, 'main': 0.0, 'other': 0.0})
     assert links._breakdown(before, after, 1.0, 1000, None)['syscalls_per_msg'] is None
+
+
+def test_a_perf_that_cannot_count_gives_no_count_and_no_process(tmp_path, monkeypatch):
+    """No perf, or one that writes nothing (no tracefs for this user): '-', not a crash."""
+    monkeypatch.setenv('PATH', str(tmp_path))
+    assert links.SyscallCount(1, tmp_path / 'perf.txt').stop() is None        # no perf at all
+    fake = tmp_path / 'perf'
+    fake.write_text('#!/bin/sh\nexit 1\n')                                 # perf that fails
+    fake.chmod(0o755)
+    calls = links.SyscallCount(1, tmp_path / 'perf.txt')
+    assert calls.proc is None and calls.stop() is None
