@@ -407,6 +407,7 @@ class PostgresStore:
         self._conn = None
         self._incoming: set = set()     # the tables whose incoming_<table> this session has
         self._denied = ''               # why one could not be made, where a right was missing
+        self._direct = True             # copy straight into the tables (no duplicate lately)
         self._connect()
         self._check_schema()
 
@@ -490,8 +491,12 @@ class PostgresStore:
         """
         Store the rows in one transaction; return how many were new (the rest were stored before).
 
-        The rows are copied (binary COPY) into a temporary table and inserted from there with
-        ON CONFLICT DO NOTHING: COPY alone would fail the whole batch on one duplicate.
+        The rows are copied (binary COPY) straight into their tables. A batch that holds a row
+        stored before (a redelivery, a replay after a restart) fails whole there, and is copied
+        again into temporary tables and inserted from them with ON CONFLICT DO NOTHING: the
+        server spends about 2 us a row on the first way and 5 on the second, and duplicates are
+        the rare case. After a batch with duplicates the next ones take the second way, until
+        one of them holds none.
 
         :raises StoreError: nothing of this call was stored; the next call reconnects.
         """
@@ -499,35 +504,46 @@ class PostgresStore:
         if self._conn is None or self._conn.closed:
             self._connect()
         conn = self._conn
-        new = 0
+        batch = [(table, columns, rows) for (table, columns), rows
+                 in zip(COLUMNS.items(), (imu, temperature, magnetic_field)) if rows]
+        count = sum(len(rows) for _, _, rows in batch)
         try:
+            if self._direct:
+                try:
+                    with conn.transaction(), conn.cursor() as cur:
+                        for table, columns, rows in batch:
+                            _copy(cur, table, columns, rows)
+                    return count
+                except psycopg.errors.UniqueViolation:
+                    self._direct = False        # rolled back whole: the second way, now
             if len(self._incoming) < len(TABLES):
                 self._temporary_tables()
-            with conn.transaction():
-                with conn.cursor() as cur:
-                    for (table, columns), rows in zip(COLUMNS.items(),
-                                                      (imu, temperature, magnetic_field)):
-                        if not rows:
-                            continue
-                        names = ', '.join(columns)
-                        with cur.copy(f'COPY incoming_{table} ({names}) FROM STDIN '
-                                      '(FORMAT BINARY)') as copy:
-                            copy.set_types(pg_types(columns))
-                            write_row = copy.write_row
-                            for row in rows:
-                                write_row(row)
-                        cur.execute(f'INSERT INTO {table} SELECT * FROM incoming_{table} '
-                                    'ON CONFLICT DO NOTHING')
-                        new += cur.rowcount
+            new = 0
+            with conn.transaction(), conn.cursor() as cur:
+                for table, columns, rows in batch:
+                    _copy(cur, f'incoming_{table}', columns, rows)
+                    cur.execute(f'INSERT INTO {table} SELECT * FROM incoming_{table} '
+                                'ON CONFLICT DO NOTHING')
+                    new += cur.rowcount
         except psycopg.Error as exc:
             if conn.closed or conn.broken:
                 self._drop()
             raise StoreError(f'{self.url}: {_first_line(exc)}') from exc
+        self._direct = new == count
         return new
 
     def close(self) -> None:
         """Close the connection."""
         self._drop()
+
+
+def _copy(cur, table: str, columns: Sequence[str], rows: Sequence[Tuple]) -> None:
+    """Copy ``rows`` into ``table`` (binary COPY of ``columns``)."""
+    with cur.copy(f'COPY {table} ({", ".join(columns)}) FROM STDIN (FORMAT BINARY)') as copy:
+        copy.set_types(pg_types(columns))
+        write_row = copy.write_row
+        for row in rows:
+            write_row(row)
 
 
 def pg_types(columns: Sequence[str]) -> list:

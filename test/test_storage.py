@@ -15,6 +15,7 @@
 """The storage back ends and the batch writer, on a real SQLite file and a real PostgreSQL."""
 
 import hashlib
+import itertools
 import math
 import multiprocessing
 import os
@@ -33,6 +34,8 @@ from imu_bridge.storage import (DatabaseUrl, IMU_COLUMNS, open_store, parse_url,
 import pytest
 
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
+# A name of its own for each example: one replayed (shrinking does) must not find its own rows.
+EXAMPLE = itertools.count()
 
 
 FIELD = ('/mag', 3, 'imu_link', 2.2e-05, -5e-06, -4.1e-05, 9)
@@ -131,7 +134,7 @@ def test_sqlite_stores_exact_values_once_in_wal_mode(tmp_path):
 @given(values=st.lists(st.tuples(st.integers(-2**63, 2**63 - 1), FINITE, FINITE,
                                  st.one_of(st.none(), FINITE)), min_size=1, max_size=40))
 def test_sqlite_gives_back_every_value_bit_for_bit(tmp_path, values):
-    path = tmp_path / f'h{abs(hash(str(values)))}.db'
+    path = tmp_path / f'h{next(EXAMPLE)}.db'
     store = open_store(parse_url(f'sqlite://{path}'))
     rows = {}
     for stamp, a, g, q in values:
@@ -153,7 +156,7 @@ def test_sqlite_batches_of_any_size_count_what_was_new(tmp_path, batches, limit)
 
     A batch may hold a row twice (a redelivery inside one commit interval): stored once.
     """
-    path = tmp_path / f'b{abs(hash(str((batches, limit))))}.db'
+    path = tmp_path / f'b{next(EXAMPLE)}.db'
     store = open_store(parse_url(f'sqlite://{path}'))
     if limit is not None:
         store._db.setlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER, limit)
@@ -358,6 +361,34 @@ def test_postgres_stores_exact_values_once(postgres):
         rows
     assert postgres.rows('SELECT * FROM temperature') == \
         [('/temperature', 3, 'imu_link', -40.5, 0.25, 9)]
+
+
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(batches=st.lists(st.tuples(st.integers(0, 3000), st.integers(0, 1600), st.booleans()),
+                        min_size=1, max_size=5))
+def test_postgres_batches_of_any_overlap_count_what_was_new(postgres, batches):
+    """
+    A batch copies straight into the tables, or, holding a row stored before, the second way.
+
+    Any sizes, any overlap with earlier batches, a row twice in one batch, a field row beside:
+    each row stored once, and each write counts what was new. A batch without a duplicate goes
+    straight in, the way back after one with duplicates.
+    """
+    stream = f'/pg_overlap_{next(EXAMPLE)}'
+    store = open_store(parse_url(postgres.url))
+    stored, fields = set(), set()
+    for start, n, twice in batches:
+        rows = [imu(i, stream) for i in range(start, start + n)] + [imu(start, stream)] * twice
+        field = [(stream, start, 'imu_link', 1e-05, 0.0, -4e-05, 9)] if n else []
+        new = len({r[1] for r in rows} - stored) + len({f[1] for f in field} - fields)
+        assert store.write(rows, magnetic_field=field) == new
+        assert store._direct == (new == len(rows) + len(field))
+        stored |= {r[1] for r in rows}
+        fields |= {f[1] for f in field}
+    store.close()
+    assert postgres.rows(f"SELECT * FROM imu WHERE stream = '{stream}' ORDER BY stamp_ns") == \
+        [imu(i, stream) for i in sorted(stored)]
 
 
 def test_postgres_survives_a_restart_and_authenticates_from_a_password(postgres):
