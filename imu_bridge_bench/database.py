@@ -23,6 +23,8 @@ by the same search (a one-thread writer: what the writer's commit thread buys). 
 fed by the bench's rclpy talker (a publisher like the bridge's: reliable, depth 10, prebuilt CDR
 bytes), and what it stored is read back from the database: a row counts when its sequence
 number (``ax``) is in the trial's range. The lossless rate is the same search as the links'.
+Into PostgreSQL, the server's process for the writer's connection has its CPU at 10,000 rows/s
+measured too, beside the minimal writer's: on a robot's computer it is part of the cost.
 """
 
 import re
@@ -104,6 +106,24 @@ def _fed(bench: Bench, name: str, target, rows, table: str = 'imu') -> tuple:
                        cpu_pid=target.pid)
 
 
+def _server_cpu(bench: Bench, rig: Rig, rows) -> Optional[float]:
+    """
+    Return the CPU per 1,000 rows/s, at 10,000/s, of the PostgreSQL process serving ``rig``.
+
+    That is the one client connection to the database besides the query asking (the observer's
+    queries come one at a time, from this thread); None when there is not exactly one.
+    """
+    pids = rows("SELECT pid FROM pg_stat_activity WHERE backend_type = 'client backend' "
+                'AND datname = current_database() AND pid <> pg_backend_pid()')
+    if len(pids) != 1:
+        return None
+    own, rig.cpu_pid = rig.cpu_pid, pids[0][0]
+    try:
+        return _at_10k(bench, rig)['cpu_per_1000']
+    finally:
+        rig.cpu_pid = own
+
+
 def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
     """Search the lossless rate; then, with a writer of its own, CPU and row wait at 10,000/s."""
     out: Dict = {}
@@ -116,6 +136,8 @@ def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
     writer = _writer(bench, f'writer-{name}-steady', url)
     talker, rig = _fed(bench, f'{name}-steady', writer, rows)
     steady = _at_10k(bench, rig)
+    if name == 'postgresql':
+        out['server_cpu_per_1000'] = _server_cpu(bench, rig, rows)
     out.update(cpu_per_1000=steady['cpu_per_1000'], lost_at_10k=steady['lost'],
                row_wait_p99_s=_row_wait_p99(bench, writer))
     writer.close()
@@ -139,6 +161,8 @@ def _measure_minimal(bench: Bench, name: str, path: str, rows, table: str) -> Di
     talker, rig = _fed(bench, f'{name}-floor', floor, rows, table)
     try:
         out = _at_10k(bench, rig)
+        if name == 'postgresql':
+            out['server_cpu_per_1000'] = _server_cpu(bench, rig, rows)
         out['ladder'] = ladder(rig, bench.plan, start=5000.0)
     finally:
         error = floor.call('status')['failed']   # a failed insert would pass for a loss
@@ -262,6 +286,10 @@ def _rows(out: Dict):
                      get(part, 'cpu_per_1000'), dig(out, 'minimal', part, 'cpu_per_1000'),
                      'minimal writer: take, unpack, one batched insert per 0.25 s; one thread',
                      scale=100.0)]
+    rows.append(row("writer -> PostgreSQL, the server process's CPU per 1,000 rows/s (at "
+                    '10,000/s)', '% of a core', get('postgresql', 'server_cpu_per_1000'),
+                    dig(out, 'minimal', 'postgresql', 'server_cpu_per_1000'),
+                    "the minimal writer's: one binary COPY a batch", scale=100.0))
     rows += [row(f'writer, fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz, rows lost', 'rows',
                  get('fleet', 'lost'), exactly=0),
              row(f'writer, fleet {FLEET_DEVICES} x {FLEET_HZ:g} Hz, CPU per 1,000 rows/s',
