@@ -407,7 +407,8 @@ class PostgresStore:
         self._conn = None
         self._incoming: set = set()     # the tables whose incoming_<table> this session has
         self._denied = ''               # why one could not be made, where a right was missing
-        self._direct = True             # copy straight into the tables (no duplicate lately)
+        self._second_way = 0            # commits to come that take the second way (write())
+        self._after_duplicate = 1       # how many, after the next duplicate a straight copy meets
         self._connect()
         self._check_schema()
 
@@ -495,8 +496,10 @@ class PostgresStore:
         stored before (a redelivery, a replay after a restart) fails whole there, and is copied
         again into temporary tables and inserted from them with ON CONFLICT DO NOTHING: the
         server spends about 2 us a row on the first way and 5 on the second, and duplicates are
-        the rare case. After a batch with duplicates the next ones take the second way, until
-        one of them holds none.
+        the rare case. A copy that fails costs more than the second way (it was sent whole and
+        its rows left dead in the table): after one, the next commits take the second way, one,
+        then twice as many after each straight copy that fails again, up to 64 (16 s at the
+        default interval), and one again after a straight copy succeeds.
 
         :raises StoreError: nothing of this call was stored; the next call reconnects.
         """
@@ -508,14 +511,18 @@ class PostgresStore:
                  in zip(COLUMNS.items(), (imu, temperature, magnetic_field)) if rows]
         count = sum(len(rows) for _, _, rows in batch)
         try:
-            if self._direct:
+            if self._second_way:
+                self._second_way -= 1
+            else:
                 try:
                     with conn.transaction(), conn.cursor() as cur:
                         for table, columns, rows in batch:
                             _copy(cur, table, columns, rows)
+                    self._after_duplicate = 1
                     return count
-                except psycopg.errors.UniqueViolation:
-                    self._direct = False        # rolled back whole: the second way, now
+                except psycopg.errors.UniqueViolation:  # rolled back whole: the second way
+                    self._second_way = self._after_duplicate
+                    self._after_duplicate = min(2 * self._after_duplicate, 64)
             if len(self._incoming) < len(TABLES):
                 self._temporary_tables()
             new = 0
@@ -529,7 +536,6 @@ class PostgresStore:
             if conn.closed or conn.broken:
                 self._drop()
             raise StoreError(f'{self.url}: {_first_line(exc)}') from exc
-        self._direct = new == count
         return new
 
     def close(self) -> None:

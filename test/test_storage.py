@@ -366,24 +366,32 @@ def test_postgres_stores_exact_values_once(postgres):
 @settings(max_examples=25, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(batches=st.lists(st.tuples(st.integers(0, 3000), st.integers(0, 1600), st.booleans()),
-                        min_size=1, max_size=5))
+                        min_size=1, max_size=8))
 def test_postgres_batches_of_any_overlap_count_what_was_new(postgres, batches):
     """
     A batch copies straight into the tables, or, holding a row stored before, the second way.
 
     Any sizes, any overlap with earlier batches, a row twice in one batch, a field row beside:
-    each row stored once, and each write counts what was new. A batch without a duplicate goes
-    straight in, the way back after one with duplicates.
+    each row stored once, and each write counts what was new. After a straight copy that met a
+    duplicate, the next commits take the second way: 1, then twice as many after each straight
+    copy that fails again, and 1 again after one that succeeds.
     """
     stream = f'/pg_overlap_{next(EXAMPLE)}'
     store = open_store(parse_url(postgres.url))
     stored, fields = set(), set()
+    second_way, after = 0, 1        # the rule, as the docstring says it
     for start, n, twice in batches:
         rows = [imu(i, stream) for i in range(start, start + n)] + [imu(start, stream)] * twice
         field = [(stream, start, 'imu_link', 1e-05, 0.0, -4e-05, 9)] if n else []
         new = len({r[1] for r in rows} - stored) + len({f[1] for f in field} - fields)
         assert store.write(rows, magnetic_field=field) == new
-        assert store._direct == (new == len(rows) + len(field))
+        if second_way:
+            second_way -= 1
+        elif new < len(rows) + len(field):
+            second_way, after = after, min(2 * after, 64)
+        else:
+            after = 1
+        assert (store._second_way, store._after_duplicate) == (second_way, after)
         stored |= {r[1] for r in rows}
         fields |= {f[1] for f in field}
     store.close()
