@@ -96,7 +96,22 @@ def _at_10k(bench: Bench, rig: Rig) -> Dict:
     """Stream 10,000 rows/s for two windows; return its loss and CPU per 1,000 rows/s."""
     rate = 10_000.0
     trial = rig.trial(rate, int(rate * bench.plan.window_seconds * 2), cpu=True, settle=0.5)
-    return {'lost': trial['lost'], 'cpu_per_1000': trial.get('cpu_share', 0.0) / (rate / 1000.0)}
+    out = {'lost': trial['lost'], 'cpu_per_1000': trial.get('cpu_share', 0.0) / (rate / 1000.0)}
+    if 'server_cpu_share' in trial:
+        out['server_cpu_per_1000'] = trial['server_cpu_share'] / (rate / 1000.0)
+    return out
+
+
+def _serve(rig: Rig, rows) -> None:
+    """
+    Read the CPU of the PostgreSQL process serving ``rig``'s writer beside the writer's own.
+
+    That is the one client connection to the database besides the query asking (the observer's
+    queries come one at a time, from this thread); none is read when there is not exactly one.
+    """
+    pids = rows("SELECT pid FROM pg_stat_activity WHERE backend_type = 'client backend' "
+                'AND datname = current_database() AND pid <> pg_backend_pid()')
+    rig.server_pid = pids[0][0] if len(pids) == 1 else None
 
 
 def _fed(bench: Bench, name: str, target, rows, table: str = 'imu') -> tuple:
@@ -104,24 +119,6 @@ def _fed(bench: Bench, name: str, target, rows, table: str = 'imu') -> tuple:
     talker = Agent(bench.procs, 'ros-raw-talker', name=f'talker-{name}')
     return talker, Rig(talker, DatabaseObserver(name, rows, table), bench.say,
                        cpu_pid=target.pid)
-
-
-def _server_cpu(bench: Bench, rig: Rig, rows) -> Optional[float]:
-    """
-    Return the CPU per 1,000 rows/s, at 10,000/s, of the PostgreSQL process serving ``rig``.
-
-    That is the one client connection to the database besides the query asking (the observer's
-    queries come one at a time, from this thread); None when there is not exactly one.
-    """
-    pids = rows("SELECT pid FROM pg_stat_activity WHERE backend_type = 'client backend' "
-                'AND datname = current_database() AND pid <> pg_backend_pid()')
-    if len(pids) != 1:
-        return None
-    own, rig.cpu_pid = rig.cpu_pid, pids[0][0]
-    try:
-        return _at_10k(bench, rig)['cpu_per_1000']
-    finally:
-        rig.cpu_pid = own
 
 
 def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
@@ -135,10 +132,11 @@ def _measure_writer(bench: Bench, name: str, url: str, rows) -> Dict:
     # A writer of its own: the row wait its log says at deactivate is of this stream alone.
     writer = _writer(bench, f'writer-{name}-steady', url)
     talker, rig = _fed(bench, f'{name}-steady', writer, rows)
-    steady = _at_10k(bench, rig)
     if name == 'postgresql':
-        out['server_cpu_per_1000'] = _server_cpu(bench, rig, rows)
+        _serve(rig, rows)
+    steady = _at_10k(bench, rig)
     out.update(cpu_per_1000=steady['cpu_per_1000'], lost_at_10k=steady['lost'],
+               server_cpu_per_1000=steady.get('server_cpu_per_1000'),
                row_wait_p99_s=_row_wait_p99(bench, writer))
     writer.close()
     talker.close()
@@ -160,9 +158,9 @@ def _measure_minimal(bench: Bench, name: str, path: str, rows, table: str) -> Di
                   name=f'floor-{name}')
     talker, rig = _fed(bench, f'{name}-floor', floor, rows, table)
     try:
-        out = _at_10k(bench, rig)
         if name == 'postgresql':
-            out['server_cpu_per_1000'] = _server_cpu(bench, rig, rows)
+            _serve(rig, rows)
+        out = _at_10k(bench, rig)
         out['ladder'] = ladder(rig, bench.plan, start=5000.0)
     finally:
         error = floor.call('status')['failed']   # a failed insert would pass for a loss

@@ -18,7 +18,8 @@ Streams through a path: device writer -> (bridge, relay or nothing) -> observer.
 A :class:`Rig` pairs a writer agent with an observer agent. A trial arms the observer for one
 range of sequence numbers, lets the writer send it at a rate, waits for the tail to drain and
 reports what arrived; with ``record`` every message's send and receive time is kept, and with
-``cpu_pid`` the CPU a process used over the stream is read from /proc.
+``cpu_pid`` the CPU a process used over the stream is read from /proc (and that of
+``server_pid``, a server's process that serves it, beside).
 """
 
 import math
@@ -39,6 +40,7 @@ class Rig:
         self.relay = relay
         self.say = say
         self.cpu_pid = cpu_pid
+        self.server_pid: Optional[int] = None
         self._base = 1
         if probe:
             self.probe()
@@ -63,13 +65,13 @@ class Rig:
         base = self.next_base(count)
         self.observer.call('arm', base=base, count=count, record=record)
         relayed = self.relay.call('status')['received'] if self.relay else 0
-        cpu0 = cpu_seconds(self.cpu_pid) if cpu else 0.0
+        cpu0 = self._cpu() if cpu else (0.0, None)
         wall0 = time.monotonic()
         self.writer.call('stream', base=base, count=count, rate=rate, record=record)
         expected = count / rate if rate > 0 else 0.0
         sent = self.writer.call('wait', timeout=max(120.0, 4 * expected))
         wall1 = time.monotonic()
-        cpu1 = cpu_seconds(self.cpu_pid) if cpu else 0.0
+        cpu1 = self._cpu() if cpu else (0.0, None)
         status = self.drain(count, settle)
         out = {'offered': rate, 'count': count, 'sent': sent['sent'],
                'achieved': sent['achieved'], 'received': status['count'],
@@ -82,10 +84,22 @@ class Rig:
         if status['count'] > 1 and status['last_ns'] > sent['t0_ns']:
             out['delivered_rate'] = status['count'] / ((status['last_ns'] - sent['t0_ns']) / 1e9)
         if cpu:
-            out['cpu_share'] = (cpu1 - cpu0) / (wall1 - wall0)
+            out['cpu_share'] = (cpu1[0] - cpu0[0]) / (wall1 - wall0)
+            if cpu0[1] is not None and cpu1[1] is not None:
+                out['server_cpu_share'] = (cpu1[1] - cpu0[1]) / (wall1 - wall0)
         if record:
             out.update(latencies(sent['send_ns'], base, self.observer.call('report')))
         return out
+
+    def _cpu(self) -> tuple:
+        """Return the CPU seconds of ``cpu_pid``, and of ``server_pid`` (None: none, or gone)."""
+        server = None
+        if self.server_pid is not None:
+            try:
+                server = cpu_seconds(self.server_pid)
+            except OSError:     # the server's process ended (a reconnect): no figure
+                pass
+        return cpu_seconds(self.cpu_pid), server
 
     def drain(self, count: int, settle: float, longest: float = 15.0) -> Dict:
         """Wait until ``count`` arrived, or nothing more arrived for ``settle`` seconds."""
