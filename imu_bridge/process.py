@@ -15,6 +15,10 @@
 """
 Run one node as a process: until SIGINT or SIGTERM, then release everything and exit 0.
 
+If a callback raises, the executor's thread ends: the exception is logged at ERROR, everything is
+released as after a signal, and the status is :data:`EXIT_CALLBACK_FAILED` (1), so that a
+supervisor that restarts on failure (systemd ``Restart=on-failure``) restarts the process.
+
 rclpy's own signal handlers are off: SIGTERM has been seen to leave a process stuck in
 ``rcl_wait``. Instead both signals are blocked in every thread (DDS's included, which inherit the
 mask) and the main thread takes them with ``sigtimedwait``, while the executor spins on a thread
@@ -22,9 +26,11 @@ of its own; a signal then stops the spin, and the node is destroyed (its device 
 before exit.
 """
 
+import os
 import signal
 import threading
-from typing import Callable, Optional
+import traceback
+from typing import Callable, List, Optional
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -32,6 +38,8 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from .threads import name_this_thread
+
+EXIT_CALLBACK_FAILED = 1
 
 
 def run_node(make_node: Callable[[], Node], args=None,
@@ -41,7 +49,8 @@ def run_node(make_node: Callable[[], Node], args=None,
     Create the node, run ``start`` on it (e.g. autostart's transitions), spin until a signal.
 
     :param stopping: the line logged when a signal came, before the node is destroyed.
-    :return: the process's exit status, 0 after a signal.
+    :return: the process's exit status: 0 after a signal, :data:`EXIT_CALLBACK_FAILED` when a
+        callback raised (the executor then stopped).
     """
     signals = {signal.SIGINT, signal.SIGTERM}
     signal.pthread_sigmask(signal.SIG_BLOCK, signals)
@@ -59,6 +68,7 @@ def run_node(make_node: Callable[[], Node], args=None,
         start(node)
     stop = threading.Event()
     wakeup = node.create_guard_condition(lambda: None)   # ends a spin_once at once
+    failure: List[Exception] = []
 
     def spin() -> None:
         name_this_thread('imu-executor')
@@ -67,6 +77,8 @@ def run_node(make_node: Callable[[], Node], args=None,
                 executor.spin_once(timeout_sec=1.0)
         except ExternalShutdownException:
             pass
+        except Exception as error:    # noqa: B902 -- kept for the log line and the status
+            failure.append(error)
 
     spinner = threading.Thread(target=spin, name='imu-executor')
     spinner.start()
@@ -78,8 +90,19 @@ def run_node(make_node: Callable[[], Node], args=None,
     stop.set()
     wakeup.trigger()
     spinner.join()
-    node.get_logger().info(stopping)
+    if failure:
+        node.get_logger().error(f'{stopping}, exit status {EXIT_CALLBACK_FAILED}: '
+                                f'{_described(failure[0])}')
+    else:
+        node.get_logger().info(stopping)
     node.destroy_node()
     executor.shutdown()
     rclpy.try_shutdown()
-    return 0
+    return EXIT_CALLBACK_FAILED if failure else 0
+
+
+def _described(error: Exception) -> str:
+    """Return one line that names ``error`` and where it was raised."""
+    frames = traceback.extract_tb(error.__traceback__)
+    where = f' at {os.path.basename(frames[-1].filename)}:{frames[-1].lineno}' if frames else ''
+    return f'a callback raised {type(error).__name__}: {error}{where}'

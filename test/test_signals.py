@@ -25,6 +25,8 @@ import pty
 import random
 import select
 import signal
+import subprocess
+import sys
 import threading
 import time
 import tty
@@ -255,3 +257,45 @@ def test_sigterm_many_starts_serial(ros, processes, tmp_path, capfd):
 @pytest.mark.slow
 def test_sigterm_many_starts_mqtt(ros, processes, broker, capfd):
     many_sigterms(ros, processes, capfd, 'mqtt', MQTT_SIGTERM_STARTS, broker=broker)
+
+
+CRASHING_NODE = """
+import sys
+from rclpy.node import Node
+from imu_bridge.process import run_node
+
+
+class Crashing(Node):
+    def __init__(self):
+        super().__init__('crashing')
+        self.create_timer(0.05, self.tick)
+
+    def tick(self):
+        raise RuntimeError('tick went wrong')
+
+    def destroy_node(self):
+        print('destroyed', flush=True)
+        super().destroy_node()
+
+
+sys.exit(run_node(Crashing))
+"""
+
+
+def test_callback_that_raises_ends_the_process_with_a_failure_status():
+    """
+    A callback that raises ends the executor: the process says so and exits non-zero.
+
+    systemd's ``Restart=on-failure`` restarts only a process that failed: a crashed executor
+    that exited 0 would leave a dead bridge or writer down for good.
+    """
+    proc = subprocess.run([sys.executable, '-c', CRASHING_NODE], capture_output=True, text=True,
+                          timeout=EXIT_TIMEOUT_S, env=dict(os.environ, PYTHONUNBUFFERED='1'))
+    output = proc.stdout + proc.stderr
+    assert proc.returncode == 1, output
+    errors = [line for line in output.splitlines() if '[ERROR]' in line]
+    assert len(errors) == 1, output
+    assert 'RuntimeError: tick went wrong' in errors[0], output
+    assert 'exit status 1' in errors[0], output
+    assert '[INFO]' not in output, output            # not the normal stopping line
+    assert 'destroyed' in proc.stdout, output        # released as after a signal
