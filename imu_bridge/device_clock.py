@@ -717,7 +717,8 @@ class Stamper:
 
     Counters, read by diagnostics from another thread: ``no_time`` (dropped in ``'device'`` mode
     for lack of a device time), ``backwards`` (dropped as out of order), ``resyncs``, ``samples``
-    (stamped), ``late_stamps`` (stamped a few ns after their receive time to stay increasing)
+    (stamped), ``last_stamped_ns`` (receive time of the last message with a sample stamped: 0
+    before one), ``late_stamps`` (stamped a few ns after their receive time to stay increasing)
     and ``late_arrivals`` (stamped before the last stamp: they came after later samples).
     """
 
@@ -731,6 +732,7 @@ class Stamper:
         self.no_time = 0
         self.late_arrivals = 0
         self.samples = 0
+        self.last_stamped_ns = 0        # receive time of the last message with a stamped sample
         self.late_stamps = 0
         self._own_resyncs = 0
         self._own_reason = ''
@@ -830,7 +832,10 @@ class Stamper:
             append(m)
             if device_time:
                 record((receive_ns, receive_ns - m))
-        self.samples += n - out.count(None)
+        stamped = n - out.count(None)
+        if stamped:
+            self.samples += stamped
+            self.last_stamped_ns = receive_ns       # diagnostics: when samples were last usable
         self._last = last
         return out
 

@@ -15,15 +15,17 @@
 """
 The bridge's health as one ``diagnostic_msgs/DiagnosticStatus``, from plain numbers.
 
-Levels: ERROR while the device or broker is lost; WARN while active when no message came for
-longer than the stale timeout or the rate is below the expected rate's tolerance, or when
+Levels: ERROR while the device or broker is lost; WARN while active when nothing was published
+for longer than the stale timeout (messages that come but give no sample, such as parse errors,
+do not count, and the message says that they come) or the rate is below the expected rate's
+tolerance, or when
 activate has waited for a subscriber (``qos.wait_for_subscriber``) longer than the stale
 timeout, and in any state for ``Health.warning`` (an uncalibrated gyro that should be); OK
 otherwise.
 """
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
@@ -57,6 +59,57 @@ class RateMeter:
         return self.rate_hz
 
 
+class Freshness:
+    """
+    How long ago an event was, on the monotonic clock, from its wall-clock (receive) stamp.
+
+    The stamp is turned into monotonic time once, at the first reading that sees it, and never
+    put earlier than the reading before: a host clock step then moves no age.
+    """
+
+    def __init__(self) -> None:
+        self._stamp_ns = 0
+        self._at = 0.0
+        self._read = float('-inf')
+
+    def age(self, now: float, wall_now_ns: int, stamp_ns: int) -> float:
+        """
+        Return the seconds since ``stamp_ns``; inf while it is 0 (never).
+
+        :param now: monotonic seconds now.
+        :param wall_now_ns: ``time.time_ns()`` now, the clock of ``stamp_ns``.
+        """
+        if stamp_ns != self._stamp_ns:
+            ago = min(max((wall_now_ns - stamp_ns) * 1e-9, 0.0), now - self._read)
+            self._stamp_ns, self._at = stamp_ns, now - ago
+        self._read = now
+        return now - self._at if stamp_ns else float('inf')
+
+
+class Staleness:
+    """The ages of the last published sample and the last message, and messages unused since."""
+
+    def __init__(self) -> None:
+        self._published, self._received = Freshness(), Freshness()
+        self._received_then = 0
+        self._published_ns = 0
+
+    def tick(self, now: float, wall_now_ns: int, published_ns: int, received_ns: int,
+             received: int) -> Tuple[float, float, int]:
+        """
+        Return ``(published age s, received age s, messages received since that publish)``.
+
+        :param published_ns: receive time of the last message with a sample published (0: none).
+        :param received_ns: receive time of the last message, whatever became of it (0: none).
+        :param received: messages received so far.
+        """
+        if published_ns != self._published_ns:
+            self._published_ns, self._received_then = published_ns, received
+        return (self._published.age(now, wall_now_ns, published_ns),
+                self._received.age(now, wall_now_ns, received_ns),
+                received - self._received_then)
+
+
 @dataclass
 class Health:
     """What the node knows at one moment."""
@@ -72,11 +125,13 @@ class Health:
     bytes_discarded: int
     reconnects: int
     rate_hz: float
-    age_s: float                     # since the last message; inf when none yet
+    age_s: float                     # since the last sample published; inf when none yet
     parse_errors: Dict[str, int] = field(default_factory=dict)
     extra: Dict[str, str] = field(default_factory=dict)     # further keys (the sample time)
     warning: str = ''                # a WARN of its own (the gyro bias), when nothing is worse
     waiting_s: Optional[float] = None   # how long activate has waited for a subscriber
+    received_age_s: float = float('inf')   # since the last message, usable or not
+    unused: int = 0                  # messages received since the last sample published
 
 
 def evaluate(health: Health, stale_timeout: float, expected_rate: float,
@@ -94,6 +149,9 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
     if health.age_s > stale_timeout:
         age = 'no message yet' if health.age_s == float('inf') \
             else f'no message for {health.age_s:.1f} s'
+        if health.unused and health.received_age_s <= stale_timeout:
+            age = f'{health.unused} messages, none usable ({_unusable(health)}); ' + \
+                age.replace('message', 'sample published')
         return WARN, f'{age} (stale_timeout {stale_timeout:g} s)'
     if expected_rate > 0 and health.rate_hz < expected_rate * (1.0 - tolerance):
         return WARN, f'rate {health.rate_hz:.1f} Hz below the expected {expected_rate:g} Hz'
@@ -102,17 +160,33 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
     return OK, f'publishing at {health.rate_hz:.1f} Hz'
 
 
-def bridge_health(link: LinkHealth, state: str, published: int, rate_hz: float, now_ns: int,
-                  extra: Dict[str, str], warning: str = '',
+def _unusable(health: Health) -> str:
+    """Say what made messages unusable, from the counts so far, the largest first."""
+    counts = {f'parse errors {kind}': n for kind, n in health.parse_errors.items() if n}
+    for key in ('samples without time', 'time went backwards'):
+        if health.extra.get(key, '0') not in ('0', ''):
+            counts[key] = health.extra[key]
+    if not counts:
+        return 'nothing counted as refused: see the log'
+    return ', '.join(f'{key}: {n}' for key, n in
+                     sorted(counts.items(), key=lambda kv: -int(kv[1]))) + ' so far'
+
+
+def bridge_health(link: LinkHealth, state: str, published: int, rate_hz: float,
+                  ages: Tuple[float, float, int], extra: Dict[str, str], warning: str = '',
                   waiting_s: Optional[float] = None) -> Health:
-    """Return the bridge's :class:`Health` from its interface's snapshot and the node's state."""
+    """
+    Return the bridge's :class:`Health` from its interface's snapshot and the node's state.
+
+    :param ages: what :meth:`Staleness.tick` returned.
+    """
+    age_s, received_age_s, unused = ages
     return Health(
         transport=link.transport, address=link.address, state=state, connected=link.connected,
         link_detail=link.detail, received=link.received, published=published,
         dropped=link.dropped, bytes_discarded=link.bytes_discarded, reconnects=link.reconnects,
-        rate_hz=rate_hz,
-        age_s=(now_ns - link.last_stamp_ns) / 1e9 if link.last_stamp_ns else float('inf'),
-        parse_errors=link.parse_errors, extra=extra, warning=warning, waiting_s=waiting_s)
+        rate_hz=rate_hz, age_s=age_s, parse_errors=link.parse_errors, extra=extra,
+        warning=warning, waiting_s=waiting_s, received_age_s=received_age_s, unused=unused)
 
 
 def status(health: Health, name: str, hardware_id: str,
@@ -132,14 +206,18 @@ def status(health: Health, name: str, hardware_id: str,
         'bytes discarded': str(health.bytes_discarded),
         'reconnects': str(health.reconnects),
         'rate (Hz)': f'{health.rate_hz:.2f}',
-        'last message age (s)': 'never' if health.age_s == float('inf')
-        else f'{health.age_s:.3f}',
+        'last message age (s)': _age(health.age_s),
+        'last received age (s)': _age(health.received_age_s),
     }
     values.update(health.extra)
     for kind, count in sorted(health.parse_errors.items()):
         values[f'parse errors: {kind}'] = str(count)
     return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,
                             values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+
+def _age(age_s: float) -> str:
+    return 'never' if age_s == float('inf') else f'{age_s:.3f}'
 
 
 def bridge_statuses(health: Health, node_name: str, settings: DiagnosticsSettings, fleet,

@@ -21,7 +21,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Header
 
 from .config import DiagnosticsSettings
-from .diagnostics import bridge_health, bridge_statuses, Health, RateMeter
+from .diagnostics import bridge_health, bridge_statuses, Health, RateMeter, Staleness
 from .subscriber_wait import SubscriberWait
 
 
@@ -49,6 +49,7 @@ class DiagnosticsManager:
         self._hw, self._stream, self._fleet, self._bias = hw, stream, fleet, gyro_bias
         self._published, self._state, self._waiting = published, state, waiting
         self.rate = RateMeter()
+        self._staleness = Staleness()
         self._pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._timer = node.create_timer(1.0, self.publish)
 
@@ -72,7 +73,11 @@ class DiagnosticsManager:
         waiting_s = waiting.waiting_s() if waiting is not None else None
         state = self._state() if waiting_s is None else \
             f'{self._state()} (waiting for a subscriber: qos.wait_for_subscriber)'
-        return bridge_health(link, state, self._published(), self.rate.rate_hz, now, extra,
+        published_ns = stream.stamper.last_stamped_ns if stream is not None else \
+            self._fleet.last_published_ns if self._fleet is not None else 0
+        ages = self._staleness.tick(time.monotonic(), now, published_ns, link.last_stamp_ns,
+                                    link.received)
+        return bridge_health(link, state, self._published(), self.rate.rate_hz, ages, extra,
                              warning, waiting_s)
 
     def publish(self) -> None:

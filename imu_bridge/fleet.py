@@ -117,6 +117,7 @@ class Fleet:
         self._by_name: Dict[str, Device] = {}
         self._named_refusals: Set[str] = set()
         self._published_before = 0          # by devices since forgotten
+        self._last_published_before = 0     # ... and the last receive time they published
         self._active_since_ns = 0           # silence while inactive is ours, not a device's
 
     # -- the transport thread -----------------------------------------------------------------
@@ -218,6 +219,8 @@ class Fleet:
         del self._by_id[device.device_id]
         del self._by_name[device.name]
         self._published_before += device.stream.published
+        self._last_published_before = max(self._last_published_before,
+                                          device.stream.stamper.last_stamped_ns)
         for pub in device.stream.publishers:
             self._node.destroy_lifecycle_publisher(pub)
         self._node.destroy_subscription(device.command_sub)
@@ -242,6 +245,13 @@ class Fleet:
         with self._lock:
             return self._published_before + sum(d.stream.published
                                                 for d in self._by_id.values())
+
+    @property
+    def last_published_ns(self) -> int:
+        """Return the receive time of the last message any device published a sample of."""
+        with self._lock:
+            return max([self._last_published_before] +
+                       [d.stream.stamper.last_stamped_ns for d in self._by_id.values()])
 
     def summary(self) -> Dict[str, str]:
         """Return the bridge-wide diagnostics key-values of the fleet."""
@@ -268,7 +278,8 @@ class Fleet:
                 received=device.received,
                 published=stream.published, dropped=sum(errors.values()),
                 bytes_discarded=0, reconnects=base.reconnects, rate_hz=device.rate.rate_hz,
-                age_s=(now_ns - device.last_ns) / 1e9,
+                age_s=(now_ns - stream.stamper.last_stamped_ns) / 1e9
+                if stream.stamper.last_stamped_ns else float('inf'),
                 parse_errors={k: v for k, v in errors.items() if k != 'oversize'}, extra=extra,
                 warning=stream.warning)
             out.append(status(health, f'{node_name}: {device.name}',

@@ -228,8 +228,9 @@ PARAMETERS: List[Spec] = [
          '(a line on serial, a message on mqtt.command_topic).'),
     Spec('diagnostics.hardware_id', '', 'hardware_id in /diagnostics; empty: the transport and '
          'device or broker address.'),
-    Spec('diagnostics.stale_timeout_s', 1.0, 'WARN on /diagnostics when no message came for '
-         'this long while active, in seconds.', float_range=(0.01, 3600.0)),
+    Spec('diagnostics.stale_timeout_s', 1.0, 'WARN on /diagnostics when no sample was '
+         'published for this long while active (messages that give none do not count), in '
+         'seconds.', float_range=(0.01, 3600.0)),
     Spec('diagnostics.expected_rate_hz', 0.0, 'Rate the device should send at; 0 disables the '
          'rate check.', float_range=(0.0, 100000.0)),
     Spec('diagnostics.rate_tolerance', 0.2, 'WARN when the measured rate is below '

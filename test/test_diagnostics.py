@@ -19,7 +19,8 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from harness import probe_until_received, reading_line, stamp_ns, wait_until
-from imu_bridge.diagnostics import evaluate, Health, RateMeter
+from imu_bridge.device_clock import DeviceClock, Stamper
+from imu_bridge.diagnostics import evaluate, Freshness, Health, RateMeter, Staleness
 from imu_bridge.simulator import PtyDevice
 import pytest
 from sensor_msgs.msg import Imu
@@ -34,8 +35,8 @@ KEYS = {'transport', 'device', 'lifecycle state', 'connected', 'link', 'messages
 class Writer:
     """The device sending at a rate on its own thread, until stopped."""
 
-    def __init__(self, device, rate):
-        self.device, self.period = device, 1.0 / rate
+    def __init__(self, device, rate, line=reading_line):
+        self.device, self.period, self.line = device, 1.0 / rate, line
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -45,7 +46,7 @@ class Writer:
         next_at = time.monotonic()
         while not self._stop.is_set():
             try:
-                self.device.write(reading_line(i) + b'\n', timeout=1)
+                self.device.write(self.line(i) + b'\n', timeout=1)
             except (OSError, TimeoutError):
                 return
             i += 1
@@ -83,9 +84,9 @@ def wait_level(diag, level, timeout=6.0):
     return wait_status(diag, lambda status: status.level == level, timeout, f'at level {level}')
 
 
-def status_while_sending(diag, device, rate, predicate, what, timeout=8.0):
+def status_while_sending(diag, device, rate, predicate, what, timeout=8.0, line=reading_line):
     """Return the first status for which ``predicate`` holds while ``device`` sends at ``rate``."""
-    writer = Writer(device, rate)
+    writer = Writer(device, rate, line)
     try:
         return wait_status(diag, predicate, timeout, what)
     finally:
@@ -258,3 +259,62 @@ def test_the_rate_meter_measures_windows_of_half_a_second_or_more():
     assert meter.tick(11.0, 100) == 100.0
     assert meter.tick(11.1, 500) == 100.0           # the window restarted at 11.0
     assert meter.tick(12.0, 300, running=False) == 0.0
+
+
+def test_messages_that_give_no_sample_are_stale_and_said_so(ros, device, make_bridge, diag):
+    """A board at the wrong baud rate sends lines the parser refuses: nothing is published."""
+    make_bridge(serial__port=device.link, diagnostics__stale_timeout_s=0.5)
+    sub = ros.subscribe(Imu, 'imu_data')
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    assert probe_until_received(lambda: device.write(reading_line(-1) + b'\n'), sub)
+    status = status_while_sending(diag, device, 50,
+                                  lambda status: 'none usable' in status.message,
+                                  'saying messages come but none is usable',
+                                  line=lambda i: b'{"garbled": %d' % i + b'}}')
+    assert status.level == DiagnosticStatus.WARN, status.message
+    assert 'parse errors' in status.message, status.message
+    values = values_of(status)
+    assert float(values['last received age (s)']) <= 0.5, values
+    assert float(values['last message age (s)']) > 0.5, values
+
+
+def health_at(ages, **fields) -> Health:
+    age_s, received_age_s, unused = ages
+    return Health('serial', '/dev/ttyUSB0', 'active', True, 'open', 0, 0, 0, 0, 0, 100.0,
+                  age_s, received_age_s=received_age_s, unused=unused, **fields)
+
+
+def test_staleness_counts_published_samples_not_messages():
+    """Device time required, messages without ``t``: they arrive, none is stamped: WARN, why."""
+    stamper = Stamper('device', DeviceClock())
+    staleness = Staleness()
+    wall, mono = 1_700_000_000 * 10**9, 50.0
+    assert stamper.stamps([1.0], wall) == [wall]         # one good sample, then only untimed
+    received = 1
+    staleness.tick(mono, wall, stamper.last_stamped_ns, wall, received)
+    for second in range(1, 4):
+        for i in range(1, 101):
+            at = wall + (second - 1) * 10**9 + i * 10**7
+            assert stamper.stamps([None], at) == [None]
+            received += 1
+        ages = staleness.tick(mono + second, at, stamper.last_stamped_ns, at, received)
+    assert ages == (pytest.approx(3.0), pytest.approx(0.0), 300)
+    level, message = evaluate(health_at(ages, extra={'samples without time': '300'}),
+                              1.0, 0.0, 0.2)
+    assert level == DiagnosticStatus.WARN
+    assert message == ('300 messages, none usable (samples without time: 300 so far); '
+                       'no sample published for 3.0 s (stale_timeout 1 s)'), message
+    # Nothing comes at all: the usual words.
+    assert evaluate(health_at((4.0, 4.0, 0)), 1.0, 0.0, 0.2) == \
+        (DiagnosticStatus.WARN, 'no message for 4.0 s (stale_timeout 1 s)')
+
+
+def test_freshness_is_monotonic_across_a_host_clock_step():
+    freshness = Freshness()
+    wall = 1_700_000_000 * 10**9
+    assert freshness.age(10.0, wall, 0) == float('inf')
+    assert freshness.age(11.0, wall + 10**9, wall + 8 * 10**8) == pytest.approx(0.2)
+    # The host clock steps 30 s forward (NTP): the same stamp is not 30 s older.
+    assert freshness.age(12.0, wall + 32 * 10**9, wall + 8 * 10**8) == pytest.approx(1.2)
+    # A stamp taken just after the step is seen one tick later: at most that tick old.
+    assert freshness.age(13.0, wall + 33 * 10**9, wall + 2 * 10**9) <= 1.0
