@@ -51,6 +51,7 @@ from .orientation import EARTH_FIELD_T, field_is_plausible
 
 STATE_EVERY_NS = 1_000_000_000     # how often a kept clock's state is taken ...
 LATE_QUIET_NS = 1_000_000_000      # late arrivals after this long without one are said again
+RESYNC_QUIET_NS = 5_000_000_000    # at most one line about clock resyncs in this long
 STATE_AFTER_S = 0.5                # ... once its epoch is this old (a line of one point is not)
 
 
@@ -68,7 +69,8 @@ class ImuStream:
         :param imu_pub: publisher of ``Imu`` (takes the CDR bytes from ``imu.serialized``).
         :param imu: the ``Imu`` builder (frame, units, axes, covariances).
         :param stamper: the device's stamper: time source, clock mapping, monotonic stamps.
-        :param logger: where a clock resync is reported (one INFO line each).
+        :param logger: where clock resyncs are reported (the first, then a count at most every
+            :data:`RESYNC_QUIET_NS`).
         :param temp_pub: publisher of ``Temperature``, or None.
         :param temp: the ``Temperature`` builder, or None to publish no temperature.
         :param temp_period_ns: least time between two ``Temperature`` stamps (0: every sample).
@@ -94,6 +96,8 @@ class ImuStream:
         self.mag_refused = 0                 # fields that were no vector of three numbers
         self._log = logger
         self._resyncs_seen = 0
+        self._resyncs_said = 0               # the count at the last resync line ...
+        self._resync_said_ns: Optional[int] = None     # ... and the receive time of that line
         self._late_seen = 0                  # late arrivals counted at the last message
         self._late_last_ns = float('-inf')   # ... and the receive time of the last of them
         self._depth = depth
@@ -168,9 +172,31 @@ class ImuStream:
         if stamper.late_arrivals != self._late_seen:
             self._late(stamper.late_arrivals, receive_ns)
         if resyncs != self._resyncs_seen:
-            self._resyncs_seen = resyncs
-            self._log.info(f'device clock resynchronised ({stamper.resyncs} so far): '
-                           f'{stamper.last_resync_reason}')
+            self._resynced(resyncs, receive_ns)
+
+    def _resynced(self, count: int, receive_ns: int) -> None:
+        """
+        Say the first resync, then at most one line per :data:`RESYNC_QUIET_NS`, with the count.
+
+        More than one a second cannot be reboots (two boards on one topic, say): a warning.
+        """
+        self._resyncs_seen = count
+        said_ns, since = self._resync_said_ns, count - self._resyncs_said
+        if said_ns is not None and 0 <= receive_ns - said_ns < RESYNC_QUIET_NS:
+            return
+        reason = self.stamper.last_resync_reason
+        self._resync_said_ns, self._resyncs_said = receive_ns, count
+        if said_ns is None:
+            self._log.info(f'device clock resynchronised ({count} so far): {reason}')
+            return
+        elapsed_s = max(receive_ns - said_ns, 1) * 1e-9
+        if since > elapsed_s:
+            self._log.warning(f'device clock resynchronised: {since} more in {elapsed_s:.1f} s '
+                              f'({count} so far): more than once a second is no reboot; two '
+                              'boards on one topic, or a counter that jumps? Last: ' + reason)
+        else:
+            self._log.info(f'device clock resynchronised: {since} more in {elapsed_s:.1f} s '
+                           f'({count} so far); the last: {reason}')
 
     def _late(self, count: int, receive_ns: int) -> None:
         """Say when late arrivals begin again (after a second without one), with the count."""

@@ -820,3 +820,67 @@ def test_bounds_have_teeth():
     Run(wrapped, unwrapped)
     assert unwrapped.resyncs == 1, 'without unwrapping, the wrap looks like a reboot'
     assert MIN_SPAN_S < 3.0, 'the 3 s bounds assume a fitted slope by then'
+
+
+class ListLog:
+    """A logger that keeps its lines, by level."""
+
+    def __init__(self) -> None:
+        self.lines = []
+
+    def info(self, text: str) -> None:
+        self.lines.append(('info', text))
+
+    def warning(self, text: str) -> None:
+        self.lines.append(('warning', text))
+
+
+def test_a_clock_that_keeps_resyncing_is_said_once_then_counted_every_few_seconds():
+    """
+    Two boards with the same firmware on one topic: their counters alternate, each a resync.
+
+    200 Hz for 12 s is 2,400 resyncs: the first said at once, then a warning with the count at
+    most every 5 s (more than one a second is no reboot), never a line per message.
+    """
+    from imu_bridge.imu_parser import ImuReading
+    from imu_bridge.imu_stream import ImuStream
+    from imu_bridge.messages import ImuMessageBuilder
+
+    class Publisher:
+        def publish(self, data) -> None:
+            pass
+
+    log = ListLog()
+    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log)
+    host0 = s_to_ns(1000.0)
+    for i in range(2400):
+        board_s = (500.0 if i % 2 else 20.0) + i * 0.005
+        reading = ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), None, board_s)
+        stream.publish([reading], host0 + i * 5_000_000)
+    assert stream.stamper.resyncs >= 2000
+    assert len(log.lines) <= 3, log.lines
+    assert log.lines[0][0] == 'info' and '(1 so far)' in log.lines[0][1], log.lines
+    assert [level for level, _ in log.lines[1:]] == ['warning', 'warning'], log.lines
+    assert 'more than once a second' in log.lines[1][1], log.lines
+
+
+def test_a_resync_now_and_then_is_said_each_time():
+    """Reboots minutes apart: one INFO line each, as before."""
+    from imu_bridge.imu_parser import ImuReading
+    from imu_bridge.imu_stream import ImuStream
+    from imu_bridge.messages import ImuMessageBuilder
+
+    class Publisher:
+        def publish(self, data) -> None:
+            pass
+
+    log = ListLog()
+    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log)
+    host0 = s_to_ns(1000.0)
+    for reboot, uptime_s in enumerate((100.0, 50.0, 10.0)):
+        for i in range(100):
+            reading = ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), None, uptime_s + i * 0.01)
+            stream.publish([reading], host0 + reboot * 60 * 10**9 + i * 10_000_000)
+    assert stream.stamper.resyncs == 2
+    assert [level for level, _ in log.lines] == ['info', 'info'], log.lines
+    assert '(1 so far)' in log.lines[0][1] and '1 more in 60.0 s (2 so far)' in log.lines[1][1]
