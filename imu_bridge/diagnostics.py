@@ -36,26 +36,32 @@ OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.E
 
 
 class RateMeter:
-    """Messages per second, from a running count read at each diagnostics tick."""
+    """
+    Messages per second, from a running count read at each diagnostics tick.
+
+    Until a first window of :data:`MIN_WINDOW_S` has passed since :meth:`restart` the rate is
+    unknown (None): a shorter window (a tick just after activate) says too little.
+    """
 
     MIN_WINDOW_S = 0.5        # a shorter window between two readings keeps the last rate
 
     def __init__(self) -> None:
-        self.rate_hz = 0.0
+        self.rate_hz: Optional[float] = None
         self._then = 0.0
         self._count = 0
 
     def restart(self, now: float, count: int) -> None:
         """Count from here: ``now`` (monotonic seconds) and the count at that moment."""
         self._then, self._count = now, count
+        self.rate_hz = None
 
-    def tick(self, now: float, count: int, running: bool = True) -> float:
+    def tick(self, now: float, count: int, running: bool = True) -> Optional[float]:
         """Return the rate since the last window; 0 while not ``running`` (not active)."""
         if not running:
             self.rate_hz = 0.0
         elif now - self._then >= self.MIN_WINDOW_S:
             self.rate_hz = (count - self._count) / (now - self._then)
-            self.restart(now, count)
+            self._then, self._count = now, count
         return self.rate_hz
 
 
@@ -124,7 +130,7 @@ class Health:
     dropped: int
     bytes_discarded: int
     reconnects: int
-    rate_hz: float
+    rate_hz: Optional[float]         # None: not measured yet (just activated)
     age_s: float                     # since the last sample published; inf when none yet
     parse_errors: Dict[str, int] = field(default_factory=dict)
     extra: Dict[str, str] = field(default_factory=dict)     # further keys (the sample time)
@@ -153,11 +159,15 @@ def evaluate(health: Health, stale_timeout: float, expected_rate: float,
             age = f'{health.unused} messages, none usable ({_unusable(health)}); ' + \
                 age.replace('message', 'sample published')
         return WARN, f'{age} (stale_timeout {stale_timeout:g} s)'
-    if expected_rate > 0 and health.rate_hz < expected_rate * (1.0 - tolerance):
-        return WARN, f'rate {health.rate_hz:.1f} Hz below the expected {expected_rate:g} Hz'
+    rate = health.rate_hz
+    if rate is None:
+        return (WARN, health.warning) if health.warning else \
+            (OK, 'publishing (rate not measured yet)')
+    if expected_rate > 0 and rate < expected_rate * (1.0 - tolerance):
+        return WARN, f'rate {rate:.1f} Hz below the expected {expected_rate:g} Hz'
     if health.warning:
         return WARN, health.warning
-    return OK, f'publishing at {health.rate_hz:.1f} Hz'
+    return OK, f'publishing at {rate:.1f} Hz'
 
 
 def _unusable(health: Health) -> str:
@@ -172,7 +182,7 @@ def _unusable(health: Health) -> str:
                      sorted(counts.items(), key=lambda kv: -int(kv[1]))) + ' so far'
 
 
-def bridge_health(link: LinkHealth, state: str, published: int, rate_hz: float,
+def bridge_health(link: LinkHealth, state: str, published: int, rate_hz: Optional[float],
                   ages: Tuple[float, float, int], extra: Dict[str, str], warning: str = '',
                   waiting_s: Optional[float] = None) -> Health:
     """
@@ -205,7 +215,7 @@ def status(health: Health, name: str, hardware_id: str,
         'messages dropped': str(health.dropped),
         'bytes discarded': str(health.bytes_discarded),
         'reconnects': str(health.reconnects),
-        'rate (Hz)': f'{health.rate_hz:.2f}',
+        'rate (Hz)': 'unknown' if health.rate_hz is None else f'{health.rate_hz:.2f}',
         'last message age (s)': _age(health.age_s),
         'last received age (s)': _age(health.received_age_s),
     }

@@ -19,8 +19,10 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from harness import probe_until_received, reading_line, stamp_ns, wait_until
+from imu_bridge.config import DiagnosticsSettings
 from imu_bridge.device_clock import DeviceClock, Stamper
 from imu_bridge.diagnostics import evaluate, Freshness, Health, RateMeter, Staleness
+from imu_bridge.diagnostics import status as status_of
 from imu_bridge.simulator import PtyDevice
 import pytest
 from sensor_msgs.msg import Imu
@@ -67,6 +69,12 @@ def values_of(status) -> dict:
     return {kv.key: kv.value for kv in status.values}
 
 
+def rate_of(status) -> float:
+    """Return the status's rate, NaN while not measured yet."""
+    rate = values_of(status)['rate (Hz)']
+    return float('nan') if rate == 'unknown' else float(rate)
+
+
 def wait_status(diag, predicate, timeout=8.0, what=''):
     """Return the first status from now on for which ``predicate`` holds."""
     start = len(diag)
@@ -103,7 +111,8 @@ def test_ok_then_stale_then_slow_then_error(ros, device, make_bridge, diag):
 
     writer = Writer(device, 100)
     try:
-        ok = wait_level(diag, DiagnosticStatus.OK)
+        ok = wait_status(diag, lambda status: status.level == DiagnosticStatus.OK and
+                         'publishing at' in status.message, what='OK with a rate')
     finally:
         writer.stop()
     values = values_of(ok)
@@ -160,13 +169,13 @@ def test_rate_tolerance_sets_the_threshold(ros, device, make_bridge, diag, toler
     threshold = 100.0 * (1.0 - tolerance)
     writer = Writer(device, 50)
     try:
-        between = wait_status(diag, lambda status: 30.0 <= float(values_of(status)['rate (Hz)'])
-                              <= 70.0, 10, 'with a rate of about 50 Hz')
+        between = wait_status(diag, lambda status: 30.0 <= rate_of(status) <= 70.0, 10,
+                              'with a rate of about 50 Hz')
         judged = wait_status(diag, lambda status: True)  # and the one after it, for good measure
     finally:
         writer.stop()
     for status in (between, judged):
-        rate = float(values_of(status)['rate (Hz)'])
+        rate = rate_of(status)
         if float(values_of(status)['last message age (s)']) > 1.0:
             continue                                       # stale: another rule
         expected = DiagnosticStatus.WARN if rate < threshold else DiagnosticStatus.OK
@@ -255,7 +264,7 @@ def test_broker_lost_is_an_error(ros, broker, make_bridge, diag):
 def test_the_rate_meter_measures_windows_of_half_a_second_or_more():
     meter = RateMeter()
     meter.restart(10.0, 0)
-    assert meter.tick(10.2, 50) == 0.0              # too short a window: no rate yet
+    assert meter.tick(10.2, 50) is None             # too short a window: no rate yet
     assert meter.tick(11.0, 100) == 100.0
     assert meter.tick(11.1, 500) == 100.0           # the window restarted at 11.0
     assert meter.tick(12.0, 300, running=False) == 0.0
@@ -318,3 +327,20 @@ def test_freshness_is_monotonic_across_a_host_clock_step():
     assert freshness.age(12.0, wall + 32 * 10**9, wall + 8 * 10**8) == pytest.approx(1.2)
     # A stamp taken just after the step is seen one tick later: at most that tick old.
     assert freshness.age(13.0, wall + 33 * 10**9, wall + 2 * 10**9) <= 1.0
+
+
+def test_a_tick_just_after_activate_has_no_rate_and_no_rate_warning():
+    """The 1 s timer may fire 0.3 s after activate: too short a window to judge the rate."""
+    meter = RateMeter()
+    meter.tick(9.0, 0, running=False)               # inactive before: 0 Hz
+    meter.restart(10.0, 0)                           # activated
+    assert meter.tick(10.3, 30) is None
+    health = Health('serial', '/dev/ttyUSB0', 'active', True, 'open', 30, 30, 0, 0, 0,
+                    meter.rate_hz, 0.01)
+    assert evaluate(health, 1.0, 100.0, 0.2) == \
+        (DiagnosticStatus.OK, 'publishing (rate not measured yet)')
+    settings = DiagnosticsSettings('', 1.0, 100.0, 0.2)
+    assert values_of(status_of(health, 'x', 'y', settings))['rate (Hz)'] == 'unknown'
+    assert meter.tick(11.3, 130) == pytest.approx(100.0)    # from activate: 1.3 s
+    health.rate_hz = meter.rate_hz
+    assert evaluate(health, 1.0, 100.0, 0.2) == (DiagnosticStatus.OK, 'publishing at 100.0 Hz')
