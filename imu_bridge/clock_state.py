@@ -262,6 +262,18 @@ class ClockFile:
         slot = self._slots.get(device)
         return self._marks.setter(slot) if slot is not None else None
 
+    def forget(self, device: str, state: Optional[dict]) -> None:
+        """
+        Let a fleet device go that the fleet forgot (``fleet.forget_after_s``).
+
+        Its marks slot may then be taken over by a new device, and its last ``state``
+        (:meth:`Stamper.state`; None: none) is what :meth:`save` writes for it from now on,
+        instead of the entry read at configure; the device continues from it if it comes back.
+        """
+        self._slots.pop(device, None)
+        if state is not None:
+            self._read[self.key(device)] = state
+
     def close(self) -> None:
         """Unmap the marks."""
         self._marks.close()

@@ -69,6 +69,10 @@ class ClockStateManager:
         self._node.get_logger().info(clocks.restore(device, stream.stamper, time.time_ns()))
         stream.keep_clock_state(clocks.marker(device))
 
+    def forget(self, device: str, stream) -> None:
+        """Let a device the fleet forgot go, keeping its clock's last state (under its lock)."""
+        self._clocks.forget(device, stream.stamper.state())
+
     def save(self, final: bool = False) -> None:
         """
         Write the device clocks to the file (the executor's timer, or a transition).

@@ -88,7 +88,8 @@ class Fleet:
 
     def __init__(self, node, make_stream: Callable[[str], ImuStream],
                  send: Callable[[str, str], None], command_topic: str, mqtt_command_topic: str,
-                 max_devices: int, forget_after_s: float, level: int) -> None:
+                 max_devices: int, forget_after_s: float, level: int,
+                 forget: Optional[Callable[[str, ImuStream], None]] = None) -> None:
         """
         Keep what a new device needs.
 
@@ -100,6 +101,8 @@ class Fleet:
         :param max_devices: most devices (publishers) at once.
         :param forget_after_s: silence after which a device is removed; 0: never.
         :param level: the level of the MQTT topic whose text is the device id.
+        :param forget: called with a forgotten device's ROS name and stream, before its
+            publishers go (the state file keeps its clock), or None.
         """
         self.level = level
         self.max_devices = max_devices
@@ -109,6 +112,7 @@ class Fleet:
         self._node = node
         self._log = node.get_logger()
         self._make_stream = make_stream
+        self._forget = forget
         self._send = send
         self._command_topic = command_topic
         self._mqtt_command_topic = mqtt_command_topic
@@ -212,6 +216,8 @@ class Fleet:
                 if active and self.forget_after_s > 0 and silent_s > self.forget_after_s:
                     self._log.info(f'forgetting device {device.device_id!r}: silent for '
                                    f'{silent_s:.1f} s (fleet.forget_after_s)')
+                    if self._forget is not None:
+                        self._forget(device.name, device.stream)
                     self._remove(device)
                     self.forgotten += 1
 

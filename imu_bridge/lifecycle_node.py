@@ -105,7 +105,7 @@ class ImuBridgeNode(ManagedNode):
                     self, new_stream,
                     lambda text, topic: self._hw.send(text, topic), p('command_topic'),
                     config.command_topic, p('fleet.max_devices'), p('fleet.forget_after_s'),
-                    config.fleet_level)
+                    config.fleet_level, self._clocks and self._clocks.forget)
                 sink, on_link = self._fleet.publish, None
             else:
                 self._stream = new_stream()

@@ -253,6 +253,36 @@ def test_fleet_devices_have_their_own_entries_and_quiet_ones_are_kept(tmp_path):
     clocks.close()
 
 
+def test_a_forgotten_fleet_device_frees_its_mark_and_keeps_its_newest_state(tmp_path):
+    """
+    A device the fleet forgot frees its marks slot and keeps its newest state in the file.
+
+    ``fleet.forget_after_s`` removes a device: a new one takes its slot, and the file keeps
+    the device's last state, not the older one read at configure.
+    """
+    path = str(tmp_path / 'clocks.json')
+    samples = board(4000)
+    old = stamper()
+    run(old, samples[:3000])
+    now = samples[2999][1]
+    written = ClockFile(path, ADDRESS, 60.0, now, slots=2)
+    written.save({'imu01': old.state()}, now)
+    written.close()
+    clocks = ClockFile(path, ADDRESS, 60.0, now, slots=2)
+    imu01 = stamper()
+    assert 'continued' in clocks.restore('imu01', imu01, now)
+    run(imu01, samples[3000:4000])                  # 10 s more, then it falls silent
+    newest = imu01.state()
+    clocks.restore('imu02', stamper(), now)
+    clocks.forget('imu01', newest)                  # the fleet forgot it
+    clocks.restore('imu03', stamper(), now)         # a third id: two slots, one free again
+    assert clocks.marker('imu03') is not None, 'no marks slot for a new device'
+    later = samples[3999][1] + 10 ** 9
+    clocks.save({'imu02': None, 'imu03': None}, later)
+    assert load(path, later)[0][f'{ADDRESS} imu01'] == json.loads(json.dumps(newest))
+    clocks.close()
+
+
 @pytest.mark.parametrize('content, reason', [
     (None, 'no device clock state'),
     ('{"format": "imu_bridge device', 'unreadable'),
