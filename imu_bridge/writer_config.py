@@ -23,7 +23,7 @@ generated table); :func:`writer_config` turns them into a :class:`WriterConfig`,
 from dataclasses import dataclass
 from fnmatch import fnmatchcase
 import os
-from typing import Any, Callable, Dict, List, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from .batch_writer import WriterStats
 from .config import ConfigError, read_password_file
@@ -173,16 +173,18 @@ def offers_enough(offered: str, requested: str) -> bool:
     return offered in ('reliable', 'transient_local') or requested in ('best_effort', 'volatile')
 
 
-def writer_status(stats: WriterStats, state: str, rows_per_s: float, streams: int,
+def writer_status(stats: WriterStats, state: str, rows_per_s: Optional[float], streams: int,
                   config: WriterConfig, incompatible: int = 0, bad_messages: int = 0,
                   receive_failure: str = '') -> Tuple[int, str, Dict[str, str]]:
     """
     Return the level, message and key values of the writer's ``/diagnostics`` status.
 
+    :param rows_per_s: the diagnostics.RateMeter's rate: None before its first window.
     :param receive_failure: why the receiving thread ended while active (nothing is taken).
     """
     values = {
-        'database': str(config.url), 'state': state, 'rows/s': f'{rows_per_s:.1f}',
+        'database': str(config.url), 'state': state,
+        'rows/s': 'unknown' if rows_per_s is None else f'{rows_per_s:.1f}',
         'rows received': str(stats.received), 'rows stored': str(stats.stored),
         'duplicates skipped': str(stats.duplicates), 'rows dropped (queue full)':
         str(stats.dropped), 'queue depth': str(stats.depth),

@@ -120,3 +120,11 @@ def test_the_status_says_what_is_wrong_first(dropped, errors, depth, age):
     level, message, _ = writer_status(stats, 'active', 40.0, 2, config,
                                       receive_failure='RuntimeError: taken badly')
     assert level == ERROR and 'receiving stopped (RuntimeError: taken badly)' in message
+
+
+def test_the_status_just_after_activate_has_no_rate_yet():
+    """The writer's RateMeter has no rate before its first window: 'unknown', not a crash."""
+    config = writer_config(getter(database__url='sqlite:///x.db'))
+    level, message, values = writer_status(STATS, 'active', None, 2, config)
+    assert (level, message, values['rows/s']) == (OK, 'storing', 'unknown')
+    assert writer_status(STATS, 'active', 130.0, 2, config)[2]['rows/s'] == '130.0'
