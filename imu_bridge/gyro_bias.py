@@ -23,8 +23,9 @@ the parser guarantees), so the bias found is the one to subtract from the publis
 - :class:`Calibration` collects a window of samples (``calibration.duration_s``) and accepts their
   mean gyro as the bias only if the board was still: per axis the gyro's standard deviation is
   below ``max_gyro_stddev``, the mean acceleration has the norm of gravity (within
-  ``accel_tolerance``) and the acceleration did not wander (per axis standard deviation below
-  ``max_accel_stddev``). Running moments (Welford), O(1) per sample, a fixed amount of memory.
+  ``accel_tolerance``), the acceleration did not wander (per axis standard deviation below
+  ``max_accel_stddev``) and gravity's direction did not turn (a slow tilt, below
+  ``max_tilt_rate``). Running moments (Welford), O(1) per sample, a fixed amount of memory.
 - :class:`BiasTracker` follows a slowly changing bias while the board is still, with the rules of
   imu_complementary_filter, and never moves the bias on a sample that fails them.
 
@@ -69,6 +70,15 @@ CALIBRATION_ACCEL_TOLERANCE = 1.0
 # MPU6050 at 256 Hz bandwidth (400 ug/sqrt(Hz)), less for ICM-20948 and BMI270; 0.5 m/s^2 is six
 # times that and refuses a steady tilt of more than about 10 degrees over the window.
 CALIBRATION_MAX_ACCEL_STDDEV = 0.5
+# A slow tilt about a level axis reads as a bias of its rate, and hides below the stddev rules
+# (0.05 rad/s over 3 s is an accel stddev of 0.4 m/s^2). The rate gravity's direction turns at
+# is the slope of the acceleration (a least-squares line through the window) across gravity,
+# divided by g. 0.005 rad/s (0.3 deg/s) is about what a table does not do and a hand does; its
+# noise at the defaults is small: an MPU6050's 0.08 m/s^2 over 300 samples in 3 s gives a
+# standard error of 0.0005 rad/s. A shorter or noisier window refuses only above
+# TILT_NOISE_SIGMAS standard errors of its own estimate, so that noise alone is not refused.
+CALIBRATION_MAX_TILT_RATE = 0.005
+TILT_NOISE_SIGMAS = 5.0
 # At least 50 samples: their stddev is then within 10 % (1/sqrt(2N)) and the mean within
 # sigma / 7; fewer means the link lost most of the window.
 CALIBRATION_MIN_SAMPLES = 50
@@ -148,6 +158,7 @@ class Calibration:
                  min_samples: int = CALIBRATION_MIN_SAMPLES, *,
                  max_accel_stddev: float = CALIBRATION_MAX_ACCEL_STDDEV,
                  max_bias: float = math.inf,
+                 max_tilt_rate: float = CALIBRATION_MAX_TILT_RATE,
                  gravity: float = STANDARD_GRAVITY,
                  start_s: Optional[float] = None) -> None:
         """
@@ -159,13 +170,15 @@ class Calibration:
         :param min_samples: fewest samples a window needs (at least 2).
         :param max_accel_stddev: largest acceleration standard deviation per axis, m/s^2.
         :param max_bias: largest accepted bias per axis, rad/s (inf: any).
+        :param max_tilt_rate: largest rate gravity's direction may turn at, rad/s.
         :param gravity: the norm of the acceleration when still, m/s^2.
         :param start_s: when the window starts; None: at the first time seen.
         :raises ValueError: for a threshold that is not positive or a ``min_samples`` below 2.
         """
         for name, value in (('duration_s', duration_s), ('max_gyro_stddev', max_gyro_stddev),
                             ('accel_tolerance', accel_tolerance),
-                            ('max_accel_stddev', max_accel_stddev), ('gravity', gravity)):
+                            ('max_accel_stddev', max_accel_stddev),
+                            ('max_tilt_rate', max_tilt_rate), ('gravity', gravity)):
             _positive(name, value)
         if not max_bias > 0:
             raise ValueError(f'max_bias must be positive, not {max_bias}')
@@ -179,6 +192,7 @@ class Calibration:
         self.min_samples = min_samples
         self.max_accel_stddev = max_accel_stddev
         self.max_bias = max_bias
+        self.max_tilt_rate = max_tilt_rate
         self.gravity = gravity
         self._start = start_s
         self._end = math.inf if start_s is None else start_s + duration_s
@@ -186,6 +200,10 @@ class Calibration:
         # Welford's running mean and sum of squared deviations, gyro then accel, per axis.
         self._mean = [0.0] * 6
         self._m2 = [0.0] * 6
+        # The same for the time since the start, and its co-moments with the accel per axis:
+        # the least-squares slope of the acceleration over time.
+        self._t_mean = self._t_m2 = 0.0
+        self._c_ta = [0.0] * 3
 
     def add(self, gyro: Vector, accel: Vector, t_s: float) -> bool:
         """
@@ -203,7 +221,11 @@ class Calibration:
         n = self._n + 1
         self._n = n
         k = 1.0 / n
-        mean, m2 = self._mean, self._m2
+        mean, m2, c_ta = self._mean, self._m2, self._c_ta
+        u = t_s - self._start
+        du = u - self._t_mean
+        self._t_mean += du * k
+        self._t_m2 += du * (u - self._t_mean)
         # Runs only inside a calibration window: a plain loop (an unrolled one is 0.4 us faster).
         for i, x in enumerate((*gyro, *accel)):
             m = mean[i]
@@ -211,6 +233,8 @@ class Calibration:
             m += d * k
             mean[i] = m
             m2[i] += d * (x - m)
+            if i >= 3:
+                c_ta[i - 3] += du * (x - m)
         return True
 
     def done(self, t_s: float) -> bool:
@@ -262,6 +286,9 @@ class Calibration:
                            f'{self.max_accel_stddev:g}'
                            for name, value in zip(AXES, accel_stddev)
                            if not value <= self.max_accel_stddev)
+            tilt = self._tilt(n, mean[3:], accel_norm)
+            if tilt:
+                reasons.append(tilt)
             if reasons:
                 reasons[0] = 'moving: ' + reasons[0]
             reasons.extend(f'gyro bias on {name} {value:.3g} rad/s is beyond {self.max_bias:g} '
@@ -269,6 +296,24 @@ class Calibration:
                            for name, value in zip(AXES, bias) if not abs(value) <= self.max_bias)
         return CalibrationResult(not reasons, bias, n, gyro_stddev, '; '.join(reasons),
                                  accel_norm, accel_stddev)
+
+    def _tilt(self, n: int, accel_mean: Vector, accel_norm: float) -> str:
+        """Return why gravity's direction turned too fast, or '' (also when it cannot tell)."""
+        t_m2 = self._t_m2
+        if n < 3 or not t_m2 > 0.0 or not accel_norm > 0.0:
+            return ''           # one instant, or no gravity: nothing to measure a turn against
+        slope = [c / t_m2 for c in self._c_ta]                      # m/s^3 per axis
+        unit = [m / accel_norm for m in accel_mean]
+        along = sum(s * u for s, u in zip(slope, unit))
+        across = math.sqrt(sum((s - along * u) ** 2 for s, u in zip(slope, unit)))
+        rate = across / accel_norm
+        # The slope's standard error per axis, from what the line leaves unexplained.
+        residual = max(max(m2 - c * c / t_m2, 0.0) for m2, c in zip(self._m2[3:], self._c_ta))
+        error = math.sqrt(residual / (n - 2) / t_m2) / accel_norm
+        limit = max(self.max_tilt_rate, TILT_NOISE_SIGMAS * error)
+        if rate <= limit:
+            return ''
+        return f"gravity's direction turned at {rate:.3g} rad/s > {limit:.2g} (a slow tilt?)"
 
 
 class BiasTracker:

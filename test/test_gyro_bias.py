@@ -26,7 +26,8 @@ import re
 from hypothesis import assume, given, settings, strategies as st
 from imu_bridge.gyro_bias import (alpha_for_time_constant, BiasTracker, Calibration,
                                   CALIBRATION_ACCEL_TOLERANCE, CALIBRATION_MAX_ACCEL_STDDEV,
-                                  CALIBRATION_MAX_GYRO_STDDEV, STANDARD_GRAVITY,
+                                  CALIBRATION_MAX_GYRO_STDDEV, CALIBRATION_MAX_TILT_RATE,
+                                  STANDARD_GRAVITY,
                                   TRACK_ANGULAR_THRESHOLD, TRACK_DELTA_THRESHOLD)
 import numpy as np
 import pytest
@@ -144,6 +145,68 @@ def test_tilting_at_a_steady_rate_is_refused(seed, bias, angle, negative, n):
     assert abs(result.bias[0] - bias[0]) > 5 * 0.002 / math.sqrt(n)
 
 
+def tilting(rng, n, rate, accel_sigma, gyro_sigma=0.0009, bias=(0.0, 0.0, 0.0)):
+    """Return a board turning at ``rate`` rad/s about a level axis, from a random mounting."""
+    down = unit(rng)                                    # gravity's direction at the start
+    axis = np.cross(down, unit(rng))
+    axis /= np.linalg.norm(axis)                        # level: across gravity
+    angle = rate * np.arange(n) / RATE_HZ
+    # Gravity in the body frame turns the other way round the axis (Rodrigues).
+    across = np.cross(-axis, down)
+    direction = np.outer(np.cos(angle), down) + np.outer(np.sin(angle), across)
+    accel = G * direction + rng.normal(0.0, accel_sigma, (n, 3))
+    gyro = np.asarray(bias) + rate * axis + rng.normal(0.0, gyro_sigma, (n, 3))
+    return gyro, accel
+
+
+def test_a_slow_tilt_below_the_stddev_rules_is_refused():
+    """The review's case: 0.03 rad/s about x, no bias, 100 Hz for 3 s, MPU6050-like noise."""
+    rng = np.random.default_rng(11)
+    n = 300
+    angle = 0.03 * np.arange(n) / RATE_HZ
+    accel = np.stack([np.zeros(n), G * np.sin(angle), G * np.cos(angle)], axis=1)
+    accel += rng.normal(0.0, 0.08, (n, 3))
+    gyro = rng.normal(0.0, 0.0009, (n, 3))
+    gyro[:, 0] += 0.03
+    cal = Calibration(start_s=0.0)                      # the defaults, a 3 s window
+    for i, (g, a) in enumerate(zip(gyro.tolist(), accel.tolist())):
+        assert cal.add(tuple(g), tuple(a), i / RATE_HZ)
+    result = cal.result()
+    assert not result.ok
+    assert result.reason.startswith("moving: gravity's direction turned at 0.03"), result.reason
+    assert 'stddev' not in result.reason                # what the other rules did not see
+    assert result.bias[0] == pytest.approx(0.03, abs=5e-4)
+
+
+@settings(max_examples=100, deadline=None)
+@given(seeds, biases, st.floats(1.6 * CALIBRATION_MAX_TILT_RATE, 0.05), st.floats(0.0, 0.08),
+       st.integers(300, 3000))
+def test_a_slow_tilt_about_any_level_axis_is_refused(seed, bias, rate, accel_sigma, n):
+    rng = np.random.default_rng(seed)
+    gyro, accel = tilting(rng, n, rate, accel_sigma, bias=bias)
+    result = calibrate(gyro, accel)
+    assert not result.ok
+    assert "gravity's direction turned at" in result.reason, result.reason
+
+
+@settings(max_examples=100, deadline=None)
+@given(seeds, biases, st.floats(0.06, 0.1), accel_offsets, counts)
+def test_a_still_board_with_noisy_accel_is_not_taken_for_a_tilt(seed, bias, accel_sigma, offset,
+                                                                n):
+    """MPU6050 accel noise (0.08 m/s^2 at 256 Hz) and more, in windows of 50 samples on."""
+    rng = np.random.default_rng(seed)
+    gyro, accel = still(rng, n, bias, (0.0009,) * 3, accel_sigma, G + offset)
+    result = calibrate(gyro, accel)
+    assert result.ok, result.reason
+
+
+def test_a_tilt_slower_than_the_limit_is_accepted():
+    """What the limit lets through when the estimate is precise: half of it, low noise."""
+    rng = np.random.default_rng(5)
+    gyro, accel = tilting(rng, 3000, 0.5 * CALIBRATION_MAX_TILT_RATE, 0.01)
+    assert calibrate(gyro, accel).ok
+
+
 def test_plain_numbers():
     cal = Calibration(10.0, 10.0, 10.0, 2, max_accel_stddev=10.0, start_s=0.0)
     for i, x in enumerate([1.0, 2.0, 3.0, 4.0]):
@@ -248,6 +311,7 @@ def test_nan_is_refused_not_accepted():
     {'duration_s': 0.0}, {'duration_s': math.inf}, {'max_gyro_stddev': -1.0},
     {'accel_tolerance': math.nan}, {'min_samples': 1}, {'min_samples': 50.0},
     {'max_accel_stddev': 0.0}, {'max_bias': 0.0}, {'start_s': math.nan},
+    {'max_tilt_rate': 0.0},
 ])
 def test_calibration_refuses_bad_settings(kwargs):
     with pytest.raises(ValueError):
