@@ -34,6 +34,8 @@ The file, as written after a successful calibration::
 - ``frame_id``: the frame the bias belongs to (a node can warn when it is not its own).
 - ``format``: 1; a file without it is read as format 1 (a hand-written one, say).
 
+A vector's entry may also be a text that Python's ``float()`` reads as a finite number: PyYAML
+reads an exponent without a dot (``1e-3``) as text, and a hand-written file may well have one.
 Other keys are ignored, so a later version may add some. A missing file is normal
 (:func:`read_calibration` returns None); anything else that is not such a file raises
 :class:`CalibrationFileError` naming the path, the one error a caller has to catch.
@@ -47,6 +49,7 @@ untouched.
 import datetime
 import math
 import os
+import reprlib
 import stat
 import tempfile
 from typing import NamedTuple, Optional, Tuple, Union
@@ -60,6 +63,11 @@ MAX_FILE_BYTES = 64 * 1024      # a calibration is ~300 bytes; anything this big
 HEADER = '# Gyro bias of an imu_bridge node: written after ~/calibrate, read at configure.\n'
 _LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 _LATEST_S = 253402300799.0      # 9999-12-31T23:59:59Z, the last time an ISO 8601 year can carry
+# A value shown in an error, bounded while it is built: YAML aliases make a 500-byte file hold
+# a structure whose full repr() is billions of characters long ("billion laughs").
+_PREVIEW = reprlib.Repr()
+_PREVIEW.maxlevel, _PREVIEW.maxlist, _PREVIEW.maxdict = 3, 4, 4
+_PREVIEW.maxstring = _PREVIEW.maxother = _PREVIEW.maxlong = 60
 
 
 class CalibrationFileError(RuntimeError):
@@ -261,7 +269,7 @@ def write_calibration(path: PathLike, calibration: StoredCalibration) -> None:
 
 
 def _show(value: object) -> str:
-    text = repr(value)
+    text = _PREVIEW.repr(value)
     return text if len(text) <= 60 else text[:57] + '...'
 
 
@@ -276,9 +284,19 @@ def _finite(value: object) -> Optional[float]:
     return number if math.isfinite(number) else None
 
 
+def _number_or_text(value: object) -> Optional[float]:
+    """Return ``_finite(value)``, or a text that float() reads finite: PyYAML takes ``1e-3``."""
+    if isinstance(value, str) and len(value) <= 100:
+        try:
+            value = float(value)
+        except ValueError:
+            return None
+    return _finite(value)
+
+
 def _vector(path: PathLike, doc: dict, key: str, units: str) -> Vector:
     value = doc.get(key)
-    numbers = [_finite(v) for v in value] if isinstance(value, list) else []
+    numbers = [_number_or_text(v) for v in value] if isinstance(value, list) else []
     if len(numbers) != 3 or None in numbers:
         raise CalibrationFileError(path, f'{key} must be 3 finite numbers ({units}, x y z), '
                                          f'not {_show(value)}')

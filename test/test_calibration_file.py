@@ -113,6 +113,9 @@ def test_written_text_is_the_documented_format():
      StoredCalibration((0.0, 0.0, 0.0), 1767225600.0)),
     ('gyro_bias:\n- 0.5\n- -0.5\n- 0\nsamples: 0\nfuture_key: {any: thing}\n',
      StoredCalibration((0.5, -0.5, 0.0), None, 0)),
+    # PyYAML reads an exponent without a dot as text: float() reads it as people mean it.
+    ('gyro_bias: [1e-3, -2E-4, 0]\ngyro_stddev: [1e-3, 1e-3, "0.002"]\n',
+     StoredCalibration((0.001, -0.0002, 0.0), gyro_stddev=(0.001, 0.001, 0.002))),
     ('format: 1\ngyro_bias: [0, 0, 0]\ncalibrated_at: null\nframe_id: null\n',
      StoredCalibration((0.0, 0.0, 0.0))),
 ])
@@ -137,6 +140,7 @@ CORRUPT = [
     ('four values', b'gyro_bias: [1, 2, 3, 4]\n', 'gyro_bias must be 3'),
     ('a mapping', b'gyro_bias: {x: 1, y: 2, z: 3}\n', 'gyro_bias must be 3'),
     ('text', b'gyro_bias: [a, b, c]\n', 'gyro_bias must be 3'),
+    ('text nan', b'gyro_bias: [nan, "inf", 0]\n', 'gyro_bias must be 3 finite'),
     ('bool', b'gyro_bias: [true, 0, 0]\n', 'gyro_bias must be 3'),
     ('null bias', b'gyro_bias:\n', 'gyro_bias must be 3'),
     ('nan', b'gyro_bias: [.nan, 0, 0]\n', 'gyro_bias must be 3 finite'),
@@ -174,6 +178,24 @@ def test_corrupt_file_names_the_path(tmp_path, name, data, detail):
     assert str(info.value).startswith(f'calibration file {path}: ')
     assert detail in info.value.detail
     assert info.value.path == str(path)
+
+
+def test_a_billion_laughs_file_is_refused_with_a_short_preview(tmp_path):
+    """
+    Nested aliases: about 550 bytes that hold 9 ** 9 entries, a repr() of gigabytes.
+
+    Before the preview was bounded, building it hung configure (this test did not end).
+    """
+    lines = ['l0: &l0 [lol, lol, lol, lol, lol, lol, lol, lol, lol]']
+    for level in range(1, 9):
+        lines.append(f'l{level}: &l{level} [' + ', '.join([f'*l{level - 1}'] * 9) + ']')
+    lines.append('gyro_bias: [*l8, *l8, *l8]')
+    path = tmp_path / 'gyro_bias.yaml'
+    path.write_text('\n'.join(lines) + '\n')
+    assert path.stat().st_size < 600
+    with pytest.raises(CalibrationFileError, match='gyro_bias must be 3 finite') as info:
+        read_calibration(path)
+    assert len(str(info.value)) < len(str(path)) + 200
 
 
 def test_too_large_a_file(tmp_path):
