@@ -30,6 +30,7 @@ of its own: a task holds its group until it ends, and in the node's default (mut
 group it would hold back the timer that ends it, and every other callback, for the whole window.
 """
 
+import os
 import threading
 import time
 from typing import Dict, Optional, Tuple
@@ -102,7 +103,10 @@ class GyroBiasManager:
         self._duration = p('calibration.duration_s').value
         self._max_stddev = p('calibration.max_gyro_stddev').value
         self._tolerance = p('calibration.accel_tolerance').value
-        self._path = p('calibration.file').value
+        # Expanded once, here, as device_time.state_file is: '~/gyro.yaml' is the user's home.
+        self._path = os.path.expanduser(p('calibration.file').value)
+        if self._path:
+            self._log.info(f'calibration file: {self._path}')
         self._on_activate = p('calibration.on_activate').value
         self._frame_id = p('frame_id').value
         self._active = False

@@ -197,7 +197,8 @@ PARAMETERS: List[Spec] = [
          'mean acceleration norm from standard gravity, in m/s^2, of a board that counts as '
          'still.', float_range=(0.001, 9.0)),
     Spec('calibration.file', '', 'YAML file the bias is written to after a calibration '
-         '(atomically) and read at configure; empty: not persisted.'),
+         '(atomically) and read at configure; a leading ~ is the home directory; empty: not '
+         'persisted.'),
     Spec('calibration.on_activate', False, 'Calibrate at each activate (the board must be '
          'still); publishing goes on meanwhile with the bias held so far.'),
     Spec('calibration.track_when_still', False, 'Follow a slowly changing bias while the board '

@@ -242,6 +242,15 @@ def test_the_file_is_written_and_read_at_the_next_configure(ros, device, make_br
     assert values['calibration age (s)'] != 'never'
 
 
+def test_the_file_name_may_start_with_home(ros, device, make_bridge, tmp_path, monkeypatch):
+    monkeypatch.setenv('HOME', str(tmp_path))
+    (tmp_path / 'gyro.yaml').write_text('gyro_bias: [0.021, -0.013, 0.0072]\n')
+    node = make_bridge(serial__port=device.link, calibration__file='~/gyro.yaml')
+    assert ros.change_state(NODE, 'configure')
+    assert get_bias_parameter(ros) == BIAS
+    assert values_of(_status(node))['calibrated'] == 'from file'
+
+
 def _status(node) -> DiagnosticStatus:
     from imu_bridge.config import DiagnosticsSettings
     from imu_bridge.diagnostics import status
