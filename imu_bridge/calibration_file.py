@@ -24,6 +24,8 @@ The file, as written after a successful calibration::
     samples: 300
     gyro_stddev: [0.0011, 0.0012, 0.001]
     frame_id: imu_link
+    axes: [+x, -y, -z]
+    gravity: 9.79
 
 - ``gyro_bias`` (required): rad/s, x y z of the published frame (after units and axes), the
   bias subtracted from every ``angular_velocity``.
@@ -32,6 +34,12 @@ The file, as written after a successful calibration::
 - ``samples``: how many samples the bias is the mean of.
 - ``gyro_stddev``: rad/s per axis, the gyro's standard deviation during the calibration.
 - ``frame_id``: the frame the bias belongs to (a node can warn when it is not its own).
+- ``axes``: the ``axes`` mapping the bias was measured under, each entry with its sign. The
+  bias is in published axes, so it belongs to that mapping: :func:`axes_refusal` says why a
+  node with another mapping must not use it. A file without ``axes`` (written before they were
+  kept, or by hand) belongs to the identity mapping ``[+x, +y, +z]``, the default.
+- ``gravity``: m/s^2, the norm of the mean acceleration during the calibration: the
+  accelerometer's own g, which the bias tracker compares samples with.
 - ``format``: 1; a file without it is read as format 1 (a hand-written one, say).
 
 A vector's entry may also be a text that Python's ``float()`` reads as a finite number: PyYAML
@@ -87,6 +95,8 @@ class StoredCalibration(NamedTuple):
     samples: Optional[int] = None
     gyro_stddev: Optional[Vector] = None    # rad/s
     frame_id: Optional[str] = None
+    axes: Optional[Tuple[str, str, str]] = None     # e.g. ('+x', '-y', '-z')
+    gravity: Optional[float] = None         # m/s^2, the measured norm of the acceleration
 
 
 def read_calibration(path: PathLike) -> Optional[StoredCalibration]:
@@ -173,8 +183,68 @@ def parse_calibration(data: Union[bytes, str], path: PathLike = '<text>') -> Sto
     frame_id = doc.get('frame_id')
     if frame_id is not None and not isinstance(frame_id, str):
         raise CalibrationFileError(path, f'frame_id must be a string, not {_show(frame_id)}')
+    axes = doc.get('axes')
+    if axes is not None:
+        try:
+            axes = canonical_axes(axes)
+        except ValueError as exc:
+            raise CalibrationFileError(path, str(exc)) from None
+    gravity = doc.get('gravity')
+    if gravity is not None:
+        gravity = _number_or_text(gravity)
+        if gravity is None or not gravity > 0:
+            raise CalibrationFileError(path, 'gravity must be a positive number (m/s^2), not '
+                                             f'{_show(doc["gravity"])}')
     return StoredCalibration(gyro_bias, _time(path, doc.get('calibrated_at')), samples, stddev,
-                             frame_id)
+                             frame_id, axes, gravity)
+
+
+def canonical_axes(axes: object) -> Tuple[str, str, str]:
+    """
+    Return an ``axes`` mapping with every entry signed: ``['x', '-y', '+Z']`` -> ``+x -y +z``.
+
+    :param axes: three of x, y, z, each once, each with an optional sign (the parameter's form).
+    :return: the same mapping, in the one form two mappings can be compared in.
+    :raises ValueError: for anything else.
+    """
+    entries = []
+    if isinstance(axes, (list, tuple)) and len(axes) == 3:
+        for entry in axes:
+            text = entry.strip().lower() if isinstance(entry, str) else ''
+            name = text.lstrip('+-')
+            if name in ('x', 'y', 'z') and len(text) - len(name) <= 1:
+                entries.append(('-' if text.startswith('-') else '+') + name)
+    if len(entries) != 3 or sorted(e[1] for e in entries) != ['x', 'y', 'z']:
+        raise ValueError(f'axes must name each of x, y, z once, each with an optional sign, '
+                         f'not {_show(axes)}')
+    return tuple(entries)
+
+
+IDENTITY_AXES = ('+x', '+y', '+z')
+
+
+def axes_refusal(stored: Optional[Tuple[str, str, str]], current: object) -> str:
+    """
+    Tell why a bias stored under the mapping ``stored`` must not be used under ``current``.
+
+    The bias is in published axes: under another mapping it would be subtracted from the wrong
+    axes, or with the wrong sign. A file without axes counts as the identity mapping.
+
+    :param stored: a file's ``axes`` (canonical), or None when it has none.
+    :param current: the node's ``axes`` parameter.
+    :return: the reason, naming both mappings; '' when they are the same.
+    :raises ValueError: for a ``current`` that is no mapping.
+    """
+    now = canonical_axes(current)
+    if stored is None:
+        if now == IDENTITY_AXES:
+            return ''
+        return (f'has no axes (written before they were kept: it counts as [+x, +y, +z]) and '
+                f'this node maps axes [{", ".join(now)}]')
+    if tuple(stored) != now:
+        return (f'was taken with axes [{", ".join(stored)}], this node maps axes '
+                f'[{", ".join(now)}]')
+    return ''
 
 
 def format_calibration(calibration: StoredCalibration) -> str:
@@ -206,6 +276,13 @@ def format_calibration(calibration: StoredCalibration) -> str:
         if not isinstance(calibration.frame_id, str):
             raise ValueError(f'frame_id must be a str, not {calibration.frame_id!r}')
         doc['frame_id'] = calibration.frame_id
+    if calibration.axes is not None:
+        doc['axes'] = list(canonical_axes(calibration.axes))
+    if calibration.gravity is not None:
+        gravity = _finite(calibration.gravity)
+        if gravity is None or not gravity > 0:
+            raise ValueError(f'gravity must be positive and finite, not {calibration.gravity!r}')
+        doc['gravity'] = gravity
     # allow_unicode=False: PyYAML writes U+0085 and U+2028 raw, and reads them back as line
     # breaks (a space); escaped, every text comes back exactly.
     return HEADER + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None,

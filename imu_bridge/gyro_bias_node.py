@@ -42,8 +42,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from std_srvs.srv import Trigger
 
-from .calibration_file import CalibrationFileError, read_calibration, StoredCalibration
-from .calibration_file import write_calibration
+from .calibration_file import axes_refusal, CalibrationFileError, canonical_axes
+from .calibration_file import read_calibration, StoredCalibration, write_calibration
 from .gyro_bias import BiasTracker, Calibration, CalibrationResult
 
 Vector = Tuple[float, float, float]
@@ -109,6 +109,7 @@ class GyroBiasManager:
             self._log.info(f'calibration file: {self._path}')
         self._on_activate = p('calibration.on_activate').value
         self._frame_id = p('frame_id').value
+        self._axes = canonical_axes(p('axes').value)     # checked by the stream's configure
         self._active = False
         self._auto = False                       # the running window is on_activate's
         self._window: Optional[CalibrationWindow] = None
@@ -160,6 +161,12 @@ class GyroBiasManager:
         if stored is not None and stored.frame_id and stored.frame_id != self._frame_id:
             self._log.warning(f'calibration file {self._path} is for frame {stored.frame_id}, '
                               f'this node publishes {self._frame_id}; using it anyway')
+        # The bias is in published axes: under another mapping it lands on the wrong axes.
+        reason = axes_refusal(stored.axes, self._axes) if stored is not None else ''
+        if reason:
+            self._log.warning(f'calibration file {self._path} {reason}: not applied, going on '
+                              'with gyro_bias (calibrate again)')
+            return None
         return stored
 
     def _set_parameter(self, bias: Vector) -> None:
@@ -256,7 +263,7 @@ class GyroBiasManager:
         if not self._path:
             return ''
         stored = StoredCalibration(result.bias, self.calibrated_at, result.samples,
-                                   result.stddev, self._frame_id)
+                                   result.stddev, self._frame_id, self._axes, result.accel_norm)
         try:
             write_calibration(self._path, stored)
         except CalibrationFileError as exc:

@@ -22,13 +22,14 @@ import textwrap
 
 from hypothesis import example, given, settings, strategies as st
 from imu_bridge import calibration_file
-from imu_bridge.calibration_file import (CalibrationFileError, format_calibration,
-                                         parse_calibration, read_calibration,
-                                         StoredCalibration, write_calibration)
+from imu_bridge.calibration_file import (axes_refusal, CalibrationFileError,
+                                         format_calibration, parse_calibration,
+                                         read_calibration, StoredCalibration,
+                                         write_calibration)
 import pytest
 
 GOOD = StoredCalibration((0.01234, -0.00456, 0.00089), 1778312171.123456, 300,
-                         (0.0011, 0.0012, 0.001), 'imu_link')
+                         (0.0011, 0.0012, 0.001), 'imu_link', ('+x', '-y', '-z'), 9.79)
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
 vectors = st.tuples(finite, finite, finite)
@@ -37,7 +38,10 @@ calibrations = st.builds(
     st.none() | st.floats(0.0, 4e9),
     st.none() | st.integers(0, 10 ** 12),
     st.none() | st.tuples(*[st.floats(0.0, 1e300)] * 3),
-    st.none() | st.text(st.characters(blacklist_categories=('Cs',)), max_size=40))
+    st.none() | st.text(st.characters(blacklist_categories=('Cs',)), max_size=40),
+    st.none() | st.tuples(st.permutations('xyz'), st.tuples(*[st.sampled_from('+-')] * 3)).map(
+        lambda drawn: tuple(sign + name for sign, name in zip(drawn[1], drawn[0]))),
+    st.none() | st.floats(1e-3, 1e3))
 
 
 def same(a: StoredCalibration, b: StoredCalibration) -> bool:
@@ -82,7 +86,8 @@ def test_the_documented_example_reads_as_documented():
     example = textwrap.dedent(doc.split('::\n\n', 1)[1].split('\n\n', 1)[0])
     assert example.startswith(calibration_file.HEADER)
     assert same(parse_calibration(example), GOOD)
-    for key in ('gyro_bias', 'calibrated_at', 'samples', 'gyro_stddev', 'frame_id', 'format'):
+    for key in ('gyro_bias', 'calibrated_at', 'samples', 'gyro_stddev', 'frame_id', 'format',
+                'axes', 'gravity'):
         assert f'``{key}``' in doc                        # each key is explained
 
 
@@ -96,6 +101,8 @@ def test_written_text_is_the_documented_format():
         'samples: 300',
         'gyro_stddev: [0.0011, 0.0012, 0.001]',
         'frame_id: imu_link',
+        'axes: [+x, -y, -z]',
+        'gravity: 9.79',
     ]
 
 
@@ -118,9 +125,31 @@ def test_written_text_is_the_documented_format():
      StoredCalibration((0.001, -0.0002, 0.0), gyro_stddev=(0.001, 0.001, 0.002))),
     ('format: 1\ngyro_bias: [0, 0, 0]\ncalibrated_at: null\nframe_id: null\n',
      StoredCalibration((0.0, 0.0, 0.0))),
+    ('gyro_bias: [0, 0, 0]\naxes: [y, "-X", +z]\ngravity: 9.9\n',
+     StoredCalibration((0.0, 0.0, 0.0), axes=('+y', '-x', '+z'), gravity=9.9)),
 ])
 def test_hand_written_files_read(text, expected):
     assert parse_calibration(text) == expected
+
+
+@pytest.mark.parametrize('stored, current, refused', [
+    (('+x', '+y', '+z'), ['x', 'y', 'z'], False),
+    (('+x', '-y', '-z'), ['+x', '-y', '-z'], False),
+    (('+x', '-y', '-z'), ['x', ' -Y', '-z'], False),
+    (('+x', '-y', '-z'), ['x', 'y', 'z'], True),        # turned over since: signs differ
+    (('+y', '+x', '-z'), ['x', 'y', '-z'], True),       # axes swapped
+    (None, ['x', 'y', 'z'], False),                     # an old file: the identity, as before
+    (None, ['+x', '+y', '+z'], False),
+    (None, ['x', '-y', '-z'], True),                    # an old file, a mapping: cannot tell
+])
+def test_a_bias_is_used_only_under_the_axes_it_was_taken_with(stored, current, refused):
+    reason = axes_refusal(stored, current)
+    assert bool(reason) == refused
+    if refused:
+        shown = '[' + ', '.join(('+' + a.strip().lower()).replace('+-', '-').replace('++', '+')
+                                for a in current) + ']'
+        assert shown in reason, reason
+        assert (stored is None and 'has no axes' in reason) or f'[{", ".join(stored)}]' in reason
 
 
 def test_missing_file_is_none(tmp_path):
@@ -160,6 +189,12 @@ CORRUPT = [
     ('bad date', b'gyro_bias: [0, 0, 0]\ncalibrated_at: 2026-02-30T00:00:00Z\n',
      'not valid YAML'),
     ('frame number', b'gyro_bias: [0, 0, 0]\nframe_id: 7\n', 'frame_id'),
+    ('axes twice', b'gyro_bias: [0, 0, 0]\naxes: [x, -x, z]\n', 'axes must name'),
+    ('axes two', b'gyro_bias: [0, 0, 0]\naxes: [x, y]\n', 'axes must name'),
+    ('axes bool', b'gyro_bias: [0, 0, 0]\naxes: [x, true, z]\n', 'axes must name'),
+    ('axes text', b'gyro_bias: [0, 0, 0]\naxes: xyz\n', 'axes must name'),
+    ('gravity 0', b'gyro_bias: [0, 0, 0]\ngravity: 0\n', 'gravity must be'),
+    ('gravity nan', b'gyro_bias: [0, 0, 0]\ngravity: .nan\n', 'gravity must be'),
     ('newer format', b'format: 2\ngyro_bias: [0, 0, 0]\n', 'format 2'),
     ('format bool', b'format: true\ngyro_bias: [0, 0, 0]\n', 'format True'),
     ('not utf-8', b'gyro_bias: [0, 0, 0]\nframe_id: \xff\xfe\n', 'not UTF-8'),
@@ -391,6 +426,9 @@ def test_writing_through_a_link_replaces_the_target(tmp_path):
     StoredCalibration((0.0, 0.0, 0.0), samples=2.0),
     StoredCalibration((0.0, 0.0, 0.0), gyro_stddev=(-1.0, 0.0, 0.0)),
     StoredCalibration((0.0, 0.0, 0.0), frame_id=7),
+    StoredCalibration((0.0, 0.0, 0.0), axes=('x', 'x', 'z')),
+    StoredCalibration((0.0, 0.0, 0.0), gravity=-9.8),
+    StoredCalibration((0.0, 0.0, 0.0), gravity=math.inf),
 ])
 def test_values_that_do_not_fit_are_refused_before_writing(tmp_path, calibration):
     path = tmp_path / 'gyro_bias.yaml'

@@ -28,7 +28,7 @@ import threading
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 from harness import bridge_command, end_process, quiet, REPO, wait_until
-from imu_bridge.calibration_file import read_calibration
+from imu_bridge.calibration_file import read_calibration, StoredCalibration, write_calibration
 from imu_bridge.device_clock import Stamper
 from imu_bridge.gyro_bias import BiasTracker
 from imu_bridge.gyro_bias_node import BIAS_QOS
@@ -233,6 +233,7 @@ def test_the_file_is_written_and_read_at_the_next_configure(ros, device, make_br
     stored = read_calibration(path)
     assert close(stored.gyro_bias, BIAS, 0.001) and stored.samples > 100
     assert stored.frame_id == 'imu_link' and stored.calibrated_at is not None
+    assert stored.axes == ('+x', '+y', '+z')
     assert ros.change_state(NODE, 'deactivate') and ros.change_state(NODE, 'cleanup')
     node.set_parameters([Parameter('gyro_bias', value=[0.0, 0.0, 0.0])])
     assert ros.change_state(NODE, 'configure')
@@ -240,6 +241,25 @@ def test_the_file_is_written_and_read_at_the_next_configure(ros, device, make_br
     values = values_of(_status(node))
     assert values['calibrated'] == 'from file'
     assert values['calibration age (s)'] != 'never'
+
+
+def test_a_file_taken_under_other_axes_is_not_applied(ros, device, make_bridge, tmp_path):
+    upright = tmp_path / 'upright.yaml'
+    write_calibration(upright, StoredCalibration(BIAS, axes=('+x', '+y', '+z')))
+    old = tmp_path / 'old.yaml'                     # written before the axes were kept
+    old.write_text('gyro_bias: [0.021, -0.013, 0.0072]\n')
+    node = make_bridge(serial__port=device.link, axes=['x', '-y', '-z'],
+                       gyro_bias=[0.001, 0.0, 0.0])
+    for path in (upright, old):
+        node.set_parameters([Parameter('calibration.file', value=str(path))])
+        assert ros.change_state(NODE, 'configure')
+        assert get_bias_parameter(ros) == (0.001, 0.0, 0.0), path
+        assert values_of(_status(node))['calibrated'] == 'from parameter'
+        assert ros.change_state(NODE, 'cleanup')
+    node.set_parameters([Parameter('axes', value=['x', 'y', 'z'])])
+    assert ros.change_state(NODE, 'configure')      # the old file under the identity: as before
+    assert get_bias_parameter(ros) == BIAS
+    assert values_of(_status(node))['calibrated'] == 'from file'
 
 
 def test_the_file_name_may_start_with_home(ros, device, make_bridge, tmp_path, monkeypatch):
