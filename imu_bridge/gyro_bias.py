@@ -330,8 +330,9 @@ class BiasTracker:
     - ``|gyro - bias| <= angular_threshold`` per axis  (kAngularVelocityThreshold = 0.2 rad/s)
 
     and then ``bias += alpha * (gyro - bias)`` per axis (their ``bias_alpha``, default 0.01). The
-    previous gyro is remembered on every sample, steady or not. Two differences: g is standard
-    gravity, 9.80665 (theirs is 9.81), and the first sample, or the first after
+    previous gyro is remembered on every sample, steady or not. Two differences: g is
+    ``gravity``, by default standard gravity 9.80665 (theirs is 9.81), better the norm a
+    calibration measured (:meth:`set_gravity`), and the first sample, or the first after
     :meth:`forget_previous`, has no previous one and is never steady (theirs compares with zero).
 
     What the rules cannot tell from a bias: a rotation slower than ``angular_threshold`` whose rate
@@ -365,9 +366,8 @@ class BiasTracker:
         self.alpha = alpha
         self.delta_threshold = delta_threshold
         self.angular_threshold = angular_threshold
-        # | |a| - g | <= t compared as squares, to spare a square root per sample.
-        self._norm2_low = max(gravity - accel_threshold, 0.0) ** 2
-        self._norm2_high = (gravity + accel_threshold) ** 2
+        self.accel_threshold = accel_threshold
+        self.set_gravity(gravity)
         # step() runs for every published sample while tracking is on, right after a DDS
         # publish has left the CPU's caches and branch predictors cold for the interpreter:
         # there, each bytecode costs several times what it costs in a tight loop, so step()
@@ -375,6 +375,7 @@ class BiasTracker:
         self.bias_x, self.bias_y, self.bias_z = _vector('bias', bias)
         self._previous = (math.inf, math.inf, math.inf)    # the previous sample's gyro
         self._version = 0
+        self._takes = 0             # the versions that were a set_bias, not a steady sample
         # set_bias from any thread: a new bias tuple, taken up by the next step, which
         # remembers the tuple it took (by identity: each set_bias makes a new one).
         self._request = self._taken = (self.bias_x, self.bias_y, self.bias_z)
@@ -396,6 +397,33 @@ class BiasTracker:
         the next sample takes it up.
         """
         return self._version
+
+    @property
+    def accepted(self) -> int:
+        """Return how many samples were steady, so moved the bias (none: the rules never hold)."""
+        return self._version - self._takes
+
+    @property
+    def gravity(self) -> float:
+        """Return the acceleration norm a steady sample is compared with, m/s^2."""
+        return self._gravity
+
+    def set_gravity(self, gravity: float) -> None:
+        """
+        Compare samples with the norm ``gravity`` from now on, e.g. a calibration's ``accel_norm``.
+
+        An accelerometer 0.15 m/s^2 off standard gravity fails the 0.1 m/s^2 rule on every
+        sample, and the tracker never moves. From any thread: a sample judged meanwhile may see
+        one bound of the old window and one of the new.
+
+        :param gravity: m/s^2.
+        :raises ValueError: unless it is positive and finite.
+        """
+        _positive('gravity', gravity)
+        self._gravity = float(gravity)
+        # | |a| - g | <= t compared as squares, to spare a square root per sample.
+        self._norm2_low = max(gravity - self.accel_threshold, 0.0) ** 2
+        self._norm2_high = (gravity + self.accel_threshold) ** 2
 
     def set_bias(self, bias: Vector) -> None:
         """
@@ -459,6 +487,7 @@ class BiasTracker:
     def _take(self, request: tuple) -> None:
         self.bias_x, self.bias_y, self.bias_z = request
         self._taken = request
+        self._takes += 1
         self._version += 1
 
 

@@ -44,7 +44,7 @@ from std_srvs.srv import Trigger
 
 from .calibration_file import axes_refusal, CalibrationFileError, canonical_axes
 from .calibration_file import read_calibration, StoredCalibration, write_calibration
-from .gyro_bias import BiasTracker, Calibration, CalibrationResult
+from .gyro_bias import BiasTracker, Calibration, CalibrationResult, STANDARD_GRAVITY
 
 Vector = Tuple[float, float, float]
 POLL_PERIOD_S = 0.1             # how soon a finished window is answered
@@ -119,13 +119,15 @@ class GyroBiasManager:
         self.source = 'from parameter' if any(bias) else 'no'
         self.calibrated_at: Optional[float] = None
         stored = self._read_file()
+        gravity = STANDARD_GRAVITY          # until a calibration measures this accelerometer's
         if stored is not None:
             bias, self.source, self.calibrated_at = stored.gyro_bias, 'from file', \
                 stored.calibrated_at
+            gravity = stored.gravity or gravity
             self._set_parameter(bias)
         tracker = None
         if p('calibration.track_when_still').value:
-            tracker = BiasTracker(bias, p('calibration.track_alpha').value)
+            tracker = BiasTracker(bias, p('calibration.track_alpha').value, gravity=gravity)
         stream.tracker = tracker
         stream.set_gyro_bias(bias)
         self._tracker = tracker
@@ -247,6 +249,9 @@ class GyroBiasManager:
         message = result.describe()
         if result.ok:
             self._stream.set_gyro_bias(result.bias)
+            if self._tracker is not None:
+                # Its 0.1 m/s^2 rule holds around this accelerometer's g, not the standard one.
+                self._tracker.set_gravity(result.accel_norm)
             self.source, self.calibrated_at = 'yes', time.time()
             self._set_parameter(result.bias)
             message += self._save(result)
@@ -319,6 +324,8 @@ class GyroBiasManager:
         }
         if self._window is not None:
             values['calibrating'] = 'yes'
+        if self._tracker is not None:       # a tracker that never accepts shows here
+            values['tracking samples accepted'] = str(self._tracker.accepted)
         return values
 
     def warning(self) -> str:

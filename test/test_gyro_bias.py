@@ -459,6 +459,27 @@ def test_first_sample_and_after_a_gap_are_not_steady():
     assert not tracker.update((0.01, 0.0, 0.0), (0.0, 0.0, G))
 
 
+def test_an_accelerometer_off_g_is_tracked_once_told_its_gravity():
+    tracker = BiasTracker((0.0, 0.0, 0.0), 0.1)
+    heavy = (0.0, 0.0, G + 0.15)                    # 0.15 off: beyond the 0.1 rule
+    for _ in range(10):
+        assert not tracker.update((0.01, 0.0, 0.0), heavy)
+    assert tracker.accepted == 0 and tracker.bias == (0.0, 0.0, 0.0)
+    tracker.set_gravity(G + 0.15)
+    assert tracker.gravity == G + 0.15
+    for _ in range(10):
+        assert tracker.update((0.01, 0.0, 0.0), heavy)
+    assert tracker.accepted == 10
+    tracker.set_bias((0.0, 0.0, 0.0))               # a new bias is no accepted sample
+    tracker.update((0.01, 0.0, 0.0), heavy)
+    assert tracker.accepted == 11 and tracker.version == 12
+    assert not tracker.update((0.01, 0.0, 0.0), (0.0, 0.0, G))  # standard g is 0.15 off now
+    for bad in (0.0, -G, math.inf, math.nan):
+        with pytest.raises(ValueError):
+            tracker.set_gravity(bad)
+    assert BiasTracker(gravity=9.9).gravity == 9.9
+
+
 def test_set_bias_replaces_it_and_counts_a_change():
     tracker = settled()
     version = tracker.version

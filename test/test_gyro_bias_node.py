@@ -24,13 +24,14 @@ import math
 import statistics
 import subprocess
 import threading
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
 from harness import bridge_command, end_process, quiet, REPO, wait_until
 from imu_bridge.calibration_file import read_calibration, StoredCalibration, write_calibration
 from imu_bridge.device_clock import Stamper
-from imu_bridge.gyro_bias import BiasTracker
+from imu_bridge.gyro_bias import BiasTracker, STANDARD_GRAVITY as G
 from imu_bridge.gyro_bias_node import BIAS_QOS
 from imu_bridge.imu_parser import ImuReading
 from imu_bridge.imu_stream import ImuStream
@@ -371,6 +372,48 @@ def test_tracking_follows_a_drift_while_still_and_holds_while_moving(ros, device
         play.join()
     assert wait_until(lambda: len(sub) >= received + 150, 10)
     assert node._stream.gyro_bias == held
+
+
+class Feeding:
+    """Samples handed to the stream as the reader thread would, 100 a second, until stopped."""
+
+    def __init__(self, stream, reading: ImuReading) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(stream, reading), daemon=True)
+
+    def _run(self, stream, reading) -> None:
+        while not self._stop.wait(1.0 / RATE):      # the pace of a board, not a wait
+            stream.publish([reading], time.time_ns())
+
+    def __enter__(self) -> 'Feeding':
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def test_tracking_compares_with_the_measured_gravity(ros, device, make_bridge, tmp_path):
+    """An accelerometer 0.15 m/s^2 off standard gravity (the tracker allows 0.1); a restart."""
+    path = tmp_path / 'gyro.yaml'
+    node = start(ros, make_bridge, device, calibration__track_when_still=True,
+                 calibration__duration_s=1.0, calibration__file=str(path))
+    heavy = ImuReading((0.0, 0.0, G + 0.15), BIAS, None)
+    with Feeding(node._stream, heavy):
+        assert wait_until(lambda: node._stream.published >= 20, 10)
+        assert values_of(_status(node))['tracking samples accepted'] == '0'
+        response = calibrate(ros)
+        assert response.success, response.message
+        assert wait_until(
+            lambda: int(values_of(_status(node))['tracking samples accepted']) > 0, 10)
+    assert read_calibration(path).gravity == pytest.approx(G + 0.15, abs=1e-9)
+    for transition in ('deactivate', 'cleanup', 'configure', 'activate'):
+        assert ros.change_state(NODE, transition)
+    assert values_of(_status(node))['tracking samples accepted'] == '0'
+    with Feeding(node._stream, heavy):
+        assert wait_until(
+            lambda: int(values_of(_status(node))['tracking samples accepted']) > 0, 10)
 
 
 def test_gyro_bias_is_applied_while_active(ros, device, make_bridge):
