@@ -136,10 +136,10 @@ class Calibration:
     """
     Collect one calibration window and judge whether the board was still.
 
-    The window is ``[start, start + duration_s)`` in the caller's time (seconds, any monotonic
-    origin, e.g. the samples' stamps). It starts at ``start_s`` or else at the first time that
-    :meth:`add` or :meth:`done` sees, so a silent device still ends the window (and is refused
-    for too few samples). Samples outside the window are not counted.
+    The window is ``[start, start + duration_s)`` in the caller's time (seconds, on a monotonic
+    clock: a node's wall-clock stamps may step). It starts at ``start_s`` or else at the first
+    time that :meth:`add` or :meth:`done` sees, so a silent device still ends the window (and is
+    refused for too few samples). Samples outside the window are not counted.
 
     Stillness is judged on the window's statistics, not on each sample: a check of every sample
     refuses a still board more often the more samples there are (at 30 kHz, 3 s hold 90 000

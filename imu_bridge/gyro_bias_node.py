@@ -33,7 +33,7 @@ group it would hold back the timer that ends it, and every other callback, for t
 import os
 import threading
 import time
-from typing import Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple
 
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -59,18 +59,30 @@ class CalibrationWindow:
 
     The lock is taken only while a calibration runs (the stream feeds nothing otherwise), and
     makes the hand-over exact: once :meth:`finish` has judged the window, no sample changes it.
+
+    The window runs on ``clock`` (monotonic), and a sample counts at the time it arrives, not at
+    its stamp: a stamp follows the host's wall clock, which may step by an hour (NTP, a user),
+    and then no stamp fell in the window, or every one after it.
     """
 
-    def __init__(self, calibration: Calibration) -> None:
+    def __init__(self, calibration: Calibration,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """
+        Share ``calibration``, whose window is on ``clock``.
+
+        :param calibration: a window started at a ``clock()`` time.
+        :param clock: seconds, monotonic; the times of the samples and of :meth:`finish`.
+        """
         self._calibration = calibration
+        self._clock = clock
         self._lock = threading.Lock()
         self._closed = False
 
     def add(self, gyro: Vector, accel: Vector, t_s: float) -> None:
-        """Count one sample (reader thread)."""
+        """Count one sample (reader thread); its stamp ``t_s`` is not the window's clock."""
         with self._lock:
             if not self._closed:
-                self._calibration.add(gyro, accel, t_s)
+                self._calibration.add(gyro, accel, self._clock())
 
     def finish(self, now_s: float) -> Optional[CalibrationResult]:
         """Return the verdict once the window is over at ``now_s``, else None (executor)."""
@@ -216,7 +228,7 @@ class GyroBiasManager:
         if self._window is not None:
             return 'a calibration is already running'
         window = CalibrationWindow(Calibration(self._duration, self._max_stddev,
-                                               self._tolerance, start_s=time.time()))
+                                               self._tolerance, start_s=time.monotonic()))
         self._window, self._request, self._auto = window, request, request is None
         self._stream.calibration = window
         self._timer.reset()
@@ -227,7 +239,7 @@ class GyroBiasManager:
     def _tick(self) -> None:
         window = self._window
         if window is not None:
-            result = window.finish(time.time())
+            result = window.finish(time.monotonic())
             if result is not None:
                 self._finish(result, self._end_window())
         tracker = self._tracker

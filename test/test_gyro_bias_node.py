@@ -31,8 +31,8 @@ from geometry_msgs.msg import Vector3Stamped
 from harness import bridge_command, end_process, quiet, REPO, wait_until
 from imu_bridge.calibration_file import read_calibration, StoredCalibration, write_calibration
 from imu_bridge.device_clock import Stamper
-from imu_bridge.gyro_bias import BiasTracker, STANDARD_GRAVITY as G
-from imu_bridge.gyro_bias_node import BIAS_QOS
+from imu_bridge.gyro_bias import BiasTracker, Calibration, STANDARD_GRAVITY as G
+from imu_bridge.gyro_bias_node import BIAS_QOS, CalibrationWindow
 from imu_bridge.imu_parser import ImuReading
 from imu_bridge.imu_stream import ImuStream
 from imu_bridge.messages import ImuMessageBuilder
@@ -436,6 +436,22 @@ def test_gyro_bias_is_applied_while_active(ros, device, make_bridge):
 
 
 # -- the per-sample part, without ROS transport ---------------------------------------------
+def test_the_window_counts_samples_as_they_arrive_whatever_their_stamps():
+    """The host clock stepped back an hour: the stamps are long before the window started."""
+    now = [1000.0]
+    window = CalibrationWindow(Calibration(3.0, start_s=now[0]), clock=lambda: now[0])
+    stamp = 1.7e9 - 3600.0
+    for i in range(100):
+        window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), stamp + i / RATE)
+        now[0] += 1.0 / RATE
+        assert window.finish(now[0]) is None
+    now[0] += 2.5
+    window.add((9.0, 0.0, 0.0), (0.0, 0.0, G), stamp)      # after the window: not counted
+    result = window.finish(now[0])
+    assert result.ok and result.samples == 100, result.reason
+    assert window.finish(now[0] + 1.0) is None                 # judged once
+
+
 class _Publisher:
     def __init__(self) -> None:
         self.sent = []
