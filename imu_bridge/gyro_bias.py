@@ -82,6 +82,11 @@ TILT_NOISE_SIGMAS = 5.0
 # At least 50 samples: their stddev is then within 10 % (1/sqrt(2N)) and the mean within
 # sigma / 7; fewer means the link lost most of the window.
 CALIBRATION_MIN_SAMPLES = 50
+# calibration.on_activate tries again after a refusal: first after 1 s (the board was just
+# touched), then each wait twice the last, up to a minute, so a board that stays on a moving
+# robot costs a 3 s window a minute, not a window and a warning after another.
+RETRY_FIRST_S = 1.0
+RETRY_MAX_S = 60.0
 # Tracking rate, per sample as imu_complementary_filter's bias_alpha: the time constant is
 # 1 / (alpha * rate), 10 s at 100 Hz (what a 115200 baud link carries of ~95-byte JSON messages).
 # That follows the thermal drift of a warming board (lag = drift rate * 10 s) while a slow
@@ -314,6 +319,59 @@ class Calibration:
         if rate <= limit:
             return ''
         return f"gravity's direction turned at {rate:.3g} rad/s > {limit:.2g} (a slow tilt?)"
+
+
+class Retries:
+    """
+    When to try an automatic calibration again after a run of refusals: waits that double.
+
+    Times are the caller's, in seconds on a monotonic clock.
+    """
+
+    def __init__(self, first_s: float = RETRY_FIRST_S, max_s: float = RETRY_MAX_S) -> None:
+        """
+        Set the first wait and the longest.
+
+        :param first_s: the wait after the first refusal of a run, s.
+        :param max_s: the longest wait, s (at least ``first_s``).
+        :raises ValueError: unless both are positive and finite and ``max_s >= first_s``.
+        """
+        _positive('first_s', first_s)
+        _positive('max_s', max_s)
+        if max_s < first_s:
+            raise ValueError(f'max_s {max_s} is below first_s {first_s}')
+        self.first_s, self.max_s = first_s, max_s
+        self.refused = 0                        # in this run: since the last success or reset
+        self.due_s: Optional[float] = None      # when to try again; None: nothing planned
+
+    def wait_s(self) -> float:
+        """Return the wait after the refusals counted so far (the first wait before any)."""
+        return min(self.first_s * 2.0 ** min(max(self.refused - 1, 0), 64), self.max_s)
+
+    def refuse(self, now_s: float) -> bool:
+        """
+        Count a refusal and plan the next try.
+
+        :param now_s: when it was refused.
+        :return: True for the first refusal of a run (the one to warn about).
+        """
+        self.refused += 1
+        self.due_s = now_s + self.wait_s()
+        return self.refused == 1
+
+    def plan(self, now_s: float) -> None:
+        """Plan a try after the current wait, unless one is planned (e.g. after a pause)."""
+        if self.due_s is None:
+            self.due_s = now_s + self.wait_s()
+
+    def due(self, now_s: float) -> bool:
+        """Tell whether a planned try is due at ``now_s``."""
+        return self.due_s is not None and now_s >= self.due_s
+
+    def reset(self) -> int:
+        """End the run (a success, a deactivate): nothing planned; return its refusals."""
+        refused, self.refused, self.due_s = self.refused, 0, None
+        return refused
 
 
 class BiasTracker:

@@ -44,7 +44,7 @@ from std_srvs.srv import Trigger
 
 from .calibration_file import axes_refusal, CalibrationFileError, canonical_axes
 from .calibration_file import read_calibration, StoredCalibration, write_calibration
-from .gyro_bias import BiasTracker, Calibration, CalibrationResult, STANDARD_GRAVITY
+from .gyro_bias import BiasTracker, Calibration, CalibrationResult, Retries, STANDARD_GRAVITY
 
 Vector = Tuple[float, float, float]
 POLL_PERIOD_S = 0.1             # how soon a finished window is answered
@@ -124,6 +124,8 @@ class GyroBiasManager:
         self._axes = canonical_axes(p('axes').value)     # checked by the stream's configure
         self._active = False
         self._auto = False                       # the running window is on_activate's
+        self._auto_wanted = False                # on_activate's calibration has not succeeded
+        self._retries = Retries()                # on_activate's, after refusals
         self._window: Optional[CalibrationWindow] = None
         self._request: Optional[Future] = None   # a ~/calibrate caller waits on it
         self._setting = False                    # our own set_parameters, not the user's
@@ -155,7 +157,7 @@ class GyroBiasManager:
         self._publish()
 
     def _idle_timer(self) -> None:
-        if self._window is None and self._tracker is None:
+        if self._window is None and self._tracker is None and self._retries.due_s is None:
             self._timer.cancel()
 
     # -- the bias ---------------------------------------------------------------------------
@@ -226,14 +228,22 @@ class GyroBiasManager:
         if not self._active:
             return 'not active: a calibration needs samples (activate the node first)'
         if self._window is not None:
-            return 'a calibration is already running'
+            if request is None or not self._auto:
+                return 'a calibration is already running'
+            # An operator's request takes over on_activate's window: the board is still now.
+            self._end_window()
+            self._log.info('~/calibrate takes over the automatic calibration')
         window = CalibrationWindow(Calibration(self._duration, self._max_stddev,
                                                self._tolerance, start_s=time.monotonic()))
         self._window, self._request, self._auto = window, request, request is None
+        self._retries.due_s = None          # a window runs: no automatic one is planned
         self._stream.calibration = window
         self._timer.reset()
-        self._log.info(f'calibrating the gyro bias: keep the board still for '
-                       f'{self._duration:g} s')
+        text = f'calibrating the gyro bias: keep the board still for {self._duration:g} s'
+        if request is None and self._retries.refused > 0:
+            self._log.debug(text)           # an automatic retry: its refusal was told once
+        else:
+            self._log.info(text)
         return ''
 
     def _tick(self) -> None:
@@ -242,6 +252,9 @@ class GyroBiasManager:
             result = window.finish(time.monotonic())
             if result is not None:
                 self._finish(result, self._end_window())
+        elif self._active and self._auto_wanted and self._retries.due(time.monotonic()):
+            self._retries.due_s = None
+            self._start()                       # on_activate's, after its wait
         tracker = self._tracker
         if tracker is not None and tracker.version != self._published_version and \
                 time.monotonic() - self._published_at >= TRACK_PUBLISH_PERIOD_S:
@@ -260,6 +273,11 @@ class GyroBiasManager:
         auto = self._auto
         message = result.describe()
         if result.ok:
+            if self._auto_wanted:
+                self._auto_wanted = False
+                refused = self._retries.reset()
+                if refused:
+                    message += f' (after {refused} refused automatic attempts)'
             self._stream.set_gyro_bias(result.bias)
             if self._tracker is not None:
                 # Its 0.1 m/s^2 rule holds around this accelerometer's g, not the standard one.
@@ -269,12 +287,22 @@ class GyroBiasManager:
             message += self._save(result)
             self._publish()
             self._log.info(message)
+        elif auto:
+            # Once per run of refusals; the rest are counted in /diagnostics.
+            if self._retries.refuse(time.monotonic()):
+                self._log.warning(
+                    f'calibration {message}; calibration.on_activate tries again after '
+                    f'{self._retries.first_s:g} s, then waits twice as long each time (up to '
+                    f'{self._retries.max_s:g} s); refusals are counted in /diagnostics')
+            else:
+                self._log.debug(f'calibration {message}')
         else:
             self._log.warning(f'calibration {message}')
         if request is not None:
             request.set_result((result.ok, message))
-        if auto and not result.ok and self._active:
-            self._start()           # on_activate: until it succeeds
+        if not result.ok and self._auto_wanted and self._active:
+            self._retries.plan(time.monotonic())     # also after an operator's that took over
+            self._timer.reset()
 
     def _save(self, result: CalibrationResult) -> str:
         if not self._path:
@@ -299,13 +327,18 @@ class GyroBiasManager:
         """Allow calibrations; start one when ``calibration.on_activate`` asks."""
         self._active = True
         if self._on_activate:
+            self._auto_wanted = True
+            self._retries.reset()
             self._start()
 
     def on_deactivate(self) -> None:
         """End a running calibration (refused: no more samples come)."""
         self._active = False
+        self._auto_wanted = False
+        self._retries.reset()
         if self._window is not None:
             self._abort('the node was deactivated')
+        self._idle_timer()
 
     def destroy(self) -> None:
         """Release the entities; a waiting caller is answered."""
@@ -336,6 +369,8 @@ class GyroBiasManager:
         }
         if self._window is not None:
             values['calibrating'] = 'yes'
+        if self._on_activate:
+            values['automatic calibrations refused'] = str(self._retries.refused)
         if self._tracker is not None:       # a tracker that never accepts shows here
             values['tracking samples accepted'] = str(self._tracker.accepted)
         return values

@@ -30,7 +30,8 @@ from .config import (ACCEL_SCALE, covariance, FRAME_ID, GYRO_SCALE, mqtt_protoco
 from .device_clock import DEFAULT_MAX_JUMP_S, DEFAULT_WINDOW_S, SOURCES, UNITS
 from .framer import DEFAULT_MAX_LINE_BYTES
 from .gyro_bias import CALIBRATION_ACCEL_TOLERANCE, CALIBRATION_DURATION_S
-from .gyro_bias import CALIBRATION_MAX_GYRO_STDDEV, TRACK_ALPHA
+from .gyro_bias import CALIBRATION_MAX_GYRO_STDDEV, CALIBRATION_MIN_SAMPLES, RETRY_FIRST_S
+from .gyro_bias import RETRY_MAX_S, TRACK_ALPHA
 from .hardware_interface import InterfaceConfig
 from .imu_parser import DEFAULT_FIELDS, DEFAULT_MAX_BATCH_SAMPLES, ORIENTATION_KEY
 from .mqtt_link import MqttSettings
@@ -189,7 +190,9 @@ PARAMETERS: List[Spec] = [
          'every angular_velocity; set by ~/calibrate, applied at once in any state.',
          validate=_vector3, live=True),
     Spec('calibration.duration_s', CALIBRATION_DURATION_S, 'How long ~/calibrate collects '
-         'samples, in seconds.', float_range=(0.1, 600.0)),
+         'samples, in seconds; duration_s x the sample rate must reach '
+         f'{CALIBRATION_MIN_SAMPLES} samples, or every calibration is refused as too few '
+         '(0.5 s at 100 Hz).', float_range=(0.1, 600.0)),
     Spec('calibration.max_gyro_stddev', CALIBRATION_MAX_GYRO_STDDEV, 'Largest gyro standard '
          'deviation per axis, in rad/s, of a board that counts as still.',
          float_range=(1e-6, 10.0)),
@@ -200,7 +203,9 @@ PARAMETERS: List[Spec] = [
          '(atomically) and read at configure; a leading ~ is the home directory; empty: not '
          'persisted.'),
     Spec('calibration.on_activate', False, 'Calibrate at each activate (the board must be '
-         'still); publishing goes on meanwhile with the bias held so far.'),
+         'still); publishing goes on meanwhile with the bias held so far. After a refusal it '
+         f'tries again, after {RETRY_FIRST_S:g} s and then twice as long each time up to '
+         f'{RETRY_MAX_S:g} s, until one succeeds; ~/calibrate takes over its window.'),
     Spec('calibration.track_when_still', False, 'Follow a slowly changing bias while the board '
          'is still (the rules of imu_complementary_filter); never while it moves.'),
     Spec('calibration.track_alpha', TRACK_ALPHA, 'Share of the difference of each still sample '

@@ -27,7 +27,7 @@ from hypothesis import assume, given, settings, strategies as st
 from imu_bridge.gyro_bias import (alpha_for_time_constant, BiasTracker, Calibration,
                                   CALIBRATION_ACCEL_TOLERANCE, CALIBRATION_MAX_ACCEL_STDDEV,
                                   CALIBRATION_MAX_GYRO_STDDEV, CALIBRATION_MAX_TILT_RATE,
-                                  STANDARD_GRAVITY,
+                                  Retries, STANDARD_GRAVITY,
                                   TRACK_ANGULAR_THRESHOLD, TRACK_DELTA_THRESHOLD)
 import numpy as np
 import pytest
@@ -323,6 +323,33 @@ def test_defaults_leave_room_for_noise_and_catch_motion():
     assert CALIBRATION_MAX_GYRO_STDDEV >= 1.5 * 0.006
     assert CALIBRATION_MAX_ACCEL_STDDEV >= 5 * 0.08
     assert CALIBRATION_ACCEL_TOLERANCE < 0.2 * G
+
+
+def test_retries_wait_twice_as_long_each_time_up_to_the_longest():
+    retries = Retries(1.0, 60.0)
+    assert not retries.due(0.0) and retries.due_s is None
+    assert retries.refuse(10.0)                         # the first of a run: warn
+    assert retries.due_s == 11.0 and not retries.due(10.9) and retries.due(11.0)
+    waits = []
+    for _ in range(9):
+        assert not retries.refuse(100.0)                # the others: counted only
+        waits.append(retries.due_s - 100.0)
+    assert waits == [2.0, 4.0, 8.0, 16.0, 32.0, 60.0, 60.0, 60.0, 60.0]
+    assert retries.refused == 10
+    for _ in range(2000):                               # no overflow however long it goes on
+        retries.refuse(0.0)
+    assert retries.due_s == 60.0
+    retries.due_s = None
+    retries.plan(5.0)
+    assert retries.due_s == 65.0
+    retries.plan(6.0)                                   # planned already: kept
+    assert retries.due_s == 65.0
+    assert retries.reset() == 2010
+    assert retries.refused == 0 and retries.due_s is None
+    assert retries.refuse(0.0)                          # a new run warns again
+    for bad in ((0.0, 1.0), (1.0, math.inf), (2.0, 1.0)):
+        with pytest.raises(ValueError):
+            Retries(*bad)
 
 
 # --- tracking -----------------------------------------------------------------------------------

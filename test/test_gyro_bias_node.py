@@ -350,6 +350,49 @@ def test_calibration_on_activate_and_the_warn_until_then(ros, device, make_bridg
     assert values_of(_status(node))['calibration age (s)'] != 'never'
 
 
+class _Recorder:
+    """A logger that keeps what it was told (rclpy's refuses one call site for two levels)."""
+
+    def __init__(self) -> None:
+        self.lines = []
+
+    def __getattr__(self, level):
+        return lambda message, **kwargs: self.lines.append((level, message))
+
+
+def test_on_activate_warns_once_for_its_refusals_and_counts_them(ros, device, make_bridge):
+    node = make_bridge(serial__port=device.link, calibration__on_activate=True,
+                       calibration__duration_s=0.6)
+    calibrate_client(ros)
+    assert ros.change_state(NODE, 'configure')
+    log = node._gyro_bias._log = _Recorder()
+
+    def refused():
+        return int(values_of(_status(node))['automatic calibrations refused'])
+    assert ros.change_state(NODE, 'activate')          # no board: too few samples, again
+    assert wait_until(lambda: refused() >= 2, 15)
+    warnings = [m for level, m in log.lines if level == 'warning']
+    assert len(warnings) == 1 and 'too few samples' in warnings[0], warnings
+    with Playing(device, still_board()):
+        assert wait_until(lambda: values_of(_status(node))['calibrated'] == 'yes', 30)
+    assert refused() == 0
+    done = [m for level, m in log.lines if level == 'info' and m.startswith('gyro bias')]
+    assert len(done) == 1 and 'refused automatic attempts' in done[0], done
+    assert len([m for level, m in log.lines if level == 'warning']) == 1
+
+
+def test_calibrate_takes_over_an_automatic_window(ros, device, make_bridge):
+    node = make_bridge(serial__port=device.link, calibration__on_activate=True,
+                       calibration__duration_s=5.0)
+    calibrate_client(ros)
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    assert node._gyro_bias._window is not None         # on_activate's, with no samples
+    with Playing(device, still_board()):
+        response = calibrate(ros)
+    assert response.success, response.message
+    assert close(parse_response_bias(response.message)[0], BIAS, 0.001), response.message
+
+
 def test_tracking_follows_a_drift_while_still_and_holds_while_moving(ros, device, make_bridge):
     # alpha 0.02 at 100 Hz: a time constant of 0.5 s, a lag of drift * 0.5 s.
     node = start(ros, make_bridge, device, calibration__track_when_still=True,
