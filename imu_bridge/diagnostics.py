@@ -67,29 +67,33 @@ class RateMeter:
 
 class Freshness:
     """
-    How long ago an event was, on the monotonic clock, from its wall-clock (receive) stamp.
+    How long ago the last of some counted events was, on the monotonic clock.
 
-    The stamp is turned into monotonic time once, at the first reading that sees it, and never
-    put earlier than the reading before: a host clock step then moves no age.
+    A change of the count says that events came since the reading before; the last one's
+    wall-clock (receive) stamp places it, turned into monotonic time once, at the first reading
+    that sees the change, and never put earlier than the reading before: a host clock step then
+    moves no age, and neither does a stamp that is no longer the newest (a fleet's newest stamp
+    stays a silent device's after the host clock stepped back).
     """
 
     def __init__(self) -> None:
-        self._stamp_ns = 0
+        self._count = 0
         self._at = 0.0
         self._read = float('-inf')
 
-    def age(self, now: float, wall_now_ns: int, stamp_ns: int) -> float:
+    def age(self, now: float, wall_now_ns: int, count: int, stamp_ns: int) -> float:
         """
-        Return the seconds since ``stamp_ns``; inf while it is 0 (never).
+        Return the seconds since the last of ``count`` events; inf while there was none.
 
         :param now: monotonic seconds now.
         :param wall_now_ns: ``time.time_ns()`` now, the clock of ``stamp_ns``.
+        :param stamp_ns: the newest stamp of the events (where it lies in the last interval).
         """
-        if stamp_ns != self._stamp_ns:
+        if count != self._count:
             ago = min(max((wall_now_ns - stamp_ns) * 1e-9, 0.0), now - self._read)
-            self._stamp_ns, self._at = stamp_ns, now - ago
+            self._count, self._at = count, now - ago
         self._read = now
-        return now - self._at if stamp_ns else float('inf')
+        return now - self._at if count else float('inf')
 
 
 class Staleness:
@@ -98,21 +102,22 @@ class Staleness:
     def __init__(self) -> None:
         self._published, self._received = Freshness(), Freshness()
         self._received_then = 0
-        self._published_ns = 0
+        self._published_count = 0
 
-    def tick(self, now: float, wall_now_ns: int, published_ns: int, received_ns: int,
-             received: int) -> Tuple[float, float, int]:
+    def tick(self, now: float, wall_now_ns: int, published: int, published_ns: int,
+             received: int, received_ns: int) -> Tuple[float, float, int]:
         """
         Return ``(published age s, received age s, messages received since that publish)``.
 
-        :param published_ns: receive time of the last message with a sample published (0: none).
-        :param received_ns: receive time of the last message, whatever became of it (0: none).
+        :param published: samples published so far.
+        :param published_ns: receive time of the newest message with a sample published.
         :param received: messages received so far.
+        :param received_ns: receive time of the newest message, whatever became of it.
         """
-        if published_ns != self._published_ns:
-            self._published_ns, self._received_then = published_ns, received
-        return (self._published.age(now, wall_now_ns, published_ns),
-                self._received.age(now, wall_now_ns, received_ns),
+        if published != self._published_count:
+            self._published_count, self._received_then = published, received
+        return (self._published.age(now, wall_now_ns, published, published_ns),
+                self._received.age(now, wall_now_ns, received, received_ns),
                 received - self._received_then)
 
 

@@ -75,10 +75,11 @@ class DiagnosticsManager:
             f'{self._state()} (waiting for a subscriber: qos.wait_for_subscriber)'
         published_ns = stream.stamper.last_stamped_ns if stream is not None else \
             self._fleet.last_published_ns if self._fleet is not None else 0
-        ages = self._staleness.tick(time.monotonic(), now, published_ns, link.last_stamp_ns,
-                                    link.received)
-        return bridge_health(link, state, self._published(), self.rate.rate_hz, ages, extra,
-                             warning, waiting_s)
+        published = self._published()
+        ages = self._staleness.tick(time.monotonic(), now, published, published_ns,
+                                    link.received, link.last_stamp_ns)
+        return bridge_health(link, state, published, self.rate.rate_hz, ages, extra, warning,
+                             waiting_s)
 
     def publish(self) -> None:
         """Publish one ``DiagnosticArray`` (the timer's callback)."""

@@ -39,7 +39,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from std_msgs.msg import String
 
 from .config import DiagnosticsSettings
-from .diagnostics import Health, RateMeter, status
+from .diagnostics import Health, RateMeter, Staleness, status
 from .errors import TransportError
 from .imu_parser import ImuReading
 from .imu_stream import ImuStream
@@ -78,8 +78,10 @@ class Device:
     stream: ImuStream
     command_sub: object
     received: int = 0
-    last_ns: int = 0
+    last_ns: int = 0            # receive time of its last message with samples (its silence)
+    heard_ns: int = 0           # ... of its last message, whatever became of it
     rate: RateMeter = field(default_factory=RateMeter)
+    staleness: Staleness = field(default_factory=Staleness)
     parse_errors: Counter = field(default_factory=Counter)     # and 'oversize' payloads
 
 
@@ -146,6 +148,7 @@ class Fleet:
                 if device is None:
                     return
             device.received += 1
+            device.heard_ns = receive_ns
             for kind in refused:
                 device.parse_errors[kind] += 1
             if readings:
@@ -254,7 +257,7 @@ class Fleet:
 
     @property
     def last_published_ns(self) -> int:
-        """Return the receive time of the last message any device published a sample of."""
+        """Return the newest receive time of a message any device published a sample of."""
         with self._lock:
             return max([self._last_published_before] +
                        [d.stream.stamper.last_stamped_ns for d in self._by_id.values()])
@@ -278,16 +281,18 @@ class Fleet:
             extra['device id'] = device.device_id
             extra['topic'] = stream.publishers[0].topic_name
             errors = dict(device.parse_errors)
+            age_s, received_age_s, unused = device.staleness.tick(
+                time.monotonic(), now_ns, stream.published, stream.stamper.last_stamped_ns,
+                device.received, device.heard_ns)
             health = Health(
                 transport=base.transport, address=base.address, state=base.state,
                 connected=base.connected, link_detail=base.link_detail,
                 received=device.received,
                 published=stream.published, dropped=sum(errors.values()),
                 bytes_discarded=0, reconnects=base.reconnects, rate_hz=device.rate.rate_hz,
-                age_s=(now_ns - stream.stamper.last_stamped_ns) / 1e9
-                if stream.stamper.last_stamped_ns else float('inf'),
-                parse_errors={k: v for k, v in errors.items() if k != 'oversize'}, extra=extra,
-                warning=stream.warning)
+                age_s=age_s, parse_errors={k: v for k, v in errors.items() if k != 'oversize'},
+                extra=extra, warning=stream.warning, received_age_s=received_age_s,
+                unused=unused)
             out.append(status(health, f'{node_name}: {device.name}',
                               settings.hardware_id or f'{base.transport}:{device.device_id}',
                               settings))

@@ -300,13 +300,14 @@ def test_staleness_counts_published_samples_not_messages():
     wall, mono = 1_700_000_000 * 10**9, 50.0
     assert stamper.stamps([1.0], wall) == [wall]         # one good sample, then only untimed
     received = 1
-    staleness.tick(mono, wall, stamper.last_stamped_ns, wall, received)
+    staleness.tick(mono, wall, stamper.samples, stamper.last_stamped_ns, received, wall)
     for second in range(1, 4):
         for i in range(1, 101):
             at = wall + (second - 1) * 10**9 + i * 10**7
             assert stamper.stamps([None], at) == [None]
             received += 1
-        ages = staleness.tick(mono + second, at, stamper.last_stamped_ns, at, received)
+        ages = staleness.tick(mono + second, at, stamper.samples, stamper.last_stamped_ns,
+                              received, at)
     assert ages == (pytest.approx(3.0), pytest.approx(0.0), 300)
     level, message = evaluate(health_at(ages, extra={'samples without time': '300'}),
                               1.0, 0.0, 0.2)
@@ -321,12 +322,29 @@ def test_staleness_counts_published_samples_not_messages():
 def test_freshness_is_monotonic_across_a_host_clock_step():
     freshness = Freshness()
     wall = 1_700_000_000 * 10**9
-    assert freshness.age(10.0, wall, 0) == float('inf')
-    assert freshness.age(11.0, wall + 10**9, wall + 8 * 10**8) == pytest.approx(0.2)
+    assert freshness.age(10.0, wall, 0, 0) == float('inf')
+    assert freshness.age(11.0, wall + 10**9, 1, wall + 8 * 10**8) == pytest.approx(0.2)
     # The host clock steps 30 s forward (NTP): the same stamp is not 30 s older.
-    assert freshness.age(12.0, wall + 32 * 10**9, wall + 8 * 10**8) == pytest.approx(1.2)
+    assert freshness.age(12.0, wall + 32 * 10**9, 1, wall + 8 * 10**8) == pytest.approx(1.2)
     # A stamp taken just after the step is seen one tick later: at most that tick old.
-    assert freshness.age(13.0, wall + 33 * 10**9, wall + 2 * 10**9) <= 1.0
+    assert freshness.age(13.0, wall + 33 * 10**9, 2, wall + 2 * 10**9) <= 1.0
+
+
+def test_freshness_follows_the_count_when_the_newest_stamp_stays():
+    """
+    A fleet's newest stamp is a silent device's after the host clock stepped back an hour.
+
+    Its live devices publish with stamps an hour older: the count says they came.
+    """
+    freshness = Freshness()
+    wall = 1_700_000_000 * 10**9
+    newest = wall + 5 * 10**9                   # imu02's, before it went silent
+    assert freshness.age(10.0, wall + 5 * 10**9, 500, newest) == pytest.approx(0.0)
+    back = wall - 3600 * 10**9                  # the host clock, an hour back
+    for tick in range(1, 8):
+        # imu01 publishes 100 a second, stamped on the stepped clock; the max stays imu02's.
+        assert freshness.age(10.0 + tick, back + tick * 10**9, 500 + 100 * tick, newest) <= 1.0
+    assert freshness.age(18.0, back + 8 * 10**9, 1200, newest) == pytest.approx(1.0)
 
 
 def test_a_tick_just_after_activate_has_no_rate_and_no_rate_warning():

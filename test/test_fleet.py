@@ -171,6 +171,7 @@ def test_silent_device_stays_and_shows_stale(ros, broker, make_bridge, boards):
     node = start(ros, broker, make_bridge, diagnostics__stale_timeout_s=0.5)
     matched(ros, boards, 'imu01')
     quiet = matched(ros, boards, 'imu02')
+    matched(ros, boards, 'imu03')
     boards['imu02'].send(b'not json {')                    # counted for imu02, not imu01
     assert wait_until(lambda: node._fleet.devices['imu02'].parse_errors['not_json'] == 1, 5)
     stop = threading.Event()
@@ -179,26 +180,34 @@ def test_silent_device_stays_and_shows_stale(ros, broker, make_bridge, boards):
         i = 0
         while not stop.is_set():
             boards['imu01'].send(reading_line(i), wait=False)
+            boards['imu03'].send(b'{"gyro": "none"}', wait=False)   # comes, gives no sample
             i += 1
             stop.wait(0.02)
     talker = threading.Thread(target=talk)
     talker.start()
     try:
-        # imu02 went silent: stale, while imu01 goes on OK; both keep their publishers.
-        def both():
+        # imu02 went silent: stale, while imu01 goes on OK; all keep their publishers; imu03
+        # sends, but nothing usable: stale too, saying so.
+        def all_three():
             ok = statuses(diag, f'{NODE}: imu01')
             stale = statuses(diag, f'{NODE}: imu02')
-            return ok and stale and ok[-1].level == DiagnosticStatus.OK and \
-                stale[-1].level == DiagnosticStatus.WARN
-        assert wait_until(both, 10), [(s.name, s.message) for m in diag.messages[-2:]
-                                      for s in m.status]
+            unusable = statuses(diag, f'{NODE}: imu03')
+            return ok and stale and unusable and ok[-1].level == DiagnosticStatus.OK and \
+                stale[-1].level == DiagnosticStatus.WARN and \
+                'none usable' in unusable[-1].message
+        assert wait_until(all_three, 10), [(s.name, s.message) for m in diag.messages[-1:]
+                                           for s in m.status]
     finally:
         stop.set()
         talker.join()
+    unusable = statuses(diag, f'{NODE}: imu03')[-1]
+    assert unusable.level == DiagnosticStatus.WARN and 'wrong_type' in unusable.message, \
+        unusable.message
     stale = statuses(diag, f'{NODE}: imu02')[-1]
     assert stale.level == DiagnosticStatus.WARN
     assert 'no message for' in stale.message
     values = {kv.key: kv.value for kv in stale.values}
+    assert float(values['last received age (s)']) <= float(values['last message age (s)'])
     bridge = {kv.key: kv.value for kv in statuses(diag, f'{NODE}: IMU link')[-1].values}
     assert set(bridge) - set(values) <= {k for k in bridge if k.startswith(
         ('devices', 'fleet.', 'messages refused', 'parse errors', 'batch'))}
@@ -208,7 +217,7 @@ def test_silent_device_stays_and_shows_stale(ros, broker, make_bridge, boards):
     assert int(values['messages received']) == int(values['messages published']) + 1
     imu01 = {kv.key: kv.value for kv in statuses(diag, f'{NODE}: imu01')[-1].values}
     assert imu01['messages dropped'] == '0' and 'parse errors: not_json' not in imu01
-    assert bridge['devices'] == '2'
+    assert bridge['devices'] == '3'
     assert '/imu02/imu_data' in {p.topic_name for p in node.publishers}
     boards['imu02'].send(reading_line(5))                  # it comes back on the same topic
     assert quiet.wait_count(1) and quiet.values()[-1] == 5.0
