@@ -178,13 +178,16 @@ class ImuStream:
         """
         Say the first resync, then at most one line per :data:`RESYNC_QUIET_NS`, with the count.
 
-        More than one a second cannot be reboots (two boards on one topic, say): a warning.
+        A resync within that time is not taken as seen: publish() calls again with each message,
+        and the line comes with the first after the quiet time (only while that lasts: a
+        comparison a message). More than one a second cannot be reboots (two boards on one
+        topic, say): a warning.
         """
-        self._resyncs_seen = count
         said_ns, since = self._resync_said_ns, count - self._resyncs_said
         if said_ns is not None and 0 <= receive_ns - said_ns < RESYNC_QUIET_NS:
-            return
+            return      # not seen yet: publish() calls again, and the line comes when it may
         reason = self.stamper.last_resync_reason
+        self._resyncs_seen = count
         self._resync_said_ns, self._resyncs_said = receive_ns, count
         if said_ns is None:
             self._log.info(f'device clock resynchronised ({count} so far): {reason}')

@@ -884,3 +884,28 @@ def test_a_resync_now_and_then_is_said_each_time():
     assert stream.stamper.resyncs == 2
     assert [level for level, _ in log.lines] == ['info', 'info'], log.lines
     assert '(1 so far)' in log.lines[0][1] and '1 more in 60.0 s (2 so far)' in log.lines[1][1]
+
+
+def test_a_resync_soon_after_another_is_said_when_its_quiet_time_ends():
+    """Reboots 3 s apart: the second is not said at once, but with the messages after 5 s."""
+    from imu_bridge.imu_parser import ImuReading
+    from imu_bridge.imu_stream import ImuStream
+    from imu_bridge.messages import ImuMessageBuilder
+
+    class Publisher:
+        def publish(self, data) -> None:
+            pass
+
+    log = ListLog()
+    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log)
+    host0 = s_to_ns(1000.0)
+    for i in range(1000):                       # 100 Hz for 10 s; reboots at 1 s and 4 s
+        uptime_s = 100.0 + i * 0.01 if i < 100 else (i - 100) * 0.01 if i < 400 else \
+            (i - 400) * 0.01
+        stream.publish([ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), None, uptime_s)],
+                       host0 + i * 10_000_000)
+        if i == 598:
+            assert len(log.lines) == 1, log.lines      # 4.98 s after the first line: not yet
+    assert stream.stamper.resyncs == 2
+    assert [level for level, _ in log.lines] == ['info', 'info'], log.lines
+    assert '1 more in 5.0 s (2 so far)' in log.lines[1][1], log.lines
