@@ -824,6 +824,15 @@ class Stamper:
                     append(None)
                     continue
                 m = receive_ns - (n - 1 - i)             # receive-based, the last at receive_ns
+                if i + 1 < n:
+                    # A later sample of this message has its own time: just before it, so as
+                    # not to lift the floor above the device times that follow (they would all
+                    # be bumped to it, near the receive time).
+                    for j in range(i + 1, n):
+                        after = mapped[j]
+                        if after.__class__ is int:
+                            m = min(m, after - (j - i))
+                            break
             if m <= last:                                # stamps strictly increase
                 m = last + 1
             if m > receive_ns:

@@ -886,6 +886,31 @@ def test_a_resync_now_and_then_is_said_each_time():
     assert '(1 so far)' in log.lines[0][1] and '1 more in 60.0 s (2 so far)' in log.lines[1][1]
 
 
+def test_an_untimed_sample_in_a_batch_leaves_the_device_times_after_it():
+    """
+    auto: 200 Hz in batches of 10, 5 ms after the last, the first of each batch without ``t``.
+
+    Stamped at its receive time, it lifted the floor: the nine after it, each earlier than
+    that, were bumped to it, 45 ms off their device time. Just before the next timed one, they
+    are as exact as when all carry ``t``: the link delay, 5 ms.
+    """
+    def worst_ms(untimed_first: bool) -> float:
+        stamper = stamper_for(units='s')
+        worst = 0.0
+        for b in range(200):
+            times = [(b * 10 + k) * 0.005 for k in range(10)]
+            given = [None if k == 0 and untimed_first else t for k, t in enumerate(times)]
+            stamps = stamper.stamps(given, s_to_ns(times[-1] + 0.005))
+            assert stamps == sorted(set(stamps)), stamps       # increasing, none dropped
+            if b >= 40:                 # the mapping has settled
+                worst = max([worst] + [abs(stamp - s_to_ns(t)) / 1e6 for t, stamp, g
+                                       in zip(times, stamps, given) if g is not None])
+        return worst
+
+    assert worst_ms(False) == pytest.approx(5.0, abs=0.01)
+    assert worst_ms(True) == pytest.approx(5.0, abs=0.01)
+
+
 def test_a_resync_soon_after_another_is_said_when_its_quiet_time_ends():
     """Reboots 3 s apart: the second is not said at once, but with the messages after 5 s."""
     from imu_bridge.imu_parser import ImuReading
