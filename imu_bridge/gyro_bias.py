@@ -25,7 +25,8 @@ the parser guarantees), so the bias found is the one to subtract from the publis
   below ``max_gyro_stddev``, the mean acceleration has the norm of gravity (within
   ``accel_tolerance``), the acceleration did not wander (per axis standard deviation below
   ``max_accel_stddev``) and gravity's direction did not turn (a slow tilt, below
-  ``max_tilt_rate``). Running moments (Welford), O(1) per sample, a fixed amount of memory.
+  ``max_tilt_rate``). Running moments (Welford) and block sums, O(1) per sample, a fixed amount
+  of memory.
 - :class:`BiasTracker` follows a slowly changing bias while the board is still, with the rules of
   imu_complementary_filter, and never moves the bias on a sample that fails them.
 
@@ -79,6 +80,16 @@ CALIBRATION_MAX_ACCEL_STDDEV = 0.5
 # TILT_NOISE_SIGMAS standard errors of its own estimate, so that noise alone is not refused.
 CALIBRATION_MAX_TILT_RATE = 0.005
 TILT_NOISE_SIGMAS = 5.0
+# The line goes through the means of TILT_BLOCKS equal parts of the window, not through every
+# sample: an accelerometer's low-pass filter (an MPU6050's DLPF, 5 to 260 Hz) makes consecutive
+# samples alike, so a per-sample regression takes them for independent and underestimates its
+# error (a still board at 100 Hz for 0.5 s behind a 10 Hz DLPF was refused one time in ten).
+# The means of parts longer than the filter's memory are nearly independent, and what the line
+# leaves of them carries the correlated noise. 16 parts lose nothing of the slope's precision
+# (a factor 1 - 1/16^2); the error from what they leave has 14 degrees of freedom, and fewer
+# than TILT_MIN_BLOCKS parts with samples (a link that lost most of the window) cannot tell.
+TILT_BLOCKS = 16
+TILT_MIN_BLOCKS = 6
 # At least 50 samples: their stddev is then within 10 % (1/sqrt(2N)) and the mean within
 # sigma / 7; fewer means the link lost most of the window.
 CALIBRATION_MIN_SAMPLES = 50
@@ -205,10 +216,12 @@ class Calibration:
         # Welford's running mean and sum of squared deviations, gyro then accel, per axis.
         self._mean = [0.0] * 6
         self._m2 = [0.0] * 6
-        # The same for the time since the start, and its co-moments with the accel per axis:
-        # the least-squares slope of the acceleration over time.
-        self._t_mean = self._t_m2 = 0.0
-        self._c_ta = [0.0] * 3
+        # Per part of the window (TILT_BLOCKS): its samples, the sum of their times since the
+        # start and of their accel per axis, for the slope of the acceleration over time.
+        self._block_s = duration_s / TILT_BLOCKS
+        self._block_n = [0] * TILT_BLOCKS
+        self._block_t = [0.0] * TILT_BLOCKS
+        self._block_a = [[0.0, 0.0, 0.0] for _ in range(TILT_BLOCKS)]
 
     def add(self, gyro: Vector, accel: Vector, t_s: float) -> bool:
         """
@@ -226,11 +239,12 @@ class Calibration:
         n = self._n + 1
         self._n = n
         k = 1.0 / n
-        mean, m2, c_ta = self._mean, self._m2, self._c_ta
+        mean, m2 = self._mean, self._m2
         u = t_s - self._start
-        du = u - self._t_mean
-        self._t_mean += du * k
-        self._t_m2 += du * (u - self._t_mean)
+        block = min(int(u / self._block_s), TILT_BLOCKS - 1)   # min: u / block_s may round up
+        self._block_n[block] += 1
+        self._block_t[block] += u
+        sums = self._block_a[block]
         # Runs only inside a calibration window: a plain loop (an unrolled one is 0.4 us faster).
         for i, x in enumerate((*gyro, *accel)):
             m = mean[i]
@@ -239,7 +253,7 @@ class Calibration:
             mean[i] = m
             m2[i] += d * (x - m)
             if i >= 3:
-                c_ta[i - 3] += du * (x - m)
+                sums[i - 3] += x
         return True
 
     def done(self, t_s: float) -> bool:
@@ -291,7 +305,7 @@ class Calibration:
                            f'{self.max_accel_stddev:g}'
                            for name, value in zip(AXES, accel_stddev)
                            if not value <= self.max_accel_stddev)
-            tilt = self._tilt(n, mean[3:], accel_norm)
+            tilt = self._tilt(mean[3:], accel_norm)
             if tilt:
                 reasons.append(tilt)
             if reasons:
@@ -302,23 +316,54 @@ class Calibration:
         return CalibrationResult(not reasons, bias, n, gyro_stddev, '; '.join(reasons),
                                  accel_norm, accel_stddev)
 
-    def _tilt(self, n: int, accel_mean: Vector, accel_norm: float) -> str:
+    def _tilt(self, accel_mean: Vector, accel_norm: float) -> str:
         """Return why gravity's direction turned too fast, or '' (also when it cannot tell)."""
-        t_m2 = self._t_m2
-        if n < 3 or not t_m2 > 0.0 or not accel_norm > 0.0:
-            return ''           # one instant, or no gravity: nothing to measure a turn against
-        slope = [c / t_m2 for c in self._c_ta]                      # m/s^3 per axis
+        parts = list(zip(self._block_n, self._block_t, self._block_a))
+        line = _line(parts, accel_mean)
+        if line is None or not accel_norm > 0.0:
+            return ''           # most of the window lost, or no gravity to measure a turn by
+        slope, error = line
         unit = [m / accel_norm for m in accel_mean]
         along = sum(s * u for s, u in zip(slope, unit))
         across = math.sqrt(sum((s - along * u) ** 2 for s, u in zip(slope, unit)))
         rate = across / accel_norm
-        # The slope's standard error per axis, from what the line leaves unexplained.
-        residual = max(max(m2 - c * c / t_m2, 0.0) for m2, c in zip(self._m2[3:], self._c_ta))
-        error = math.sqrt(residual / (n - 2) / t_m2) / accel_norm
-        limit = max(self.max_tilt_rate, TILT_NOISE_SIGMAS * error)
+        # A filter whose memory is longer than a part makes neighbouring parts alike, and
+        # what the line leaves of them too small: the line through half as many parts, each
+        # twice as long, then leaves more, and the larger error is the one to trust.
+        halves = [(n0 + n1, t0 + t1, [a0 + a1 for a0, a1 in zip(s0, s1)])
+                  for (n0, t0, s0), (n1, t1, s1) in zip(parts[::2], parts[1::2])]
+        coarse = _line(halves, accel_mean, TILT_MIN_BLOCKS // 2 + 1)
+        if coarse is not None:
+            error = max(error, coarse[1])
+        limit = max(self.max_tilt_rate, TILT_NOISE_SIGMAS * error / accel_norm)
         if rate <= limit:
             return ''
         return f"gravity's direction turned at {rate:.3g} rad/s > {limit:.2g} (a slow tilt?)"
+
+
+def _line(parts, accel_mean: Vector, fewest: int = TILT_MIN_BLOCKS):
+    """
+    Fit a line through the accel means of the parts of a window that have samples.
+
+    :param parts: (samples, sum of their times, sums of their accel per axis) per part.
+    :param accel_mean: the window's mean accel per axis.
+    :param fewest: the fewest parts with samples that give an answer.
+    :return: the slope per axis (m/s^3) and the largest standard error of it, or None.
+    """
+    blocks = [(count, t / count, [a / count for a in sums]) for count, t, sums in parts
+              if count]
+    if len(blocks) < fewest:
+        return None
+    # Each part weighs as many samples as it holds.
+    t_mean = sum(count * t for count, t, _ in blocks) / sum(count for count, _, _ in blocks)
+    t_m2 = sum(count * (t - t_mean) ** 2 for count, t, _ in blocks)
+    if not t_m2 > 0.0:
+        return None
+    slope = [sum(count * (t - t_mean) * (a[i] - accel_mean[i]) for count, t, a in blocks) / t_m2
+             for i in range(3)]
+    residual = max(sum(count * (a[i] - accel_mean[i] - slope[i] * (t - t_mean)) ** 2
+                       for count, t, a in blocks) for i in range(3))
+    return slope, math.sqrt(residual / (len(blocks) - 2) / t_m2)
 
 
 class Retries:

@@ -200,6 +200,54 @@ def test_a_still_board_with_noisy_accel_is_not_taken_for_a_tilt(seed, bias, acce
     assert result.ok, result.reason
 
 
+def filtered_noise(rng, n, rate_hz, cutoff_hz, density=400e-6 * G):
+    """
+    Return accel noise behind an accelerometer's low-pass filter (an MPU6050's DLPF).
+
+    White noise of ``density`` (m/s^2/sqrt(Hz); 400 ug for an MPU6050) through a 2-pole
+    Butterworth low-pass (bilinear transform), run in first so that it starts steady:
+    consecutive samples are alike, as a real accelerometer's are.
+    """
+    w = math.tan(math.pi * cutoff_hz / rate_hz)
+    norm = 1.0 / (1.0 + math.sqrt(2.0) * w + w * w)
+    b0, a1 = w * w * norm, 2.0 * (w * w - 1.0) * norm
+    a2 = (1.0 - math.sqrt(2.0) * w + w * w) * norm
+    warm = int(20 * rate_hz / cutoff_hz)
+    white = rng.normal(0.0, density * math.sqrt(rate_hz / 2), (warm + n, 3))
+    out = np.empty_like(white)
+    x1 = x2 = y1 = y2 = np.zeros(3)
+    for i, x in enumerate(white):
+        y = b0 * (x + 2.0 * x1 + x2) - a1 * y1 - a2 * y2
+        x2, x1, y2, y1 = x1, x, y1, y
+        out[i] = y
+    return out[warm:]
+
+
+@pytest.mark.parametrize('rate_hz, cutoff_hz', [(100.0, 10.0), (1000.0, 44.0), (100.0, 5.0)])
+def test_a_still_board_behind_a_low_pass_filter_is_not_taken_for_a_tilt(rate_hz, cutoff_hz):
+    """
+    Correlated noise in a short window (0.5 s), 50 seeds each, any mounting.
+
+    A per-sample regression took these samples for independent and refused one window in ten
+    or more; the regression through the means of parts of the window does not. The hardest
+    case (100 Hz behind a 5 Hz filter) is still refused about once in 200 windows (other seeds):
+    its 0.5 s hold only about five independent samples of the accel noise.
+    """
+    refused = []
+    for seed in range(50):
+        rng = np.random.default_rng(seed)
+        n = int(0.5 * rate_hz)
+        accel = G * unit(rng) + filtered_noise(rng, n, rate_hz, cutoff_hz)
+        gyro = rng.normal(0.0, 0.0009, (n, 3))
+        cal = Calibration(0.5, start_s=0.0)
+        for i, (g, a) in enumerate(zip(gyro.tolist(), accel.tolist())):
+            assert cal.add(tuple(g), tuple(a), i / rate_hz)
+        result = cal.result()
+        if not result.ok:
+            refused.append((seed, result.reason))
+    assert refused == []
+
+
 def test_a_tilt_slower_than_the_limit_is_accepted():
     """What the limit lets through when the estimate is precise: half of it, low noise."""
     rng = np.random.default_rng(5)
