@@ -21,6 +21,7 @@ one by chance about once in 1.7 million axes.
 """
 
 import math
+from pathlib import Path
 import re
 
 from hypothesis import assume, given, settings, strategies as st
@@ -253,6 +254,27 @@ def test_a_tilt_slower_than_the_limit_is_accepted():
     rng = np.random.default_rng(5)
     gyro, accel = tilting(rng, 3000, 0.5 * CALIBRATION_MAX_TILT_RATE, 0.01)
     assert calibrate(gyro, accel).ok
+
+
+def limit_used(duration_s, rate, seed):
+    """Return the tilt limit a window of MPU6050 noise (0.08 m/s^2, 100 Hz) names, rad/s."""
+    rng = np.random.default_rng(seed)
+    gyro, accel = tilting(rng, int(duration_s * RATE_HZ), rate, 0.08)
+    cal = Calibration(duration_s, start_s=0.0)
+    for i, (g, a) in enumerate(zip(gyro.tolist(), accel.tolist())):
+        cal.add(tuple(g), tuple(a), i / RATE_HZ)
+    found = re.search(r"gravity's direction turned at \S+ rad/s > (\S+) ", cal.result().reason)
+    assert found, cal.result().reason
+    return float(found[1])
+
+
+def test_the_docs_say_what_a_window_resolves():
+    """A tilt clearly faster than the limit (3 times), so the refusal names the limit used."""
+    text = ' '.join((Path(__file__).parents[1] / 'docs' / 'gyro_bias.md').read_text().split())
+    for duration_s, said in ((3.0, 0.005), (1.0, 0.02), (0.5, 0.05)):
+        assert f'{duration_s:g} s' in text and f'about {said:g}' in text
+        limits = [limit_used(duration_s, 3 * said, seed) for seed in range(20)]
+        assert said / 1.5 <= float(np.median(limits)) <= said * 1.5, (duration_s, limits)
 
 
 def test_plain_numbers():
