@@ -39,7 +39,9 @@ The file, as written after a successful calibration::
   node with another mapping must not use it. A file without ``axes`` (written before they were
   kept, or by hand) belongs to the identity mapping ``[+x, +y, +z]``, the default.
 - ``gravity``: m/s^2, the norm of the mean acceleration during the calibration: the
-  accelerometer's own g, which the bias tracker compares samples with.
+  accelerometer's own g, which the bias tracker compares samples with. Like a calibration, a
+  file refuses one farther from standard gravity than the accel tolerance (``1`` written in g,
+  say, or ``1e200``, which would leave the tracker nothing or overflow it).
 - ``format``: 1; a file without it is read as format 1 (a hand-written one, say).
 
 A vector's entry may also be a text that Python's ``float()`` reads as a finite number: PyYAML
@@ -63,6 +65,8 @@ import tempfile
 from typing import NamedTuple, Optional, Tuple, Union
 
 import yaml
+
+from .gyro_bias import CALIBRATION_ACCEL_TOLERANCE, STANDARD_GRAVITY
 
 Vector = Tuple[float, float, float]
 PathLike = Union[str, 'os.PathLike[str]']
@@ -99,11 +103,14 @@ class StoredCalibration(NamedTuple):
     gravity: Optional[float] = None         # m/s^2, the measured norm of the acceleration
 
 
-def read_calibration(path: PathLike) -> Optional[StoredCalibration]:
+def read_calibration(path: PathLike, accel_tolerance: float = CALIBRATION_ACCEL_TOLERANCE
+                     ) -> Optional[StoredCalibration]:
     """
     Read the calibration file at ``path``.
 
     :param path: the file (``calibration.file``).
+    :param accel_tolerance: how far ``gravity`` may be from standard gravity, m/s^2
+        (``calibration.accel_tolerance``, the rule the calibration that wrote it applied).
     :return: what it holds, or None when there is no such file.
     :raises CalibrationFileError: when it exists but cannot be read or is not a calibration.
     """
@@ -134,15 +141,17 @@ def read_calibration(path: PathLike) -> Optional[StoredCalibration]:
     if size > MAX_FILE_BYTES:
         raise CalibrationFileError(path, f'is larger than {MAX_FILE_BYTES} bytes: not a '
                                          'calibration file')
-    return parse_calibration(b''.join(chunks), path)
+    return parse_calibration(b''.join(chunks), path, accel_tolerance)
 
 
-def parse_calibration(data: Union[bytes, str], path: PathLike = '<text>') -> StoredCalibration:
+def parse_calibration(data: Union[bytes, str], path: PathLike = '<text>',
+                      accel_tolerance: float = CALIBRATION_ACCEL_TOLERANCE) -> StoredCalibration:
     """
     Parse and check the text of a calibration file.
 
     :param data: the file's bytes (UTF-8) or text.
     :param path: the name to give in errors.
+    :param accel_tolerance: how far ``gravity`` may be from standard gravity, m/s^2.
     :return: what it holds.
     :raises CalibrationFileError: for anything that is not a calibration in the format above.
     """
@@ -195,6 +204,12 @@ def parse_calibration(data: Union[bytes, str], path: PathLike = '<text>') -> Sto
         if gravity is None or not gravity > 0:
             raise CalibrationFileError(path, 'gravity must be a positive number (m/s^2), not '
                                              f'{_show(doc["gravity"])}')
+        if not abs(gravity - STANDARD_GRAVITY) <= accel_tolerance:
+            units = '; that is about 1 g: it must be in m/s^2' if abs(gravity - 1.0) < 0.2 \
+                else ''
+            raise CalibrationFileError(
+                path, f'gravity {gravity:.6g} m/s^2 is more than {accel_tolerance:g} from '
+                      f'standard gravity {STANDARD_GRAVITY}: not an accelerometer at rest{units}')
     return StoredCalibration(gyro_bias, _time(path, doc.get('calibrated_at')), samples, stddev,
                              frame_id, axes, gravity)
 

@@ -170,7 +170,7 @@ class GyroBiasManager:
         if not self._path:
             return None
         try:
-            stored = read_calibration(self._path)
+            stored = read_calibration(self._path, self._tolerance)   # the calibration's rule
         except CalibrationFileError as exc:
             self._log.warning(f'{exc}; going on with gyro_bias')
             return None

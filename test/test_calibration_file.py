@@ -26,6 +26,7 @@ from imu_bridge.calibration_file import (axes_refusal, CalibrationFileError,
                                          format_calibration, parse_calibration,
                                          read_calibration, StoredCalibration,
                                          write_calibration)
+from imu_bridge.gyro_bias import CALIBRATION_ACCEL_TOLERANCE, STANDARD_GRAVITY
 import pytest
 
 GOOD = StoredCalibration((0.01234, -0.00456, 0.00089), 1778312171.123456, 300,
@@ -41,7 +42,9 @@ calibrations = st.builds(
     st.none() | st.text(st.characters(blacklist_categories=('Cs',)), max_size=40),
     st.none() | st.tuples(st.permutations('xyz'), st.tuples(*[st.sampled_from('+-')] * 3)).map(
         lambda drawn: tuple(sign + name for sign, name in zip(drawn[1], drawn[0]))),
-    st.none() | st.floats(1e-3, 1e3))
+    # gravity: what a calibration accepts, within its accel tolerance of standard gravity.
+    st.none() | st.floats(STANDARD_GRAVITY - CALIBRATION_ACCEL_TOLERANCE,
+                          STANDARD_GRAVITY + CALIBRATION_ACCEL_TOLERANCE))
 
 
 def same(a: StoredCalibration, b: StoredCalibration) -> bool:
@@ -195,6 +198,9 @@ CORRUPT = [
     ('axes text', b'gyro_bias: [0, 0, 0]\naxes: xyz\n', 'axes must name'),
     ('gravity 0', b'gyro_bias: [0, 0, 0]\ngravity: 0\n', 'gravity must be'),
     ('gravity nan', b'gyro_bias: [0, 0, 0]\ngravity: .nan\n', 'gravity must be'),
+    ('gravity huge', b'gyro_bias: [0, 0, 0]\ngravity: 1e200\n', 'more than 1 from standard'),
+    ('gravity in g', b'gyro_bias: [0, 0, 0]\ngravity: 1\n', 'about 1 g: it must be in m/s^2'),
+    ('gravity far', b'gyro_bias: [0, 0, 0]\ngravity: 11.0\n', 'not an accelerometer at rest'),
     ('newer format', b'format: 2\ngyro_bias: [0, 0, 0]\n', 'format 2'),
     ('format bool', b'format: true\ngyro_bias: [0, 0, 0]\n', 'format True'),
     ('not utf-8', b'gyro_bias: [0, 0, 0]\nframe_id: \xff\xfe\n', 'not UTF-8'),
@@ -435,3 +441,11 @@ def test_values_that_do_not_fit_are_refused_before_writing(tmp_path, calibration
     with pytest.raises(ValueError):
         write_calibration(path, calibration)
     assert listing(tmp_path) == []
+
+
+def test_gravity_is_judged_by_the_accel_tolerance_a_calibration_applied():
+    text = 'gyro_bias: [0, 0, 0]\ngravity: 11.5\n'
+    assert parse_calibration(text, accel_tolerance=2.0).gravity == 11.5
+    with pytest.raises(CalibrationFileError):
+        parse_calibration(text)                          # the default tolerance, 1 m/s^2
+    assert parse_calibration('gyro_bias: [0, 0, 0]\ngravity: 8.9\n').gravity == 8.9
