@@ -49,6 +49,10 @@ from .gyro_bias import BiasTracker, Calibration, CalibrationResult, Retries, STA
 Vector = Tuple[float, float, float]
 POLL_PERIOD_S = 0.1             # how soon a finished window is answered
 TRACK_PUBLISH_PERIOD_S = 1.0    # ~/gyro_bias at most this often while tracking
+# A sample stamped this long before it arrived is a backlog (a kept MQTT session's, published
+# at activate), maybe of a board that moved meanwhile: not counted in a window. A batch of ten
+# at 100 Hz is 0.1 s old at its oldest, and a 1 s wait of a link is no backlog yet.
+MAX_SAMPLE_AGE_S = 1.0
 BIAS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -62,7 +66,10 @@ class CalibrationWindow:
 
     The window runs on ``clock`` (monotonic), and a sample counts at the time it arrives, not at
     its stamp: a stamp follows the host's wall clock, which may step by an hour (NTP, a user),
-    and then no stamp fell in the window, or every one after it.
+    and then no stamp fell in the window, or every one after it. The stamp only tells a backlog:
+    a sample stamped more than :data:`MAX_SAMPLE_AGE_S` before its message was received (both on
+    the host's clock, read within one message) is not counted. A sample stamped at its receive
+    time (no device time) cannot be told from a fresh one.
     """
 
     def __init__(self, calibration: Calibration,
@@ -78,8 +85,10 @@ class CalibrationWindow:
         self._lock = threading.Lock()
         self._closed = False
 
-    def add(self, gyro: Vector, accel: Vector, t_s: float) -> None:
-        """Count one sample (reader thread); its stamp ``t_s`` is not the window's clock."""
+    def add(self, gyro: Vector, accel: Vector, t_s: float, receive_s: float) -> None:
+        """Count one sample stamped ``t_s`` of a message received at ``receive_s`` (reader)."""
+        if receive_s - t_s > MAX_SAMPLE_AGE_S:
+            return
         with self._lock:
             if not self._closed:
                 self._calibration.add(gyro, accel, self._clock())

@@ -28,8 +28,9 @@ reported once in the log and stays a warning in diagnostics while it lasts.
 
 Gyro bias: the builder subtracts ``imu.gyro_bias``, or, while :attr:`ImuStream.tracker` (a
 :class:`~imu_bridge.gyro_bias.BiasTracker`) is set, the bias the tracker holds after it took the
-sample. While :attr:`ImuStream.calibration` (any object with ``add(gyro, accel, t_s)``) is set,
-each sample is also fed to it in SI and output axes, before the bias.
+sample. While :attr:`ImuStream.calibration` (any object with ``add(gyro, accel, t_s,
+receive_s)``: the sample's stamp and its message's receive time) is set, each sample is also fed
+to it in SI and output axes, before the bias.
 
 With a state file (``device_time.state_file``), :meth:`ImuStream.keep_clock_state` has the reader
 thread take the clock's state every :data:`STATE_EVERY_NS` into :attr:`ImuStream.clock_state`,
@@ -141,7 +142,7 @@ class ImuStream:
                 continue
             gyro, accel = si(reading)          # SI, output axes, before the bias
             if calibration is not None:        # a calibration window runs (a few seconds)
-                calibration.add(gyro, accel, stamp * 1e-9)
+                calibration.add(gyro, accel, stamp * 1e-9, receive_ns * 1e-9)
             if tracker is None:
                 bias = imu.gyro_bias
             else:                              # the tracker takes the sample, then says the bias

@@ -483,16 +483,31 @@ def test_the_window_counts_samples_as_they_arrive_whatever_their_stamps():
     """The host clock stepped back an hour: the stamps are long before the window started."""
     now = [1000.0]
     window = CalibrationWindow(Calibration(3.0, start_s=now[0]), clock=lambda: now[0])
-    stamp = 1.7e9 - 3600.0
+    stamp = 1.7e9 - 3600.0          # received on the same (stepped) clock, at once
     for i in range(100):
-        window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), stamp + i / RATE)
+        window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), stamp + i / RATE, stamp + i / RATE)
         now[0] += 1.0 / RATE
         assert window.finish(now[0]) is None
     now[0] += 2.5
-    window.add((9.0, 0.0, 0.0), (0.0, 0.0, G), stamp)      # after the window: not counted
+    window.add((9.0, 0.0, 0.0), (0.0, 0.0, G), stamp, stamp)   # after the window: not counted
     result = window.finish(now[0])
     assert result.ok and result.samples == 100, result.reason
     assert window.finish(now[0] + 1.0) is None                 # judged once
+
+
+def test_the_window_does_not_count_a_backlog_stamped_long_before_it_arrived():
+    """A kept MQTT session's backlog at activate: samples of seconds ago, maybe moving."""
+    now = [50.0]
+    window = CalibrationWindow(Calibration(3.0, start_s=now[0]), clock=lambda: now[0])
+    receive = 1.7e9
+    for i in range(200):                        # 2 s of backlog, from 30 s ago, in one burst
+        window.add((0.5, 0.0, 0.0), (0.0, 0.0, G), receive - 30.0 + i / RATE, receive)
+    for i in range(60):                         # then fresh batches of ten: 0.1 s old at most
+        now[0] += 0.01
+        window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), receive + (i - 9 - i % 10) / RATE,
+                   receive + (i - i % 10) / RATE)
+    result = window.finish(now[0] + 3.0)
+    assert result.samples == 60 and result.bias[0] == pytest.approx(0.01), result
 
 
 class _Publisher:
@@ -507,8 +522,8 @@ class _Window:
     def __init__(self) -> None:
         self.samples = []
 
-    def add(self, gyro, accel, t_s) -> None:
-        self.samples.append((gyro, accel, t_s))
+    def add(self, gyro, accel, t_s, receive_s) -> None:
+        self.samples.append((gyro, accel, t_s, receive_s))
 
 
 def test_the_stream_feeds_si_values_and_publishes_them_less_the_bias():
@@ -521,9 +536,9 @@ def test_the_stream_feeds_si_values_and_publishes_them_less_the_bias():
     reading = ImuReading((0.0, 0.0, -1.0), (10.0, 20.0, 30.0), None)
     stream.publish([reading], 5_000_000_000)
     d = math.pi / 180
-    gyro, accel, t_s = window.samples[0]
+    gyro, accel, t_s, receive_s = window.samples[0]
     assert gyro == pytest.approx((20 * d, 10 * d, -30 * d))       # after units and axes
-    assert accel == pytest.approx((0.0, 0.0, 9.80665)) and t_s == 5.0
+    assert accel == pytest.approx((0.0, 0.0, 9.80665)) and t_s == receive_s == 5.0
     out = pub.sent[0].angular_velocity
     assert (out.x, out.y, out.z) == pytest.approx(tuple(g - b for g, b in zip(gyro, BIAS)))
     assert deserialize_message(builder.serialized(reading, 1), Imu).angular_velocity == \
