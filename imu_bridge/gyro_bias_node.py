@@ -136,6 +136,7 @@ class GyroBiasManager:
         self._auto_wanted = False                # on_activate's calibration has not succeeded
         self._retries = Retries()                # on_activate's, after refusals
         self._window: Optional[CalibrationWindow] = None
+        self._reading = None                     # activate's SubscriberWait, if it may wait
         self._request: Optional[Future] = None   # a ~/calibrate caller waits on it
         self._setting = False                    # our own set_parameters, not the user's
         bias = tuple(p('gyro_bias').value)
@@ -261,7 +262,8 @@ class GyroBiasManager:
             result = window.finish(time.monotonic())
             if result is not None:
                 self._finish(result, self._end_window())
-        elif self._active and self._auto_wanted and self._retries.due(time.monotonic()):
+        elif self._active and self._auto_wanted and self._retries.due(time.monotonic()) \
+                and self._reads():
             self._retries.due_s = None
             self._start()                       # on_activate's, after its wait
         tracker = self._tracker
@@ -332,13 +334,27 @@ class GyroBiasManager:
             request.set_result((False, f'refused: {reason}'))
 
     # -- lifecycle --------------------------------------------------------------------------
-    def on_activate(self) -> None:
-        """Allow calibrations; start one when ``calibration.on_activate`` asks."""
+    def on_activate(self, reading=None) -> None:
+        """
+        Allow calibrations; start one when ``calibration.on_activate`` asks, once reading starts.
+
+        :param reading: the :class:`~imu_bridge.subscriber_wait.SubscriberWait` that starts
+            reading (``qos.wait_for_subscriber``: maybe later), or None when it has started.
+        """
         self._active = True
+        self._reading = reading
         if self._on_activate:
             self._auto_wanted = True
             self._retries.reset()
-            self._start()
+            if self._reads():
+                self._start()
+            else:               # a window now would only count 'too few samples'
+                self._retries.due_s = time.monotonic()
+                self._timer.reset()
+
+    def _reads(self) -> bool:
+        reading = self._reading
+        return reading is None or reading.waiting_s() is None
 
     def on_deactivate(self) -> None:
         """End a running calibration (refused: no more samples come)."""

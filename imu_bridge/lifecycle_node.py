@@ -147,7 +147,7 @@ class ImuBridgeNode(ManagedNode):
             return FAILURE
         self._state = 'active'
         if self._gyro_bias is not None:
-            self._gyro_bias.on_activate()
+            self._gyro_bias.on_activate(self._waiting)
         self._diagnostics.activated()
         topic = self._imu_pub.topic_name if self._imu_pub is not None else \
             f'<device>/imu_data for {self._hw.config.mqtt.topic}'

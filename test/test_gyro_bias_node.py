@@ -381,6 +381,20 @@ def test_on_activate_warns_once_for_its_refusals_and_counts_them(ros, device, ma
     assert len([m for level, m in log.lines if level == 'warning']) == 1
 
 
+def test_on_activate_waits_until_reading_starts_for_a_subscriber(ros, device, make_bridge):
+    """qos.wait_for_subscriber: a window opened at activate would only see too few samples."""
+    node = make_bridge(serial__port=device.link, calibration__on_activate=True,
+                       calibration__duration_s=1.0, qos__wait_for_subscriber=True)
+    calibrate_client(ros)
+    assert ros.change_state(NODE, 'configure') and ros.change_state(NODE, 'activate')
+    assert node._waiting.waiting_s() is not None, 'a subscriber was there already'
+    assert node._gyro_bias._window is None              # not before reading starts
+    with Playing(device, still_board()):
+        ros.subscribe(Imu, 'imu_data')                  # heard: reading starts, then the window
+        assert wait_until(lambda: values_of(_status(node))['calibrated'] == 'yes', 30)
+    assert values_of(_status(node))['automatic calibrations refused'] == '0'
+
+
 def test_calibrate_takes_over_an_automatic_window(ros, device, make_bridge):
     node = make_bridge(serial__port=device.link, calibration__on_activate=True,
                        calibration__duration_s=5.0)
