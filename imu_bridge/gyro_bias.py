@@ -503,8 +503,15 @@ class BiasTracker:
 
     @property
     def accepted(self) -> int:
-        """Return how many samples were steady, so moved the bias (none: the rules never hold)."""
-        return self._version - self._takes
+        """
+        Return how many samples were steady, so moved the bias (none: the rules never hold).
+
+        From any thread: ``_takes`` is read first and ``_take`` counts the version first, so
+        the feeding thread's counting in between can only make it one too many for a moment,
+        never below zero.
+        """
+        takes = self._takes
+        return self._version - takes
 
     @property
     def gravity(self) -> float:
@@ -590,8 +597,8 @@ class BiasTracker:
     def _take(self, request: tuple) -> None:
         self.bias_x, self.bias_y, self.bias_z = request
         self._taken = request
+        self._version += 1          # before _takes: never fewer versions than takes
         self._takes += 1
-        self._version += 1
 
 
 def _positive(name: str, value: float) -> None:

@@ -577,6 +577,25 @@ def test_an_accelerometer_off_g_is_tracked_once_told_its_gravity():
     assert BiasTracker(gravity=9.9).gravity == 9.9
 
 
+class _Interrupted(BiasTracker):
+    """A tracker whose feeding thread runs between the two counters that ``accepted`` reads."""
+
+    def __getattribute__(self, name):
+        value = super().__getattribute__(name)
+        if name in ('_version', '_takes') and super().__getattribute__('interrupt'):
+            self.interrupt = False
+            self.set_bias((0.0, 0.0, 0.0))      # the feeding thread takes it up now
+            self.update((0.0, 0.0, 0.0), (0.0, 0.0, G))
+        return value
+
+
+def test_accepted_is_never_negative_whatever_the_feeding_thread_does_meanwhile():
+    tracker = _Interrupted()
+    tracker.interrupt = True
+    assert tracker.accepted >= 0
+    assert tracker.accepted == 0 and tracker.version == 1      # a take, not a steady sample
+
+
 def test_set_bias_replaces_it_and_counts_a_change():
     tracker = settled()
     version = tracker.version
