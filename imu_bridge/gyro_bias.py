@@ -76,10 +76,13 @@ CALIBRATION_MAX_ACCEL_STDDEV = 0.5
 # is the slope of the acceleration (a least-squares line through the window) across gravity,
 # divided by g. 0.005 rad/s (0.3 deg/s) is about what a table does not do and a hand does; its
 # noise at the defaults is small: an MPU6050's 0.08 m/s^2 over 300 samples in 3 s gives a
-# standard error of 0.0005 rad/s. A shorter or noisier window refuses only above
-# TILT_NOISE_SIGMAS standard errors of its own estimate, so that noise alone is not refused.
+# standard error of 0.0005 rad/s. A shorter or noisier window refuses only above what noise
+# alone reaches as rarely as 5 standard errors would with a known error (a two-sided 5.7e-7):
+# the error is estimated from few part means (below), so that is Student's t quantile for their
+# degrees of freedom, TILT_T[parts with samples - 2] standard errors (8.6 for all 16 parts).
 CALIBRATION_MAX_TILT_RATE = 0.005
-TILT_NOISE_SIGMAS = 5.0
+TILT_T = {4: 56.85, 5: 31.85, 6: 22.02, 7: 17.1, 8: 14.25, 9: 12.42, 10: 11.17, 11: 10.26,
+          12: 9.57, 13: 9.04, 14: 8.61}
 # The line goes through the means of TILT_BLOCKS equal parts of the window, not through every
 # sample: an accelerometer's low-pass filter (an MPU6050's DLPF, 5 to 260 Hz) makes consecutive
 # samples alike, so a per-sample regression takes them for independent and underestimates its
@@ -322,37 +325,29 @@ class Calibration:
         line = _line(parts, accel_mean)
         if line is None or not accel_norm > 0.0:
             return ''           # most of the window lost, or no gravity to measure a turn by
-        slope, error = line
+        slope, error, freedom = line
         unit = [m / accel_norm for m in accel_mean]
         along = sum(s * u for s, u in zip(slope, unit))
         across = math.sqrt(sum((s - along * u) ** 2 for s, u in zip(slope, unit)))
         rate = across / accel_norm
-        # A filter whose memory is longer than a part makes neighbouring parts alike, and
-        # what the line leaves of them too small: the line through half as many parts, each
-        # twice as long, then leaves more, and the larger error is the one to trust.
-        halves = [(n0 + n1, t0 + t1, [a0 + a1 for a0, a1 in zip(s0, s1)])
-                  for (n0, t0, s0), (n1, t1, s1) in zip(parts[::2], parts[1::2])]
-        coarse = _line(halves, accel_mean, TILT_MIN_BLOCKS // 2 + 1)
-        if coarse is not None:
-            error = max(error, coarse[1])
-        limit = max(self.max_tilt_rate, TILT_NOISE_SIGMAS * error / accel_norm)
+        limit = max(self.max_tilt_rate, TILT_T[freedom] * error / accel_norm)
         if rate <= limit:
             return ''
         return f"gravity's direction turned at {rate:.3g} rad/s > {limit:.2g} (a slow tilt?)"
 
 
-def _line(parts, accel_mean: Vector, fewest: int = TILT_MIN_BLOCKS):
+def _line(parts, accel_mean: Vector):
     """
     Fit a line through the accel means of the parts of a window that have samples.
 
     :param parts: (samples, sum of their times, sums of their accel per axis) per part.
     :param accel_mean: the window's mean accel per axis.
-    :param fewest: the fewest parts with samples that give an answer.
-    :return: the slope per axis (m/s^3) and the largest standard error of it, or None.
+    :return: the slope per axis (m/s^3), the largest standard error of it and that error's
+        degrees of freedom, or None.
     """
     blocks = [(count, t / count, [a / count for a in sums]) for count, t, sums in parts
               if count]
-    if len(blocks) < fewest:
+    if len(blocks) < TILT_MIN_BLOCKS:
         return None
     # Each part weighs as many samples as it holds.
     t_mean = sum(count * t for count, t, _ in blocks) / sum(count for count, _, _ in blocks)
@@ -363,7 +358,7 @@ def _line(parts, accel_mean: Vector, fewest: int = TILT_MIN_BLOCKS):
              for i in range(3)]
     residual = max(sum(count * (a[i] - accel_mean[i] - slope[i] * (t - t_mean)) ** 2
                        for count, t, a in blocks) for i in range(3))
-    return slope, math.sqrt(residual / (len(blocks) - 2) / t_m2)
+    return slope, math.sqrt(residual / (len(blocks) - 2) / t_m2), len(blocks) - 2
 
 
 class Retries:

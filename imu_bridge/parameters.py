@@ -194,7 +194,7 @@ PARAMETERS: List[Spec] = [
          f'{CALIBRATION_MIN_SAMPLES} samples, or every calibration is refused as too few '
          '(0.5 s at 100 Hz). A shorter window resolves a slower tilt less well: at 100 Hz with '
          'MPU6050 noise, 3 s refuse a tilt above about 0.005 rad/s, 0.5 s only above about '
-         '0.05 (the refusal names the limit used).', float_range=(0.1, 600.0)),
+         '0.07 (the refusal names the limit used).', float_range=(0.1, 600.0)),
     Spec('calibration.max_gyro_stddev', CALIBRATION_MAX_GYRO_STDDEV, 'Largest gyro standard '
          'deviation per axis, in rad/s, of a board that counts as still.',
          float_range=(1e-6, 10.0)),

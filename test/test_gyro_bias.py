@@ -180,9 +180,15 @@ def test_a_slow_tilt_below_the_stddev_rules_is_refused():
 
 
 @settings(max_examples=100, deadline=None)
-@given(seeds, biases, st.floats(1.6 * CALIBRATION_MAX_TILT_RATE, 0.05), st.floats(0.0, 0.08),
+@given(seeds, biases, st.floats(3 * CALIBRATION_MAX_TILT_RATE, 0.05), st.floats(0.0, 0.08),
        st.integers(300, 3000))
 def test_a_slow_tilt_about_any_level_axis_is_refused(seed, bias, rate, accel_sigma, n):
+    """
+    A tilt from three times the limit up is refused, at any mounting, noise and length.
+
+    At the corner (300 samples of 0.08 m/s^2 in 3 s of a 4 s window, 12 parts with samples)
+    0.015 rad/s was refused in 2,000 of 2,000 seeds, 0.01 in 1,969.
+    """
     rng = np.random.default_rng(seed)
     gyro, accel = tilting(rng, n, rate, accel_sigma, bias=bias)
     result = calibrate(gyro, accel)
@@ -231,8 +237,8 @@ def test_a_still_board_behind_a_low_pass_filter_is_not_taken_for_a_tilt(rate_hz,
 
     A per-sample regression took these samples for independent and refused one window in ten
     or more; the regression through the means of parts of the window does not. The hardest
-    case (100 Hz behind a 5 Hz filter) is still refused about once in 200 windows (other seeds):
-    its 0.5 s hold only about five independent samples of the accel noise.
+    case (100 Hz behind a 5 Hz filter) is still refused about once in 1,000 windows (seeds 1000
+    to 1999): its 0.5 s hold only about five independent samples of the accel noise.
     """
     refused = []
     for seed in range(50):
@@ -271,7 +277,7 @@ def limit_used(duration_s, rate, seed):
 def test_the_docs_say_what_a_window_resolves():
     """A tilt clearly faster than the limit (3 times), so the refusal names the limit used."""
     text = ' '.join((Path(__file__).parents[1] / 'docs' / 'gyro_bias.md').read_text().split())
-    for duration_s, said in ((3.0, 0.005), (1.0, 0.02), (0.5, 0.05)):
+    for duration_s, said in ((3.0, 0.005), (1.0, 0.03), (0.5, 0.07)):
         assert f'{duration_s:g} s' in text and f'about {said:g}' in text
         limits = [limit_used(duration_s, 3 * said, seed) for seed in range(20)]
         assert said / 1.5 <= float(np.median(limits)) <= said * 1.5, (duration_s, limits)
