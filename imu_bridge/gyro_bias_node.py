@@ -49,10 +49,6 @@ from .gyro_bias import BiasTracker, Calibration, CalibrationResult, Retries, STA
 Vector = Tuple[float, float, float]
 POLL_PERIOD_S = 0.1             # how soon a finished window is answered
 TRACK_PUBLISH_PERIOD_S = 1.0    # ~/gyro_bias at most this often while tracking
-# A sample stamped this long before it arrived is a backlog (a kept MQTT session's, published
-# at activate), maybe of a board that moved meanwhile: not counted in a window. A batch of ten
-# at 100 Hz is 0.1 s old at its oldest, and a 1 s wait of a link is no backlog yet.
-MAX_SAMPLE_AGE_S = 1.0
 BIAS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -64,12 +60,14 @@ class CalibrationWindow:
     The lock is taken only while a calibration runs (the stream feeds nothing otherwise), and
     makes the hand-over exact: once :meth:`finish` has judged the window, no sample changes it.
 
-    The window runs on ``clock`` (monotonic), and a sample counts at the time it arrives, not at
-    its stamp: a stamp follows the host's wall clock, which may step by an hour (NTP, a user),
-    and then no stamp fell in the window, or every one after it. The stamp only tells a backlog:
-    a sample stamped more than :data:`MAX_SAMPLE_AGE_S` before its message was received (both on
-    the host's clock, read within one message) is not counted. A sample stamped at its receive
-    time (no device time) cannot be told from a fresh one.
+    The window runs on ``clock`` (monotonic). A sample is placed on it by its age when its
+    message came: ``clock()`` then, less the receive time minus its stamp (both on the host's
+    clock, read within one message), not by its stamp alone: a stamp follows the host's wall
+    clock, which may step by an hour (NTP, a user), and then no stamp fell in the window, or
+    every one after it. So the samples of a batch keep their spacing (the tilt check's parts
+    need it), and a sample taken before the window opened (a kept MQTT session's backlog at
+    activate) falls before it and is not counted. A sample stamped at its receive time (no
+    device time) cannot be told from a fresh one.
     """
 
     def __init__(self, calibration: Calibration,
@@ -84,19 +82,25 @@ class CalibrationWindow:
         self._clock = clock
         self._lock = threading.Lock()
         self._closed = False
+        self._lag = 0.0             # the oldest a counted sample was when it came (a batch's span)
 
     def add(self, gyro: Vector, accel: Vector, t_s: float, receive_s: float) -> None:
         """Count one sample stamped ``t_s`` of a message received at ``receive_s`` (reader)."""
-        if receive_s - t_s > MAX_SAMPLE_AGE_S:
-            return
+        age = receive_s - t_s
         with self._lock:
-            if not self._closed:
-                self._calibration.add(gyro, accel, self._clock())
+            if not self._closed and self._calibration.add(gyro, accel, self._clock() - age) \
+                    and age > self._lag:
+                self._lag = age
 
     def finish(self, now_s: float) -> Optional[CalibrationResult]:
-        """Return the verdict once the window is over at ``now_s``, else None (executor)."""
+        """
+        Return the verdict once the window is over at ``now_s``, else None (executor).
+
+        Over means its end has passed by as long as the oldest counted sample was when it came:
+        the batch holding the window's last samples arrives that long after them.
+        """
         with self._lock:
-            if self._closed or not self._calibration.done(now_s):
+            if self._closed or not self._calibration.done(now_s - self._lag):
                 return None
             self._closed = True
             return self._calibration.result()

@@ -516,12 +516,49 @@ def test_the_window_does_not_count_a_backlog_stamped_long_before_it_arrived():
     receive = 1.7e9
     for i in range(200):                        # 2 s of backlog, from 30 s ago, in one burst
         window.add((0.5, 0.0, 0.0), (0.0, 0.0, G), receive - 30.0 + i / RATE, receive)
+    now[0] += 0.1
     for i in range(60):                         # then fresh batches of ten: 0.1 s old at most
         now[0] += 0.01
         window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), receive + (i - 9 - i % 10) / RATE,
                    receive + (i - i % 10) / RATE)
     result = window.finish(now[0] + 3.0)
     assert result.samples == 60 and result.bias[0] == pytest.approx(0.01), result
+
+
+def batches_into(window, now, rate_hz, batch, first, count, sample):
+    """Feed samples ``first`` to ``first + count`` in batches, each sent after its last sample."""
+    for i in range(first, first + count, batch):
+        now[0] = 100.0 + (i + batch) / rate_hz
+        receive = 1.7e9 + (i + batch) / rate_hz
+        for j in range(i, i + batch):
+            window.add(*sample(j / rate_hz), receive - (i + batch - 1 - j) / rate_hz, receive)
+
+
+def test_a_long_batch_counts_whole_and_keeps_its_spacing():
+    """
+    10 Hz in batches of 20 (2 s each) into a 6 s window; 100 Hz in batches of 100, tilting.
+
+    By arrival, a batch's samples all fell in one part of the window: the tilt check, with
+    fewer than 6 parts, could not tell, and a 0.03 rad/s tilt was stored as bias. By a fixed
+    1 s age, the older half of each long batch was left out: too few samples, every time.
+    """
+    still = lambda t: ((0.01, 0.0, 0.0), (0.0, 0.0, G))     # noqa: E731
+    now = [100.0]
+    window = CalibrationWindow(Calibration(6.0, start_s=now[0]), clock=lambda: now[0])
+    batches_into(window, now, 10.0, 20, 0, 40, still)           # taken 100.1 to 104 s
+    assert window.finish(106.2) is None     # the batch with the window's last samples: due
+    batches_into(window, now, 10.0, 20, 40, 20, still)          # 104.1 to 106 s, sent at 106 s
+    result = window.finish(108.0)
+    assert result.ok and result.samples == 59, result.reason   # 100.1 to 105.9 s
+
+    def tilting(t):
+        angle = 0.03 * t
+        return (0.03, 0.0, 0.0), (0.0, G * math.sin(angle), G * math.cos(angle))
+    now = [100.0]
+    window = CalibrationWindow(Calibration(3.0, start_s=now[0]), clock=lambda: now[0])
+    batches_into(window, now, 100.0, 100, 0, 400, tilting)
+    result = window.finish(now[0] + 0.01)
+    assert not result.ok and "gravity's direction turned at 0.03" in result.reason, result
 
 
 class _Publisher:
