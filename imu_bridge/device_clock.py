@@ -810,6 +810,7 @@ class Stamper:
         out: list = []
         append = out.append
         record = self._delays.append
+        after = 0                       # the next sample with its own time (see below)
         for i, m in enumerate(mapped):
             device_time = m.__class__ is int
             if not device_time:
@@ -827,12 +828,14 @@ class Stamper:
                 if i + 1 < n:
                     # A later sample of this message has its own time: just before it, so as
                     # not to lift the floor above the device times that follow (they would all
-                    # be bumped to it, near the receive time).
-                    for j in range(i + 1, n):
-                        after = mapped[j]
-                        if after.__class__ is int:
-                            m = min(m, after - (j - i))
-                            break
+                    # be bumped to it, near the receive time). Found once for all the untimed
+                    # ones before it: one pass over a message, whatever its size.
+                    if after <= i:
+                        after = i + 1
+                        while after < n and mapped[after].__class__ is not int:
+                            after += 1
+                    if after < n:
+                        m = min(m, mapped[after] - (after - i))
             if m <= last:                                # stamps strictly increase
                 m = last + 1
             if m > receive_ns:

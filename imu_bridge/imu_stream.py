@@ -96,7 +96,8 @@ class ImuStream:
         self.orientation_refused = 0
         self.mag_refused = 0                 # fields that were no vector of three numbers
         self._log = logger
-        self._resyncs_seen = 0
+        self._resyncs_stamped = 0            # resyncs the temperature's rate started again at
+        self._resyncs_seen = 0               # ... and that a line has said
         self._resyncs_said = 0               # the count at the last resync line ...
         self._resync_said_ns: Optional[int] = None     # ... and the receive time of that line
         self._late_seen = 0                  # late arrivals counted at the last message
@@ -123,7 +124,8 @@ class ImuStream:
                               'a batch; set qos.depth to at least the batch size')
         stamps = stamper.stamps([r.device_time for r in readings], receive_ns)
         resyncs = stamper.resyncs
-        if resyncs != self._resyncs_seen:
+        if resyncs != self._resyncs_stamped:
+            self._resyncs_stamped = resyncs
             self._temp_due_ns = 0       # stamps restart (reboot, host clock back): its rate too
         # Every second while the clock is kept, and at once after the host clock went back.
         if receive_ns >= self._state_due_ns or receive_ns < self._state_taken_ns:

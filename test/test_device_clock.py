@@ -886,6 +886,29 @@ def test_a_resync_now_and_then_is_said_each_time():
     assert '(1 so far)' in log.lines[0][1] and '1 more in 60.0 s (2 so far)' in log.lines[1][1]
 
 
+def test_a_resync_waiting_to_be_said_keeps_the_temperature_rate():
+    """Reboots at 1 s and 4 s, 100 Hz, a Temperature at most each second: no flood after 4 s."""
+    from imu_bridge.imu_parser import ImuReading
+    from imu_bridge.imu_stream import ImuStream
+    from imu_bridge.messages import ImuMessageBuilder, TemperatureMessageBuilder
+
+    class Publisher(list):
+        publish = list.append
+
+    temps = Publisher()
+    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'),
+                       ListLog(), temps, TemperatureMessageBuilder('imu_link'),
+                       temp_period_ns=10**9)
+    host0 = s_to_ns(1000.0)
+    for i in range(700):
+        uptime_s = 100.0 + i * 0.01 if i < 100 else (i - 100) * 0.01 if i < 400 else \
+            (i - 400) * 0.01
+        stream.publish([ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), 41.0, uptime_s)],
+                       host0 + i * 10_000_000)
+    assert stream.stamper.resyncs == 2
+    assert len(temps) <= 9, f'{len(temps)} temperatures in 7 s'    # 7, and one per resync
+
+
 def test_an_untimed_sample_in_a_batch_leaves_the_device_times_after_it():
     """
     auto: 200 Hz in batches of 10, 5 ms after the last, the first of each batch without ``t``.
