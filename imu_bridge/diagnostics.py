@@ -78,22 +78,24 @@ class Freshness:
 
     def __init__(self) -> None:
         self._count = 0
-        self._at = 0.0
+        self._at: Optional[float] = None    # when the last event was; None: none seen
         self._read = float('-inf')
 
     def age(self, now: float, wall_now_ns: int, count: int, stamp_ns: int) -> float:
         """
-        Return the seconds since the last of ``count`` events; inf while there was none.
+        Return the seconds since the last of ``count`` events; inf while none was seen.
 
         :param now: monotonic seconds now.
         :param wall_now_ns: ``time.time_ns()`` now, the clock of ``stamp_ns``.
-        :param stamp_ns: the newest stamp of the events (where it lies in the last interval).
+        :param stamp_ns: the newest stamp of the events (where it lies in the last interval);
+            0: none is stamped (a count kept from before a cleanup, say): not an event seen.
         """
         if count != self._count:
-            ago = min(max((wall_now_ns - stamp_ns) * 1e-9, 0.0), now - self._read)
-            self._count, self._at = count, now - ago
+            self._count = count
+            if stamp_ns:
+                self._at = now - min(max((wall_now_ns - stamp_ns) * 1e-9, 0.0), now - self._read)
         self._read = now
-        return now - self._at if count else float('inf')
+        return float('inf') if self._at is None else now - self._at
 
 
 class Staleness:

@@ -330,6 +330,16 @@ def test_freshness_is_monotonic_across_a_host_clock_step():
     assert freshness.age(13.0, wall + 33 * 10**9, 2, wall + 2 * 10**9) <= 1.0
 
 
+def test_a_count_without_a_stamp_is_no_event_seen():
+    """After cleanup and configure the node's count goes on, the new stamper has no stamp."""
+    freshness = Freshness()
+    wall = 1_700_000_000 * 10**9
+    assert freshness.age(100.0, wall, 5000, 0) == float('inf')
+    assert freshness.age(101.0, wall + 10**9, 5000, 0) == float('inf')
+    assert freshness.age(102.0, wall + 2 * 10**9, 5001, wall + 19 * 10**8) == \
+        pytest.approx(0.1)
+
+
 def test_freshness_follows_the_count_when_the_newest_stamp_stays():
     """
     A fleet's newest stamp is a silent device's after the host clock stepped back an hour.
