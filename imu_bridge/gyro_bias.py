@@ -141,6 +141,7 @@ class CalibrationResult(NamedTuple):
     reason: str                 # why it was refused; '' when ok
     accel_norm: float           # m/s^2, the norm of the mean acceleration
     accel_stddev: Vector        # m/s^2, per axis
+    note: str = ''              # what could not be checked, though accepted
 
     def describe(self) -> str:
         """Return one sentence for an operator: the bias found, or why it was refused."""
@@ -148,7 +149,8 @@ class CalibrationResult(NamedTuple):
             return f'refused: {self.reason}'
         bias = ' '.join(f'{name} {value:+.5f}' for name, value in zip(AXES, self.bias))
         spread = ' '.join(f'{value:.2g}' for value in self.stddev)
-        return f'gyro bias {bias} rad/s from {self.samples} samples (stddev {spread} rad/s)'
+        note = f'; {self.note}' if self.note else ''
+        return f'gyro bias {bias} rad/s from {self.samples} samples (stddev {spread} rad/s){note}'
 
 
 class Calibration:
@@ -308,7 +310,7 @@ class Calibration:
                            f'{self.max_accel_stddev:g}'
                            for name, value in zip(AXES, accel_stddev)
                            if not value <= self.max_accel_stddev)
-            tilt = self._tilt(mean[3:], accel_norm)
+            tilt, note = self._tilt(mean[3:], accel_norm)
             if tilt:
                 reasons.append(tilt)
             if reasons:
@@ -316,15 +318,20 @@ class Calibration:
             reasons.extend(f'gyro bias on {name} {value:.3g} rad/s is beyond {self.max_bias:g} '
                            '(a steady rotation?)'
                            for name, value in zip(AXES, bias) if not abs(value) <= self.max_bias)
+        note = '' if reasons or n < self.min_samples else note
         return CalibrationResult(not reasons, bias, n, gyro_stddev, '; '.join(reasons),
-                                 accel_norm, accel_stddev)
+                                 accel_norm, accel_stddev, note)
 
-    def _tilt(self, accel_mean: Vector, accel_norm: float) -> str:
-        """Return why gravity's direction turned too fast, or '' (also when it cannot tell)."""
+    def _tilt(self, accel_mean: Vector, accel_norm: float) -> Tuple[str, str]:
+        """Return why gravity's direction turned too fast ('' if not), and what it cannot tell."""
         parts = list(zip(self._block_n, self._block_t, self._block_a))
         line = _line(parts, accel_mean)
         if line is None or not accel_norm > 0.0:
-            return ''           # most of the window lost, or no gravity to measure a turn by
+            # Most of the window lost, no gravity to measure a turn by, or batches stamped at
+            # their arrival (no device time), each of which is one instant.
+            filled = sum(1 for count in self._block_n if count)
+            return '', (f'no slow tilt check: samples in {filled} of {TILT_BLOCKS} parts of the '
+                        f'window, {TILT_MIN_BLOCKS} needed (batches without device time?)')
         slope, error, freedom = line
         unit = [m / accel_norm for m in accel_mean]
         along = sum(s * u for s, u in zip(slope, unit))
@@ -332,8 +339,8 @@ class Calibration:
         rate = across / accel_norm
         limit = max(self.max_tilt_rate, TILT_T[freedom] * error / accel_norm)
         if rate <= limit:
-            return ''
-        return f"gravity's direction turned at {rate:.3g} rad/s > {limit:.2g} (a slow tilt?)"
+            return '', ''
+        return f"gravity's direction turned at {rate:.3g} rad/s > {limit:.2g} (a slow tilt?)", ''
 
 
 def _line(parts, accel_mean: Vector):

@@ -64,10 +64,13 @@ class CalibrationWindow:
     message came: ``clock()`` then, less the receive time minus its stamp (both on the host's
     clock, read within one message), not by its stamp alone: a stamp follows the host's wall
     clock, which may step by an hour (NTP, a user), and then no stamp fell in the window, or
-    every one after it. So the samples of a batch keep their spacing (the tilt check's parts
-    need it), and a sample taken before the window opened (a kept MQTT session's backlog at
-    activate) falls before it and is not counted. A sample stamped at its receive time (no
-    device time) cannot be told from a fresh one.
+    every one after it. (A forward step in device-time mode still ages the samples by the step
+    until the clock mapping resyncs, about device_time.max_jump_s: they may fall before the
+    window, which is then judged on fewer.) So the samples of a batch keep their spacing (the
+    tilt check's parts need it), and a sample taken before the window opened (a kept MQTT
+    session's backlog at activate) falls before it and is not counted. A sample stamped at its
+    receive time (no device time) cannot be told from a fresh one, and a batch of such samples
+    is one instant.
     """
 
     def __init__(self, calibration: Calibration,
@@ -90,7 +93,7 @@ class CalibrationWindow:
         with self._lock:
             if not self._closed and self._calibration.add(gyro, accel, self._clock() - age) \
                     and age > self._lag:
-                self._lag = age
+                self._lag = min(age, self._calibration.duration_s)     # a backlog draining
 
     def finish(self, now_s: float) -> Optional[CalibrationResult]:
         """

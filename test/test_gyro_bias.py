@@ -255,6 +255,20 @@ def test_a_still_board_behind_a_low_pass_filter_is_not_taken_for_a_tilt(rate_hz,
     assert refused == []
 
 
+def test_batches_without_device_time_say_the_tilt_was_not_checked():
+    """Stamped at arrival, a batch is one instant: three of them cannot show a slow tilt."""
+    rng = np.random.default_rng(3)
+    cal = Calibration(3.0, start_s=0.0)
+    gyro, accel = still(rng, 300, (0.01, 0.0, 0.0), (0.0009,) * 3, 0.02)
+    for i, (g, a) in enumerate(zip(gyro.tolist(), accel.tolist())):
+        assert cal.add(tuple(g), tuple(a), 0.9 + i // 100)     # a batch a second
+    result = cal.result()
+    assert result.ok and result.note.startswith('no slow tilt check: samples in 3 of 16 parts')
+    assert result.describe().endswith('(batches without device time?)'), result.describe()
+    gyro, accel = still(rng, 300, (0.01, 0.0, 0.0), (0.0009,) * 3, 0.02)
+    assert calibrate(gyro, accel).note == ''              # a sample each 10 ms: checked
+
+
 def test_a_tilt_slower_than_the_limit_is_accepted():
     """What the limit lets through when the estimate is precise: half of it, low noise."""
     rng = np.random.default_rng(5)

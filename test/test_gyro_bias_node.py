@@ -561,6 +561,18 @@ def test_a_long_batch_counts_whole_and_keeps_its_spacing():
     assert not result.ok and "gravity's direction turned at 0.03" in result.reason, result
 
 
+def test_a_backlog_draining_slowly_delays_the_verdict_by_a_window_at_most():
+    """Samples of the window keep coming, ever older: the wait for them stops at its length."""
+    now = [103.5]
+    window = CalibrationWindow(Calibration(3.0, min_samples=2, start_s=100.0),
+                               clock=lambda: now[0])
+    window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), 1.7e9 - 3.4, 1.7e9)        # taken at 100.1 s
+    now[0] = 106.0
+    window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), 1.7e9 - 5.9, 1.7e9)        # at 100.1 s too
+    result = window.finish(106.5)
+    assert result is not None and result.samples == 2, result
+
+
 class _Publisher:
     def __init__(self) -> None:
         self.sent = []
