@@ -402,6 +402,7 @@ class HardwareInterface:
         if len(data) > self.config.max_line_bytes:
             # Dropped whether reading or not (never held): counted once, here.
             self.counters.received += 1
+            self.counters.last_stamp_ns = stamp_ns
             self.counters.oversize += 1
             if topic is not None:
                 self.publish_imu_data((), stamp_ns, topic, ('oversize',))

@@ -132,6 +132,16 @@ def test_mqtt_hostile_payloads(mqtt_bridge):
     check_stream_goes_on(node, sub, send, CASES + MQTT_ONLY)
 
 
+def test_an_oversize_payload_is_a_message_received_now(mqtt_bridge):
+    """Diagnostics' 'last received age' and 'N messages, none usable' count it as come."""
+    node, _, send = mqtt_bridge
+    counters = node.hardware.counters
+    oversize, before = counters.oversize, counters.last_stamp_ns
+    send(b'{"x":"' + b'7' * (2 * MAX_LINE) + b'"}')
+    assert wait_until(lambda: counters.oversize == oversize + 1, 10)
+    assert counters.last_stamp_ns > before
+
+
 def test_mqtt_crlf_and_padding_parse(mqtt_bridge):
     node, sub, send = mqtt_bridge
     sub.clear()
