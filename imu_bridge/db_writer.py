@@ -294,7 +294,7 @@ class DatabaseWriterNode(ManagedNode):
 
 
 def main(args=None) -> int:
-    """Run the writer until SIGINT or SIGTERM, commit what it received, then exit 0."""
+    """Run the writer until SIGINT or SIGTERM, commit what it received, exit 0 (1: a crash)."""
     return run_node(DatabaseWriterNode, args, autostart,
                     stopping='stopping: committing what was received')
 

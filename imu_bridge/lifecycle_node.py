@@ -240,7 +240,7 @@ class ImuBridgeNode(ManagedNode):
 
 
 def main(args=None) -> int:
-    """Run the node until SIGINT or SIGTERM (see :mod:`imu_bridge.process`), then exit 0."""
+    """Run the node until SIGINT or SIGTERM (see :mod:`imu_bridge.process`), exit 0 or 1."""
     return run_node(ImuBridgeNode, args, autostart)
 
 

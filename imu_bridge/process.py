@@ -13,7 +13,7 @@
 # limitations under the License.
 
 """
-Run one node as a process: until SIGINT or SIGTERM, then release everything and exit 0.
+Run one node as a process: until SIGINT or SIGTERM, release everything, exit 0 (1: crashed).
 
 If a callback raises, the executor's thread ends: the exception is logged at ERROR, everything is
 released as after a signal, and the status is :data:`EXIT_CALLBACK_FAILED` (1), so that a
