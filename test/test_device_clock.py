@@ -835,6 +835,39 @@ class ListLog:
         self.lines.append(('warning', text))
 
 
+class Sent(list):
+    """A publisher that keeps what it is given."""
+
+    publish = list.append
+
+
+def stream_of(log, temps=None):
+    """Return an ImuStream of a device clock in seconds (its Temperature into ``temps``)."""
+    from imu_bridge.imu_stream import ImuStream
+    from imu_bridge.messages import ImuMessageBuilder, TemperatureMessageBuilder
+    if temps is None:
+        return ImuStream(Sent(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log)
+    return ImuStream(Sent(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log, temps,
+                     TemperatureMessageBuilder('imu_link'), temp_period_ns=10**9)
+
+
+def feed(stream, uptimes, period_ns=10_000_000, temperature=None, after=None, start_s=0.0):
+    """Publish one sample a message with these device times, ``period_ns`` apart."""
+    from imu_bridge.imu_parser import ImuReading
+    host0 = s_to_ns(1000.0 + start_s)
+    for i, uptime_s in enumerate(uptimes):
+        stream.publish([ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), temperature, uptime_s)],
+                       host0 + i * period_ns)
+        if after is not None:
+            after(i)
+
+
+def rebooting(count):
+    """Return device times at 100 Hz of a board that reboots at 1 s and 4 s."""
+    return [100.0 + i * 0.01 if i < 100 else (i - 100) * 0.01 if i < 400 else (i - 400) * 0.01
+            for i in range(count)]
+
+
 def test_a_clock_that_keeps_resyncing_is_said_once_then_counted_every_few_seconds():
     """
     Two boards with the same firmware on one topic: their counters alternate, each a resync.
@@ -842,21 +875,9 @@ def test_a_clock_that_keeps_resyncing_is_said_once_then_counted_every_few_second
     200 Hz for 12 s is 2,400 resyncs: the first said at once, then a warning with the count at
     most every 5 s (more than one a second is no reboot), never a line per message.
     """
-    from imu_bridge.imu_parser import ImuReading
-    from imu_bridge.imu_stream import ImuStream
-    from imu_bridge.messages import ImuMessageBuilder
-
-    class Publisher:
-        def publish(self, data) -> None:
-            pass
-
     log = ListLog()
-    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log)
-    host0 = s_to_ns(1000.0)
-    for i in range(2400):
-        board_s = (500.0 if i % 2 else 20.0) + i * 0.005
-        reading = ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), None, board_s)
-        stream.publish([reading], host0 + i * 5_000_000)
+    stream = stream_of(log)
+    feed(stream, [(500.0 if i % 2 else 20.0) + i * 0.005 for i in range(2400)], 5_000_000)
     assert stream.stamper.resyncs >= 2000
     assert len(log.lines) <= 3, log.lines
     assert log.lines[0][0] == 'info' and '(1 so far)' in log.lines[0][1], log.lines
@@ -866,21 +887,10 @@ def test_a_clock_that_keeps_resyncing_is_said_once_then_counted_every_few_second
 
 def test_a_resync_now_and_then_is_said_each_time():
     """Reboots minutes apart: one INFO line each, as before."""
-    from imu_bridge.imu_parser import ImuReading
-    from imu_bridge.imu_stream import ImuStream
-    from imu_bridge.messages import ImuMessageBuilder
-
-    class Publisher:
-        def publish(self, data) -> None:
-            pass
-
     log = ListLog()
-    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log)
-    host0 = s_to_ns(1000.0)
+    stream = stream_of(log)
     for reboot, uptime_s in enumerate((100.0, 50.0, 10.0)):
-        for i in range(100):
-            reading = ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), None, uptime_s + i * 0.01)
-            stream.publish([reading], host0 + reboot * 60 * 10**9 + i * 10_000_000)
+        feed(stream, [uptime_s + i * 0.01 for i in range(100)], start_s=reboot * 60.0)
     assert stream.stamper.resyncs == 2
     assert [level for level, _ in log.lines] == ['info', 'info'], log.lines
     assert '(1 so far)' in log.lines[0][1] and '1 more in 60.0 s (2 so far)' in log.lines[1][1]
@@ -888,23 +898,9 @@ def test_a_resync_now_and_then_is_said_each_time():
 
 def test_a_resync_waiting_to_be_said_keeps_the_temperature_rate():
     """Reboots at 1 s and 4 s, 100 Hz, a Temperature at most each second: no flood after 4 s."""
-    from imu_bridge.imu_parser import ImuReading
-    from imu_bridge.imu_stream import ImuStream
-    from imu_bridge.messages import ImuMessageBuilder, TemperatureMessageBuilder
-
-    class Publisher(list):
-        publish = list.append
-
-    temps = Publisher()
-    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'),
-                       ListLog(), temps, TemperatureMessageBuilder('imu_link'),
-                       temp_period_ns=10**9)
-    host0 = s_to_ns(1000.0)
-    for i in range(700):
-        uptime_s = 100.0 + i * 0.01 if i < 100 else (i - 100) * 0.01 if i < 400 else \
-            (i - 400) * 0.01
-        stream.publish([ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), 41.0, uptime_s)],
-                       host0 + i * 10_000_000)
+    temps = Sent()
+    stream = stream_of(ListLog(), temps)
+    feed(stream, rebooting(700), temperature=41.0)
     assert stream.stamper.resyncs == 2
     assert len(temps) <= 9, f'{len(temps)} temperatures in 7 s'    # 7, and one per resync
 
@@ -936,24 +932,13 @@ def test_an_untimed_sample_in_a_batch_leaves_the_device_times_after_it():
 
 def test_a_resync_soon_after_another_is_said_when_its_quiet_time_ends():
     """Reboots 3 s apart: the second is not said at once, but with the messages after 5 s."""
-    from imu_bridge.imu_parser import ImuReading
-    from imu_bridge.imu_stream import ImuStream
-    from imu_bridge.messages import ImuMessageBuilder
-
-    class Publisher:
-        def publish(self, data) -> None:
-            pass
-
     log = ListLog()
-    stream = ImuStream(Publisher(), ImuMessageBuilder('imu_link'), stamper_for(units='s'), log)
-    host0 = s_to_ns(1000.0)
-    for i in range(1000):                       # 100 Hz for 10 s; reboots at 1 s and 4 s
-        uptime_s = 100.0 + i * 0.01 if i < 100 else (i - 100) * 0.01 if i < 400 else \
-            (i - 400) * 0.01
-        stream.publish([ImuReading((0.0, 0.0, 9.8), (0.0, 0.0, 0.0), None, uptime_s)],
-                       host0 + i * 10_000_000)
+    stream = stream_of(log)
+
+    def not_yet(i: int) -> None:
         if i == 598:
             assert len(log.lines) == 1, log.lines      # 4.98 s after the first line: not yet
+    feed(stream, rebooting(1000), after=not_yet)       # 100 Hz for 10 s
     assert stream.stamper.resyncs == 2
     assert [level for level, _ in log.lines] == ['info', 'info'], log.lines
     assert '1 more in 5.0 s (2 so far)' in log.lines[1][1], log.lines
