@@ -49,6 +49,9 @@ from .gyro_bias import BiasTracker, Calibration, CalibrationResult, Retries, STA
 Vector = Tuple[float, float, float]
 POLL_PERIOD_S = 0.1             # how soon a finished window is answered
 TRACK_PUBLISH_PERIOD_S = 1.0    # ~/gyro_bias at most this often while tracking
+# The longest the verdict waits after the window's end for a batch of its last samples, in window
+# lengths: a 2 s batch sent 1.5 s late into a 3 s window is 3.5 s old at its oldest.
+LAG_WINDOWS = 2.0
 BIAS_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -85,7 +88,8 @@ class CalibrationWindow:
         self._clock = clock
         self._lock = threading.Lock()
         self._closed = False
-        self._lag = 0.0             # the oldest a counted sample was when it came (a batch's span)
+        self._lag = 0.0             # the oldest a counted sample was when it came, at most
+        #                             LAG_WINDOWS window lengths (a batch's span and its delay)
 
     def add(self, gyro: Vector, accel: Vector, t_s: float, receive_s: float) -> None:
         """Count one sample stamped ``t_s`` of a message received at ``receive_s`` (reader)."""
@@ -93,14 +97,15 @@ class CalibrationWindow:
         with self._lock:
             if not self._closed and self._calibration.add(gyro, accel, self._clock() - age) \
                     and age > self._lag:
-                self._lag = min(age, self._calibration.duration_s)     # a backlog draining
+                self._lag = min(age, LAG_WINDOWS * self._calibration.duration_s)
 
     def finish(self, now_s: float) -> Optional[CalibrationResult]:
         """
         Return the verdict once the window is over at ``now_s``, else None (executor).
 
-        Over means its end has passed by as long as the oldest counted sample was when it came:
-        the batch holding the window's last samples arrives that long after them.
+        Over means its end has passed by as long as the oldest counted sample was when it came
+        (the batch holding the window's last samples arrives that long after them), but by no
+        more than :data:`LAG_WINDOWS` window lengths (a backlog draining slowly grows it).
         """
         with self._lock:
             if self._closed or not self._calibration.done(now_s - self._lag):

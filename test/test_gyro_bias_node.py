@@ -561,16 +561,19 @@ def test_a_long_batch_counts_whole_and_keeps_its_spacing():
     assert not result.ok and "gravity's direction turned at 0.03" in result.reason, result
 
 
-def test_a_backlog_draining_slowly_delays_the_verdict_by_a_window_at_most():
-    """Samples of the window keep coming, ever older: the wait for them stops at its length."""
+def test_a_backlog_draining_slowly_delays_the_verdict_by_two_windows_at_most():
+    """Batches 3.4 s old at their oldest (2 s long, late) still count; a backlog stops at 2."""
     now = [103.5]
     window = CalibrationWindow(Calibration(3.0, min_samples=2, start_s=100.0),
                                clock=lambda: now[0])
     window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), 1.7e9 - 3.4, 1.7e9)        # taken at 100.1 s
-    now[0] = 106.0
-    window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), 1.7e9 - 5.9, 1.7e9)        # at 100.1 s too
-    result = window.finish(106.5)
-    assert result is not None and result.samples == 2, result
+    assert window.finish(106.1) is None     # the next batch, as late: due (a window's wait: not)
+    now[0] = 106.2
+    window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), 1.7e9 - 3.3, 1.7e9)        # taken at 102.9 s
+    now[0] = 110.0
+    window.add((0.01, 0.0, 0.0), (0.0, 0.0, G), 1.7e9 - 9.9, 1.7e9)        # at 100.1 s too
+    result = window.finish(109.1)
+    assert result is not None and result.samples == 3, result
 
 
 class _Publisher:
