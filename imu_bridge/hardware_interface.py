@@ -387,8 +387,8 @@ class HardwareInterface:
             if not self._dispatching:
                 return False
             counters = self.counters
-            counters.received += 1
-            counters.last_stamp_ns = stamp_ns
+            counters.last_stamp_ns = stamp_ns     # before the count: a reader that sees the
+            counters.received += 1                # count change finds the time of it
             refused = self._tally(message, error)
             readings = message.readings if message is not None else ()
             if topic is not None:       # fleet: every message of a device, for its counts
@@ -401,8 +401,8 @@ class HardwareInterface:
         topic = topic if self.config.fleet else None
         if len(data) > self.config.max_line_bytes:
             # Dropped whether reading or not (never held): counted once, here.
-            self.counters.received += 1
             self.counters.last_stamp_ns = stamp_ns
+            self.counters.received += 1
             self.counters.oversize += 1
             if topic is not None:
                 self.publish_imu_data((), stamp_ns, topic, ('oversize',))
