@@ -164,3 +164,22 @@ class MqttPublisher:
     def close(self) -> None:
         self.client.disconnect()
         self.client.loop_stop()
+
+
+class ListLog:
+    """A logger that keeps its lines as (level, text), for code tested without ROS."""
+
+    def __init__(self) -> None:
+        self.lines: List[tuple] = []
+
+    def debug(self, text: str) -> None:
+        self.lines.append(('debug', text))
+
+    def info(self, text: str) -> None:
+        self.lines.append(('info', text))
+
+    def warning(self, text: str) -> None:
+        self.lines.append(('warning', text))
+
+    def error(self, text: str) -> None:
+        self.lines.append(('error', text))

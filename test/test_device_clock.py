@@ -51,6 +51,7 @@ import random
 from hypothesis import assume, given, settings, strategies as st
 from imu_bridge.device_clock import (_weigh_against_prior, DEFAULT_MAX_JUMP_S, DEFAULT_WINDOW_S,
                                      DeviceClock, MIN_SPAN_S, Stamper)
+from imu_bridge_testing.streams import ListLog
 import pytest
 
 HOST0_NS = 1_700_000_000_000_000_000
@@ -820,19 +821,6 @@ def test_bounds_have_teeth():
     Run(wrapped, unwrapped)
     assert unwrapped.resyncs == 1, 'without unwrapping, the wrap looks like a reboot'
     assert MIN_SPAN_S < 3.0, 'the 3 s bounds assume a fitted slope by then'
-
-
-class ListLog:
-    """A logger that keeps its lines, by level."""
-
-    def __init__(self) -> None:
-        self.lines = []
-
-    def info(self, text: str) -> None:
-        self.lines.append(('info', text))
-
-    def warning(self, text: str) -> None:
-        self.lines.append(('warning', text))
 
 
 class Sent(list):

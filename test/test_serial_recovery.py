@@ -30,6 +30,7 @@ from imu_bridge.errors import TransportError
 from imu_bridge.framer import LineFramer
 from imu_bridge.serial_link import SerialLink, WRITE_TIMEOUT_S
 from imu_bridge.simulator import PtyDevice
+from imu_bridge_testing.streams import ListLog
 import pytest
 from sensor_msgs.msg import Imu
 
@@ -121,25 +122,6 @@ def test_twenty_unplug_replug_rounds(ros, device, make_bridge, capfd):
     assert 'Traceback' not in err
 
 
-class ListLogger:
-    """A logger that keeps its lines, for a SerialLink tested without ROS."""
-
-    def __init__(self) -> None:
-        self.lines = []
-
-    def debug(self, text: str) -> None:
-        self.lines.append(('DEBUG', text))
-
-    def info(self, text: str) -> None:
-        self.lines.append(('INFO', text))
-
-    def warning(self, text: str) -> None:
-        self.lines.append(('WARN', text))
-
-    def error(self, text: str) -> None:
-        self.lines.append(('ERROR', text))
-
-
 def point_link(link: str, target: str) -> None:
     tmp = f'{link}.test.tmp'
     os.symlink(target, tmp)
@@ -155,7 +137,7 @@ def test_backoff_grows_while_the_path_exists_but_will_not_open(device, monkeypat
     link = device.link
     received, changes = [], []
     serial_link = SerialLink(link, 115200, LineFramer(), lambda line, _: received.append(line),
-                             lambda up, detail: changes.append((up, detail)), ListLogger(),
+                             lambda up, detail: changes.append((up, detail)), ListLog(),
                              backoff_min=0.05, backoff_max=0.2)
     attempts = []
     new_port = serial_link._new_port
@@ -242,7 +224,7 @@ def test_replug_is_seen_at_once_whatever_the_backoff(device):
     link = device.link
     received, changes = [], []
     serial_link = SerialLink(link, 115200, LineFramer(), lambda line, _: received.append(line),
-                             lambda up, detail: changes.append((up, detail)), ListLogger(),
+                             lambda up, detail: changes.append((up, detail)), ListLog(),
                              backoff_min=30.0, backoff_max=30.0)
     current = device
     try:
@@ -272,7 +254,7 @@ def test_a_stuck_write_times_out_and_does_not_hold_up_stop(device):
     the port lock and every transition after it.
     """
     serial_link = SerialLink(device.link, 115200, LineFramer(), lambda *_: None,
-                             lambda *_: None, ListLogger())
+                             lambda *_: None, ListLog())
     outcome = []
 
     def write_a_lot():
